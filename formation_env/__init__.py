@@ -1,0 +1,54 @@
+"""formation_env: event-triggered rigid formation control as a multi-agent RL environment.
+
+Layers (each calls only the ones above it in this list):
+
+- :mod:`formation_env.core`: numpy only; geometry, rigidity, the formation
+  library, event functions and the exact event-driven simulator.
+- :mod:`formation_env.engine`: the sampled environment's batched logic.
+- :mod:`formation_env.parallel` (PettingZoo), :mod:`formation_env.gym_env`
+  (Gymnasium), :mod:`formation_env.vector` (batched) wrap the engine.
+"""
+
+from __future__ import annotations
+
+import gymnasium
+from pettingzoo.utils import parallel_to_aec, wrappers
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+
+from .core import FORMATION_NAMES, Formation, make_formation
+from .engine import ObservationLayout, split_observation
+from .gym_env import FormationGymEnv
+from .parallel import FormationParallelEnv, parallel_env
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Formation",
+    "FORMATION_NAMES",
+    "make_formation",
+    "parallel_env",
+    "env",
+    "raw_env",
+    "FormationParallelEnv",
+    "FormationGymEnv",
+    "ObservationLayout",
+    "split_observation",
+]
+
+
+def raw_env(**kwargs):
+    """The AEC form of :func:`parallel_env` (``parallel_to_aec``), unwrapped."""
+    return parallel_to_aec_wrapper(parallel_env(**kwargs))
+
+
+def env(**kwargs):
+    """The AEC form with PettingZoo's standard wrappers (bounds check, call order)."""
+    e = raw_env(**kwargs)
+    e = wrappers.AssertOutOfBoundsWrapper(e)
+    return wrappers.OrderEnforcingWrapper(e)
+
+
+if "formation_env/Formation-v0" not in gymnasium.registry:
+    gymnasium.register(id="formation_env/Formation-v0", entry_point="formation_env.gym_env:FormationGymEnv")
+
+del parallel_to_aec

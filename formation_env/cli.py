@@ -1,0 +1,111 @@
+"""The ``formation-env`` command line.
+
+Subcommands are registered in :data:`COMMANDS`; each has an ``add_arguments``
+and a ``run`` function. The CLI sits at the top of the dependency graph.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main"]
+
+
+def _formation_arg(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--formation", default="double_tetrahedron", help="library name or a formation JSON file")
+    parser.add_argument("--n", type=int, default=None, help="number of agents (random_2d / random_3d only)")
+    parser.add_argument("--formation-seed", type=int, default=0, help="seed of a random formation")
+
+
+def _load_formation(args):
+    from .core import FORMATION_NAMES, make_formation, resolve_formation
+
+    if args.formation in FORMATION_NAMES:
+        kwargs = {"n": args.n, "seed": args.formation_seed} if args.formation.startswith("random") else {}
+        return make_formation(args.formation, **kwargs)
+    return resolve_formation(args.formation)
+
+
+# ------------------------------------------------------------------- rollout
+def _rollout_args(p: argparse.ArgumentParser) -> None:
+    _formation_arg(p)
+    p.add_argument("--actions", choices=["always", "random"], default="always",
+                   help="'always': every agent triggers every step (the sampled continuous law); "
+                        "'random': each agent triggers with probability --p")
+    p.add_argument("--p", type=float, default=0.3, help="trigger probability for --actions random")
+    p.add_argument("--dt", type=float, default=0.01, help="sampling period (s)")
+    p.add_argument("--max-cycles", type=int, default=300, help="steps")
+    p.add_argument("--init", default=None, help="'formation'/'paper' or 'perturbed' (default: the formation's own)")
+    p.add_argument("--noise", type=float, default=0.3, help="perturbation scale (fraction of mean distance)")
+    p.add_argument("--local-frames", action="store_true", help="each agent observes in a random frame")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="rollout.png", help="PNG to write (first and last frame side by side)")
+    p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+
+
+def _rollout(args) -> int:
+    import matplotlib.image
+
+    from .parallel import parallel_env
+
+    if not 0.0 <= args.p <= 1.0:
+        raise SystemExit(f"--p must be a probability in [0, 1], got {args.p}")
+    env = parallel_env(
+        formation=_load_formation(args), dt=args.dt, max_cycles=args.max_cycles, init=args.init,
+        init_noise=args.noise, local_frames=args.local_frames, render_mode="rgb_array",
+    )
+    rng = np.random.default_rng(args.seed)
+    env.reset(seed=args.seed)
+    first = env.render()
+    total = 0.0
+    info = {}
+    while env.agents:
+        if args.actions == "always":
+            actions = dict.fromkeys(env.agents, 1)
+        else:
+            actions = {a: int(rng.random() < args.p) for a in env.agents}
+        _, rewards, _, _, info = env.step(actions)
+        total += rewards[env.possible_agents[0]]
+    last = env.render()
+    env.close()
+    metrics = info[env.possible_agents[0]]["episode_metrics"]
+    metrics["return_agent_0"] = total
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    matplotlib.image.imsave(out, np.concatenate([first, last], axis=1))
+    if args.json:
+        print(json.dumps(metrics))
+    else:
+        print(f"rollout on {env.formation.name} (n={env.formation.n}, dim={env.formation.dim}), "
+              f"actions={args.actions}, dt={args.dt}, {args.max_cycles} steps")
+        for key, value in metrics.items():
+            print(f"  {key:24s} {value}")
+        print(f"wrote {out}")
+    return 0
+
+
+COMMANDS = {
+    "rollout": ("run a policy-free demo rollout, print its metrics, write a PNG", _rollout_args, _rollout),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="formation-env", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name, (help_, add, _run) in COMMANDS.items():
+        add(sub.add_parser(name, help=help_, description=help_))
+    args = parser.parse_args(argv)
+    try:
+        return COMMANDS[args.command][2](args)
+    except (ValueError, TypeError) as exc:
+        print(f"formation-env {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

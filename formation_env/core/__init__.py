@@ -1,0 +1,31 @@
+"""The numeric core: numpy only, no gymnasium or pettingzoo.
+
+Geometry (errors, gradients, rigidity matrix), rigidity tests, the formation
+library, the event functions and the exact event-driven simulator. Everything
+the environments, baselines and evaluation compute about the formation comes
+from here.
+"""
+
+from .formation import FORMATION_NAMES, Formation, check_positions, make_formation, resolve_formation
+from .geometry import (
+    Graph,
+    align_shape,
+    random_rotations,
+    distance_errors,
+    edge_vectors,
+    gradient_from_offsets,
+    local_gradients,
+    neighbour_offsets,
+    normalized_errors,
+    potential,
+    rigidity_matrix,
+)
+from .rigidity import (
+    is_connected,
+    is_generically_rigid,
+    is_infinitesimally_rigid,
+    is_minimally_rigid_count,
+    pebble_game_independent_edges,
+    rigid_rank,
+    rigidity_rank,
+)

@@ -1,0 +1,193 @@
+"""Distance-based formation geometry, batched over leading axes.
+
+Everything here is plain numpy and is the single implementation of the
+formation's math that the simulator, the environments and the baselines call.
+
+Notation (DESIGN.md): edge k = (i, j), ``z_k = p_i - p_j``,
+``e_k = |z_k|^2 - d_k^2``, ``V = 1/4 sum_k e_k^2`` and agent i's local gradient
+``g_i = {R^T e}_i = sum_{j in N_i} (p_i - p_j) e_ij``.
+
+Shapes: positions are ``(..., n, d)``; any number of leading batch axes is
+allowed and is carried through unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = [
+    "Graph",
+    "edge_vectors",
+    "distance_errors",
+    "normalized_errors",
+    "potential",
+    "neighbour_offsets",
+    "gradient_from_offsets",
+    "local_gradients",
+    "rigidity_matrix",
+    "align_shape",
+    "random_rotations",
+]
+
+
+@dataclass(frozen=True, eq=False)
+class Graph:
+    """Index structure of an undirected graph, precomputed once.
+
+    Attributes:
+        n: number of vertices (agents).
+        edges: ``(m, 2)`` int array of 0-based pairs ``(i, j)``, ``i != j``.
+        incidence: ``(m, n)`` float array, ``+1`` at ``(k, i)``, ``-1`` at ``(k, j)``.
+        max_degree: largest vertex degree ``D``.
+        neighbours: ``(n, D)`` int array; row i lists i's neighbours, padded with
+            ``i`` itself (so a padded offset ``p_i - p_i`` is exactly zero).
+        neighbour_edges: ``(n, D)`` int array; the edge index of each neighbour
+            slot (padding points at edge 0 and is masked).
+        mask: ``(n, D)`` bool array; True for real neighbour slots.
+    """
+
+    n: int
+    edges: np.ndarray
+    incidence: np.ndarray = field(repr=False)
+    max_degree: int
+    neighbours: np.ndarray = field(repr=False)
+    neighbour_edges: np.ndarray = field(repr=False)
+    mask: np.ndarray = field(repr=False)
+
+    @classmethod
+    def from_edges(cls, n: int, edges) -> "Graph":
+        edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+        m = len(edges)
+        incidence = np.zeros((m, n))
+        incidence[np.arange(m), edges[:, 0]] = 1.0
+        incidence[np.arange(m), edges[:, 1]] = -1.0
+        adjacency: list[list[tuple[int, int]]] = [[] for _ in range(n)]
+        for k, (i, j) in enumerate(edges):
+            adjacency[i].append((int(j), k))
+            adjacency[j].append((int(i), k))
+        max_degree = max((len(a) for a in adjacency), default=0)
+        neighbours = np.tile(np.arange(n)[:, None], (1, max(max_degree, 1)))
+        neighbour_edges = np.zeros((n, max(max_degree, 1)), dtype=np.int64)
+        mask = np.zeros((n, max(max_degree, 1)), dtype=bool)
+        for i, row in enumerate(adjacency):
+            for slot, (j, k) in enumerate(row):
+                neighbours[i, slot] = j
+                neighbour_edges[i, slot] = k
+                mask[i, slot] = True
+        for a in (edges, incidence, neighbours, neighbour_edges, mask):
+            a.setflags(write=False)
+        return cls(n, edges, incidence, max_degree, neighbours, neighbour_edges, mask)
+
+    @property
+    def m(self) -> int:
+        return len(self.edges)
+
+    def degrees(self) -> np.ndarray:
+        """``(n,)`` degree of every vertex."""
+        return self.mask.sum(axis=1)
+
+
+def edge_vectors(positions: np.ndarray, graph: Graph) -> np.ndarray:
+    """``z_k = p_i - p_j`` for every edge: ``(..., n, d) -> (..., m, d)``."""
+    p = np.asarray(positions)
+    return p[..., graph.edges[:, 0], :] - p[..., graph.edges[:, 1], :]
+
+
+def distance_errors(positions: np.ndarray, graph: Graph, distances: np.ndarray) -> np.ndarray:
+    """Squared-distance errors ``e_k = |z_k|^2 - d_k^2``: ``(..., n, d) -> (..., m)``."""
+    z = edge_vectors(positions, graph)
+    return np.einsum("...kd,...kd->...k", z, z) - np.asarray(distances) ** 2
+
+
+def normalized_errors(errors: np.ndarray, distances: np.ndarray) -> np.ndarray:
+    """Dimensionless errors ``e_k / d_k^2``: ``(..., m) -> (..., m)``.
+
+    ``max_k |e_k| / d_k^2 <= tol`` is DESIGN.md's definition of converged.
+    """
+    return np.asarray(errors) / np.asarray(distances) ** 2
+
+
+def potential(positions: np.ndarray, graph: Graph, distances: np.ndarray) -> np.ndarray:
+    """``V = 1/4 sum_k e_k^2``: ``(..., n, d) -> (...)``."""
+    e = distance_errors(positions, graph, distances)
+    return 0.25 * np.einsum("...k,...k->...", e, e)
+
+
+def neighbour_offsets(positions: np.ndarray, graph: Graph) -> np.ndarray:
+    """Relative positions ``p_j - p_i`` of every agent's neighbour slots.
+
+    ``(..., n, d) -> (..., n, D, d)``; padded slots are exactly zero.
+    """
+    p = np.asarray(positions)
+    return p[..., graph.neighbours, :] - p[..., :, None, :]
+
+
+def gradient_from_offsets(offsets: np.ndarray, desired: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Agent i's local gradient from what agent i senses.
+
+    ``g_i = sum_j (p_i - p_j) (|p_j - p_i|^2 - d_ij^2)``, computed from the
+    neighbour offsets ``r_j = p_j - p_i`` (in any frame: the result is in the
+    same frame as the offsets).
+
+    Args:
+        offsets: ``(..., D, d)`` relative positions of the neighbour slots.
+        desired: ``(..., D)`` desired distances of those slots.
+        mask: ``(..., D)`` 1/True for a real neighbour, 0/False for padding.
+
+    Returns:
+        ``(..., d)`` gradient ``g_i``. The control law is ``u_i = -g_i``.
+    """
+    sq = np.einsum("...kd,...kd->...k", offsets, offsets)
+    weight = (sq - np.asarray(desired) ** 2) * mask
+    return -np.einsum("...k,...kd->...d", weight, offsets)
+
+
+def local_gradients(positions: np.ndarray, graph: Graph, distances: np.ndarray) -> np.ndarray:
+    """All agents' local gradients ``g = {R^T e}``: ``(..., n, d) -> (..., n, d)``."""
+    offsets = neighbour_offsets(positions, graph)
+    desired = np.asarray(distances)[graph.neighbour_edges]
+    return gradient_from_offsets(offsets, desired, graph.mask)
+
+
+def rigidity_matrix(positions: np.ndarray, graph: Graph) -> np.ndarray:
+    """Rigidity matrix ``R(p)``: ``(..., n, d) -> (..., m, n*d)``.
+
+    Row k is ``z_k^T`` in agent i's block and ``-z_k^T`` in agent j's block, so
+    ``de/dt = 2 R p_dot`` and ``grad V = R^T e``.
+    """
+    z = edge_vectors(positions, graph)
+    n, d = np.shape(positions)[-2:]
+    # (..., m, 1, d) * (m, n, 1) -> (..., m, n, d)
+    r = z[..., :, None, :] * graph.incidence[:, :, None]
+    return r.reshape(*r.shape[:-2], n * d)
+
+
+def align_shape(shape: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Rigidly move ``shape`` onto ``reference`` (Kabsch, no reflection).
+
+    Both are ``(n, d)``; returns the rotated and translated ``shape`` that
+    best matches ``reference`` in the least-squares sense. Used to draw the
+    target shape where the agents are.
+    """
+    a = np.asarray(shape, dtype=float)
+    b = np.asarray(reference, dtype=float)
+    ca, cb = a.mean(axis=0), b.mean(axis=0)
+    h = (a - ca).T @ (b - cb)
+    u, _, vt = np.linalg.svd(h)
+    sign = np.sign(np.linalg.det(u @ vt)) or 1.0
+    s = np.eye(a.shape[1])
+    s[-1, -1] = sign
+    rot = u @ s @ vt
+    return (a - ca) @ rot + cb
+
+
+def random_rotations(rng: np.random.Generator, shape: tuple[int, ...], dim: int) -> np.ndarray:
+    """Rotation matrices drawn uniformly (Haar) from SO(dim): ``shape + (dim, dim)``."""
+    a = rng.standard_normal((*shape, dim, dim))
+    q, r = np.linalg.qr(a)
+    q = q * np.sign(np.diagonal(r, axis1=-2, axis2=-1))[..., None, :]
+    flip = np.linalg.det(q) < 0
+    q[flip, :, 0] *= -1
+    return q

@@ -1,0 +1,406 @@
+"""The sampled environment's logic, batched over B independent copies.
+
+This is the middle layer (MPE's ``scenario``): configuration, initial
+conditions, observations, rewards and episode ends, as numpy arrays with a
+leading batch axis. It knows nothing of the PettingZoo or Gymnasium APIs;
+:mod:`formation_env.parallel`, :mod:`formation_env.gym_env` and
+:mod:`formation_env.vector` wrap it. All formation math comes from
+:mod:`formation_env.core`.
+
+One step of length ``dt`` from time ``t``: agents with action 1 fire an event
+at ``t`` (``u_i := -g_i(p(t))``), then every agent moves exactly,
+``p(t + dt) = p(t) + u dt`` (u is constant in between), and the observation,
+reward and episode flags are those at ``t + dt``.
+"""
+
+from __future__ import annotations
+
+import numbers
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from .core import (
+    Formation,
+    check_positions,
+    distance_errors,
+    gradient_from_offsets,
+    neighbour_offsets,
+    normalized_errors,
+    random_rotations,
+    resolve_formation,
+)
+
+__all__ = ["EnvConfig", "ObservationLayout", "FormationEngine", "split_observation"]
+
+#: Initial-condition names accepted by ``init``.
+INIT_MODES = ("formation", "paper", "perturbed")
+#: Reward modes: one shared team reward, or each agent's own.
+REWARD_MODES = ("team", "local")
+#: How many times a perturbed start is redrawn before giving up (it is redrawn
+#: when neighbours coincide or its error is already past the divergence bound).
+_MAX_REDRAWS = 100
+
+
+def _positive(name: str, value, *, integer: bool = False, allow_zero: bool = False):
+    kind = numbers.Integral if integer else numbers.Real
+    if isinstance(value, bool) or not isinstance(value, kind):
+        raise TypeError(f"{name} must be {'an integer' if integer else 'a number'}, got {value!r}")
+    if not np.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
+        raise ValueError(f"{name} must be {'non-negative' if allow_zero else 'positive'} and finite, got {value!r}")
+    return int(value) if integer else float(value)
+
+
+@dataclass
+class EnvConfig:
+    """Every argument of the environment, validated. See ``FormationParallelEnv``."""
+
+    formation: Formation | str = "double_tetrahedron"
+    dt: float = 0.01
+    max_cycles: int = 300
+    init: str | np.ndarray | None = None
+    init_noise: float = 0.3
+    local_frames: bool = False
+    error_weight: float = 1.0
+    trigger_cost: float = 0.01
+    reward_mode: str = "team"
+    convergence_tol: float = 1e-3
+    terminate_on_convergence: bool = False
+    divergence_bound: float = 10.0
+    render_mode: str | None = None
+
+    @classmethod
+    def from_kwargs(cls, **kwargs) -> "EnvConfig":
+        known = [f.name for f in fields(cls)]
+        unknown = sorted(set(kwargs) - set(known))
+        if unknown:
+            raise TypeError(f"unknown argument(s) {', '.join(map(repr, unknown))}; known arguments: {', '.join(known)}")
+        cfg = cls(**kwargs)
+        cfg.validate()
+        return cfg
+
+    def validate(self) -> None:
+        self.formation = resolve_formation(self.formation)
+        f = self.formation
+        self.dt = _positive("dt", self.dt)
+        self.max_cycles = _positive("max_cycles", self.max_cycles, integer=True)
+        self.init_noise = _positive("init_noise", self.init_noise, allow_zero=True)
+        self.error_weight = _positive("error_weight", self.error_weight, allow_zero=True)
+        self.trigger_cost = _positive("trigger_cost", self.trigger_cost, allow_zero=True)
+        self.convergence_tol = _positive("convergence_tol", self.convergence_tol)
+        self.divergence_bound = _positive("divergence_bound", self.divergence_bound)
+        if self.divergence_bound <= self.convergence_tol:
+            raise ValueError(
+                f"divergence_bound ({self.divergence_bound}) must exceed convergence_tol ({self.convergence_tol})"
+            )
+        for flag in ("local_frames", "terminate_on_convergence"):
+            if not isinstance(getattr(self, flag), (bool, np.bool_)):
+                raise TypeError(f"{flag} must be True or False, got {getattr(self, flag)!r}")
+        if self.reward_mode not in REWARD_MODES:
+            raise ValueError(f"unknown reward_mode {self.reward_mode!r}; expected one of {REWARD_MODES}")
+        if self.render_mode not in (None, "human", "rgb_array"):
+            raise ValueError(f"unknown render_mode {self.render_mode!r}; expected None, 'human' or 'rgb_array'")
+        if self.init is None:
+            self.init = "formation" if f.initial_positions is not None else "perturbed"
+        if isinstance(self.init, str):
+            if self.init not in INIT_MODES:
+                raise ValueError(f"unknown init {self.init!r}; expected one of {INIT_MODES} or an (n, d) array")
+            if self.init in ("formation", "paper") and f.initial_positions is None:
+                raise ValueError(
+                    f"init={self.init!r} needs the formation's initial_positions, and {f.name!r} has none; "
+                    "use init='perturbed' or pass an (n, d) array"
+                )
+            if self.init == "perturbed" and f.target_positions is None:
+                raise ValueError(f"init='perturbed' needs the formation's target_positions, and {f.name!r} has none")
+        else:
+            self.init = check_positions(self.init, f.n, f.dim, "init", f.graph)
+        if not isinstance(self.init, str) or self.init != "perturbed":
+            start = f.initial_positions if isinstance(self.init, str) else self.init
+            worst = np.abs(normalized_errors(distance_errors(start, f.graph, f.distances), f.distances)).max()
+            if worst > self.divergence_bound:
+                raise ValueError(
+                    f"the initial condition is already diverged: max |e_k|/d_k^2 = {worst:.3g} exceeds "
+                    f"divergence_bound={self.divergence_bound}"
+                )
+
+
+@dataclass(frozen=True)
+class ObservationLayout:
+    """Where each part of an agent's observation lives (all float32).
+
+    ``obs = [offsets (D*d) | desired (D) | mask (D) | held_input (d) |
+    time_since_event (1) | time (1)]`` with ``D`` the formation's largest degree
+    and ``d`` the dimension. ``offsets`` are ``p_j - p_i`` for each neighbour
+    slot, in the agent's own frame (zero for padding); ``desired`` the desired
+    distances ``d_ij`` (zero for padding); ``mask`` 1 for a real neighbour;
+    ``held_input`` the agent's current ``u_i`` in its frame.
+    """
+
+    dim: int
+    max_degree: int
+
+    @property
+    def size(self) -> int:
+        return self.max_degree * (self.dim + 2) + self.dim + 2
+
+    def slices(self) -> dict[str, slice]:
+        D, d = self.max_degree, self.dim
+        bounds = {"offsets": D * d, "desired": D, "mask": D, "held_input": d, "time_since_event": 1, "time": 1}
+        out, start = {}, 0
+        for name, width in bounds.items():
+            out[name] = slice(start, start + width)
+            start += width
+        return out
+
+    def split(self, obs: np.ndarray) -> dict[str, np.ndarray]:
+        """Named views of ``(..., obs_dim)`` observations.
+
+        ``offsets (..., D, d)``, ``desired (..., D)``, ``mask (..., D)``,
+        ``held_input (..., d)``, ``time_since_event (...)``, ``time (...)``.
+        """
+        obs = np.asarray(obs)
+        if obs.shape[-1] != self.size:
+            raise ValueError(f"observation has last axis {obs.shape[-1]}, expected {self.size}")
+        s = self.slices()
+        lead = obs.shape[:-1]
+        return {
+            "offsets": obs[..., s["offsets"]].reshape(*lead, self.max_degree, self.dim),
+            "desired": obs[..., s["desired"]],
+            "mask": obs[..., s["mask"]],
+            "held_input": obs[..., s["held_input"]],
+            "time_since_event": obs[..., s["time_since_event"]][..., 0],
+            "time": obs[..., s["time"]][..., 0],
+        }
+
+    def gradient(self, obs: np.ndarray) -> np.ndarray:
+        """Agent's local gradient ``g_i`` in its own frame, from its observation: ``(..., d)``."""
+        parts = self.split(np.asarray(obs, dtype=np.float64))
+        return gradient_from_offsets(parts["offsets"], parts["desired"], parts["mask"])
+
+    def staleness(self, obs: np.ndarray) -> np.ndarray:
+        """``delta_i = g_i(t_h) - g_i(t) = -u_i - g_i(t)``, in the agent's frame: ``(..., d)``."""
+        held = self.split(np.asarray(obs, dtype=np.float64))["held_input"]
+        return -held - self.gradient(obs)
+
+
+def split_observation(obs: np.ndarray, formation: Formation | str = "double_tetrahedron") -> dict[str, np.ndarray]:
+    """Split observations of an environment on ``formation`` into named parts."""
+    f = resolve_formation(formation)
+    return ObservationLayout(f.dim, f.graph.max_degree).split(obs)
+
+
+class FormationEngine:
+    """B copies of the sampled event-triggered formation system.
+
+    Arrays (float64 physics, float32 observations):
+        positions ``(B, n, d)``, held inputs ``u`` ``(B, n, d)`` in the world
+        frame, agent frames ``(B, n, d, d)`` (rows: the agent's axes), step
+        counters ``(B,)``, last event step ``(B, n)``, event counts ``(B, n)``.
+
+    Each copy has its own ``numpy.random.Generator``; reseeding copy b with s
+    makes it replay exactly what a single environment seeded with s does.
+    """
+
+    def __init__(self, config: EnvConfig, num_envs: int = 1):
+        self.config = config
+        self.num_envs = _positive("num_envs", num_envs, integer=True)
+        f = config.formation
+        self.formation = f
+        self.graph = f.graph
+        self.n, self.dim = f.n, f.dim
+        self.layout = ObservationLayout(f.dim, f.graph.max_degree)
+        B, n, d = self.num_envs, self.n, self.dim
+        self._desired_slots = np.where(self.graph.mask, f.distances[self.graph.neighbour_edges], 0.0)
+        self._degree = self.graph.degrees().astype(np.float64)
+        self.positions = np.zeros((B, n, d))
+        self.held = np.zeros((B, n, d))
+        self.frames = np.broadcast_to(np.eye(d), (B, n, d, d)).copy()
+        self.initial_centroid = np.zeros((B, d))
+        self.steps = np.zeros(B, dtype=np.int64)
+        self.last_event_step = np.zeros((B, n), dtype=np.int64)
+        self.events = np.zeros((B, n), dtype=np.int64)
+        self.events_to_convergence = np.zeros((B, n), dtype=np.int64)
+        self.min_gap_steps = np.full((B, n), np.iinfo(np.int64).max)
+        self.convergence_step = np.full(B, -1, dtype=np.int64)
+        self.control_effort = np.zeros(B)
+        self.episode_return = np.zeros((B, n))
+        self.errors = np.zeros((B, f.m))
+        self.rngs = [np.random.default_rng() for _ in range(B)]
+        self._obs = np.zeros((B, n, self.layout.size), dtype=np.float32)
+        self._obs[..., self.layout.slices()["desired"]] = self._desired_slots
+        self._obs[..., self.layout.slices()["mask"]] = self.graph.mask
+
+    # ------------------------------------------------------------ episodes
+    def seed(self, index: int, seed: int | None) -> None:
+        self.rngs[index] = np.random.default_rng(seed)
+
+    def _initial_positions(self, rng: np.random.Generator) -> np.ndarray:
+        cfg, f = self.config, self.formation
+        if not isinstance(cfg.init, str):
+            return cfg.init.copy()
+        if cfg.init in ("formation", "paper"):
+            return np.array(f.initial_positions)
+        for _ in range(_MAX_REDRAWS):
+            p = f.target_positions + rng.normal(scale=cfg.init_noise * f.scale, size=(f.n, f.dim))
+            z = np.linalg.norm(p[f.edges[:, 0]] - p[f.edges[:, 1]], axis=-1)
+            worst = np.abs(normalized_errors(distance_errors(p, f.graph, f.distances), f.distances)).max()
+            if z.min() > 1e-9 * f.scale and worst <= cfg.divergence_bound:
+                return p
+        raise ValueError(
+            f"init_noise={cfg.init_noise} is too large: {_MAX_REDRAWS} perturbed starts in a row were "
+            f"past divergence_bound={cfg.divergence_bound}"
+        )
+
+    def reset(self, indices) -> None:
+        """Start new episodes in the copies ``indices`` (each draws from its own generator)."""
+        for b in np.atleast_1d(indices):
+            rng = self.rngs[b]
+            self.positions[b] = self._initial_positions(rng)
+            if self.config.local_frames:
+                self.frames[b] = random_rotations(rng, (self.n,), self.dim)
+        idx = np.atleast_1d(indices)
+        self.initial_centroid[idx] = self.positions[idx].mean(axis=1)
+        self.steps[idx] = 0
+        self.events[idx] = 0
+        self.events_to_convergence[idx] = 0
+        self.min_gap_steps[idx] = np.iinfo(np.int64).max
+        self.convergence_step[idx] = -1
+        self.control_effort[idx] = 0.0
+        self.episode_return[idx] = 0.0
+        # The t = 0 update is every agent's first event.
+        fire = np.zeros((self.num_envs, self.n), dtype=bool)
+        fire[idx] = True
+        self._fire(fire)
+        self.errors[idx] = distance_errors(self.positions[idx], self.graph, self.formation.distances)
+        self._note_convergence(idx)
+
+    # --------------------------------------------------------------- physics
+    def gradients(self) -> np.ndarray:
+        """``(B, n, d)`` local gradients at the current positions (world frame)."""
+        offsets = neighbour_offsets(self.positions, self.graph)
+        return gradient_from_offsets(offsets, self._desired_slots, self.graph.mask)
+
+    def _fire(self, fire: np.ndarray) -> None:
+        if not fire.any():
+            return
+        g = self.gradients()
+        self.held[fire] = -g[fire]
+        gap = self.steps[:, None] - self.last_event_step
+        had_event = self.events > 0
+        self.min_gap_steps = np.where(fire & had_event, np.minimum(self.min_gap_steps, gap), self.min_gap_steps)
+        self.last_event_step[fire] = np.broadcast_to(self.steps[:, None], fire.shape)[fire]
+        self.events += fire
+
+    def _note_convergence(self, idx) -> None:
+        worst = np.abs(normalized_errors(self.errors[idx], self.formation.distances)).max(axis=-1)
+        newly = (worst <= self.config.convergence_tol) & (self.convergence_step[idx] < 0)
+        hit = np.asarray(idx)[newly]
+        self.convergence_step[hit] = self.steps[hit]
+        self.events_to_convergence[hit] = self.events[hit]
+
+    def step(self, actions: np.ndarray):
+        """Advance every copy by ``dt``.
+
+        Args:
+            actions: ``(B, n)`` of 0 (hold) / 1 (trigger now).
+
+        Returns:
+            rewards ``(B, n)`` float64, terminated ``(B,)`` bool, truncated ``(B,)`` bool.
+        """
+        cfg = self.config
+        # An agent that already fired at this instant (every agent at t = 0,
+        # by reset) has u = -g(p(t)) already: a trigger adds no event.
+        fire = actions.astype(bool) & (self.last_event_step != self.steps[:, None])
+        self._fire(fire)
+        dt = cfg.dt
+        self.positions += self.held * dt
+        self.control_effort += np.einsum("bnd,bnd->b", self.held, self.held) * dt
+        self.steps += 1
+        self.errors = distance_errors(self.positions, self.graph, self.formation.distances)
+        normalized = normalized_errors(self.errors, self.formation.distances)
+        with np.errstate(invalid="ignore", over="ignore"):
+            worst = np.abs(normalized).max(axis=-1)
+        self._note_convergence(np.arange(self.num_envs))
+        diverged = ~np.isfinite(worst) | (worst > cfg.divergence_bound)
+        converged = worst <= cfg.convergence_tol
+
+        if cfg.reward_mode == "team":
+            eps = np.sqrt(np.mean(normalized**2, axis=-1))[:, None]
+            triggers = fire.mean(axis=-1, keepdims=True)
+        else:
+            sq = np.where(self.graph.mask, normalized[:, self.graph.neighbour_edges] ** 2, 0.0)
+            eps = np.sqrt(sq.sum(axis=-1) / self._degree)
+            triggers = fire.astype(np.float64)
+        rewards = np.broadcast_to(-(cfg.error_weight * eps * dt + cfg.trigger_cost * triggers), fire.shape).copy()
+        if diverged.any():
+            # No better than any episode that does not diverge: the episode's
+            # return becomes the worst a live episode can reach (every step at
+            # the bound with every agent firing).
+            worst_step = cfg.error_weight * cfg.divergence_bound * dt + cfg.trigger_cost
+            rewards[diverged] = -worst_step * cfg.max_cycles - self.episode_return[diverged]
+        self.episode_return += rewards
+        terminated = diverged | (converged & cfg.terminate_on_convergence)
+        truncated = (self.steps >= cfg.max_cycles) & ~terminated
+        return rewards, terminated, truncated
+
+    # ---------------------------------------------------------- observations
+    def observe(self) -> np.ndarray:
+        """``(B, n, obs_dim)`` float32 observations (a buffer reused every call: copy to keep)."""
+        s = self.layout.slices()
+        offsets = neighbour_offsets(self.positions, self.graph)
+        held = self.held
+        if self.config.local_frames:
+            offsets = np.einsum("bnij,bnkj->bnki", self.frames, offsets)
+            held = np.einsum("bnij,bnj->bni", self.frames, held)
+        obs = self._obs
+        B, n = self.num_envs, self.n
+        obs[..., s["offsets"]] = offsets.reshape(B, n, -1)
+        obs[..., s["held_input"]] = held
+        dt = self.config.dt
+        obs[..., s["time_since_event"]] = ((self.steps[:, None] - self.last_event_step) * dt)[..., None]
+        obs[..., s["time"]] = (self.steps * dt)[:, None, None]
+        if not np.all(np.isfinite(obs)):
+            np.nan_to_num(obs, copy=False, nan=0.0, posinf=np.finfo(np.float32).max, neginf=np.finfo(np.float32).min)
+        return obs
+
+    @property
+    def state_size(self) -> int:
+        return 2 * self.n * self.dim + 1
+
+    def state(self) -> np.ndarray:
+        """``(B, 2 n d + 1)`` float32 global state: positions, held inputs (world frame), time."""
+        B = self.num_envs
+        out = np.concatenate(
+            [self.positions.reshape(B, -1), self.held.reshape(B, -1), (self.steps * self.config.dt)[:, None]], axis=1
+        ).astype(np.float32)
+        return np.nan_to_num(out, nan=0.0, posinf=np.finfo(np.float32).max, neginf=np.finfo(np.float32).min)
+
+    # --------------------------------------------------------------- metrics
+    def agent_info(self, b: int) -> list[dict]:
+        """Running per-agent infos of copy ``b``."""
+        norm = float(np.linalg.norm(self.errors[b]))
+        worst = float(np.abs(normalized_errors(self.errors[b], self.formation.distances)).max())
+        converged = worst <= self.config.convergence_tol
+        t = float(self.steps[b] * self.config.dt)
+        return [
+            {"events": int(self.events[b, i]), "error_norm": norm, "max_normalized_error": worst,
+             "converged": converged, "time": t}
+            for i in range(self.n)
+        ]
+
+    def metrics(self, b: int) -> dict:
+        """DESIGN.md's metrics for copy ``b``'s episode so far (sampled times: multiples of dt)."""
+        dt = self.config.dt
+        gaps = self.min_gap_steps[b]
+        has_gap = gaps < np.iinfo(np.int64).max
+        conv = int(self.convergence_step[b])
+        return {
+            "events_per_agent": self.events[b].tolist(),
+            "events_to_convergence": self.events_to_convergence[b].tolist() if conv >= 0 else None,
+            "convergence_time": conv * dt if conv >= 0 else None,
+            "min_inter_event_time": float(gaps[has_gap].min() * dt) if has_gap.any() else None,
+            "final_error_norm": float(np.linalg.norm(self.errors[b])),
+            "centroid_drift": float(np.linalg.norm(self.positions[b].mean(axis=0) - self.initial_centroid[b])),
+            "control_effort": float(self.control_effort[b]),
+            "time": float(self.steps[b] * dt),
+        }

@@ -1,0 +1,259 @@
+"""The PettingZoo parallel environment (a batch of one over the engine)."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from .engine import EnvConfig, FormationEngine
+from .render import FormationRenderer
+
+__all__ = ["FormationParallelEnv", "parallel_env", "validate_action_value"]
+
+
+def validate_action_value(agent, value) -> int:
+    """A single agent's action as 0 or 1, or a clear error."""
+    a = np.asarray(value)
+    if a.shape != () or a.dtype.kind not in "biu":
+        raise TypeError(f"action for {agent!r} must be the integer 0 (hold) or 1 (trigger), got {value!r}")
+    v = int(a)
+    if v not in (0, 1):
+        raise ValueError(f"action for {agent!r} must be 0 (hold) or 1 (trigger), got {v}")
+    return v
+
+
+class FormationParallelEnv(ParallelEnv):
+    """Event-triggered rigid formation control as a PettingZoo parallel game.
+
+    ## Description
+
+    n agents with single-integrator dynamics ``p_i' = u_i`` must reach a rigid
+    shape given by desired inter-agent distances (Sun, Liu, Huang, Yu,
+    Anderson, "Cooperative event-based rigid formation control"). Each agent
+    holds its control input constant between its own *events*; at an event it
+    resets it to ``u_i = -g_i``, the gradient-descent input computed from its
+    neighbours' relative positions (``g_i = sum_j (p_i - p_j) e_ij``). The
+    agent's only decision is *when* to fire an event: fire too rarely and the
+    stale input slows or breaks convergence, fire too often and communication
+    is wasted. Between decisions (every ``dt`` seconds) the motion is exact:
+    positions are linear in time.
+
+    ## Action Space
+
+    ``Discrete(2)`` per agent: ``1`` = trigger now (``u_i := -g_i(p(t))``),
+    ``0`` = hold the current input. ``reset`` performs every agent's t = 0 event,
+    so a trigger in the first step (also at t = 0) adds no event and costs nothing.
+
+    ## Observation Space
+
+    ``Box(-inf, inf, (obs_dim,), float32)`` per agent, the same shape for all
+    agents so one policy can serve every agent. With ``D`` the largest degree
+    in the graph and ``d`` the dimension, ``obs_dim = D (d + 2) + d + 2``:
+
+    | slice | name | meaning (agent i's own frame) |
+    |---|---|---|
+    | ``D*d`` | offsets | ``p_j - p_i`` for each neighbour slot; 0 for padding (length units) |
+    | ``D`` | desired | desired distance ``d_ij`` of each slot; 0 for padding |
+    | ``D`` | mask | 1 for a real neighbour, 0 for padding |
+    | ``d`` | held_input | the input ``u_i`` held since the last event (length/s) |
+    | 1 | time_since_event | seconds since agent i's last event |
+    | 1 | time | seconds since the episode began |
+
+    From this alone the agent can compute ``g_i`` and the staleness
+    ``delta_i = -u_i - g_i``, so the paper's distributed event functions can be
+    evaluated (see ``env.layout.gradient`` / ``env.layout.staleness`` and
+    ``env.layout.split`` or :func:`formation_env.split_observation`). With
+    ``local_frames=True`` each agent's frame is a random rotation, redrawn each
+    episode; physics is unaffected (the law is SE(d)-invariant).
+
+    ``state()``: ``Box(-inf, inf, (2 n d + 1,), float32)``: all positions and
+    held inputs in the world frame, then the time.
+
+    ## Rewards
+
+    With ``eps = sqrt(mean_k (e_k / d_k^2)^2)`` the scale-free RMS distance
+    error after the step and ``a_i`` the actions:
+
+    - ``reward_mode="team"`` (default): every agent gets
+      ``-(error_weight * eps * dt + trigger_cost * mean_i a_i)``;
+    - ``reward_mode="local"``: agent i gets
+      ``-(error_weight * eps_i * dt + trigger_cost * a_i)`` with ``eps_i`` the
+      RMS over agent i's own edges.
+
+    The error term is a time integral (so its meaning does not change with
+    ``dt``), the trigger term a cost per event; both are dimensionless, so a
+    given ``trigger_cost`` means a similar trade-off for any formation size and
+    scale. On divergence the step's reward brings the episode's return to
+    ``-(error_weight * divergence_bound * dt + trigger_cost) * max_cycles``,
+    the worst return a live episode can reach (every step at the bound, every
+    agent firing), so a diverging episode never beats one that does not diverge.
+
+    ## Starting State
+
+    ``init="formation"`` (alias ``"paper"``): the formation's
+    ``initial_positions`` (the double tetrahedron carries the paper's).
+    ``init="perturbed"``: the target shape plus Gaussian noise of standard
+    deviation ``init_noise * mean(d_k)`` per coordinate (redrawn in the rare case
+    that it starts past the divergence bound). An ``(n, d)`` array: exactly
+    that. Default: the formation's initial positions if it has them, else
+    perturbed.
+
+    ## Episode End
+
+    - Termination (all agents): divergence, ``max_k |e_k| / d_k^2 >
+      divergence_bound`` or any non-finite value; and, with
+      ``terminate_on_convergence=True``, convergence ``max_k |e_k| / d_k^2 <=
+      convergence_tol``.
+    - Truncation (all agents): after ``max_cycles`` steps.
+
+    ``infos[agent]`` holds ``events`` (this agent's, t = 0 included),
+    ``error_norm`` (``||e||``), ``max_normalized_error``, ``converged`` and
+    ``time``; at the episode's last step also ``episode_metrics`` with
+    DESIGN.md's metric names.
+
+    ## Arguments
+
+    | argument | default | meaning |
+    |---|---|---|
+    | formation | ``"double_tetrahedron"`` | library name, :class:`Formation`, or JSON path |
+    | dt | 0.01 | sampling period (s) |
+    | max_cycles | 300 | steps per episode |
+    | init | see above | ``"formation"``/``"paper"``, ``"perturbed"``, or an (n, d) array |
+    | init_noise | 0.3 | perturbation scale, fraction of the mean desired distance |
+    | local_frames | False | each agent observes in its own random frame |
+    | error_weight | 1.0 | weight of the integrated error |
+    | trigger_cost | 0.01 | cost of one event |
+    | reward_mode | ``"team"`` | ``"team"`` or ``"local"`` |
+    | convergence_tol | 1e-3 | converged when ``max_k |e_k|/d_k^2`` is at most this |
+    | terminate_on_convergence | False | end the episode once converged |
+    | divergence_bound | 10.0 | diverged when ``max_k |e_k|/d_k^2`` exceeds this |
+    | render_mode | None | ``"rgb_array"`` or ``"human"`` |
+
+    Unknown arguments raise ``TypeError``; bad values raise ``ValueError``.
+    """
+
+    metadata = {
+        "name": "formation_v0",
+        "render_modes": ["human", "rgb_array"],
+        "render_fps": 30,
+        "is_parallelizable": True,
+    }
+
+    def __init__(self, **kwargs):
+        self.config = EnvConfig.from_kwargs(**kwargs)
+        self._engine = FormationEngine(self.config, num_envs=1)
+        self.formation = self.config.formation
+        self.layout = self._engine.layout
+        self.render_mode = self.config.render_mode
+        self.possible_agents = [f"agent_{i}" for i in range(self.formation.n)]
+        self.agents: list[str] = []
+        self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        self.state_space = spaces.Box(-np.inf, np.inf, (self._engine.state_size,), np.float32)
+        self._renderer = FormationRenderer(self.formation, self.render_mode) if self.render_mode else None
+        self._last_fired = np.zeros(self.formation.n, dtype=bool)
+
+    # PettingZoo's parallel_api_test assigns ``env.max_cycles``; keep it live.
+    @property
+    def max_cycles(self) -> int:
+        return self.config.max_cycles
+
+    @max_cycles.setter
+    def max_cycles(self, value: int) -> None:
+        from .engine import _positive
+
+        self.config.max_cycles = _positive("max_cycles", value, integer=True)
+
+    @functools.lru_cache(maxsize=None)
+    def observation_space(self, agent):
+        return spaces.Box(-np.inf, np.inf, (self.layout.size,), np.float32)
+
+    @functools.lru_cache(maxsize=None)
+    def action_space(self, agent):
+        return spaces.Discrete(2)
+
+    def _observations(self) -> dict:
+        obs = self._engine.observe()[0]
+        return {a: obs[i].copy() for i, a in enumerate(self.possible_agents)}
+
+    def _infos(self) -> dict:
+        return dict(zip(self.possible_agents, self._engine.agent_info(0)))
+
+    def reset(self, seed=None, options=None):
+        if seed is not None:
+            self._engine.seed(0, seed)
+        self._engine.reset([0])
+        self.agents = self.possible_agents[:]
+        self._last_fired[:] = True
+        if self._renderer is not None:
+            self._renderer.reset()
+            self._renderer.record(self._engine.positions[0])
+        return self._observations(), self._infos()
+
+    def step(self, actions):
+        if not self.agents:
+            raise RuntimeError("step() called on a finished episode; call reset() first")
+        if not isinstance(actions, dict):
+            raise TypeError(f"actions must be a dict {{agent: 0 or 1}}, got {type(actions).__name__}")
+        unknown = set(actions) - set(self.agents)
+        if unknown:
+            raise ValueError(f"actions for unknown or finished agents {sorted(map(str, unknown))}; live: {self.agents}")
+        missing = set(self.agents) - set(actions)
+        if missing:
+            raise ValueError(f"missing actions for agents {sorted(missing)}")
+        a = np.zeros((1, self.formation.n), dtype=np.int64)
+        for agent, value in actions.items():
+            a[0, self._index[agent]] = validate_action_value(agent, value)
+        rewards, terminated, truncated = self._engine.step(a)
+        self._last_fired = a[0].astype(bool)
+        obs = self._observations()
+        infos = self._infos()
+        done = bool(terminated[0] or truncated[0])
+        if done:
+            metrics = self._engine.metrics(0)
+            for info in infos.values():
+                info["episode_metrics"] = metrics
+        rew = {ag: float(rewards[0, i]) for i, ag in enumerate(self.possible_agents)}
+        terms = dict.fromkeys(self.possible_agents, bool(terminated[0]))
+        truncs = dict.fromkeys(self.possible_agents, bool(truncated[0]))
+        if self._renderer is not None:
+            self._renderer.record(self._engine.positions[0])
+            if self.render_mode == "human":
+                self.render()
+        if done:
+            self.agents = []
+        return obs, rew, terms, truncs, infos
+
+    def state(self) -> np.ndarray:
+        return self._engine.state()[0]
+
+    def metrics(self) -> dict:
+        """DESIGN.md's metrics of the current episode so far."""
+        return self._engine.metrics(0)
+
+    @property
+    def positions(self) -> np.ndarray:
+        """``(n, d)`` current world positions (a copy)."""
+        return self._engine.positions[0].copy()
+
+    def render(self):
+        if self.render_mode is None:
+            import gymnasium
+
+            gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
+            return None
+        t = self._engine.steps[0] * self.config.dt
+        worst = float(np.abs(self._engine.errors[0] / self.formation.distances**2).max())
+        title = f"{self.formation.name}  t = {t:.2f} s  max|e|/d² = {worst:.2e}"
+        return self._renderer.draw(self._engine.positions[0], self._last_fired, title)
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+
+
+def parallel_env(**kwargs) -> FormationParallelEnv:
+    """The parallel environment; see :class:`FormationParallelEnv` for the arguments."""
+    return FormationParallelEnv(**kwargs)
