@@ -24,7 +24,7 @@ from .core import (
     Formation,
     check_positions,
     distance_errors,
-    gradient_from_offsets,
+    gradient_from_errors,
     neighbour_offsets,
     normalized_errors,
     random_rotations,
@@ -128,12 +128,16 @@ class EnvConfig:
 class ObservationLayout:
     """Where each part of an agent's observation lives (all float32).
 
-    ``obs = [offsets (D*d) | desired (D) | mask (D) | held_input (d) |
-    time_since_event (1) | time (1)]`` with ``D`` the formation's largest degree
-    and ``d`` the dimension. ``offsets`` are ``p_j - p_i`` for each neighbour
-    slot, in the agent's own frame (zero for padding); ``desired`` the desired
-    distances ``d_ij`` (zero for padding); ``mask`` 1 for a real neighbour;
-    ``held_input`` the agent's current ``u_i`` in its frame.
+    ``obs = [offsets (D*d) | desired (D) | errors (D) | mask (D) | held_input (d)
+    | time_since_event (1) | time (1)]`` with ``D`` the formation's largest
+    degree and ``d`` the dimension. ``offsets`` are ``p_j - p_i`` for each
+    neighbour slot, in the agent's own frame (zero for padding); ``desired``
+    the desired distances ``d_ij``; ``errors`` the squared-distance errors
+    ``|p_j - p_i|^2 - d_ij^2`` (redundant with the two before, but computed in
+    float64 so they stay accurate near convergence, where recomputing them from
+    float32 offsets would give only roundoff); ``mask`` 1 for a real
+    neighbour (padding slots are zero throughout); ``held_input`` the agent's
+    current ``u_i`` in its frame.
     """
 
     dim: int
@@ -141,11 +145,11 @@ class ObservationLayout:
 
     @property
     def size(self) -> int:
-        return self.max_degree * (self.dim + 2) + self.dim + 2
+        return self.max_degree * (self.dim + 3) + self.dim + 2
 
     def slices(self) -> dict[str, slice]:
         D, d = self.max_degree, self.dim
-        bounds = {"offsets": D * d, "desired": D, "mask": D, "held_input": d, "time_since_event": 1, "time": 1}
+        bounds = {"offsets": D * d, "desired": D, "errors": D, "mask": D, "held_input": d, "time_since_event": 1, "time": 1}
         out, start = {}, 0
         for name, width in bounds.items():
             out[name] = slice(start, start + width)
@@ -155,7 +159,7 @@ class ObservationLayout:
     def split(self, obs: np.ndarray) -> dict[str, np.ndarray]:
         """Named views of ``(..., obs_dim)`` observations.
 
-        ``offsets (..., D, d)``, ``desired (..., D)``, ``mask (..., D)``,
+        ``offsets (..., D, d)``, ``desired (..., D)``, ``errors (..., D)``, ``mask (..., D)``,
         ``held_input (..., d)``, ``time_since_event (...)``, ``time (...)``.
         """
         obs = np.asarray(obs)
@@ -166,6 +170,7 @@ class ObservationLayout:
         return {
             "offsets": obs[..., s["offsets"]].reshape(*lead, self.max_degree, self.dim),
             "desired": obs[..., s["desired"]],
+            "errors": obs[..., s["errors"]],
             "mask": obs[..., s["mask"]],
             "held_input": obs[..., s["held_input"]],
             "time_since_event": obs[..., s["time_since_event"]][..., 0],
@@ -175,7 +180,7 @@ class ObservationLayout:
     def gradient(self, obs: np.ndarray) -> np.ndarray:
         """Agent's local gradient ``g_i`` in its own frame, from its observation: ``(..., d)``."""
         parts = self.split(np.asarray(obs, dtype=np.float64))
-        return gradient_from_offsets(parts["offsets"], parts["desired"], parts["mask"])
+        return gradient_from_errors(parts["offsets"], parts["errors"], parts["mask"])
 
     def staleness(self, obs: np.ndarray) -> np.ndarray:
         """``delta_i = g_i(t_h) - g_i(t) = -u_i - g_i(t)``, in the agent's frame: ``(..., d)``."""
@@ -278,7 +283,12 @@ class FormationEngine:
     def gradients(self) -> np.ndarray:
         """``(B, n, d)`` local gradients at the current positions (world frame)."""
         offsets = neighbour_offsets(self.positions, self.graph)
-        return gradient_from_offsets(offsets, self._desired_slots, self.graph.mask)
+        return gradient_from_errors(offsets, self._slot_errors(offsets), self.graph.mask)
+
+    def _slot_errors(self, offsets: np.ndarray) -> np.ndarray:
+        """``(B, n, D)`` squared-distance errors of the neighbour slots (0 for padding)."""
+        sq = np.einsum("bnkd,bnkd->bnk", offsets, offsets)
+        return np.where(self.graph.mask, sq - self._desired_slots**2, 0.0)
 
     def _fire(self, fire: np.ndarray) -> None:
         if not fire.any():
@@ -348,11 +358,12 @@ class FormationEngine:
         """``(B, n, obs_dim)`` float32 observations (a buffer reused every call: copy to keep)."""
         s = self.layout.slices()
         offsets = neighbour_offsets(self.positions, self.graph)
+        obs = self._obs
+        obs[..., s["errors"]] = self._slot_errors(offsets)
         held = self.held
         if self.config.local_frames:
             offsets = np.einsum("bnij,bnkj->bnki", self.frames, offsets)
             held = np.einsum("bnij,bnj->bni", self.frames, held)
-        obs = self._obs
         B, n = self.num_envs, self.n
         obs[..., s["offsets"]] = offsets.reshape(B, n, -1)
         obs[..., s["held_input"]] = held
@@ -368,12 +379,16 @@ class FormationEngine:
         return 2 * self.n * self.dim + 1
 
     def state(self) -> np.ndarray:
-        """``(B, 2 n d + 1)`` float32 global state: positions, held inputs (world frame), time."""
+        """``(B, 2 n d + 1)`` float64 global state: positions, held inputs (world frame), time.
+
+        float64 (unlike the observations) so that a centralized rule can
+        evaluate ``e`` from positions near convergence without roundoff noise.
+        """
         B = self.num_envs
         out = np.concatenate(
             [self.positions.reshape(B, -1), self.held.reshape(B, -1), (self.steps * self.config.dt)[:, None]], axis=1
-        ).astype(np.float32)
-        return np.nan_to_num(out, nan=0.0, posinf=np.finfo(np.float32).max, neginf=np.finfo(np.float32).min)
+        )
+        return np.nan_to_num(out, nan=0.0, posinf=np.finfo(np.float64).max, neginf=np.finfo(np.float64).min)
 
     # --------------------------------------------------------------- metrics
     def agent_info(self, b: int) -> list[dict]:

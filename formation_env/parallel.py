@@ -51,12 +51,13 @@ class FormationParallelEnv(ParallelEnv):
 
     ``Box(-inf, inf, (obs_dim,), float32)`` per agent, the same shape for all
     agents so one policy can serve every agent. With ``D`` the largest degree
-    in the graph and ``d`` the dimension, ``obs_dim = D (d + 2) + d + 2``:
+    in the graph and ``d`` the dimension, ``obs_dim = D (d + 3) + d + 2``:
 
     | slice | name | meaning (agent i's own frame) |
     |---|---|---|
     | ``D*d`` | offsets | ``p_j - p_i`` for each neighbour slot; 0 for padding (length units) |
     | ``D`` | desired | desired distance ``d_ij`` of each slot; 0 for padding |
+    | ``D`` | errors | ``|p_j - p_i|^2 - d_ij^2`` of each slot, computed in float64 (accurate near convergence) |
     | ``D`` | mask | 1 for a real neighbour, 0 for padding |
     | ``d`` | held_input | the input ``u_i`` held since the last event (length/s) |
     | 1 | time_since_event | seconds since agent i's last event |
@@ -69,8 +70,9 @@ class FormationParallelEnv(ParallelEnv):
     ``local_frames=True`` each agent's frame is a random rotation, redrawn each
     episode; physics is unaffected (the law is SE(d)-invariant).
 
-    ``state()``: ``Box(-inf, inf, (2 n d + 1,), float32)``: all positions and
-    held inputs in the world frame, then the time.
+    ``state()``: ``Box(-inf, inf, (2 n d + 1,), float64)``: all positions and
+    held inputs in the world frame, then the time (float64 so a centralized
+    rule can evaluate errors from it near convergence).
 
     ## Rewards
 
@@ -151,7 +153,7 @@ class FormationParallelEnv(ParallelEnv):
         self.possible_agents = [f"agent_{i}" for i in range(self.formation.n)]
         self.agents: list[str] = []
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
-        self.state_space = spaces.Box(-np.inf, np.inf, (self._engine.state_size,), np.float32)
+        self.state_space = spaces.Box(-np.inf, np.inf, (self._engine.state_size,), np.float64)
         self._renderer = FormationRenderer(self.formation, self.render_mode) if self.render_mode else None
         self._last_fired = np.zeros(self.formation.n, dtype=bool)
 

@@ -229,5 +229,5 @@ def test_split_observation_helper():
     obs, _ = env.reset(seed=0)
     parts = formation_env.split_observation(obs["agent_1"], "square")
     assert parts["offsets"].shape == (3, 2) and parts["mask"].sum() == 2  # agent 1 has two neighbours
-    with pytest.raises(ValueError, match="expected 16"):
+    with pytest.raises(ValueError, match="expected 19"):
         env.layout.split(np.zeros(3))

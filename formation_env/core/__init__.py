@@ -13,6 +13,7 @@ from .geometry import (
     random_rotations,
     distance_errors,
     edge_vectors,
+    gradient_from_errors,
     gradient_from_offsets,
     local_gradients,
     neighbour_offsets,
@@ -29,3 +30,15 @@ from .rigidity import (
     rigid_rank,
     rigidity_rank,
 )
+from .events import (
+    PAPER_PARAMETERS,
+    TRIGGER_NAMES,
+    EventRule,
+    PeriodicRule,
+    centralized,
+    distributed,
+    make_trigger,
+    modified,
+    periodic,
+)
+from .simulator import SimulationResult, ZenoError, simulate

@@ -25,6 +25,7 @@ __all__ = [
     "potential",
     "neighbour_offsets",
     "gradient_from_offsets",
+    "gradient_from_errors",
     "local_gradients",
     "rigidity_matrix",
     "align_shape",
@@ -140,8 +141,16 @@ def gradient_from_offsets(offsets: np.ndarray, desired: np.ndarray, mask: np.nda
         ``(..., d)`` gradient ``g_i``. The control law is ``u_i = -g_i``.
     """
     sq = np.einsum("...kd,...kd->...k", offsets, offsets)
-    weight = (sq - np.asarray(desired) ** 2) * mask
-    return -np.einsum("...k,...kd->...d", weight, offsets)
+    return gradient_from_errors(offsets, sq - np.asarray(desired) ** 2, mask)
+
+
+def gradient_from_errors(offsets: np.ndarray, errors: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """``g_i = -sum_j e_ij r_j`` from offsets ``(..., D, d)`` and their errors ``(..., D)``.
+
+    Given the errors directly, the result keeps its relative accuracy when
+    ``e`` is far below the offsets' own precision (float32 observations).
+    """
+    return -np.einsum("...k,...kd->...d", np.asarray(errors) * mask, offsets)
 
 
 def local_gradients(positions: np.ndarray, graph: Graph, distances: np.ndarray) -> np.ndarray:

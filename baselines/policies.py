@@ -1,0 +1,191 @@
+"""The paper's event functions (and simple references) as policies.
+
+Every policy acts for all agents of a batch of environments from the same
+observations a learned policy sees:
+
+    policy.bind(env)                      # read the observation layout, dt, formation
+    actions = policy.act(obs, state)      # obs (..., n, obs_dim) -> actions (..., n) of 0/1
+
+``state`` (the environment's ``state()``, ``(..., 2 n d + 1)``) is read only by
+policies with ``needs_state = True`` (the centralized trigger). Local
+policies decide each agent's action from that agent's observation row alone,
+through the core's event functions (:mod:`formation_env.core.events`).
+"""
+
+from __future__ import annotations
+
+import abc
+
+import numpy as np
+
+from formation_env.core import EventRule, Formation, gradient_from_offsets, local_gradients, make_trigger
+
+__all__ = [
+    "Policy",
+    "EventTriggerPolicy",
+    "DistributedEventTrigger",
+    "ModifiedEventTrigger",
+    "CentralizedEventTrigger",
+    "PeriodicTrigger",
+    "AlwaysTrigger",
+    "NeverTrigger",
+    "make_policy",
+    "POLICY_NAMES",
+]
+
+
+class Policy(abc.ABC):
+    """Maps observations ``(..., n, obs_dim)`` to actions ``(..., n)``."""
+
+    name: str = "policy"
+    needs_state: bool = False
+
+    def bind(self, env) -> "Policy":
+        """Read what the policy needs to parse observations from an environment.
+
+        Works with the parallel env, the Gymnasium view and the vector env
+        (anything with ``layout``, ``formation`` and ``config``).
+        """
+        self.layout = env.layout
+        self.formation: Formation = env.formation
+        self.dt = float(env.config.dt)
+        return self
+
+    def reset(self) -> None:
+        """Forget any per-episode memory (the paper's triggers have none)."""
+
+    @abc.abstractmethod
+    def act(self, observations: np.ndarray, state: np.ndarray | None = None) -> np.ndarray:
+        ...
+
+    def _check(self, observations) -> np.ndarray:
+        if not hasattr(self, "layout"):
+            raise RuntimeError(f"{type(self).__name__}.act() before bind(env)")
+        obs = np.asarray(observations, dtype=np.float64)
+        if obs.ndim < 2 or obs.shape[-1] != self.layout.size or obs.shape[-2] != self.formation.n:
+            raise ValueError(
+                f"observations must have shape (..., {self.formation.n}, {self.layout.size}), got {obs.shape}"
+            )
+        return obs
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+
+class EventTriggerPolicy(Policy):
+    """An agent fires when its event function ``f_i >= 0`` (a core :class:`EventRule`)."""
+
+    def __init__(self, rule: EventRule):
+        self.rule = rule
+        self.name = rule.name
+
+    def act(self, observations, state=None):
+        obs = self._check(observations)
+        if self.rule.team:
+            raise TypeError("a team rule needs the global state; use CentralizedEventTrigger")
+        grad = self.layout.gradient(obs)
+        delta = self.layout.staleness(obs)
+        t = self.layout.split(obs)["time"][..., 0]
+        return self.rule.fires(delta, grad, t).astype(np.int64)
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v}" for k, v in self.rule.params.items())
+        return f"{type(self).__name__}({args})"
+
+
+class DistributedEventTrigger(EventTriggerPolicy):
+    """The paper's distributed trigger: ``|delta_i|^2 >= gamma a (2 - a) |g_i|^2``."""
+
+    def __init__(self, gamma=0.8, a=0.6):
+        super().__init__(make_trigger("distributed", gamma=gamma, a=a))
+
+
+class ModifiedEventTrigger(EventTriggerPolicy):
+    """The distributed trigger with the decay term ``2 a v exp(-theta t)``."""
+
+    def __init__(self, gamma=0.8, a=0.6, v=1.0, theta=10.0):
+        super().__init__(make_trigger("modified", gamma=gamma, a=a, v=v, theta=theta))
+
+
+class CentralizedEventTrigger(Policy):
+    """The paper's centralized trigger: everyone fires when ``||delta|| >= gamma ||R^T e||``.
+
+    Reads the environment's global state (world positions, held inputs, time).
+    """
+
+    needs_state = True
+
+    def __init__(self, gamma=0.6):
+        self.rule = make_trigger("centralized", gamma=gamma)
+        self.name = "centralized"
+
+    def act(self, observations, state=None):
+        obs = self._check(observations)
+        if state is None:
+            raise ValueError("CentralizedEventTrigger needs the environment's state()")
+        f = self.formation
+        s = np.asarray(state, dtype=np.float64)
+        nd = f.n * f.dim
+        if s.shape[-1] != 2 * nd + 1:
+            raise ValueError(f"state must have last axis {2 * nd + 1}, got {s.shape}")
+        p = s[..., :nd].reshape(*s.shape[:-1], f.n, f.dim)
+        held = s[..., nd : 2 * nd].reshape(*s.shape[:-1], f.n, f.dim)
+        g = local_gradients(p, f.graph, f.distances)
+        fires = self.rule.fires(-held - g, g, s[..., -1])
+        return np.broadcast_to(fires, obs.shape[:-1]).astype(np.int64)
+
+    def __repr__(self) -> str:
+        return f"CentralizedEventTrigger(gamma={self.rule.params['gamma']})"
+
+
+class PeriodicTrigger(Policy):
+    """Time-triggered: an agent fires once ``period`` seconds have passed since its last event."""
+
+    def __init__(self, period=0.01):
+        self.period = make_trigger("periodic", period=period).period
+        self.name = "periodic"
+
+    def act(self, observations, state=None):
+        obs = self._check(observations)
+        since = self.layout.split(obs)["time_since_event"]
+        # Sampled times are multiples of dt held in float32: allow half a step.
+        return (since >= self.period - 0.5 * self.dt).astype(np.int64)
+
+    def __repr__(self) -> str:
+        return f"PeriodicTrigger(period={self.period})"
+
+
+class AlwaysTrigger(Policy):
+    """Every agent fires every step: the sampled continuous-time law."""
+
+    name = "always"
+
+    def act(self, observations, state=None):
+        return np.ones(self._check(observations).shape[:-1], dtype=np.int64)
+
+
+class NeverTrigger(Policy):
+    """No agent ever fires after t = 0: the inputs of the first instant, held forever."""
+
+    name = "never"
+
+    def act(self, observations, state=None):
+        return np.zeros(self._check(observations).shape[:-1], dtype=np.int64)
+
+
+_POLICIES = {
+    "distributed": DistributedEventTrigger,
+    "modified": ModifiedEventTrigger,
+    "centralized": CentralizedEventTrigger,
+    "periodic": PeriodicTrigger,
+    "always": AlwaysTrigger,
+    "never": NeverTrigger,
+}
+POLICY_NAMES = tuple(_POLICIES)
+
+
+def make_policy(name: str, **params) -> Policy:
+    """A baseline policy by name, with the paper's parameters as defaults."""
+    if name not in _POLICIES:
+        raise ValueError(f"unknown policy {name!r}; expected one of {', '.join(POLICY_NAMES)}")
+    return _POLICIES[name](**params)

@@ -1,0 +1,465 @@
+"""The exact event-driven simulator: no time grid.
+
+Between events every input is constant, so positions are linear in the time
+``s`` since the last event, ``e_k`` is quadratic, ``g_i`` cubic and each event
+function ``f_i(s) = |delta_i|^2 - c |g_i|^2 - b exp(-theta (t + s))`` is a
+degree-6 polynomial (plus, for the modified rule, the decaying exponential).
+The next event is the first upward zero crossing of any ``f_i``, found exactly:
+
+1. ``q_i(s) = (f_i(s) + b e^{-theta (t+s)}) e^{theta s} - b e^{-theta t}``
+   has the sign of ``f_i`` and ``q_i' = (F_i' + theta F_i) e^{theta s}`` with
+   ``F_i`` the polynomial part; so ``f_i`` changes sign at most once between
+   consecutive real roots of the polynomial ``F_i' + theta F_i``
+   (``F_i'`` when there is no decay term). Those roots (all eigenvalues'
+   real parts, which can only add break points) cut ``(0, horizon]`` into
+   pieces on which the sign changes at most once.
+2. The first piece whose right end has ``f_i >= 0`` brackets the crossing;
+   safeguarded Newton (bisection whenever Newton leaves the bracket) refines
+   it to a few ulps.
+
+The squared-distance errors are carried from segment to segment through their
+exact quadratic rather than recomputed as ``|z|^2 - d^2``, which would lose
+everything to cancellation once ``e`` nears roundoff; tolerances (which agents
+fire together, whether an agent is already at its threshold) are relative to
+the size of the terms in ``f``, never absolute.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .events import EventRule, PeriodicRule, make_trigger
+from .formation import Formation, check_positions, resolve_formation
+from .geometry import edge_vectors, local_gradients, normalized_errors
+
+__all__ = ["simulate", "SimulationResult", "ZenoError"]
+
+#: Events of different agents closer than this (relative to the time since the
+#: segment began) are one simultaneous event.
+SIMULTANEOUS_RTOL = 1e-10
+#: An agent whose event function is within this fraction of the size of its
+#: terms from zero at an event instant is at its threshold and fires too.
+THRESHOLD_RTOL = 1e-12
+#: Stop refining an event time when the bracket is this many ulps wide, or
+#: when a Newton step is below this relative size (f's own roundoff limits
+#: how far Newton can go; 1e-13 is far inside the 1e-9 accuracy promised).
+_ULPS = 4.0
+_STEP_RTOL = 1e-13
+
+# Anti-diagonal sums: (4 x 4) outer products of cubic coefficients -> degree 6.
+_CONV44 = np.zeros((16, 7))
+for _i in range(4):
+    for _j in range(4):
+        _CONV44[_i * 4 + _j, _i + _j] = 1.0
+
+
+#: Extra break points, geometric in (0, 1] times the time left: they only
+#: narrow the monotone pieces, so Newton starts within a factor ~1.8 of the root.
+_GRID = np.geomspace(1e-12, 1.0, 48)
+
+
+class ZenoError(RuntimeError):
+    """An agent's events piled up faster than the simulator's floor allows."""
+
+
+@dataclass
+class SimulationResult:
+    """What :func:`simulate` returns.
+
+    Attributes:
+        formation, trigger, horizon: what was simulated.
+        times: ``(K,)`` the instants at which any agent fired (``times[0] = 0``).
+        positions: ``(K, n, d)`` positions at those instants.
+        inputs: ``(K, n, d)`` held inputs from each instant on.
+        fired: ``(K, n)`` which agents fired at each instant.
+        errors: ``(K, m)`` squared-distance errors at each instant.
+        final_positions: ``(n, d)`` at the horizon (or where the run stopped).
+        end_time: the horizon, or the time the run stopped.
+        status: ``"ok"``, or ``"zeno"`` / ``"event_budget"`` / ``"diverged"``
+            with ``message``.
+        convergence_tol: the tolerance used for ``convergence_time``.
+    """
+
+    formation: Formation
+    trigger: EventRule | PeriodicRule
+    horizon: float
+    times: np.ndarray
+    positions: np.ndarray
+    inputs: np.ndarray
+    fired: np.ndarray
+    errors: np.ndarray
+    final_positions: np.ndarray
+    end_time: float
+    convergence_time: float | None
+    convergence_tol: float
+    status: str = "ok"
+    message: str = ""
+    _metrics: dict = field(default=None, repr=False)
+
+    @property
+    def event_times(self) -> list[np.ndarray]:
+        """Each agent's event times (t = 0 included)."""
+        return [self.times[self.fired[:, i]] for i in range(self.formation.n)]
+
+    def positions_at(self, t) -> np.ndarray:
+        """Exact dense output: ``(..., n, d)`` positions at times ``t`` in ``[0, end_time]``."""
+        t = np.asarray(t, dtype=np.float64)
+        if np.any(t < 0) or np.any(t > self.end_time * (1 + 1e-12)):
+            raise ValueError(f"times must lie in [0, {self.end_time}], got {t.min()}..{t.max()}")
+        k = np.clip(np.searchsorted(self.times, t, side="right") - 1, 0, len(self.times) - 1)
+        return self.positions[k] + self.inputs[k] * (t - self.times[k])[..., None, None]
+
+    def errors_at(self, t) -> np.ndarray:
+        """``(..., m)`` squared-distance errors at times ``t`` (from the dense positions)."""
+        p = self.positions_at(t)
+        z = edge_vectors(p, self.formation.graph)
+        return np.einsum("...kd,...kd->...k", z, z) - self.formation.distances**2
+
+    @property
+    def metrics(self) -> dict:
+        """DESIGN.md's metrics (exact event times, no sampling)."""
+        if self._metrics is None:
+            f = self.formation
+            ev = self.event_times
+            gaps = [np.diff(t) for t in ev if len(t) > 1]
+            seg = np.diff(np.append(self.times, self.end_time))
+            effort = float(np.sum(np.einsum("knd,knd->k", self.inputs, self.inputs) * seg))
+            final_e = np.einsum("kd,kd->k", *(2 * [edge_vectors(self.final_positions, f.graph)])) - f.distances**2
+            conv = self.convergence_time
+            self._metrics = {
+                "events_per_agent": [int(len(t)) for t in ev],
+                "events_to_convergence": None if conv is None else [int(np.sum(t <= conv)) for t in ev],
+                "convergence_time": conv,
+                "min_inter_event_time": float(min(g.min() for g in gaps)) if gaps else None,
+                "final_error_norm": float(np.linalg.norm(final_e)),
+                "centroid_drift": float(np.linalg.norm(self.final_positions.mean(0) - self.positions[0].mean(0))),
+                "control_effort": effort,
+            }
+        return self._metrics
+
+
+# ------------------------------------------------------------ polynomials
+def _horner(coef: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Evaluate ascending coefficients ``(R, K)`` at points ``(R, P)``: ``(R, P)``."""
+    out = np.zeros(s.shape)
+    for k in range(coef.shape[-1] - 1, -1, -1):
+        out = out * s + coef[:, k : k + 1]
+    return out
+
+
+def _segment_polynomials(z0, w, e0, held, graph):
+    """Coefficients (ascending in s) of ``|delta_i|^2`` and ``|g_i|^2``: two ``(n, 7)``.
+
+    ``z_k(s) = z0 + w s``, ``e_k(s) = e0 + 2 (z0.w) s + |w|^2 s^2`` (e0 carried
+    exactly from the previous segment), ``g_i(s) = sum_k H_ki z_k(s) e_k(s)``,
+    ``delta_i(s) = -u_i - g_i(s)``.
+    """
+    e1 = 2.0 * np.einsum("kd,kd->k", z0, w)
+    e2 = np.einsum("kd,kd->k", w, w)
+    ze = np.stack([z0 * e0[:, None], z0 * e1[:, None] + w * e0[:, None],
+                   z0 * e2[:, None] + w * e1[:, None], w * e2[:, None]], axis=-1)  # (m, d, 4)
+    g = np.einsum("kn,kdc->ndc", graph.incidence, ze)  # (n, d, 4)
+    delta = -g
+    delta[..., 0] -= held
+    n = g.shape[0]
+    dd = np.einsum("ndi,ndj->nij", delta, delta).reshape(n, 16) @ _CONV44
+    gg = np.einsum("ndi,ndj->nij", g, g).reshape(n, 16) @ _CONV44
+    return dd, gg, np.stack([e0, e1, e2], axis=-1)
+
+
+def _real_roots_in(coef: np.ndarray, upper: float) -> list[np.ndarray]:
+    """Real parts of all roots of each row's polynomial that lie in ``(0, upper)``.
+
+    Taking every eigenvalue's real part (not only the numerically real ones)
+    can only add break points, which is safe; it cannot lose a real root.
+    Time is scaled by ``upper`` so the coefficients are comparable; a leading
+    coefficient that is negligible on the window (or zero) is replaced by a
+    tiny one, which only adds a root far outside it. One batched ``eigvals``.
+    """
+    rows, K = coef.shape
+    c = coef * upper ** np.arange(K)
+    scale = np.abs(c).max(axis=1)
+    live = scale > 0
+    c = c[live] / scale[live, None]
+    floor = 1e-14
+    lead = c[:, -1]
+    lead = np.where(np.abs(lead) < floor, np.where(lead < 0, -floor, floor), lead)
+    comp = np.zeros((len(c), K - 1, K - 1))
+    comp[:, 1:, :-1] = np.eye(K - 2)
+    comp[:, :, -1] = -c[:, :-1] / lead[:, None]
+    x = np.full((rows, K - 1), np.nan)
+    if len(c):
+        x[live] = np.linalg.eigvals(comp).real
+    return [np.sort(r[(r > 0) & (r < 1)]) * upper for r in x]
+
+
+class _Segment:
+    """One agent row's event function on the current segment, for scalar refinement."""
+
+    def __init__(self, coef, b, theta, t0):
+        self.c = [float(x) for x in coef]
+        self.dc = [k * self.c[k] for k in range(1, len(self.c))]
+        self.b, self.theta, self.t0 = float(b), float(theta), float(t0)
+
+    def f(self, s):
+        acc = 0.0
+        for c in reversed(self.c):
+            acc = acc * s + c
+        if self.b:
+            acc -= self.b * np.exp(-self.theta * (self.t0 + s))
+        return acc
+
+    def df(self, s):
+        acc = 0.0
+        for c in reversed(self.dc):
+            acc = acc * s + c
+        if self.b:
+            acc += self.b * self.theta * np.exp(-self.theta * (self.t0 + s))
+        return acc
+
+    def refine(self, lo, hi):
+        """The crossing in ``(lo, hi]`` with ``f(lo) < 0 <= f(hi)`` and one sign change.
+
+        Safeguarded Newton: a Newton step that leaves the bracket is replaced
+        by bisection; it stops when the step or the bracket is a few ulps,
+        returning the first point found with ``f >= 0`` (the event fires there).
+        """
+        x = 0.5 * (lo + hi)
+        for _ in range(200):
+            fx = self.f(x)
+            if fx >= 0:
+                hi = x
+            else:
+                lo = x
+            if hi - lo <= _ULPS * np.spacing(hi):
+                break
+            d = self.df(x)
+            nx = x - fx / d if d > 0 else 0.5 * (lo + hi)
+            if not lo < nx < hi:
+                nx = 0.5 * (lo + hi)
+            if abs(nx - x) <= _STEP_RTOL * x:
+                # Converged as far as roundoff in f allows: return a nearby
+                # point on the non-negative side (the event fires there).
+                for y in (nx, nx * (1 + _STEP_RTOL), nx * (1 + 10 * _STEP_RTOL)):
+                    if y < hi and self.f(y) >= 0:
+                        return y
+                return hi
+            x = nx
+        return hi
+
+
+def _first_crossings(F, rule: EventRule, t0: float, upper: float, n_rows: int):
+    """Per row: a bracket ``(lo, hi)`` of the first upward crossing in ``(0, upper]``, or None."""
+    theta = np.broadcast_to(rule.theta, (n_rows,)) if not rule.team else np.zeros(1)
+    Q = F[:, 1:] * np.arange(1, F.shape[1])  # F'
+    if rule.has_decay:
+        Q = np.concatenate([Q, np.zeros((len(Q), 1))], axis=1) + theta[:, None] * F
+    breaks = _real_roots_in(Q, upper)
+    width = max(len(b) for b in breaks)
+    pts = np.full((n_rows, width + len(_GRID) + 1), upper)
+    pts[:, 0] = 0.0
+    pts[:, 1 : 1 + len(_GRID)] = upper * _GRID
+    for r, b in enumerate(breaks):
+        pts[r, 1 + len(_GRID) : 1 + len(_GRID) + len(b)] = b
+    pts.sort(axis=1)
+    vals = _horner(F, pts) - (rule.decay_rows(t0 + pts, n_rows) if not rule.team else 0.0)
+    above = vals[:, 1:] >= 0
+    out = []
+    for r in range(n_rows):
+        k = np.flatnonzero(above[r])
+        out.append(None if not len(k) else (pts[r, k[0]], pts[r, k[0] + 1]))
+    return out
+
+
+# -------------------------------------------------------------- simulate
+def simulate(
+    formation,
+    trigger="distributed",
+    horizon: float = 3.0,
+    p0=None,
+    *,
+    convergence_tol: float = 1e-3,
+    min_inter_event_time: float = 1e-9,
+    max_events: int = 1_000_000,
+    on_zeno: str = "flag",
+    divergence_bound: float = 1e3,
+    **trigger_params,
+) -> SimulationResult:
+    """Simulate the event-triggered formation exactly on ``[0, horizon]``.
+
+    Args:
+        formation: a :class:`Formation`, library name or JSON path.
+        trigger: ``"centralized"``, ``"distributed"``, ``"modified"``,
+            ``"periodic"`` or a rule from :mod:`formation_env.core.events`.
+        horizon: end time (s), positive.
+        p0: ``(n, d)`` initial positions; default the formation's
+            ``initial_positions``.
+        convergence_tol: converged when ``max_k |e_k| / d_k^2 <= tol``.
+        min_inter_event_time: Zeno floor (s): two events of one agent closer
+            than this stop the run.
+        max_events: budget on the total number of agent events.
+        on_zeno: ``"flag"`` (stop, set ``status`` and ``message``) or ``"raise"``
+            (:class:`ZenoError`).
+        divergence_bound: stop with ``status="diverged"`` once
+            ``max_k |e_k| / d_k^2`` exceeds this (or anything is non-finite);
+            a too-long periodic sampling does that.
+        **trigger_params: the trigger's parameters (``gamma``, ``a``, ``v``,
+            ``theta``, ``period``); the paper's are the defaults.
+    """
+    f = resolve_formation(formation)
+    rule = make_trigger(trigger, **trigger_params) if isinstance(trigger, str) else trigger
+    if not isinstance(rule, (EventRule, PeriodicRule)):
+        raise TypeError(f"trigger must be a name or an event rule, got {type(trigger).__name__}")
+    rule.check_agents(f.n)
+    if isinstance(horizon, bool) or not isinstance(horizon, (int, float, np.floating, np.integer)):
+        raise TypeError(f"horizon must be a number of seconds, got {horizon!r}")
+    if not np.isfinite(horizon) or horizon <= 0:
+        raise ValueError(f"horizon must be positive and finite, got {horizon}")
+    if not convergence_tol > 0:
+        raise ValueError(f"convergence_tol must be positive, got {convergence_tol}")
+    if not min_inter_event_time >= 0:
+        raise ValueError(f"min_inter_event_time must be non-negative, got {min_inter_event_time}")
+    if not divergence_bound > convergence_tol:
+        raise ValueError(f"divergence_bound must exceed convergence_tol, got {divergence_bound}")
+    if on_zeno not in ("flag", "raise"):
+        raise ValueError(f"on_zeno must be 'flag' or 'raise', got {on_zeno!r}")
+    if p0 is None:
+        if f.initial_positions is None:
+            raise ValueError(f"formation {f.name!r} has no initial_positions; pass p0 as an (n, d) array")
+        p0 = f.initial_positions
+    p = check_positions(p0, f.n, f.dim, "p0", f.graph)
+    horizon = float(horizon)
+    graph, n = f.graph, f.n
+    tol_sq = convergence_tol * f.distances**2
+
+    e = np.einsum("kd,kd->k", *(2 * [edge_vectors(p, graph)])) - f.distances**2
+    held = -local_gradients(p, graph, f.distances)
+    t = 0.0
+    last = np.zeros(n)
+    times, positions, inputs, fired, errors = [0.0], [p.copy()], [held.copy()], [np.ones(n, bool)], [e.copy()]
+    n_events = n
+    conv_time = 0.0 if np.all(np.abs(e) <= tol_sq) else None
+    status, message = "ok", ""
+
+    periods_done = 0
+    while t < horizon:
+        upper = horizon - t
+        z0 = edge_vectors(p, graph)
+        w = edge_vectors(held, graph)
+        fire = None
+        if isinstance(rule, PeriodicRule):
+            e_coef = np.stack([e, 2 * np.einsum("kd,kd->k", z0, w), np.einsum("kd,kd->k", w, w)], -1)
+            s_star = rule.period * (periods_done + 1) - t
+            if s_star <= upper:
+                fire = np.ones(n, bool)
+                periods_done += 1
+        else:
+            dd, gg, e_coef = _segment_polynomials(z0, w, e, held, graph)
+            F = rule.combine(dd, gg, axis=-2)
+            s_star, fire = _next_event(F, rule, t, upper, n)
+        if fire is None:
+            s_star = upper
+        # convergence inside this segment (exact: e is quadratic in s)
+        if conv_time is None:
+            conv_time = _first_converged(e_coef, tol_sq, s_star, t)
+        e = e_coef[:, 0] + s_star * (e_coef[:, 1] + s_star * e_coef[:, 2])
+        p = p + held * s_star
+        worst = np.max(np.abs(e) / f.distances**2)
+        if not np.isfinite(worst) or worst > divergence_bound or not np.all(np.isfinite(p)):
+            t = t + s_star
+            status, message = "diverged", (f"max |e_k|/d_k^2 = {worst:.3g} passed divergence_bound="
+                                           f"{divergence_bound:g} by t = {t:.6g}")
+            break
+        if fire is None:
+            t = horizon
+            break
+        t = t + s_star
+        g_now = local_gradients(p, graph, f.distances)
+        if isinstance(rule, EventRule) and not rule.team:
+            # Agents at their threshold at this instant fire too (a relative test).
+            delta = -held - g_now
+            dsq = np.einsum("nd,nd->n", delta, delta)
+            gsq = np.einsum("nd,nd->n", g_now, g_now)
+            decay = rule.decay_rows(np.full((n, 1), t), n)[:, 0]
+            fval = rule.combine(dsq, gsq) - decay
+            size = dsq + np.broadcast_to(rule.c, (n,)) * gsq + decay
+            fire = fire | (fval >= -THRESHOLD_RTOL * size)
+        gaps = t - last
+        zeno = fire & (gaps < min_inter_event_time)
+        if zeno.any():
+            i = int(np.argmax(zeno))
+            status, message = "zeno", (f"agent {i} fired twice within {gaps[i]:.3g} s "
+                                       f"(floor {min_inter_event_time:g} s) at t = {t:.12g}")
+            break
+        if n_events + int(fire.sum()) > max_events:
+            i = int(np.argmax(fire))
+            status, message = "event_budget", f"event budget of {max_events} spent: agent {i} at t = {t:.12g}"
+            break
+        held = held.copy()
+        held[fire] = -g_now[fire]
+        last[fire] = t
+        n_events += int(fire.sum())
+        times.append(t)
+        positions.append(p.copy())
+        inputs.append(held.copy())
+        fired.append(fire.copy())
+        errors.append(e.copy())
+
+    if status in ("zeno", "event_budget") and on_zeno == "raise":
+        raise ZenoError(message)
+    return SimulationResult(
+        formation=f, trigger=rule, horizon=horizon, times=np.asarray(times), positions=np.asarray(positions),
+        inputs=np.asarray(inputs), fired=np.asarray(fired), errors=np.asarray(errors), final_positions=p,
+        end_time=t, convergence_time=conv_time, convergence_tol=convergence_tol, status=status, message=message,
+    )
+
+
+def _next_event(F: np.ndarray, rule: EventRule, t0: float, upper: float, n: int):
+    """Time to the next event and who fires, or ``(upper, None)`` if none by the horizon."""
+    rows = F.shape[0]
+    brackets = _first_crossings(F, rule, t0, upper, rows)
+    his = [b[1] for b in brackets if b is not None]
+    if not his:
+        return upper, None
+    cap = min(his)
+    theta = np.zeros(1) if rule.team else np.broadcast_to(rule.theta, (rows,))
+    b = np.zeros(1) if rule.team else np.broadcast_to(rule.b, (rows,))
+    roots = np.full(rows, np.inf)
+    best = cap
+    # Refine in order of the brackets' left ends; a bracket starting after the
+    # earliest root found so far cannot hold the next event.
+    order = sorted((br[0], r) for r, br in enumerate(brackets) if br is not None)
+    for lo, r in order:
+        if lo >= best * (1 + SIMULTANEOUS_RTOL):
+            break
+        roots[r] = _Segment(F[r], b[r], theta[r], t0).refine(*brackets[r])
+        best = min(best, roots[r])
+    s_star = float(roots.min())
+    if rule.team:
+        return s_star, np.ones(n, bool)
+    return s_star, roots <= s_star + SIMULTANEOUS_RTOL * s_star
+
+
+def _first_converged(e_coef: np.ndarray, tol_sq: np.ndarray, length: float, t0: float) -> float | None:
+    """First ``s`` in ``[0, length]`` with every ``|e_k(s)| <= tol_k``, as ``t0 + s``; None if none.
+
+    The candidates are 0, ``length`` and every root of ``e_k(s) = +-tol_k``
+    (quadratics), checked all at once.
+    """
+    c0, c1, c2 = e_coef.T
+    cands = [np.array([0.0, length])]
+    for sign in (1.0, -1.0):
+        c = c0 - sign * tol_sq
+        with np.errstate(divide="ignore", invalid="ignore"):
+            disc = c1**2 - 4 * c2 * c
+            sq = np.sqrt(np.where(disc >= 0, disc, np.nan))
+            quad = np.concatenate([(-c1 + sq) / (2 * c2), (-c1 - sq) / (2 * c2)])
+            lin = np.where(c2 == 0, -c / c1, np.nan)
+        cands += [quad, lin]
+    s = np.concatenate(cands)
+    s = np.unique(s[np.isfinite(s) & (s >= 0) & (s <= length)])
+    ek = c0[None] + s[:, None] * (c1[None] + s[:, None] * c2[None])
+    ok = np.all(np.abs(ek) <= tol_sq * (1 + 1e-9), axis=1)
+    return float(t0 + s[np.argmax(ok)]) if ok.any() else None

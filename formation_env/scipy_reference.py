@@ -1,0 +1,73 @@
+"""An independent SciPy implementation of the event-triggered system.
+
+What a user would write to reproduce the paper: ``solve_ivp`` on ``p' = u``
+with one event function per agent (the team one for the centralized rule),
+restarted at every event. It shares only the formation's data and the core's
+gradient/event-function evaluations (not the exact simulator's polynomial
+machinery), so it is the cross-check of :func:`formation_env.simulate` and its
+peer in the benchmark. Needs SciPy (the ``test`` extra).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .core import EventRule, local_gradients, make_trigger, resolve_formation
+
+__all__ = ["simulate_scipy"]
+
+
+def simulate_scipy(formation, trigger="distributed", horizon=3.0, p0=None, *, max_step=1e-2,
+                   rtol=1e-12, atol=1e-12, **trigger_params):
+    """Event times per agent, from ``solve_ivp`` with event functions.
+
+    ``max_step`` bounds the integrator's steps: with a constant right-hand side
+    its error control would otherwise take one step to the horizon and see only
+    the event functions' values at its ends, missing crossings in between.
+
+    Returns:
+        ``(event_times, final_positions)``: a list of n arrays, and ``(n, d)``.
+    """
+    from scipy.integrate import solve_ivp
+
+    f = resolve_formation(formation)
+    rule = make_trigger(trigger, **trigger_params)
+    if not isinstance(rule, EventRule):
+        raise ValueError("the SciPy reference covers the event-triggered rules only")
+    n, d = f.n, f.dim
+    p = np.array(f.initial_positions if p0 is None else p0, dtype=float)
+    held = -local_gradients(p, f.graph, f.distances)
+    events = [[0.0] for _ in range(n)]
+    t = 0.0
+
+    def make_event(row, held):
+        def event(s, y):
+            q = y.reshape(n, d)
+            g = local_gradients(q, f.graph, f.distances)
+            delta = -held - g
+            val = rule.value(np.einsum("nd,nd->n", delta, delta), np.einsum("nd,nd->n", g, g), s)
+            return float(val[row])
+
+        event.terminal = True
+        event.direction = 1.0
+        return event
+
+    rows = 1 if rule.team else n
+    while t < horizon:
+        fns = [make_event(r, held) for r in range(rows)]
+        sol = solve_ivp(lambda s, y, u=held.reshape(-1): u, (t, horizon), p.reshape(-1), events=fns,
+                        max_step=max_step, rtol=rtol, atol=atol)
+        hit = [r for r in range(rows) if len(sol.t_events[r])]
+        if not hit:
+            p = sol.y[:, -1].reshape(n, d)
+            break
+        t_ev = min(sol.t_events[r][0] for r in hit)
+        p = sol.y[:, -1].reshape(n, d)  # a terminal event ends the solution at the event
+        t = t_ev
+        firing = range(n) if rule.team else [r for r in hit if abs(sol.t_events[r][0] - t_ev) <= 1e-10 * t_ev]
+        g = local_gradients(p, f.graph, f.distances)
+        held = held.copy()
+        for i in firing:
+            held[i] = -g[i]
+            events[i].append(t)
+    return [np.asarray(e) for e in events], p
