@@ -85,8 +85,8 @@ class EventTriggerPolicy(Policy):
             raise TypeError("a team rule needs the global state; use CentralizedEventTrigger")
         grad = self.layout.gradient(obs)
         delta = self.layout.staleness(obs)
-        t = self.layout.split(obs)["time"][..., 0]
-        return self.rule.fires(delta, grad, t).astype(np.int64)
+        t = self.layout.split(obs)["time"]  # each agent's own clock: (..., n)
+        return self.rule.fires(delta, grad, t, per_agent=True).astype(np.int64)
 
     def __repr__(self) -> str:
         args = ", ".join(f"{k}={v}" for k, v in self.rule.params.items())

@@ -246,7 +246,7 @@ class FormationEngine:
         if cfg.init in ("formation", "paper"):
             return np.array(f.initial_positions)
         for _ in range(_MAX_REDRAWS):
-            p = f.target_positions + rng.normal(scale=cfg.init_noise * f.scale, size=(f.n, f.dim))
+            p = f.perturbed_positions(rng, cfg.init_noise)
             z = np.linalg.norm(p[f.edges[:, 0]] - p[f.edges[:, 1]], axis=-1)
             worst = np.abs(normalized_errors(distance_errors(p, f.graph, f.distances), f.distances)).max()
             if z.min() > 1e-9 * f.scale and worst <= cfg.divergence_bound:

@@ -13,6 +13,7 @@ from .geometry import (
     random_rotations,
     distance_errors,
     edge_vectors,
+    gradient_from_edge_errors,
     gradient_from_errors,
     gradient_from_offsets,
     local_gradients,

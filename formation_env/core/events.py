@@ -49,9 +49,9 @@ def _param(name: str, value, low: float | None, high: float | None) -> np.ndarra
     if high is not None:
         bad |= arr >= high
     if bad.any():
-        where = f"({low}, {high})" if high is not None else f"greater than {low}"
+        where = f"lie in ({low}, {high})" if high is not None else f"be greater than {low}"
         shown = value if arr.ndim == 0 else arr[bad][0]
-        raise ValueError(f"{name} must lie in {where}, got {shown}")
+        raise ValueError(f"{name} must {where}, got {shown}")
     return arr
 
 
@@ -94,9 +94,16 @@ class EventRule:
         out = delta_sq - c * grad_sq
         return out.sum(axis=axis, keepdims=True) if self.team else out
 
-    def decay(self, t) -> np.ndarray:
-        """``b exp(-theta t)`` (zero for rules without the decay term)."""
-        return self.b * np.exp(-self.theta * np.asarray(t, dtype=np.float64)[..., None]) if self.has_decay else 0.0
+    def decay(self, t, per_agent: bool = False) -> np.ndarray:
+        """``b exp(-theta t)`` (zero for rules without the decay term).
+
+        ``t`` is ``(...)`` (one time for all agents), or ``(..., n)`` with
+        ``per_agent=True`` (each agent's own clock, as a local policy reads it).
+        """
+        if not self.has_decay:
+            return 0.0
+        t = np.asarray(t, dtype=np.float64)
+        return self.b * np.exp(-self.theta * (t if per_agent else t[..., None]))
 
     def decay_rows(self, t: np.ndarray, n: int) -> np.ndarray:
         """``b_i exp(-theta_i t_ik)`` for times ``t`` of shape ``(n, K)`` (one row per agent)."""
@@ -106,18 +113,24 @@ class EventRule:
         theta = np.broadcast_to(self.theta, (n,))[:, None]
         return b * np.exp(-theta * t)
 
-    def value(self, delta_sq: np.ndarray, grad_sq: np.ndarray, t) -> np.ndarray:
-        """``f`` for ``(..., n)`` squared norms at times ``t`` ``(...)``; ``(..., n)``, or ``(..., 1)`` for team rules."""
-        decay = self.decay(t)
+    def value(self, delta_sq: np.ndarray, grad_sq: np.ndarray, t, per_agent: bool = False) -> np.ndarray:
+        """``f`` for ``(..., n)`` squared norms at times ``t``; ``(..., n)``, or ``(..., 1)`` for team rules.
+
+        ``t`` is ``(...)``, or ``(..., n)`` with ``per_agent=True``.
+        """
+        decay = self.decay(t, per_agent)
         if self.team and self.has_decay:  # pragma: no cover - no team rule has a decay term
             decay = decay.sum(axis=-1, keepdims=True)
         return self.combine(np.asarray(delta_sq), np.asarray(grad_sq)) - decay
 
-    def fires(self, delta: np.ndarray, grad: np.ndarray, t) -> np.ndarray:
-        """Which agents fire, from ``(..., n, d)`` staleness and gradients at times ``(...)``: ``(..., n)`` bool."""
+    def fires(self, delta: np.ndarray, grad: np.ndarray, t, per_agent: bool = False) -> np.ndarray:
+        """Which agents fire, from ``(..., n, d)`` staleness and gradients: ``(..., n)`` bool.
+
+        ``t`` is ``(...)``, or each agent's own ``(..., n)`` with ``per_agent=True``.
+        """
         delta_sq = np.einsum("...d,...d->...", delta, delta)
         grad_sq = np.einsum("...d,...d->...", grad, grad)
-        f = self.value(delta_sq, grad_sq, t)
+        f = self.value(delta_sq, grad_sq, t, per_agent)
         return np.broadcast_to(f >= 0, delta_sq.shape)
 
 

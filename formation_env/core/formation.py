@@ -192,6 +192,14 @@ class Formation:
         d = np.linalg.norm(p[e[:, 0]] - p[e[:, 1]], axis=-1)
         return cls(p.shape[1], e, d, target_positions=p, name=name, **kwargs)
 
+    def perturbed_positions(self, rng: np.random.Generator, noise: float) -> np.ndarray:
+        """The target shape plus Gaussian noise of std ``noise * scale`` per coordinate: ``(n, d)``."""
+        if self.target_positions is None:
+            raise ValueError(f"formation {self.name!r} has no target_positions to perturb")
+        if not np.isfinite(noise) or noise < 0:
+            raise ValueError(f"noise must be non-negative and finite, got {noise}")
+        return self.target_positions + rng.normal(scale=noise * self.scale, size=(self.n, self.dim))
+
     def to_dict(self) -> dict:
         out = {"name": self.name, "dim": self.dim, "edges": self.edges.tolist(), "distances": self.distances.tolist()}
         if self.target_positions is not None:

@@ -27,6 +27,7 @@ __all__ = [
     "gradient_from_offsets",
     "gradient_from_errors",
     "local_gradients",
+    "gradient_from_edge_errors",
     "rigidity_matrix",
     "align_shape",
     "random_rotations",
@@ -158,6 +159,16 @@ def local_gradients(positions: np.ndarray, graph: Graph, distances: np.ndarray) 
     offsets = neighbour_offsets(positions, graph)
     desired = np.asarray(distances)[graph.neighbour_edges]
     return gradient_from_offsets(offsets, desired, graph.mask)
+
+
+def gradient_from_edge_errors(z: np.ndarray, errors: np.ndarray, graph: Graph) -> np.ndarray:
+    """``g = R^T e`` from edge vectors ``(..., m, d)`` and errors ``(..., m)``: ``(..., n, d)``.
+
+    The same gradient as :func:`local_gradients`, for callers that carry the
+    errors themselves (the exact simulator keeps ``e`` accurate far below the
+    roundoff of ``|z|^2 - d^2``).
+    """
+    return np.einsum("kn,...kd->...nd", graph.incidence, z * np.asarray(errors)[..., None])
 
 
 def rigidity_matrix(positions: np.ndarray, graph: Graph) -> np.ndarray:

@@ -32,7 +32,7 @@ import numpy as np
 
 from .events import EventRule, PeriodicRule, make_trigger
 from .formation import Formation, check_positions, resolve_formation
-from .geometry import edge_vectors, local_gradients, normalized_errors
+from .geometry import edge_vectors, gradient_from_edge_errors
 
 __all__ = ["simulate", "SimulationResult", "ZenoError"]
 
@@ -74,8 +74,10 @@ class SimulationResult:
         positions: ``(K, n, d)`` positions at those instants.
         inputs: ``(K, n, d)`` held inputs from each instant on.
         fired: ``(K, n)`` which agents fired at each instant.
-        errors: ``(K, m)`` squared-distance errors at each instant.
+        errors: ``(K, m)`` squared-distance errors at each instant (carried
+            exactly, not recomputed from positions).
         final_positions: ``(n, d)`` at the horizon (or where the run stopped).
+        final_errors: ``(m,)`` errors there.
         end_time: the horizon, or the time the run stopped.
         status: ``"ok"``, or ``"zeno"`` / ``"event_budget"`` / ``"diverged"``
             with ``message``.
@@ -91,6 +93,7 @@ class SimulationResult:
     fired: np.ndarray
     errors: np.ndarray
     final_positions: np.ndarray
+    final_errors: np.ndarray
     end_time: float
     convergence_time: float | None
     convergence_tol: float
@@ -112,10 +115,20 @@ class SimulationResult:
         return self.positions[k] + self.inputs[k] * (t - self.times[k])[..., None, None]
 
     def errors_at(self, t) -> np.ndarray:
-        """``(..., m)`` squared-distance errors at times ``t`` (from the dense positions)."""
-        p = self.positions_at(t)
-        z = edge_vectors(p, self.formation.graph)
-        return np.einsum("...kd,...kd->...k", z, z) - self.formation.distances**2
+        """``(..., m)`` squared-distance errors at times ``t``, exactly.
+
+        From each segment's carried errors and its quadratic
+        ``e_k + 2 z_k.w_k s + |w_k|^2 s^2``, so they stay accurate long after
+        ``|z|^2 - d^2`` from positions would be roundoff.
+        """
+        t = np.asarray(t, dtype=np.float64)
+        self.positions_at(t)  # range check
+        k = np.clip(np.searchsorted(self.times, t, side="right") - 1, 0, len(self.times) - 1)
+        s = (t - self.times[k])[..., None]
+        g = self.formation.graph
+        z = edge_vectors(self.positions[k], g)
+        w = edge_vectors(self.inputs[k], g)
+        return self.errors[k] + s * (2 * np.einsum("...kd,...kd->...k", z, w) + s * np.einsum("...kd,...kd->...k", w, w))
 
     @property
     def metrics(self) -> dict:
@@ -126,14 +139,13 @@ class SimulationResult:
             gaps = [np.diff(t) for t in ev if len(t) > 1]
             seg = np.diff(np.append(self.times, self.end_time))
             effort = float(np.sum(np.einsum("knd,knd->k", self.inputs, self.inputs) * seg))
-            final_e = np.einsum("kd,kd->k", *(2 * [edge_vectors(self.final_positions, f.graph)])) - f.distances**2
             conv = self.convergence_time
             self._metrics = {
                 "events_per_agent": [int(len(t)) for t in ev],
                 "events_to_convergence": None if conv is None else [int(np.sum(t <= conv)) for t in ev],
                 "convergence_time": conv,
                 "min_inter_event_time": float(min(g.min() for g in gaps)) if gaps else None,
-                "final_error_norm": float(np.linalg.norm(final_e)),
+                "final_error_norm": float(np.linalg.norm(self.final_errors)),
                 "centroid_drift": float(np.linalg.norm(self.final_positions.mean(0) - self.positions[0].mean(0))),
                 "control_effort": effort,
             }
@@ -149,12 +161,14 @@ def _horner(coef: np.ndarray, s: np.ndarray) -> np.ndarray:
     return out
 
 
-def _segment_polynomials(z0, w, e0, held, graph):
+def _segment_polynomials(z0, w, e0, held, graph, fresh=None):
     """Coefficients (ascending in s) of ``|delta_i|^2`` and ``|g_i|^2``: two ``(n, 7)``.
 
     ``z_k(s) = z0 + w s``, ``e_k(s) = e0 + 2 (z0.w) s + |w|^2 s^2`` (e0 carried
     exactly from the previous segment), ``g_i(s) = sum_k H_ki z_k(s) e_k(s)``,
-    ``delta_i(s) = -u_i - g_i(s)``.
+    ``delta_i(s) = -u_i - g_i(s)``. Agents in ``fresh`` fired at ``s = 0``:
+    their ``delta_i(0)`` is exactly zero by definition (not ``-u_i - g_i(0)``
+    left to roundoff, which near convergence would fire them again at once).
     """
     e1 = 2.0 * np.einsum("kd,kd->k", z0, w)
     e2 = np.einsum("kd,kd->k", w, w)
@@ -163,6 +177,8 @@ def _segment_polynomials(z0, w, e0, held, graph):
     g = np.einsum("kn,kdc->ndc", graph.incidence, ze)  # (n, d, 4)
     delta = -g
     delta[..., 0] -= held
+    if fresh is not None:
+        delta[fresh, :, 0] = 0.0
     n = g.shape[0]
     dd = np.einsum("ndi,ndj->nij", delta, delta).reshape(n, 16) @ _CONV44
     gg = np.einsum("ndi,ndj->nij", g, g).reshape(n, 16) @ _CONV44
@@ -335,7 +351,8 @@ def simulate(
     tol_sq = convergence_tol * f.distances**2
 
     e = np.einsum("kd,kd->k", *(2 * [edge_vectors(p, graph)])) - f.distances**2
-    held = -local_gradients(p, graph, f.distances)
+    held = -gradient_from_edge_errors(edge_vectors(p, graph), e, graph)
+    fresh = np.ones(n, bool)
     t = 0.0
     last = np.zeros(n)
     times, positions, inputs, fired, errors = [0.0], [p.copy()], [held.copy()], [np.ones(n, bool)], [e.copy()]
@@ -356,7 +373,7 @@ def simulate(
                 fire = np.ones(n, bool)
                 periods_done += 1
         else:
-            dd, gg, e_coef = _segment_polynomials(z0, w, e, held, graph)
+            dd, gg, e_coef = _segment_polynomials(z0, w, e, held, graph, fresh)
             F = rule.combine(dd, gg, axis=-2)
             s_star, fire = _next_event(F, rule, t, upper, n)
         if fire is None:
@@ -376,7 +393,7 @@ def simulate(
             t = horizon
             break
         t = t + s_star
-        g_now = local_gradients(p, graph, f.distances)
+        g_now = gradient_from_edge_errors(edge_vectors(p, graph), e, graph)
         if isinstance(rule, EventRule) and not rule.team:
             # Agents at their threshold at this instant fire too (a relative test).
             delta = -held - g_now
@@ -399,6 +416,7 @@ def simulate(
             break
         held = held.copy()
         held[fire] = -g_now[fire]
+        fresh = fire
         last[fire] = t
         n_events += int(fire.sum())
         times.append(t)
@@ -412,7 +430,7 @@ def simulate(
     return SimulationResult(
         formation=f, trigger=rule, horizon=horizon, times=np.asarray(times), positions=np.asarray(positions),
         inputs=np.asarray(inputs), fired=np.asarray(fired), errors=np.asarray(errors), final_positions=p,
-        end_time=t, convergence_time=conv_time, convergence_tol=convergence_tol, status=status, message=message,
+        final_errors=e, end_time=t, convergence_time=conv_time, convergence_tol=convergence_tol, status=status, message=message,
     )
 
 

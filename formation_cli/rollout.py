@@ -1,39 +1,19 @@
-"""The ``formation-env`` command line.
-
-Subcommands are registered in :data:`COMMANDS`; each has an ``add_arguments``
-and a ``run`` function. The CLI sits at the top of the dependency graph.
-"""
+"""``formation-env rollout``: a policy-free demo rollout, its metrics and a PNG."""
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["main"]
+from .common import add_formation_arguments, load_formation
+
+HELP = "run a policy-free demo rollout, print its metrics, write a PNG"
 
 
-def _formation_arg(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--formation", default="double_tetrahedron", help="library name or a formation JSON file")
-    parser.add_argument("--n", type=int, default=None, help="number of agents (random_2d / random_3d only)")
-    parser.add_argument("--formation-seed", type=int, default=0, help="seed of a random formation")
-
-
-def _load_formation(args):
-    from .core import FORMATION_NAMES, make_formation, resolve_formation
-
-    if args.formation in FORMATION_NAMES:
-        kwargs = {"n": args.n, "seed": args.formation_seed} if args.formation.startswith("random") else {}
-        return make_formation(args.formation, **kwargs)
-    return resolve_formation(args.formation)
-
-
-# ------------------------------------------------------------------- rollout
-def _rollout_args(p: argparse.ArgumentParser) -> None:
-    _formation_arg(p)
+def add_arguments(p) -> None:
+    add_formation_arguments(p)
     p.add_argument("--actions", choices=["always", "random"], default="always",
                    help="'always': every agent triggers every step (the sampled continuous law); "
                         "'random': each agent triggers with probability --p")
@@ -48,15 +28,15 @@ def _rollout_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
 
 
-def _rollout(args) -> int:
+def run(args) -> int:
     import matplotlib.image
 
-    from .parallel import parallel_env
+    from formation_env import parallel_env
 
     if not 0.0 <= args.p <= 1.0:
         raise SystemExit(f"--p must be a probability in [0, 1], got {args.p}")
     env = parallel_env(
-        formation=_load_formation(args), dt=args.dt, max_cycles=args.max_cycles, init=args.init,
+        formation=load_formation(args), dt=args.dt, max_cycles=args.max_cycles, init=args.init,
         init_noise=args.noise, local_frames=args.local_frames, render_mode="rgb_array",
     )
     rng = np.random.default_rng(args.seed)
@@ -87,25 +67,3 @@ def _rollout(args) -> int:
             print(f"  {key:24s} {value}")
         print(f"wrote {out}")
     return 0
-
-
-COMMANDS = {
-    "rollout": ("run a policy-free demo rollout, print its metrics, write a PNG", _rollout_args, _rollout),
-}
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="formation-env", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
-    for name, (help_, add, _run) in COMMANDS.items():
-        add(sub.add_parser(name, help=help_, description=help_))
-    args = parser.parse_args(argv)
-    try:
-        return COMMANDS[args.command][2](args)
-    except (ValueError, TypeError) as exc:
-        print(f"formation-env {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

@@ -1,0 +1,56 @@
+"""``formation-env reproduce``: the paper's Figs. 2-7 and its claims, checked."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+HELP = "write PNG counterparts of the paper's Figs. 2-7 and claims.md / claims.json on its scenario"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--out", default="paper_figures", help="output directory")
+    p.add_argument("--horizon", type=float, default=3.0, help="simulated time (s)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the invariance check's rotation")
+
+
+def run(args) -> int:
+    from baselines.compare import compare_sampled, sampled_markdown
+    from formation_env import plots
+    from formation_env.claims import PAPER_TRIGGERS, check_claims, claims_markdown
+    from formation_env.core import simulate
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = {name: simulate("double_tetrahedron", name, args.horizon) for name in PAPER_TRIGGERS}
+    written = [
+        plots.plot_trajectories(results["centralized"], out / "fig2_trajectories_centralized.png"),
+        plots.plot_errors(results["centralized"], out / "fig3_errors_centralized.png"),
+        plots.plot_centralized_staleness(results["centralized"], out / "fig4_staleness_centralized.png"),
+        plots.plot_trajectories(results["distributed"], out / "fig5_trajectories_distributed.png"),
+        plots.plot_events_and_errors(results["distributed"], out / "fig6_distributed.png"),
+        plots.plot_events_and_errors(results["modified"], out / "fig7_modified.png"),
+    ]
+    claims = check_claims("double_tetrahedron", args.horizon, args.seed, results=results)
+    sampled = compare_sampled("distributed", horizon=args.horizon)
+    summary = {
+        name: {"params": r.trigger.params, **r.metrics} for name, r in results.items()
+    }
+    (out / "claims.json").write_text(json.dumps({"horizon": args.horizon, "claims": claims, "runs": summary,
+                                                  "sampled_vs_exact": sampled}, indent=2) + "\n")
+    md = [claims_markdown(claims, f"# The paper's claims on its scenario (double tetrahedron, horizon "
+                                  f"{args.horizon} s, exact simulator)"),
+          "## Runs", "", "| trigger | events | events to convergence | convergence time (s) | min inter-event (s) |",
+          "|---|---|---|---|---|"]
+    for name, m in summary.items():
+        md.append(f"| {name} | {sum(m['events_per_agent'])} {m['events_per_agent']} | "
+                  f"{sum(m['events_to_convergence'])} | {m['convergence_time']:.4f} | "
+                  f"{m['min_inter_event_time']:.4g} |")
+    md += ["", "The centralized trigger costs n events per firing (every agent updates).", "",
+           "## Sampled environment against the exact simulator", "", sampled_markdown(sampled, "distributed",
+                                                                                         args.horizon)]
+    (out / "claims.md").write_text("\n".join(md))
+    for c in claims:
+        print(f"{'ok  ' if c['holds'] else 'FAIL'} {c['claim']} [{c['trigger']}]: {c['detail']}")
+    print("wrote", ", ".join(str(p) for p in written + [out / "claims.json", out / "claims.md"]))
+    return 0 if all(c["holds"] for c in claims) else 1

@@ -1,0 +1,70 @@
+"""The core's event functions: formulas, parameters, batching."""
+
+import numpy as np
+import pytest
+
+from formation_env.core import centralized, distributed, make_trigger, modified, periodic
+
+
+def test_values_follow_the_paper():
+    rng = np.random.default_rng(0)
+    delta, grad = rng.standard_normal((5, 3)), rng.standard_normal((5, 3))
+    dsq, gsq = (delta**2).sum(-1), (grad**2).sum(-1)
+    t = 0.3
+    np.testing.assert_allclose(distributed(0.8, 0.6).value(dsq, gsq, t), dsq - 0.8 * 0.6 * 1.4 * gsq)
+    np.testing.assert_allclose(modified(0.8, 0.6, 1.0, 10.0).value(dsq, gsq, t),
+                               dsq - 0.8 * 0.6 * 1.4 * gsq - 2 * 0.6 * 1.0 * np.exp(-10 * t))
+    # centralized: ||delta|| >= gamma ||g|| on the stacked vectors
+    fires = centralized(0.6).fires(delta, grad, t)
+    assert fires.shape == (5,) and len(set(fires)) == 1
+    assert fires[0] == (np.linalg.norm(delta) >= 0.6 * np.linalg.norm(grad))
+
+
+def test_per_agent_parameters_and_batching():
+    rule = distributed(gamma=[0.1, 0.9], a=0.5)
+    dsq = np.array([[0.5, 0.5], [0.05, 0.05]])
+    gsq = np.ones((2, 2))
+    # c = gamma a (2 - a) = [0.075, 0.675]
+    np.testing.assert_array_equal(rule.value(dsq, gsq, np.zeros(2)) >= 0, [[True, False], [False, False]])
+    with pytest.raises(ValueError, match="gamma has 2 entries, the formation has 5 agents"):
+        rule.check_agents(5)
+
+
+def test_combine_is_linear_so_it_applies_to_coefficients():
+    rule = modified(gamma=[0.2, 0.4, 0.6], a=0.5)
+    rng = np.random.default_rng(1)
+    dd, gg = rng.standard_normal((3, 7)), rng.standard_normal((3, 7))
+    s = 0.37
+    powers = s ** np.arange(7)
+    coef = rule.combine(dd, gg, axis=-2) @ powers
+    direct = rule.combine(dd @ powers, gg @ powers)
+    np.testing.assert_allclose(coef, direct)
+
+
+@pytest.mark.parametrize(
+    "name,kwargs,match",
+    [
+        ("distributed", dict(gamma=1.0), r"gamma must lie in \(0.0, 1.0\), got 1.0"),
+        ("distributed", dict(gamma=0.0), r"gamma must lie in \(0.0, 1.0\), got 0.0"),
+        ("distributed", dict(a=1.5), r"a must lie in \(0.0, 1.0\), got 1.5"),
+        ("distributed", dict(a=[0.5, -0.1]), r"a must lie in \(0.0, 1.0\), got -0.1"),
+        ("centralized", dict(gamma=-0.6), r"gamma must lie in \(0.0, 1.0\)"),
+        ("modified", dict(v=0.0), r"v must be greater than 0.0, got 0.0"),
+        ("modified", dict(theta=-10), "theta must be greater than 0.0, got -10"),
+        ("modified", dict(theta=np.nan), "theta must be greater than 0.0, got nan"),
+        ("periodic", dict(period=0), "period must be greater than 0.0, got 0"),
+    ],
+)
+def test_bad_parameters_name_the_value(name, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        make_trigger(name, **kwargs)
+
+
+def test_unknown_trigger_and_parameter():
+    with pytest.raises(ValueError, match="unknown trigger 'lazy'; expected one of centralized, distributed"):
+        make_trigger("lazy")
+    with pytest.raises(TypeError, match=r"the centralized trigger takes \['gamma'\], got unknown \['a'\]"):
+        make_trigger("centralized", a=0.5)
+    with pytest.raises(TypeError, match="gamma must be a number"):
+        distributed(gamma="high")
+    assert periodic(0.02).period == 0.02
