@@ -26,6 +26,7 @@ the size of the terms in ``f``, never absolute.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,9 +45,9 @@ SIMULTANEOUS_RTOL = 1e-10
 THRESHOLD_RTOL = 1e-12
 #: Stop refining an event time when the bracket is this many ulps wide, or
 #: when a Newton step is below this relative size (f's own roundoff limits
-#: how far Newton can go; 1e-13 is far inside the 1e-9 accuracy promised).
+#: how far Newton can go; 1e-12 is far inside the 1e-9 accuracy promised).
 _ULPS = 4.0
-_STEP_RTOL = 1e-13
+_STEP_RTOL = 1e-12
 
 # Anti-diagonal sums: (4 x 4) outer products of cubic coefficients -> degree 6.
 _CONV44 = np.zeros((16, 7))
@@ -185,108 +186,130 @@ def _segment_polynomials(z0, w, e0, held, graph, fresh=None):
     return dd, gg, np.stack([e0, e1, e2], axis=-1)
 
 
-def _real_roots_in(coef: np.ndarray, upper: float) -> list[np.ndarray]:
-    """Real parts of all roots of each row's polynomial that lie in ``(0, upper)``.
+class _EventSearch:
+    """Finds the next upward zero crossing of a rule's event functions on a segment.
 
-    Taking every eigenvalue's real part (not only the numerically real ones)
-    can only add break points, which is safe; it cannot lose a real root.
-    Time is scaled by ``upper`` so the coefficients are comparable; a leading
-    coefficient that is negligible on the window (or zero) is replaced by a
-    tiny one, which only adds a root far outside it. One batched ``eigvals``.
+    Everything that depends only on the rule (per-row parameters, the
+    companion-matrix template) is built once per simulation.
     """
-    rows, K = coef.shape
-    c = coef * upper ** np.arange(K)
-    scale = np.abs(c).max(axis=1)
-    live = scale > 0
-    c = c[live] / scale[live, None]
-    floor = 1e-14
-    lead = c[:, -1]
-    lead = np.where(np.abs(lead) < floor, np.where(lead < 0, -floor, floor), lead)
-    comp = np.zeros((len(c), K - 1, K - 1))
-    comp[:, 1:, :-1] = np.eye(K - 2)
-    comp[:, :, -1] = -c[:, :-1] / lead[:, None]
-    x = np.full((rows, K - 1), np.nan)
-    if len(c):
-        x[live] = np.linalg.eigvals(comp).real
-    return [np.sort(r[(r > 0) & (r < 1)]) * upper for r in x]
 
+    def __init__(self, rule: EventRule, n: int):
+        self.rule = rule
+        self.rows = rows = 1 if rule.team else n
+        self.decay = rule.has_decay and not rule.team
+        self.b = np.zeros(rows) + (rule.b if self.decay else 0.0)
+        self.theta = np.zeros(rows) + (rule.theta if self.decay else 0.0)
+        self.K = K = 7 if self.decay else 6  # coefficients of F' + theta F
+        self.powers = np.arange(K, dtype=np.float64)
+        self.deriv = np.arange(1, 7, dtype=np.float64)
+        self.comp = np.zeros((rows, K - 1, K - 1))
+        self.comp[:, 1:, :-1] = np.eye(K - 2)
+        self.grid = len(_GRID)
 
-class _Segment:
-    """One agent row's event function on the current segment, for scalar refinement."""
+    def breakpoints(self, Q: np.ndarray, upper: float) -> np.ndarray:
+        """``(rows, K - 1)`` real parts of all roots of each row of ``Q``, in units of time.
 
-    def __init__(self, coef, b, theta, t0):
-        self.c = [float(x) for x in coef]
-        self.dc = [k * self.c[k] for k in range(1, len(self.c))]
-        self.b, self.theta, self.t0 = float(b), float(theta), float(t0)
-
-    def f(self, s):
-        acc = 0.0
-        for c in reversed(self.c):
-            acc = acc * s + c
-        if self.b:
-            acc -= self.b * np.exp(-self.theta * (self.t0 + s))
-        return acc
-
-    def df(self, s):
-        acc = 0.0
-        for c in reversed(self.dc):
-            acc = acc * s + c
-        if self.b:
-            acc += self.b * self.theta * np.exp(-self.theta * (self.t0 + s))
-        return acc
-
-    def refine(self, lo, hi):
-        """The crossing in ``(lo, hi]`` with ``f(lo) < 0 <= f(hi)`` and one sign change.
-
-        Safeguarded Newton: a Newton step that leaves the bracket is replaced
-        by bisection; it stops when the step or the bracket is a few ulps,
-        returning the first point found with ``f >= 0`` (the event fires there).
+        Taking every eigenvalue's real part (not only the numerically real
+        ones) can only add break points, which is safe: it cannot lose a real
+        root. Time is scaled by ``upper`` so the coefficients are comparable;
+        a leading coefficient that is negligible on the window (or zero) is
+        replaced by a tiny one, which only adds a root far outside it.
         """
-        x = 0.5 * (lo + hi)
-        for _ in range(200):
-            fx = self.f(x)
-            if fx >= 0:
-                hi = x
-            else:
-                lo = x
-            if hi - lo <= _ULPS * np.spacing(hi):
+        c = Q * upper**self.powers
+        scale = np.abs(c).max(axis=1, keepdims=True)
+        scale[scale == 0] = 1.0
+        c /= scale
+        lead = c[:, -1:]
+        floor = 1e-14
+        lead = np.where(np.abs(lead) < floor, np.copysign(floor, lead), lead)
+        comp = self.comp.copy()
+        comp[:, :, -1] = -c[:, :-1] / lead
+        return np.linalg.eigvals(comp).real * upper
+
+    def next_event(self, F: np.ndarray, t0: float, upper: float):
+        """``(s, rows that fire)`` of the next event, or ``(upper, None)`` if none by the horizon."""
+        Q = F[:, 1:] * self.deriv  # F'
+        if self.decay:
+            Q = np.concatenate([Q, np.zeros((self.rows, 1))], axis=1) + self.theta[:, None] * F
+        roots = self.breakpoints(Q, upper)
+        roots = np.where((roots > 0) & (roots < upper), roots, upper)
+        pts = np.empty((self.rows, self.grid + roots.shape[1] + 1))
+        pts[:, 0] = 0.0
+        pts[:, 1 : 1 + self.grid] = upper * _GRID
+        pts[:, 1 + self.grid :] = roots
+        pts.sort(axis=1)
+        vals = _horner(F, pts)
+        if self.decay:
+            vals -= self.b[:, None] * np.exp(-self.theta[:, None] * (t0 + pts))
+        above = vals[:, 1:] >= 0
+        has = above.any(axis=1)
+        if not has.any():
+            return upper, None
+        k = above.argmax(axis=1)
+        r_idx = np.arange(self.rows)
+        lo, hi = pts[r_idx, k], pts[r_idx, k + 1]
+        f_lo, f_hi = vals[r_idx, k], vals[r_idx, k + 1]
+        best = float(hi[has].min())
+        found = np.full(self.rows, np.inf)
+        # Refine in order of the brackets' left ends; a bracket starting after
+        # the earliest crossing found so far cannot hold the next event.
+        for r in np.flatnonzero(has)[np.argsort(lo[has])]:
+            if lo[r] >= best * (1 + SIMULTANEOUS_RTOL):
                 break
-            d = self.df(x)
-            nx = x - fx / d if d > 0 else 0.5 * (lo + hi)
-            if not lo < nx < hi:
-                nx = 0.5 * (lo + hi)
-            if abs(nx - x) <= _STEP_RTOL * x:
-                # Converged as far as roundoff in f allows: return a nearby
-                # point on the non-negative side (the event fires there).
-                for y in (nx, nx * (1 + _STEP_RTOL), nx * (1 + 10 * _STEP_RTOL)):
-                    if y < hi and self.f(y) >= 0:
-                        return y
-                return hi
-            x = nx
-        return hi
+            found[r] = _refine(F[r].tolist(), float(self.b[r]), float(self.theta[r]), t0,
+                               float(lo[r]), float(hi[r]), float(f_lo[r]), float(f_hi[r]))
+            best = min(best, found[r])
+        s_star = float(found.min())
+        return s_star, found <= s_star + SIMULTANEOUS_RTOL * s_star
 
 
-def _first_crossings(F, rule: EventRule, t0: float, upper: float, n_rows: int):
-    """Per row: a bracket ``(lo, hi)`` of the first upward crossing in ``(0, upper]``, or None."""
-    theta = np.broadcast_to(rule.theta, (n_rows,)) if not rule.team else np.zeros(1)
-    Q = F[:, 1:] * np.arange(1, F.shape[1])  # F'
-    if rule.has_decay:
-        Q = np.concatenate([Q, np.zeros((len(Q), 1))], axis=1) + theta[:, None] * F
-    breaks = _real_roots_in(Q, upper)
-    width = max(len(b) for b in breaks)
-    pts = np.full((n_rows, width + len(_GRID) + 1), upper)
-    pts[:, 0] = 0.0
-    pts[:, 1 : 1 + len(_GRID)] = upper * _GRID
-    for r, b in enumerate(breaks):
-        pts[r, 1 + len(_GRID) : 1 + len(_GRID) + len(b)] = b
-    pts.sort(axis=1)
-    vals = _horner(F, pts) - (rule.decay_rows(t0 + pts, n_rows) if not rule.team else 0.0)
-    above = vals[:, 1:] >= 0
-    out = []
-    for r in range(n_rows):
-        k = np.flatnonzero(above[r])
-        out.append(None if not len(k) else (pts[r, k[0]], pts[r, k[0] + 1]))
-    return out
+def _refine(c: list, b: float, theta: float, t0: float, lo: float, hi: float, f_lo: float, f_hi: float) -> float:
+    """The crossing in ``(lo, hi]`` of ``f(s) = sum_k c_k s^k - b exp(-theta (t0 + s))``.
+
+    ``f(lo) < 0 <= f(hi)`` with one sign change in between. Safeguarded Newton
+    from the secant point (bisection whenever Newton leaves the bracket); it
+    stops when the step is below roundoff in f and returns a point with
+    ``f >= 0`` (the event fires there), or the bracket's right end.
+    """
+    dc = [k * c[k] for k in range(1, len(c))]
+    rc, rdc = c[::-1], dc[::-1]
+
+    def f_df(s):
+        v = 0.0
+        for x in rc:
+            v = v * s + x
+        d = 0.0
+        for x in rdc:
+            d = d * s + x
+        if b:
+            ex = b * math.exp(-theta * (t0 + s))
+            v -= ex
+            d += theta * ex
+        return v, d
+
+    x = lo - f_lo * (hi - lo) / (f_hi - f_lo) if f_hi > f_lo else 0.5 * (lo + hi)
+    if not lo < x < hi:
+        x = 0.5 * (lo + hi)
+    for _ in range(200):
+        fx, d = f_df(x)
+        if fx >= 0:
+            hi = x
+        else:
+            lo = x
+        if hi - lo <= _ULPS * math.ulp(hi):
+            return hi
+        nx = x - fx / d if d > 0 else 0.5 * (lo + hi)
+        if not lo < nx < hi:
+            nx = 0.5 * (lo + hi)
+        if abs(nx - x) <= _STEP_RTOL * x:
+            # Converged as far as roundoff in f allows: a nearby point on the
+            # non-negative side.
+            for y in (nx, nx * (1 + _STEP_RTOL), nx * (1 + 10 * _STEP_RTOL)):
+                if y < hi and f_df(y)[0] >= 0:
+                    return y
+            return hi
+        x = nx
+    return hi
 
 
 # -------------------------------------------------------------- simulate
@@ -361,6 +384,7 @@ def simulate(
     status, message = "ok", ""
 
     periods_done = 0
+    search = _EventSearch(rule, n) if isinstance(rule, EventRule) else None
     while t < horizon:
         upper = horizon - t
         z0 = edge_vectors(p, graph)
@@ -374,8 +398,9 @@ def simulate(
                 periods_done += 1
         else:
             dd, gg, e_coef = _segment_polynomials(z0, w, e, held, graph, fresh)
-            F = rule.combine(dd, gg, axis=-2)
-            s_star, fire = _next_event(F, rule, t, upper, n)
+            s_star, fire = search.next_event(rule.combine(dd, gg, axis=-2), t, upper)
+            if fire is not None and rule.team:
+                fire = np.ones(n, bool)
         if fire is None:
             s_star = upper
         # convergence inside this segment (exact: e is quadratic in s)
@@ -434,32 +459,6 @@ def simulate(
     )
 
 
-def _next_event(F: np.ndarray, rule: EventRule, t0: float, upper: float, n: int):
-    """Time to the next event and who fires, or ``(upper, None)`` if none by the horizon."""
-    rows = F.shape[0]
-    brackets = _first_crossings(F, rule, t0, upper, rows)
-    his = [b[1] for b in brackets if b is not None]
-    if not his:
-        return upper, None
-    cap = min(his)
-    theta = np.zeros(1) if rule.team else np.broadcast_to(rule.theta, (rows,))
-    b = np.zeros(1) if rule.team else np.broadcast_to(rule.b, (rows,))
-    roots = np.full(rows, np.inf)
-    best = cap
-    # Refine in order of the brackets' left ends; a bracket starting after the
-    # earliest root found so far cannot hold the next event.
-    order = sorted((br[0], r) for r, br in enumerate(brackets) if br is not None)
-    for lo, r in order:
-        if lo >= best * (1 + SIMULTANEOUS_RTOL):
-            break
-        roots[r] = _Segment(F[r], b[r], theta[r], t0).refine(*brackets[r])
-        best = min(best, roots[r])
-    s_star = float(roots.min())
-    if rule.team:
-        return s_star, np.ones(n, bool)
-    return s_star, roots <= s_star + SIMULTANEOUS_RTOL * s_star
-
-
 def _first_converged(e_coef: np.ndarray, tol_sq: np.ndarray, length: float, t0: float) -> float | None:
     """First ``s`` in ``[0, length]`` with every ``|e_k(s)| <= tol_k``, as ``t0 + s``; None if none.
 
@@ -467,6 +466,13 @@ def _first_converged(e_coef: np.ndarray, tol_sq: np.ndarray, length: float, t0: 
     (quadratics), checked all at once.
     """
     c0, c1, c2 = e_coef.T
+    # Quick exit: an edge whose |e_k| stays above its tolerance on the whole
+    # segment (check both ends and the quadratic's vertex) rules it out.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        vertex = np.clip(np.where(c2 != 0, -c1 / (2 * c2), 0.0), 0.0, length)
+    ends = np.stack([c0, c0 + length * (c1 + length * c2), c0 + vertex * (c1 + vertex * c2)])
+    if np.any(np.all(ends > tol_sq, axis=0) | np.all(ends < -tol_sq, axis=0)):
+        return None
     cands = [np.array([0.0, length])]
     for sign in (1.0, -1.0):
         c = c0 - sign * tol_sq
