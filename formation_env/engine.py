@@ -230,6 +230,10 @@ class FormationEngine:
         self.control_effort = np.zeros(B)
         self.episode_return = np.zeros((B, n))
         self.errors = np.zeros((B, f.m))
+        self._desired_sq = self._desired_slots**2
+        self._all = np.arange(B)
+        self._offsets = np.zeros((B, n, self.graph.neighbours.shape[1], d))
+        self._slot_err = np.zeros((B, n, self.graph.neighbours.shape[1]))
         self.rngs = [np.random.default_rng() for _ in range(B)]
         self._obs = np.zeros((B, n, self.layout.size), dtype=np.float32)
         self._obs[..., self.layout.slices()["desired"]] = self._desired_slots
@@ -272,37 +276,52 @@ class FormationEngine:
         self.convergence_step[idx] = -1
         self.control_effort[idx] = 0.0
         self.episode_return[idx] = 0.0
+        self._refresh(idx)
         # The t = 0 update is every agent's first event.
         fire = np.zeros((self.num_envs, self.n), dtype=bool)
         fire[idx] = True
         self._fire(fire)
-        self.errors[idx] = distance_errors(self.positions[idx], self.graph, self.formation.distances)
         self._note_convergence(idx)
 
     # --------------------------------------------------------------- physics
+    def _refresh(self, idx=None) -> None:
+        """Recompute the cached geometry at the current positions (all copies, or ``idx``).
+
+        One dense product gives every neighbour offset ``(B, n, D, d)``; the
+        per-slot errors ``(B, n, D)`` and per-edge errors ``(B, m)`` follow.
+        Observations, gradients and rewards all read this cache.
+        """
+        sel = slice(None) if idx is None else np.atleast_1d(idx)
+        offsets = neighbour_offsets(self.positions[sel], self.graph)
+        # |offset|^2 one component at a time: numpy reduces a length-d inner
+        # axis several times slower than it adds d strided views.
+        sq = offsets[..., 0] * offsets[..., 0]
+        for c in range(1, self.dim):
+            sq += offsets[..., c] * offsets[..., c]
+        slot_err = (sq - self._desired_sq) * self.graph.mask
+        self._offsets[sel] = offsets
+        self._slot_err[sel] = slot_err
+        self.errors[sel] = slot_err.reshape(len(slot_err), -1)[:, self.graph.edge_slots]
+
     def gradients(self) -> np.ndarray:
         """``(B, n, d)`` local gradients at the current positions (world frame)."""
-        offsets = neighbour_offsets(self.positions, self.graph)
-        return gradient_from_errors(offsets, self._slot_errors(offsets), self.graph.mask)
-
-    def _slot_errors(self, offsets: np.ndarray) -> np.ndarray:
-        """``(B, n, D)`` squared-distance errors of the neighbour slots (0 for padding)."""
-        sq = np.einsum("bnkd,bnkd->bnk", offsets, offsets)
-        return np.where(self.graph.mask, sq - self._desired_slots**2, 0.0)
+        return gradient_from_errors(self._offsets, self._slot_err, self.graph.mask)
 
     def _fire(self, fire: np.ndarray) -> None:
+        """Events for the agents in ``fire`` ``(B, n)``: ``u_i := -g_i`` (masked writes, no fancy indexing)."""
         if not fire.any():
             return
         g = self.gradients()
-        self.held[fire] = -g[fire]
+        np.negative(g, out=g)
+        np.copyto(self.held, g, where=fire[..., None])
         gap = self.steps[:, None] - self.last_event_step
-        had_event = self.events > 0
-        self.min_gap_steps = np.where(fire & had_event, np.minimum(self.min_gap_steps, gap), self.min_gap_steps)
-        self.last_event_step[fire] = np.broadcast_to(self.steps[:, None], fire.shape)[fire]
+        np.minimum(self.min_gap_steps, gap, out=self.min_gap_steps, where=fire & (self.events > 0))
+        np.copyto(self.last_event_step, np.broadcast_to(self.steps[:, None], fire.shape), where=fire)
         self.events += fire
 
-    def _note_convergence(self, idx) -> None:
-        worst = np.abs(normalized_errors(self.errors[idx], self.formation.distances)).max(axis=-1)
+    def _note_convergence(self, idx, worst=None) -> None:
+        if worst is None:
+            worst = np.abs(normalized_errors(self.errors[idx], self.formation.distances)).max(axis=-1)
         newly = (worst <= self.config.convergence_tol) & (self.convergence_step[idx] < 0)
         hit = np.asarray(idx)[newly]
         self.convergence_step[hit] = self.steps[hit]
@@ -326,11 +345,11 @@ class FormationEngine:
         self.positions += self.held * dt
         self.control_effort += np.einsum("bnd,bnd->b", self.held, self.held) * dt
         self.steps += 1
-        self.errors = distance_errors(self.positions, self.graph, self.formation.distances)
+        self._refresh()
         normalized = normalized_errors(self.errors, self.formation.distances)
         with np.errstate(invalid="ignore", over="ignore"):
             worst = np.abs(normalized).max(axis=-1)
-        self._note_convergence(np.arange(self.num_envs))
+        self._note_convergence(self._all, worst)
         diverged = ~np.isfinite(worst) | (worst > cfg.divergence_bound)
         converged = worst <= cfg.convergence_tol
 
@@ -357,9 +376,9 @@ class FormationEngine:
     def observe(self) -> np.ndarray:
         """``(B, n, obs_dim)`` float32 observations (a buffer reused every call: copy to keep)."""
         s = self.layout.slices()
-        offsets = neighbour_offsets(self.positions, self.graph)
+        offsets = self._offsets
         obs = self._obs
-        obs[..., s["errors"]] = self._slot_errors(offsets)
+        obs[..., s["errors"]] = self._slot_err
         held = self.held
         if self.config.local_frames:
             offsets = np.einsum("bnij,bnkj->bnki", self.frames, offsets)

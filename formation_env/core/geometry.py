@@ -48,6 +48,13 @@ class Graph:
         neighbour_edges: ``(n, D)`` int array; the edge index of each neighbour
             slot (padding points at edge 0 and is masked).
         mask: ``(n, D)`` bool array; True for real neighbour slots.
+        offset_matrix: ``(n D, n)`` float array with ``+1`` at (slot, j) and
+            ``-1`` at (slot, i) for each real slot of agent i: ``offset_matrix @ p``
+            gives all neighbour offsets as one dense product (much faster than
+            fancy indexing for batched positions, and exact: one subtraction
+            per entry, the rest exact zeros).
+        edge_slots: ``(m,)`` flat slot index ``i * D + slot`` of each edge's
+            first endpoint, to read per-edge values out of per-slot ones.
     """
 
     n: int
@@ -57,6 +64,8 @@ class Graph:
     neighbours: np.ndarray = field(repr=False)
     neighbour_edges: np.ndarray = field(repr=False)
     mask: np.ndarray = field(repr=False)
+    offset_matrix: np.ndarray = field(repr=False)
+    edge_slots: np.ndarray = field(repr=False)
 
     @classmethod
     def from_edges(cls, n: int, edges) -> "Graph":
@@ -73,14 +82,22 @@ class Graph:
         neighbours = np.tile(np.arange(n)[:, None], (1, max(max_degree, 1)))
         neighbour_edges = np.zeros((n, max(max_degree, 1)), dtype=np.int64)
         mask = np.zeros((n, max(max_degree, 1)), dtype=bool)
+        width = max(max_degree, 1)
+        offset_matrix = np.zeros((n * width, n))
+        edge_slots = np.zeros(m, dtype=np.int64)
         for i, row in enumerate(adjacency):
             for slot, (j, k) in enumerate(row):
                 neighbours[i, slot] = j
                 neighbour_edges[i, slot] = k
                 mask[i, slot] = True
-        for a in (edges, incidence, neighbours, neighbour_edges, mask):
+                offset_matrix[i * width + slot, j] = 1.0
+                offset_matrix[i * width + slot, i] = -1.0
+                if edges[k, 0] == i:
+                    edge_slots[k] = i * width + slot
+        arrays = (edges, incidence, neighbours, neighbour_edges, mask, offset_matrix, edge_slots)
+        for a in arrays:
             a.setflags(write=False)
-        return cls(n, edges, incidence, max_degree, neighbours, neighbour_edges, mask)
+        return cls(n, edges, incidence, max_degree, neighbours, neighbour_edges, mask, offset_matrix, edge_slots)
 
     @property
     def m(self) -> int:
@@ -93,8 +110,7 @@ class Graph:
 
 def edge_vectors(positions: np.ndarray, graph: Graph) -> np.ndarray:
     """``z_k = p_i - p_j`` for every edge: ``(..., n, d) -> (..., m, d)``."""
-    p = np.asarray(positions)
-    return p[..., graph.edges[:, 0], :] - p[..., graph.edges[:, 1], :]
+    return graph.incidence @ np.asarray(positions, dtype=np.float64)
 
 
 def distance_errors(positions: np.ndarray, graph: Graph, distances: np.ndarray) -> np.ndarray:
@@ -122,8 +138,9 @@ def neighbour_offsets(positions: np.ndarray, graph: Graph) -> np.ndarray:
 
     ``(..., n, d) -> (..., n, D, d)``; padded slots are exactly zero.
     """
-    p = np.asarray(positions)
-    return p[..., graph.neighbours, :] - p[..., :, None, :]
+    p = np.asarray(positions, dtype=np.float64)
+    flat = graph.offset_matrix @ p
+    return flat.reshape(*flat.shape[:-2], graph.n, graph.neighbours.shape[1], p.shape[-1])
 
 
 def gradient_from_offsets(offsets: np.ndarray, desired: np.ndarray, mask: np.ndarray) -> np.ndarray:
