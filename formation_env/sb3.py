@@ -1,0 +1,126 @@
+"""Stable-Baselines3 adapter: one VecEnv slot per (copy, agent), for a shared policy.
+
+Needs the ``train`` extra (stable-baselines3, torch)::
+
+    from stable_baselines3 import PPO
+    from formation_env.sb3 import SB3FormationVecEnv
+
+    venv = SB3FormationVecEnv(num_envs=64, formation="double_tetrahedron", local_frames=True)
+    model = PPO("MlpPolicy", venv).learn(200_000)
+
+Every agent of every copy is one SB3 environment slot (``num_envs = B * n``,
+slot ``b * n + i`` is agent i of copy b), so PPO trains one policy shared by
+all agents on their local observations. Episodes end for all agents of a copy
+together; the finished slots carry ``terminal_observation`` and
+``TimeLimit.truncated`` (True when the episode was cut at ``max_cycles``
+rather than terminated), so truncated episodes are bootstrapped.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+from .vector import FormationVecEnv
+
+__all__ = ["SB3FormationVecEnv", "SETTABLE"]
+
+#: Arguments that may change between episodes (the rest fix array shapes or the start).
+SETTABLE = ("trigger_cost", "error_weight", "reward_mode", "max_cycles", "convergence_tol",
+            "terminate_on_convergence", "divergence_bound")
+
+
+class SB3FormationVecEnv(VecEnv):
+    """``num_envs`` copies of the environment as ``num_envs * n`` SB3 slots."""
+
+    def __init__(self, num_envs: int = 16, **env_kwargs):
+        self.venv = FormationVecEnv(num_envs, **env_kwargs)
+        self.copies = self.venv.num_envs
+        self.n_agents = self.venv.n_agents
+        self.render_mode = "rgb_array" if env_kwargs.get("render_mode") else None
+        super().__init__(self.copies * self.n_agents, self.venv.observation_space, self.venv.action_space)
+        self._actions = None
+        self._seed = None
+
+    # ------------------------------------------------------------------ core
+    def reset(self):
+        obs, _ = self.venv.reset(seed=self._seed)
+        self._seed = None
+        self._reset_seeds()
+        self.reset_infos = [{} for _ in range(self.num_envs)]
+        return obs.reshape(self.num_envs, -1)
+
+    def seed(self, seed: int | None = None):
+        """Seed the next reset: copy b gets ``seed + b``. Returns the slots' seeds."""
+        self._seed = seed
+        if seed is None:
+            return [None] * self.num_envs
+        return [seed + b for b in range(self.copies) for _ in range(self.n_agents)]
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions).reshape(self.copies, self.n_agents)
+
+    def step_wait(self):
+        obs, rewards, terms, truncs, info = self.venv.step(self._actions)
+        n = self.n_agents
+        dones = (terms | truncs).reshape(-1)
+        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        if info["done"].any():
+            for b in np.flatnonzero(info["done"]):
+                truncated = bool(truncs[b, 0])
+                for i in range(n):
+                    slot = infos[b * n + i]
+                    slot["terminal_observation"] = info["final_observation"][b, i]
+                    slot["TimeLimit.truncated"] = truncated and not bool(terms[b, 0])
+                    slot["episode_metrics"] = info["episode_metrics"][b]
+        return obs.reshape(self.num_envs, -1), rewards.reshape(-1).astype(np.float32), dones, infos
+
+    def close(self) -> None:
+        self.venv.close()
+
+    # ----------------------------------------------------------- attributes
+    def _slots(self, indices) -> list[int]:
+        return list(self._get_indices(indices))
+
+    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+        """Attributes of the (shared) environment, one entry per requested slot."""
+        value = getattr(self.venv, attr_name) if hasattr(self.venv, attr_name) else getattr(self.venv.config, attr_name)
+        return [value for _ in self._slots(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        """Set an argument (e.g. ``trigger_cost``) for every copy.
+
+        All slots share one configuration, so ``indices`` must cover them all.
+        """
+        if len(set(self._slots(indices))) != self.num_envs:
+            raise ValueError("all slots share one configuration: set_attr applies to every slot (indices=None)")
+        if attr_name not in SETTABLE:
+            raise ValueError(f"cannot set {attr_name!r} after construction; settable: {', '.join(SETTABLE)}")
+        if hasattr(self.venv.config, attr_name):
+            current = getattr(self.venv.config, attr_name)
+            setattr(self.venv.config, attr_name, value)
+            try:
+                self.venv.config.validate()
+            except (TypeError, ValueError):
+                setattr(self.venv.config, attr_name, current)
+                raise
+        else:
+            setattr(self.venv, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
+        """Call a method of the shared vector environment once; its result is given to each slot."""
+        result = getattr(self.venv, method_name)(*method_args, **method_kwargs)
+        return [result for _ in self._slots(indices)]
+
+    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+        return [False for _ in self._slots(indices)]
+
+    def get_images(self):
+        frame = self.venv.render()
+        return [frame] + [None] * (self.num_envs - 1)
+
+    def render(self, mode: str | None = None):
+        """Copy 0 as an RGB array."""
+        return self.venv.render()
