@@ -19,6 +19,7 @@ COMMANDS = {
     "simulate": "formation_cli.simulate",
     "reproduce": "formation_cli.reproduce",
     "compare-sampled": "formation_cli.compare_sampled",
+    "bench": "formation_cli.bench",
 }
 
 

@@ -15,6 +15,8 @@ reward and episode flags are those at ``t + dt``.
 
 from __future__ import annotations
 
+import functools
+import math
 import numbers
 from dataclasses import dataclass, fields
 
@@ -148,7 +150,10 @@ class ObservationLayout:
         return self.max_degree * (self.dim + 3) + self.dim + 2
 
     def slices(self) -> dict[str, slice]:
-        D, d = self.max_degree, self.dim
+        return _layout_slices(self.max_degree, self.dim)
+
+    @staticmethod
+    def _compute_slices(D: int, d: int) -> dict[str, slice]:
         bounds = {"offsets": D * d, "desired": D, "errors": D, "mask": D, "held_input": d, "time_since_event": 1, "time": 1}
         out, start = {}, 0
         for name, width in bounds.items():
@@ -186,6 +191,11 @@ class ObservationLayout:
         """``delta_i = g_i(t_h) - g_i(t) = -u_i - g_i(t)``, in the agent's frame: ``(..., d)``."""
         held = self.split(np.asarray(obs, dtype=np.float64))["held_input"]
         return -held - self.gradient(obs)
+
+
+@functools.lru_cache(maxsize=None)
+def _layout_slices(D: int, d: int) -> dict[str, slice]:
+    return ObservationLayout._compute_slices(D, d)
 
 
 def split_observation(obs: np.ndarray, formation: Formation | str = "double_tetrahedron") -> dict[str, np.ndarray]:
@@ -232,6 +242,7 @@ class FormationEngine:
         self.errors = np.zeros((B, f.m))
         self._desired_sq = self._desired_slots**2
         self._all = np.arange(B)
+        self._inv_d2 = 1.0 / f.distances**2
         self._offsets = np.zeros((B, n, self.graph.neighbours.shape[1], d))
         self._slot_err = np.zeros((B, n, self.graph.neighbours.shape[1]))
         self.rngs = [np.random.default_rng() for _ in range(B)]
@@ -316,13 +327,15 @@ class FormationEngine:
         np.copyto(self.held, g, where=fire[..., None])
         gap = self.steps[:, None] - self.last_event_step
         np.minimum(self.min_gap_steps, gap, out=self.min_gap_steps, where=fire & (self.events > 0))
-        np.copyto(self.last_event_step, np.broadcast_to(self.steps[:, None], fire.shape), where=fire)
+        np.copyto(self.last_event_step, self.steps[:, None], where=fire)
         self.events += fire
 
     def _note_convergence(self, idx, worst=None) -> None:
         if worst is None:
             worst = np.abs(normalized_errors(self.errors[idx], self.formation.distances)).max(axis=-1)
         newly = (worst <= self.config.convergence_tol) & (self.convergence_step[idx] < 0)
+        if not newly.any():
+            return
         hit = np.asarray(idx)[newly]
         self.convergence_step[hit] = self.steps[hit]
         self.events_to_convergence[hit] = self.events[hit]
@@ -346,7 +359,7 @@ class FormationEngine:
         self.control_effort += np.einsum("bnd,bnd->b", self.held, self.held) * dt
         self.steps += 1
         self._refresh()
-        normalized = normalized_errors(self.errors, self.formation.distances)
+        normalized = self.errors * self._inv_d2
         with np.errstate(invalid="ignore", over="ignore"):
             worst = np.abs(normalized).max(axis=-1)
         self._note_convergence(self._all, worst)
@@ -354,13 +367,14 @@ class FormationEngine:
         converged = worst <= cfg.convergence_tol
 
         if cfg.reward_mode == "team":
-            eps = np.sqrt(np.mean(normalized**2, axis=-1))[:, None]
-            triggers = fire.mean(axis=-1, keepdims=True)
+            eps = np.sqrt(np.einsum("bk,bk->b", normalized, normalized) / self.formation.m)[:, None]
+            triggers = fire.sum(axis=-1, keepdims=True) / self.n
         else:
             sq = np.where(self.graph.mask, normalized[:, self.graph.neighbour_edges] ** 2, 0.0)
             eps = np.sqrt(sq.sum(axis=-1) / self._degree)
             triggers = fire.astype(np.float64)
-        rewards = np.broadcast_to(-(cfg.error_weight * eps * dt + cfg.trigger_cost * triggers), fire.shape).copy()
+        rewards = np.empty(fire.shape)
+        rewards[...] = -(cfg.error_weight * eps * dt + cfg.trigger_cost * triggers)
         if diverged.any():
             # No better than any episode that does not diverge: the episode's
             # return becomes the worst a live episode can reach (every step at
@@ -412,14 +426,14 @@ class FormationEngine:
     # --------------------------------------------------------------- metrics
     def agent_info(self, b: int) -> list[dict]:
         """Running per-agent infos of copy ``b``."""
-        norm = float(np.linalg.norm(self.errors[b]))
-        worst = float(np.abs(normalized_errors(self.errors[b], self.formation.distances)).max())
+        e = self.errors[b]
+        norm = math.sqrt(float(e @ e))
+        worst = float(np.abs(e * self._inv_d2).max())
         converged = worst <= self.config.convergence_tol
         t = float(self.steps[b] * self.config.dt)
         return [
-            {"events": int(self.events[b, i]), "error_norm": norm, "max_normalized_error": worst,
-             "converged": converged, "time": t}
-            for i in range(self.n)
+            {"events": ev, "error_norm": norm, "max_normalized_error": worst, "converged": converged, "time": t}
+            for ev in self.events[b].tolist()
         ]
 
     def metrics(self, b: int) -> dict:

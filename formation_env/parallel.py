@@ -16,6 +16,10 @@ __all__ = ["FormationParallelEnv", "parallel_env", "validate_action_value"]
 
 def validate_action_value(agent, value) -> int:
     """A single agent's action as 0 or 1, or a clear error."""
+    if type(value) is int or type(value) is np.int64:  # the common cases, fast
+        if value == 0 or value == 1:
+            return int(value)
+        raise ValueError(f"action for {agent!r} must be 0 (hold) or 1 (trigger), got {value}")
     a = np.asarray(value)
     if a.shape != () or a.dtype.kind not in "biu":
         raise TypeError(f"action for {agent!r} must be the integer 0 (hold) or 1 (trigger), got {value!r}")
