@@ -16,18 +16,7 @@ from .policies import (
     Policy,
     make_policy,
 )
+from . import policies
 from .rollout import run_episode
 
-__all__ = [
-    "Policy",
-    "EventTriggerPolicy",
-    "DistributedEventTrigger",
-    "ModifiedEventTrigger",
-    "CentralizedEventTrigger",
-    "PeriodicTrigger",
-    "AlwaysTrigger",
-    "NeverTrigger",
-    "make_policy",
-    "POLICY_NAMES",
-    "run_episode",
-]
+__all__ = [*policies.__all__, "run_episode"]

@@ -33,7 +33,7 @@ from .core import (
     resolve_formation,
 )
 
-__all__ = ["EnvConfig", "ObservationLayout", "FormationEngine", "split_observation"]
+__all__ = ["EnvConfig", "ObservationLayout", "FormationEngine", "EngineView", "split_observation"]
 
 #: Initial-condition names accepted by ``init``.
 INIT_MODES = ("formation", "paper", "perturbed")
@@ -452,3 +452,14 @@ class FormationEngine:
             "control_effort": float(self.control_effort[b]),
             "time": float(self.steps[b] * dt),
         }
+
+
+class EngineView:
+    """What every wrapper of the engine (parallel, Gymnasium, vector) sets up the same way."""
+
+    def _bind_engine(self, num_envs: int, kwargs: dict) -> None:
+        self.config = EnvConfig.from_kwargs(**kwargs)
+        self._engine = FormationEngine(self.config, num_envs)
+        self.formation = self.config.formation
+        self.layout = self._engine.layout
+        self.render_mode = self.config.render_mode

@@ -6,13 +6,13 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .engine import EnvConfig, FormationEngine
+from .engine import EngineView
 from .render import FormationRenderer
 
 __all__ = ["FormationGymEnv"]
 
 
-class FormationGymEnv(gym.Env):
+class FormationGymEnv(EngineView, gym.Env):
     """Centralized event triggering: one policy decides for every agent.
 
     Same dynamics, arguments, observations and episode ends as
@@ -33,11 +33,7 @@ class FormationGymEnv(gym.Env):
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 30}
 
     def __init__(self, **kwargs):
-        self.config = EnvConfig.from_kwargs(**kwargs)
-        self._engine = FormationEngine(self.config, num_envs=1)
-        self.formation = self.config.formation
-        self.layout = self._engine.layout
-        self.render_mode = self.config.render_mode
+        self._bind_engine(1, kwargs)
         n = self.formation.n
         self.observation_space = spaces.Box(-np.inf, np.inf, (n, self.layout.size), np.float32)
         self.action_space = spaces.MultiBinary(n)

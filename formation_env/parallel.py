@@ -8,7 +8,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from .engine import EnvConfig, FormationEngine
+from .engine import EngineView
 from .render import FormationRenderer
 
 __all__ = ["FormationParallelEnv", "parallel_env", "validate_action_value"]
@@ -29,7 +29,7 @@ def validate_action_value(agent, value) -> int:
     return v
 
 
-class FormationParallelEnv(ParallelEnv):
+class FormationParallelEnv(EngineView, ParallelEnv):
     """Event-triggered rigid formation control as a PettingZoo parallel game.
 
     ## Description
@@ -149,11 +149,7 @@ class FormationParallelEnv(ParallelEnv):
     }
 
     def __init__(self, **kwargs):
-        self.config = EnvConfig.from_kwargs(**kwargs)
-        self._engine = FormationEngine(self.config, num_envs=1)
-        self.formation = self.config.formation
-        self.layout = self._engine.layout
-        self.render_mode = self.config.render_mode
+        self._bind_engine(1, kwargs)
         self.possible_agents = [f"agent_{i}" for i in range(self.formation.n)]
         self.agents: list[str] = []
         self._index = {a: i for i, a in enumerate(self.possible_agents)}

@@ -10,12 +10,12 @@ from __future__ import annotations
 import numpy as np
 from gymnasium import spaces
 
-from .engine import EnvConfig, FormationEngine
+from .engine import EngineView
 
 __all__ = ["FormationVecEnv"]
 
 
-class FormationVecEnv:
+class FormationVecEnv(EngineView):
     """A batch of ``num_envs`` formation environments, stepped together.
 
     Same arguments and semantics as :class:`formation_env.FormationParallelEnv`
@@ -49,13 +49,9 @@ class FormationVecEnv:
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
 
     def __init__(self, num_envs: int, **env_kwargs):
-        self.config = EnvConfig.from_kwargs(**env_kwargs)
-        self._engine = FormationEngine(self.config, num_envs)
+        self._bind_engine(num_envs, env_kwargs)
         self.num_envs = self._engine.num_envs
-        self.formation = self.config.formation
-        self.layout = self._engine.layout
         self.n_agents = self.formation.n
-        self.render_mode = self.config.render_mode
         self.observation_space = spaces.Box(-np.inf, np.inf, (self.layout.size,), np.float32)
         self.action_space = spaces.Discrete(2)
         self.state_space = spaces.Box(-np.inf, np.inf, (self._engine.state_size,), np.float64)
