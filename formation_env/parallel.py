@@ -177,8 +177,8 @@ class FormationParallelEnv(EngineView, ParallelEnv):
         return spaces.Discrete(2)
 
     def _observations(self) -> dict:
-        obs = self._engine.observe()[0]
-        return {a: obs[i].copy() for i, a in enumerate(self.possible_agents)}
+        # One fresh copy; each agent gets a row of it (they don't share memory with the engine).
+        return dict(zip(self.possible_agents, self._engine.observe()[0].copy()))
 
     def _infos(self) -> dict:
         return dict(zip(self.possible_agents, self._engine.agent_info(0)))
@@ -205,9 +205,10 @@ class FormationParallelEnv(EngineView, ParallelEnv):
         missing = set(self.agents) - set(actions)
         if missing:
             raise ValueError(f"missing actions for agents {sorted(missing)}")
-        a = np.zeros((1, self.formation.n), dtype=np.int64)
+        row = [0] * self.formation.n
         for agent, value in actions.items():
-            a[0, self._index[agent]] = validate_action_value(agent, value)
+            row[self._index[agent]] = validate_action_value(agent, value)
+        a = np.array([row], dtype=np.int64)
         rewards, terminated, truncated = self._engine.step(a)
         self._last_fired = a[0].astype(bool)
         obs = self._observations()
@@ -217,7 +218,7 @@ class FormationParallelEnv(EngineView, ParallelEnv):
             metrics = self._engine.metrics(0)
             for info in infos.values():
                 info["episode_metrics"] = metrics
-        rew = {ag: float(rewards[0, i]) for i, ag in enumerate(self.possible_agents)}
+        rew = dict(zip(self.possible_agents, rewards[0].tolist()))
         terms = dict.fromkeys(self.possible_agents, bool(terminated[0]))
         truncs = dict.fromkeys(self.possible_agents, bool(truncated[0]))
         if self._renderer is not None:

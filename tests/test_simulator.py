@@ -175,3 +175,18 @@ def test_bad_input(kwargs, error, match):
 def test_formation_without_initial_positions_needs_p0():
     with pytest.raises(ValueError, match="has no initial_positions; pass p0"):
         simulate("hexagon", "distributed", 1.0)
+
+
+@pytest.mark.parametrize("rotated", [False, True])
+@pytest.mark.parametrize("trigger", ["distributed", "modified"])
+def test_simultaneous_events_of_symmetric_agents(trigger, rotated):
+    """A symmetric start makes every agent's event function identical: they must fire together,
+    also when a rotation makes their roundoff differ."""
+    f = make_formation("triangle")
+    rot = random_rotations(np.random.default_rng(1), (), 2) if rotated else np.eye(2)
+    r = simulate(f, trigger, 2.0, (f.target_positions * 1.3) @ rot.T + 0.7)
+    counts = r.metrics["events_per_agent"]
+    assert len(set(counts)) == 1 and counts[0] > 5
+    for t in r.event_times[1:]:
+        np.testing.assert_allclose(t, r.event_times[0], rtol=0, atol=1e-12)
+    assert r.fired[1:].all()  # every instant fired every agent
