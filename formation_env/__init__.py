@@ -15,7 +15,7 @@ import gymnasium
 from pettingzoo.utils import parallel_to_aec, wrappers
 from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
-from .core import FORMATION_NAMES, Formation, make_formation
+from .core import FORMATION_NAMES, Formation, SimulationResult, ZenoError, make_formation, make_trigger, simulate
 from .engine import ObservationLayout, split_observation
 from .gym_env import FormationGymEnv
 from .parallel import FormationParallelEnv, parallel_env
@@ -26,6 +26,10 @@ __all__ = [
     "Formation",
     "FORMATION_NAMES",
     "make_formation",
+    "simulate",
+    "SimulationResult",
+    "ZenoError",
+    "make_trigger",
     "parallel_env",
     "env",
     "raw_env",

@@ -93,3 +93,13 @@ def test_sampled_distributed_baseline_converges_within_ten_percent_of_exact():
     assert abs(sampled["convergence_time_rel_diff"]) <= 0.10
     assert sampled["min_inter_event_time"] >= 0.01 - 1e-12
     assert 0.5 * exact["events"] <= sampled["events"] <= 1.5 * exact["events"]
+
+
+@pytest.mark.parametrize("policy", ["distributed", "modified"])
+def test_local_frames_do_not_change_what_the_paper_triggers_do(policy):
+    """SE(d) invariance in the sampled env: per-agent random frames leave the decisions unchanged
+    (up to float32 observations flipping a decision that sits exactly at a threshold)."""
+    world = run_episode(make_policy(policy), seed=0)
+    local = run_episode(make_policy(policy), seed=0, local_frames=True)
+    assert abs(sum(world["events_per_agent"]) - sum(local["events_per_agent"])) <= 0.02 * sum(world["events_per_agent"])
+    assert local["convergence_time"] == pytest.approx(world["convergence_time"], abs=0.02)
