@@ -387,25 +387,32 @@ class FormationEngine:
         return rewards, terminated, truncated
 
     # ---------------------------------------------------------- observations
-    def observe(self) -> np.ndarray:
-        """``(B, n, obs_dim)`` float32 observations (a buffer reused every call: copy to keep)."""
+    def observe(self, idx=None) -> np.ndarray:
+        """``(B, n, obs_dim)`` float32 observations (a buffer reused every call: copy to keep).
+
+        With ``idx``, only those copies' rows are rewritten (the rest keep
+        what the last call wrote); the whole buffer is returned either way.
+        """
         s = self.layout.slices()
-        offsets = self._offsets
-        obs = self._obs
-        obs[..., s["errors"]] = self._slot_err
-        held = self.held
+        sel = slice(None) if idx is None else np.atleast_1d(idx)
+        offsets, held = self._offsets[sel], self.held[sel]
         if self.config.local_frames:
-            offsets = np.einsum("bnij,bnkj->bnki", self.frames, offsets)
-            held = np.einsum("bnij,bnj->bni", self.frames, held)
-        B, n = self.num_envs, self.n
-        obs[..., s["offsets"]] = offsets.reshape(B, n, -1)
+            frames = self.frames[sel]
+            offsets = np.einsum("bnij,bnkj->bnki", frames, offsets)
+            held = np.einsum("bnij,bnj->bni", frames, held)
+        obs = self._obs[sel]
+        obs[..., s["errors"]] = self._slot_err[sel]
+        obs[..., s["offsets"]] = offsets.reshape(*offsets.shape[:2], -1)
         obs[..., s["held_input"]] = held
         dt = self.config.dt
-        obs[..., s["time_since_event"]] = ((self.steps[:, None] - self.last_event_step) * dt)[..., None]
-        obs[..., s["time"]] = (self.steps * dt)[:, None, None]
+        steps = self.steps[sel]
+        obs[..., s["time_since_event"]] = ((steps[:, None] - self.last_event_step[sel]) * dt)[..., None]
+        obs[..., s["time"]] = (steps * dt)[:, None, None]
         if not np.all(np.isfinite(obs)):
             np.nan_to_num(obs, copy=False, nan=0.0, posinf=np.finfo(np.float32).max, neginf=np.finfo(np.float32).min)
-        return obs
+        if idx is not None:
+            self._obs[sel] = obs  # fancy selection gave a copy: write it back
+        return self._obs
 
     @property
     def state_size(self) -> int:

@@ -100,19 +100,21 @@ class FormationVecEnv(EngineView):
         self._last_fired = a.astype(bool)
         done = terminated | truncated
         infos = self._infos(done)
+        obs = eng.observe()
         if done.any():
             idx = np.flatnonzero(done)
-            infos["final_observation"][idx] = eng.observe()[idx]
+            infos["final_observation"][idx] = obs[idx]
             infos["final_state"][idx] = eng.state()[idx]
             for b in idx:
                 infos["episode_metrics"][b] = eng.metrics(int(b))
             eng.reset(idx)
+            obs = eng.observe(idx)  # only the restarted copies change
             infos["events"] = eng.events.copy()
         if self._renderer is not None:
             if done[0]:
                 self._renderer.reset()
             self._renderer.record(eng.positions[0])
-        obs = eng.observe().copy()
+        obs = obs.copy()
         n = self.n_agents
         return (obs, rewards, np.repeat(terminated[:, None], n, axis=1),
                 np.repeat(truncated[:, None], n, axis=1), infos)
