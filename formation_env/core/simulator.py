@@ -201,9 +201,10 @@ class _EventSearch:
         self.theta = np.zeros(rows) + (rule.theta if self.decay else 0.0)
         self.K = K = 7 if self.decay else 6  # coefficients of F' + theta F
         self.powers = np.arange(K, dtype=np.float64)
+        self.powers7 = np.arange(7, dtype=np.float64)  # F has degree 6
         self.deriv = np.arange(1, 7, dtype=np.float64)
-        self.comp = np.zeros((rows, K - 1, K - 1))
-        self.comp[:, 1:, :-1] = np.eye(K - 2)
+        self.comp = np.zeros((K - 1, K - 1))
+        self.comp[1:, :-1] = np.eye(K - 2)
         self.grid = len(_GRID)
 
     def breakpoints(self, Q: np.ndarray, upper: float) -> np.ndarray:
@@ -222,42 +223,65 @@ class _EventSearch:
         lead = c[:, -1:]
         floor = 1e-14
         lead = np.where(np.abs(lead) < floor, np.copysign(floor, lead), lead)
-        comp = self.comp.copy()
+        comp = np.repeat(self.comp[None], len(c), axis=0)
         comp[:, :, -1] = -c[:, :-1] / lead
         return np.linalg.eigvals(comp).real * upper
 
     def next_event(self, F: np.ndarray, t0: float, upper: float):
-        """``(s, rows that fire)`` of the next event, or ``(upper, None)`` if none by the horizon."""
-        Q = F[:, 1:] * self.deriv  # F'
+        """``(s, rows that fire)`` of the next event, or ``(upper, None)`` if none by the horizon.
+
+        1. The geometric grid alone, all rows in one product, gives ``T``: the
+           first grid point where any row has ``f >= 0`` (the next event is at
+           or before it), or the horizon.
+        2. A row is certainly negative on ``[0, T]`` when
+           ``F_0 + sum_k max(F_k, 0) T^k < 0`` (the decay term only lowers f):
+           it cannot fire next and needs no roots.
+        3. The remaining rows get their break points (roots of ``F' + theta F``)
+           on ``(0, T]``, a bracket of their first crossing and a refinement.
+        """
+        grid = upper * _GRID
+        vals = F @ (grid[None, :] ** self.powers7[:, None])
         if self.decay:
-            Q = np.concatenate([Q, np.zeros((self.rows, 1))], axis=1) + self.theta[:, None] * F
-        roots = self.breakpoints(Q, upper)
-        roots = np.where((roots > 0) & (roots < upper), roots, upper)
-        pts = np.empty((self.rows, self.grid + roots.shape[1] + 1))
+            vals -= self.b[:, None] * np.exp(-self.theta[:, None] * (t0 + grid))
+        nonneg = vals >= 0
+        hit = nonneg.any(axis=1)
+        T = float(grid[nonneg[hit].argmax(axis=1)].min()) if hit.any() else upper
+        bound = F[:, 0] + np.maximum(F[:, 1:], 0.0) @ (T ** self.powers7[1:])
+        cand = np.flatnonzero(bound >= 0)
+        if not len(cand):
+            return upper, None
+        Fc = F[cand]
+        Q = Fc[:, 1:] * self.deriv  # F'
+        if self.decay:
+            Q = np.concatenate([Q, np.zeros((len(cand), 1))], axis=1) + self.theta[cand, None] * Fc
+        roots = self.breakpoints(Q, T)
+        roots = np.where((roots > 0) & (roots < T), roots, T)
+        pts = np.empty((len(cand), self.grid + roots.shape[1] + 1))
         pts[:, 0] = 0.0
-        pts[:, 1 : 1 + self.grid] = upper * _GRID
+        pts[:, 1 : 1 + self.grid] = np.minimum(grid, T)
         pts[:, 1 + self.grid :] = roots
         pts.sort(axis=1)
-        vals = _horner(F, pts)
+        pv = _horner(Fc, pts)
         if self.decay:
-            vals -= self.b[:, None] * np.exp(-self.theta[:, None] * (t0 + pts))
-        above = vals[:, 1:] >= 0
+            pv -= self.b[cand, None] * np.exp(-self.theta[cand, None] * (t0 + pts))
+        above = pv[:, 1:] >= 0
         has = above.any(axis=1)
         if not has.any():
             return upper, None
         k = above.argmax(axis=1)
-        r_idx = np.arange(self.rows)
+        r_idx = np.arange(len(cand))
         lo, hi = pts[r_idx, k], pts[r_idx, k + 1]
-        f_lo, f_hi = vals[r_idx, k], vals[r_idx, k + 1]
+        f_lo, f_hi = pv[r_idx, k], pv[r_idx, k + 1]
         best = float(hi[has].min())
         found = np.full(self.rows, np.inf)
         # Refine in order of the brackets' left ends; a bracket starting after
         # the earliest crossing found so far cannot hold the next event.
-        for r in np.flatnonzero(has)[np.argsort(lo[has])]:
-            if lo[r] >= best * (1 + SIMULTANEOUS_RTOL):
+        for j in np.flatnonzero(has)[np.argsort(lo[has])]:
+            if lo[j] >= best * (1 + SIMULTANEOUS_RTOL):
                 break
-            found[r] = _refine(F[r].tolist(), float(self.b[r]), float(self.theta[r]), t0,
-                               float(lo[r]), float(hi[r]), float(f_lo[r]), float(f_hi[r]))
+            r = cand[j]
+            found[r] = _refine(Fc[j].tolist(), float(self.b[r]), float(self.theta[r]), t0,
+                               float(lo[j]), float(hi[j]), float(f_lo[j]), float(f_hi[j]))
             best = min(best, found[r])
         s_star = float(found.min())
         return s_star, found <= s_star + SIMULTANEOUS_RTOL * s_star
