@@ -4,7 +4,7 @@ This package sits on top of :mod:`formation_env` and depends on it, never
 the other way round.
 """
 
-from .policies import (
+from .policies import (  # noqa: F401  (re-exported)
     POLICY_NAMES,
     AlwaysTrigger,
     CentralizedEventTrigger,

@@ -18,7 +18,7 @@ import abc
 
 import numpy as np
 
-from formation_env.core import EventRule, Formation, gradient_from_offsets, local_gradients, make_trigger
+from formation_env.core import EventRule, Formation, local_gradients, make_trigger
 
 __all__ = [
     "Policy",

@@ -55,7 +55,8 @@ def simulate_scipy(formation, trigger="distributed", horizon=3.0, p0=None, *, ma
     rows = 1 if rule.team else n
     while t < horizon:
         fns = [make_event(r, held) for r in range(rows)]
-        sol = solve_ivp(lambda s, y, u=held.reshape(-1): u, (t, horizon), p.reshape(-1), events=fns,
+        velocity = held.reshape(-1)  # constant until the next event
+        sol = solve_ivp(lambda s, y: velocity, (t, horizon), p.reshape(-1), events=fns,
                         max_step=max_step, rtol=rtol, atol=atol)
         hit = [r for r in range(rows) if len(sol.t_events[r])]
         if not hit:

@@ -6,8 +6,8 @@ the environments, baselines and evaluation compute about the formation comes
 from here.
 """
 
-from .formation import FORMATION_NAMES, Formation, check_positions, make_formation, resolve_formation
-from .geometry import (
+from .formation import FORMATION_NAMES, Formation, check_positions, make_formation, resolve_formation  # noqa: F401
+from .geometry import (  # noqa: F401  (re-exported)
     Graph,
     align_shape,
     random_rotations,
@@ -22,7 +22,7 @@ from .geometry import (
     potential,
     rigidity_matrix,
 )
-from .rigidity import (
+from .rigidity import (  # noqa: F401  (re-exported)
     is_connected,
     is_generically_rigid,
     is_infinitesimally_rigid,
@@ -31,7 +31,7 @@ from .rigidity import (
     rigid_rank,
     rigidity_rank,
 )
-from .events import (
+from .events import (  # noqa: F401  (re-exported)
     PAPER_PARAMETERS,
     TRIGGER_NAMES,
     EventRule,
@@ -42,4 +42,4 @@ from .events import (
     modified,
     periodic,
 )
-from .simulator import SimulationResult, ZenoError, simulate
+from .simulator import SimulationResult, ZenoError, simulate  # noqa: F401

@@ -135,7 +135,6 @@ class SimulationResult:
     def metrics(self) -> dict:
         """DESIGN.md's metrics (exact event times, no sampling)."""
         if self._metrics is None:
-            f = self.formation
             ev = self.event_times
             gaps = [np.diff(t) for t in ev if len(t) > 1]
             seg = np.diff(np.append(self.times, self.end_time))
