@@ -236,7 +236,9 @@ class _EventSearch:
            ``F_0 + sum_k max(F_k, 0) T^k < 0`` (the decay term only lowers f):
            it cannot fire next and needs no roots.
         3. The remaining rows get their break points (roots of ``F' + theta F``)
-           on ``(0, T]``, a bracket of their first crossing and a refinement.
+           on ``(0, T]`` — none when the same kind of bound shows that
+           polynomial positive there (almost always, measured) — then a
+           bracket of their first crossing and a refinement.
         """
         grid = upper * _GRID
         vals = F @ (grid[None, :] ** self.powers7[:, None])
@@ -253,8 +255,14 @@ class _EventSearch:
         Q = Fc[:, 1:] * self.deriv  # F'
         if self.decay:
             Q = np.concatenate([Q, np.zeros((len(cand), 1))], axis=1) + self.theta[cand, None] * Fc
-        roots = self.breakpoints(Q, T)
-        roots = np.where((roots > 0) & (roots < T), roots, T)
+        # Where Q's coefficient lower bound on [0, T] is positive, Q has no root
+        # there: f has a single monotone piece and needs no eigenvalues.
+        lower = Q[:, 0] - np.maximum(-Q[:, 1:], 0.0) @ (T ** self.powers[1:])
+        roots = np.full((len(cand), Q.shape[1] - 1), T)
+        need = np.flatnonzero(lower <= 0)
+        if len(need):
+            r = self.breakpoints(Q[need], T)
+            roots[need] = np.where((r > 0) & (r < T), r, T)
         pts = np.empty((len(cand), self.grid + roots.shape[1] + 1))
         pts[:, 0] = 0.0
         pts[:, 1 : 1 + self.grid] = np.minimum(grid, T)
