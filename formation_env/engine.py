@@ -227,8 +227,13 @@ class FormationEngine:
         B, n, d = self.num_envs, self.n, self.dim
         self._desired_slots = np.where(self.graph.mask, f.distances[self.graph.neighbour_edges], 0.0)
         self._degree = self.graph.degrees().astype(np.float64)
-        self.positions = np.zeros((B, n, d))
-        self.held = np.zeros((B, n, d))
+        # Physics is stored agent-major with the batch last, (n, d, B), so the
+        # offsets are one dense product and every later operation runs on long
+        # contiguous rows; ``positions`` / ``held`` are (B, n, d) views of it.
+        self._pT = np.zeros((n, d, B))
+        self._hT = np.zeros((n, d, B))
+        self.positions = self._pT.transpose(2, 0, 1)
+        self.held = self._hT.transpose(2, 0, 1)
         self.frames = np.broadcast_to(np.eye(d), (B, n, d, d)).copy()
         self.initial_centroid = np.zeros((B, d))
         self.steps = np.zeros(B, dtype=np.int64)
@@ -239,12 +244,16 @@ class FormationEngine:
         self.convergence_step = np.full(B, -1, dtype=np.int64)
         self.control_effort = np.zeros(B)
         self.episode_return = np.zeros((B, n))
-        self.errors = np.zeros((B, f.m))
+        self._errT = np.zeros((f.m, B))
+        self.errors = self._errT.T  # (B, m) view
         self._desired_sq = self._desired_slots**2
         self._all = np.arange(B)
         self._inv_d2 = 1.0 / f.distances**2
-        self._offsets = np.zeros((B, n, self.graph.neighbours.shape[1], d))
-        self._slot_err = np.zeros((B, n, self.graph.neighbours.shape[1]))
+        D = self.graph.neighbours.shape[1]
+        self._offT = np.zeros((n, D, d, B))
+        self._seT = np.zeros((n, D, B))
+        self._desired_sqT = self._desired_sq[:, :, None]
+        self._maskT = self.graph.mask[:, :, None]
         self.rngs = [np.random.default_rng() for _ in range(B)]
         self._obs = np.zeros((B, n, self.layout.size), dtype=np.float32)
         self._obs[..., self.layout.slices()["desired"]] = self._desired_slots
@@ -279,7 +288,7 @@ class FormationEngine:
             if self.config.local_frames:
                 self.frames[b] = random_rotations(rng, (self.n,), self.dim)
         idx = np.atleast_1d(indices)
-        self.initial_centroid[idx] = self.positions[idx].mean(axis=1)
+        self.initial_centroid[idx] = np.ascontiguousarray(self.positions[idx]).mean(axis=1)
         self.steps[idx] = 0
         self.events[idx] = 0
         self.events_to_convergence[idx] = 0
@@ -288,43 +297,53 @@ class FormationEngine:
         self.control_effort[idx] = 0.0
         self.episode_return[idx] = 0.0
         self._refresh(idx)
-        # The t = 0 update is every agent's first event.
-        fire = np.zeros((self.num_envs, self.n), dtype=bool)
-        fire[idx] = True
-        self._fire(fire)
+        # The t = 0 update is every agent's first event (for these copies only).
+        self._hT[..., idx] = -gradient_from_errors(self._offT[..., idx], self._seT[..., idx], batch_last=True)
+        self.last_event_step[idx] = 0
+        self.events[idx] = 1
         self._note_convergence(idx)
 
     # --------------------------------------------------------------- physics
     def _refresh(self, idx=None) -> None:
         """Recompute the cached geometry at the current positions (all copies, or ``idx``).
 
-        One dense product gives every neighbour offset ``(B, n, D, d)``; the
-        per-slot errors ``(B, n, D)`` and per-edge errors ``(B, m)`` follow.
+        One dense product gives every neighbour offset ``(n, D, d, B)``; the
+        per-slot errors ``(n, D, B)`` and per-edge errors ``(m, B)`` follow.
         Observations, gradients and rewards all read this cache.
         """
-        sel = slice(None) if idx is None else np.atleast_1d(idx)
-        offsets = neighbour_offsets(self.positions[sel], self.graph)
-        # |offset|^2 one component at a time: numpy reduces a length-d inner
-        # axis several times slower than it adds d strided views.
-        sq = offsets[..., 0] * offsets[..., 0]
+        if idx is None:
+            offT = neighbour_offsets(self._pT, self.graph, batch_last=True)
+        else:
+            idx = np.atleast_1d(idx)
+            offT = neighbour_offsets(self._pT[:, :, idx], self.graph, batch_last=True)
+        # |offset|^2 one component at a time over contiguous rows.
+        sq = offT[:, :, 0] * offT[:, :, 0]
         for c in range(1, self.dim):
-            sq += offsets[..., c] * offsets[..., c]
-        slot_err = (sq - self._desired_sq) * self.graph.mask
-        self._offsets[sel] = offsets
-        self._slot_err[sel] = slot_err
-        self.errors[sel] = slot_err.reshape(len(slot_err), -1)[:, self.graph.edge_slots]
+            sq += offT[:, :, c] * offT[:, :, c]
+        seT = (sq - self._desired_sqT) * self._maskT
+        errT = seT.reshape(-1, seT.shape[-1])[self.graph.edge_slots]
+        if idx is None:
+            self._offT, self._seT, self._errT[:] = offT, seT, errT
+        else:
+            self._offT[..., idx] = offT
+            self._seT[..., idx] = seT
+            self._errT[:, idx] = errT
+
+    def _gradientsT(self) -> np.ndarray:
+        """``(n, d, B)`` local gradients at the current positions (world frame)."""
+        return gradient_from_errors(self._offT, self._seT, batch_last=True)
 
     def gradients(self) -> np.ndarray:
         """``(B, n, d)`` local gradients at the current positions (world frame)."""
-        return gradient_from_errors(self._offsets, self._slot_err, self.graph.mask)
+        return self._gradientsT().transpose(2, 0, 1)
 
     def _fire(self, fire: np.ndarray) -> None:
         """Events for the agents in ``fire`` ``(B, n)``: ``u_i := -g_i`` (masked writes, no fancy indexing)."""
         if not fire.any():
             return
-        g = self.gradients()
+        g = self._gradientsT()
         np.negative(g, out=g)
-        np.copyto(self.held, g, where=fire[..., None])
+        np.copyto(self._hT, g, where=np.ascontiguousarray(fire.T)[:, None, :])
         gap = self.steps[:, None] - self.last_event_step
         np.minimum(self.min_gap_steps, gap, out=self.min_gap_steps, where=fire & (self.events > 0))
         np.copyto(self.last_event_step, self.steps[:, None], where=fire)
@@ -355,11 +374,16 @@ class FormationEngine:
         fire = actions.astype(bool) & (self.last_event_step != self.steps[:, None])
         self._fire(fire)
         dt = cfg.dt
-        self.positions += self.held * dt
-        self.control_effort += np.einsum("bnd,bnd->b", self.held, self.held) * dt
+        self._pT += self._hT * dt
+        # Reductions over a copy's own entries run on (B, k) rows, so every
+        # copy is summed in the same order whatever B is (bitwise equal to a
+        # batch of one).
+        held = np.ascontiguousarray(self.held).reshape(self.num_envs, -1)
+        self.control_effort += (held * held).sum(axis=-1) * dt
         self.steps += 1
         self._refresh()
-        normalized = self.errors * self._inv_d2
+        normT = self._errT * self._inv_d2[:, None]  # (m, B)
+        normalized = np.ascontiguousarray(normT.T)  # (B, m)
         with np.errstate(invalid="ignore", over="ignore"):
             worst = np.abs(normalized).max(axis=-1)
         self._note_convergence(self._all, worst)
@@ -367,10 +391,11 @@ class FormationEngine:
         converged = worst <= cfg.convergence_tol
 
         if cfg.reward_mode == "team":
-            eps = np.sqrt(np.einsum("bk,bk->b", normalized, normalized) / self.formation.m)[:, None]
+            eps = np.sqrt((normalized * normalized).sum(axis=-1) / self.formation.m)[:, None]
             triggers = fire.sum(axis=-1, keepdims=True) / self.n
         else:
-            sq = np.where(self.graph.mask, normalized[:, self.graph.neighbour_edges] ** 2, 0.0)
+            # (fancy indexing may return a non-C-ordered array; make rows contiguous)
+            sq = np.ascontiguousarray(np.where(self.graph.mask, normalized[:, self.graph.neighbour_edges] ** 2, 0.0))
             eps = np.sqrt(sq.sum(axis=-1) / self._degree)
             triggers = fire.astype(np.float64)
         rewards = np.empty(fire.shape)
@@ -395,15 +420,18 @@ class FormationEngine:
         """
         s = self.layout.slices()
         sel = slice(None) if idx is None else np.atleast_1d(idx)
-        offsets, held = self._offsets[sel], self.held[sel]
+        offsets = self._offT[..., sel].transpose(3, 0, 1, 2)  # (b, n, D, d) views
+        held = self._hT[..., sel].transpose(2, 0, 1)
         if self.config.local_frames:
             frames = self.frames[sel]
             offsets = np.einsum("bnij,bnkj->bnki", frames, offsets)
             held = np.einsum("bnij,bnj->bni", frames, held)
         obs = self._obs[sel]
-        obs[..., s["errors"]] = self._slot_err[sel]
-        obs[..., s["offsets"]] = offsets.reshape(*offsets.shape[:2], -1)
-        obs[..., s["held_input"]] = held
+        # Straight from the (n, ..., B) caches into the (B, n, ...) buffer:
+        # one strided cast-copy per part, no intermediate arrays.
+        np.copyto(obs[..., s["errors"]], self._seT[..., sel].transpose(2, 0, 1), casting="same_kind")
+        np.copyto(obs[..., s["offsets"]].reshape(offsets.shape), offsets, casting="same_kind")
+        np.copyto(obs[..., s["held_input"]], held, casting="same_kind")
         dt = self.config.dt
         steps = self.steps[sel]
         obs[..., s["time_since_event"]] = ((steps[:, None] - self.last_event_step[sel]) * dt)[..., None]
@@ -434,7 +462,7 @@ class FormationEngine:
     def agent_info(self, b: int) -> list[dict]:
         """Running per-agent infos of copy ``b``."""
         e = self.errors[b]
-        norm = math.sqrt(float(e @ e))
+        norm = self._error_norm(b)
         worst = float(np.abs(e * self._inv_d2).max())
         converged = worst <= self.config.convergence_tol
         t = float(self.steps[b] * self.config.dt)
@@ -442,6 +470,11 @@ class FormationEngine:
             {"events": ev, "error_norm": norm, "max_normalized_error": worst, "converged": converged, "time": t}
             for ev in self.events[b].tolist()
         ]
+
+    def _error_norm(self, b: int) -> float:
+        """``||e||`` of copy b, summed over a contiguous copy (the same for any B)."""
+        e = np.ascontiguousarray(self._errT[:, b])
+        return math.sqrt(float((e * e).sum()))
 
     def metrics(self, b: int) -> dict:
         """DESIGN.md's metrics for copy ``b``'s episode so far (sampled times: multiples of dt)."""
@@ -454,8 +487,9 @@ class FormationEngine:
             "events_to_convergence": self.events_to_convergence[b].tolist() if conv >= 0 else None,
             "convergence_time": conv * dt if conv >= 0 else None,
             "min_inter_event_time": float(gaps[has_gap].min() * dt) if has_gap.any() else None,
-            "final_error_norm": float(np.linalg.norm(self.errors[b])),
-            "centroid_drift": float(np.linalg.norm(self.positions[b].mean(axis=0) - self.initial_centroid[b])),
+            "final_error_norm": self._error_norm(b),
+            "centroid_drift": math.sqrt(float(np.square(
+                np.ascontiguousarray(self._pT[:, :, b]).mean(axis=0) - self.initial_centroid[b]).sum())),
             "control_effort": float(self.control_effort[b]),
             "time": float(self.steps[b] * dt),
         }

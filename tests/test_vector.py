@@ -3,17 +3,24 @@
 import numpy as np
 import pytest
 
-from formation_env import parallel_env
+from formation_env import make_formation, parallel_env
 from formation_env.vector import FormationVecEnv
 
 KW = dict(formation="hexagon", init="perturbed", init_noise=0.4, local_frames=True, max_cycles=150,
           terminate_on_convergence=True, dt=0.03)
 
 
-def test_vector_env_equals_parallel_envs_for_1000_steps_across_resets():
-    B, n, steps = 3, 6, 1000
-    venv = FormationVecEnv(B, **KW)
-    envs = [parallel_env(**KW) for _ in range(B)]
+BIG = dict(formation=make_formation("random_3d", n=30, seed=0), init="perturbed", init_noise=0.1,
+           reward_mode="local", local_frames=True, max_cycles=60, dt=0.002)
+
+
+@pytest.mark.parametrize("kw,steps", [(KW, 1000), (BIG, 200), ({**BIG, "reward_mode": "team"}, 200)],
+                         ids=["hexagon", "random_3d_n30_local", "random_3d_n30_team"])
+def test_vector_env_equals_parallel_envs_for_1000_steps_across_resets(kw, steps):
+    B = 3
+    venv = FormationVecEnv(B, **kw)
+    envs = [parallel_env(**kw) for _ in range(B)]
+    n = venv.n_agents
     vobs, _ = venv.reset(seed=11)
     pobs = [e.reset(seed=11 + b)[0] for b, e in enumerate(envs)]
     rng = np.random.default_rng(0)
@@ -35,6 +42,7 @@ def test_vector_env_equals_parallel_envs_for_1000_steps_across_resets():
                 o, _ = e.reset()
             pobs[b] = o
     assert resets >= 3 * B  # the comparison crossed several resets in every copy
+
 
 
 def test_autoreset_and_infos():

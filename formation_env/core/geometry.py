@@ -133,14 +133,22 @@ def potential(positions: np.ndarray, graph: Graph, distances: np.ndarray) -> np.
     return 0.25 * np.einsum("...k,...k->...", e, e)
 
 
-def neighbour_offsets(positions: np.ndarray, graph: Graph) -> np.ndarray:
+def neighbour_offsets(positions: np.ndarray, graph: Graph, batch_last: bool = False) -> np.ndarray:
     """Relative positions ``p_j - p_i`` of every agent's neighbour slots.
 
-    ``(..., n, d) -> (..., n, D, d)``; padded slots are exactly zero.
+    ``(..., n, d) -> (..., n, D, d)``; padded slots are exactly zero. With
+    ``batch_last=True`` the batch axes trail instead: ``(n, d, ...) -> (n, D,
+    d, ...)``, one dense product over the whole batch (the engine's layout:
+    every later operation then runs on long contiguous rows).
     """
     p = np.asarray(positions, dtype=np.float64)
+    D = graph.neighbours.shape[1]
+    if batch_last:
+        n, d, *batch = p.shape
+        flat = graph.offset_matrix @ p.reshape(n, -1)
+        return flat.reshape(n, D, d, *batch)
     flat = graph.offset_matrix @ p
-    return flat.reshape(*flat.shape[:-2], graph.n, graph.neighbours.shape[1], p.shape[-1])
+    return flat.reshape(*flat.shape[:-2], graph.n, D, p.shape[-1])
 
 
 def gradient_from_offsets(offsets: np.ndarray, desired: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -162,13 +170,24 @@ def gradient_from_offsets(offsets: np.ndarray, desired: np.ndarray, mask: np.nda
     return gradient_from_errors(offsets, sq - np.asarray(desired) ** 2, mask)
 
 
-def gradient_from_errors(offsets: np.ndarray, errors: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """``g_i = -sum_j e_ij r_j`` from offsets ``(..., D, d)`` and their errors ``(..., D)``.
+def gradient_from_errors(offsets: np.ndarray, errors: np.ndarray, mask=None, batch_last: bool = False) -> np.ndarray:
+    """``g_i = -sum_j e_ij r_j`` from offsets and their errors.
 
-    Given the errors directly, the result keeps its relative accuracy when
-    ``e`` is far below the offsets' own precision (float32 observations).
+    Shapes ``(..., D, d)`` and ``(..., D)`` -> ``(..., d)``; with
+    ``batch_last=True``, ``(n, D, d, ...)`` and ``(n, D, ...)`` -> ``(n, d, ...)``.
+    ``mask`` (broadcastable to ``errors``) zeroes padded slots; pass None when
+    ``errors`` are already zero there. Given the errors directly, the result
+    keeps its relative accuracy when ``e`` is far below the offsets' own
+    precision (float32 observations).
     """
-    return -np.einsum("...k,...kd->...d", np.asarray(errors) * mask, offsets)
+    w = np.asarray(errors) if mask is None else np.asarray(errors) * mask
+    if batch_last:
+        # Slot by slot, so the summation order is the same for any batch size.
+        g = w[:, 0, None] * offsets[:, 0]
+        for k in range(1, offsets.shape[1]):
+            g += w[:, k, None] * offsets[:, k]
+        return -g
+    return -np.einsum("...k,...kd->...d", w, offsets)
 
 
 def local_gradients(positions: np.ndarray, graph: Graph, distances: np.ndarray) -> np.ndarray:
