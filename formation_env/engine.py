@@ -343,10 +343,12 @@ class FormationEngine:
             return
         g = self._gradientsT()
         np.negative(g, out=g)
-        np.copyto(self._hT, g, where=np.ascontiguousarray(fire.T)[:, None, :])
-        gap = self.steps[:, None] - self.last_event_step
+        # (np.where then one plain copy is several times faster than copyto(where=))
+        self._hT[...] = np.where(np.ascontiguousarray(fire.T)[:, None, :], g, self._hT)
+        now = self.steps[:, None]
+        gap = now - self.last_event_step
         np.minimum(self.min_gap_steps, gap, out=self.min_gap_steps, where=fire & (self.events > 0))
-        np.copyto(self.last_event_step, self.steps[:, None], where=fire)
+        self.last_event_step[...] = np.where(fire, now, self.last_event_step)
         self.events += fire
 
     def _note_convergence(self, idx, worst=None) -> None:
@@ -385,7 +387,7 @@ class FormationEngine:
         normT = self._errT * self._inv_d2[:, None]  # (m, B)
         normalized = np.ascontiguousarray(normT.T)  # (B, m)
         with np.errstate(invalid="ignore", over="ignore"):
-            worst = np.abs(normalized).max(axis=-1)
+            worst = np.abs(normT).max(axis=0)  # a max is exact in any order: use the fast layout
         self._note_convergence(self._all, worst)
         diverged = ~np.isfinite(worst) | (worst > cfg.divergence_bound)
         converged = worst <= cfg.convergence_tol
