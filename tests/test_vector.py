@@ -87,3 +87,28 @@ def test_render_copy_zero():
     venv.step(np.ones((2, 4), dtype=int))
     frame = venv.render()
     assert frame.shape == (480, 480, 3) and frame.dtype == np.uint8
+
+
+@pytest.mark.parametrize("B", [2, 64, 1024])
+@pytest.mark.parametrize("formation", ["double_tetrahedron", "random_3d_30"])
+def test_batched_arithmetic_does_not_depend_on_batch_size(B, formation):
+    """The physics of copy b is bitwise the same in a batch of B as alone (numpy may pick other
+    summation orders for other shapes; the engine must not let it)."""
+    from formation_env.engine import EnvConfig, FormationEngine
+
+    kw = dict(dt=0.002) if formation == "double_tetrahedron" else dict(
+        formation=make_formation("random_3d", n=30, seed=0), init="perturbed", init_noise=0.1, dt=0.002)
+    one, many = FormationEngine(EnvConfig.from_kwargs(**kw), 1), FormationEngine(EnvConfig.from_kwargs(**kw), B)
+    one.seed(0, 5)
+    many.seed(B - 1, 5)
+    one.reset([0])
+    many.reset(np.arange(B))
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        a = rng.integers(0, 2, (B, one.n))
+        r1, *_ = one.step(a[-1:])
+        rB, *_ = many.step(a)
+        np.testing.assert_array_equal(one.held[0], many.held[B - 1])
+        np.testing.assert_array_equal(one.positions[0], many.positions[B - 1])
+        np.testing.assert_array_equal(r1[0], rB[B - 1])
+        np.testing.assert_array_equal(one.observe()[0], many.observe()[B - 1])

@@ -182,11 +182,7 @@ def gradient_from_errors(offsets: np.ndarray, errors: np.ndarray, mask=None, bat
     """
     w = np.asarray(errors) if mask is None else np.asarray(errors) * mask
     if batch_last:
-        # Slot by slot, so the summation order is the same for any batch size.
-        g = w[:, 0, None] * offsets[:, 0]
-        for k in range(1, offsets.shape[1]):
-            g += w[:, k, None] * offsets[:, k]
-        return -g
+        return -np.einsum("nk...,nkd...->nd...", w, offsets)
     return -np.einsum("...k,...kd->...d", w, offsets)
 
 
