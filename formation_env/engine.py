@@ -210,10 +210,16 @@ class FormationEngine:
     Arrays (float64 physics, float32 observations):
         positions ``(B, n, d)``, held inputs ``u`` ``(B, n, d)`` in the world
         frame, agent frames ``(B, n, d, d)`` (rows: the agent's axes), step
-        counters ``(B,)``, last event step ``(B, n)``, event counts ``(B, n)``.
+        counters ``(B,)``, last event step ``(B, n)``, event counts ``(B, n)``,
+        errors ``(B, m)``.
 
-    Each copy has its own ``numpy.random.Generator``; reseeding copy b with s
-    makes it replay exactly what a single environment seeded with s does.
+    Physics is stored agent-major with the batch last (``(n, d, B)``; the
+    attributes above are views), so the geometry is one dense product over the
+    whole batch. Every reduction over a copy's own entries runs on contiguous
+    per-copy rows, so copy b is bitwise the same in a batch of any size (the
+    tests check B = 1, 2, 64, 1024). Each copy has its own
+    ``numpy.random.Generator``; reseeding copy b with s makes it replay
+    exactly what a single environment seeded with s does.
     """
 
     def __init__(self, config: EnvConfig, num_envs: int = 1):
