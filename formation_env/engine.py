@@ -255,6 +255,7 @@ class FormationEngine:
         self._desired_sq = self._desired_slots**2
         self._all = np.arange(B)
         self._inv_d2 = 1.0 / f.distances**2
+        self.worst = np.zeros(B)  # max_k |e_k| / d_k^2 of each copy, kept current by step and reset
         D = self.graph.neighbours.shape[1]
         self._offT = np.zeros((n, D, d, B))
         self._seT = np.zeros((n, D, B))
@@ -277,9 +278,9 @@ class FormationEngine:
             return np.array(f.initial_positions)
         for _ in range(_MAX_REDRAWS):
             p = f.perturbed_positions(rng, cfg.init_noise)
-            z = np.linalg.norm(p[f.edges[:, 0]] - p[f.edges[:, 1]], axis=-1)
-            worst = np.abs(normalized_errors(distance_errors(p, f.graph, f.distances), f.distances)).max()
-            if z.min() > 1e-9 * f.scale and worst <= cfg.divergence_bound:
+            e = distance_errors(p, f.graph, f.distances)
+            shortest = np.sqrt((e + f.distances**2).min())  # |z_k|^2 = e_k + d_k^2
+            if shortest > 1e-9 * f.scale and np.abs(normalized_errors(e, f.distances)).max() <= cfg.divergence_bound:
                 return p
         raise ValueError(
             f"init_noise={cfg.init_noise} is too large: {_MAX_REDRAWS} perturbed starts in a row were "
@@ -359,7 +360,8 @@ class FormationEngine:
 
     def _note_convergence(self, idx, worst=None) -> None:
         if worst is None:
-            worst = np.abs(normalized_errors(self.errors[idx], self.formation.distances)).max(axis=-1)
+            worst = np.abs(self.errors[idx] * self._inv_d2).max(axis=-1)
+        self.worst[idx] = worst
         newly = (worst <= self.config.convergence_tol) & (self.convergence_step[idx] < 0)
         if not newly.any():
             return
@@ -469,9 +471,8 @@ class FormationEngine:
     # --------------------------------------------------------------- metrics
     def agent_info(self, b: int) -> list[dict]:
         """Running per-agent infos of copy ``b``."""
-        e = self.errors[b]
         norm = self._error_norm(b)
-        worst = float(np.abs(e * self._inv_d2).max())
+        worst = float(self.worst[b])
         converged = worst <= self.config.convergence_tol
         t = float(self.steps[b] * self.config.dt)
         return [
@@ -483,6 +484,11 @@ class FormationEngine:
         """``||e||`` of copy b, summed over a contiguous copy (the same for any B)."""
         e = np.ascontiguousarray(self._errT[:, b])
         return math.sqrt(float((e * e).sum()))
+
+    def error_norms(self) -> np.ndarray:
+        """``(B,)`` ``||e||`` of every copy, summed row by row as :meth:`_error_norm` does."""
+        e = np.ascontiguousarray(self.errors)
+        return np.sqrt((e * e).sum(axis=-1))
 
     def metrics(self, b: int) -> dict:
         """DESIGN.md's metrics for copy ``b``'s episode so far (sampled times: multiples of dt)."""
@@ -512,3 +518,13 @@ class EngineView:
         self.formation = self.config.formation
         self.layout = self._engine.layout
         self.render_mode = self.config.render_mode
+
+    def _trail_restart(self) -> None:
+        """A new episode: the renderer's trail (of copy 0) starts again."""
+        if self._renderer is not None:
+            self._renderer.reset()
+            self._renderer.record(self._engine.positions[0])
+
+    def _trail_record(self) -> None:
+        if self._renderer is not None:
+            self._renderer.record(self._engine.positions[0])

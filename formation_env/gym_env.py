@@ -52,9 +52,7 @@ class FormationGymEnv(EngineView, gym.Env):
             self._engine.seed(0, seed)
         self._engine.reset([0])
         self._last_fired[:] = True
-        if self._renderer is not None:
-            self._renderer.reset()
-            self._renderer.record(self._engine.positions[0])
+        self._trail_restart()
         return self._engine.observe()[0].copy(), self._info()
 
     def step(self, action):
@@ -69,10 +67,9 @@ class FormationGymEnv(EngineView, gym.Env):
         info = self._info()
         if terminated[0] or truncated[0]:
             info["episode_metrics"] = self._engine.metrics(0)
-        if self._renderer is not None:
-            self._renderer.record(self._engine.positions[0])
-            if self.render_mode == "human":
-                self.render()
+        self._trail_record()
+        if self.render_mode == "human":
+            self.render()
         obs = self._engine.observe()[0].copy()
         return obs, float(rewards[0].mean()), bool(terminated[0]), bool(truncated[0]), info
 

@@ -189,9 +189,7 @@ class FormationParallelEnv(EngineView, ParallelEnv):
         self._engine.reset([0])
         self.agents = self.possible_agents[:]
         self._last_fired[:] = True
-        if self._renderer is not None:
-            self._renderer.reset()
-            self._renderer.record(self._engine.positions[0])
+        self._trail_restart()
         return self._observations(), self._infos()
 
     def step(self, actions):
@@ -221,10 +219,9 @@ class FormationParallelEnv(EngineView, ParallelEnv):
         rew = dict(zip(self.possible_agents, rewards[0].tolist()))
         terms = dict.fromkeys(self.possible_agents, bool(terminated[0]))
         truncs = dict.fromkeys(self.possible_agents, bool(truncated[0]))
-        if self._renderer is not None:
-            self._renderer.record(self._engine.positions[0])
-            if self.render_mode == "human":
-                self.render()
+        self._trail_record()
+        if self.render_mode == "human":
+            self.render()
         if done:
             self.agents = []
         return obs, rew, terms, truncs, infos
@@ -248,7 +245,7 @@ class FormationParallelEnv(EngineView, ParallelEnv):
             gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
             return None
         t = self._engine.steps[0] * self.config.dt
-        worst = float(np.abs(self._engine.errors[0] / self.formation.distances**2).max())
+        worst = float(self._engine.worst[0])
         title = f"{self.formation.name}  t = {t:.2f} s  max|e|/d² = {worst:.2e}"
         return self._renderer.draw(self._engine.positions[0], self._last_fired, title)
 

@@ -75,9 +75,7 @@ class FormationVecEnv(EngineView):
                 self._engine.seed(b, s)
         self._engine.reset(np.arange(self.num_envs))
         self._last_fired[:] = True
-        if self._renderer is not None:
-            self._renderer.reset()
-            self._renderer.record(self._engine.positions[0])
+        self._trail_restart()
         return self._engine.observe().copy(), self._infos(np.zeros(self.num_envs, dtype=bool))
 
     # ------------------------------------------------------------------ step
@@ -110,10 +108,10 @@ class FormationVecEnv(EngineView):
             eng.reset(idx)
             obs = eng.observe(idx)  # only the restarted copies change
             infos["events"] = eng.events.copy()
-        if self._renderer is not None:
-            if done[0]:
-                self._renderer.reset()
-            self._renderer.record(eng.positions[0])
+        if done[0]:
+            self._trail_restart()
+        else:
+            self._trail_record()
         obs = obs.copy()
         n = self.n_agents
         return (obs, rewards, np.repeat(terminated[:, None], n, axis=1),
@@ -121,11 +119,10 @@ class FormationVecEnv(EngineView):
 
     def _infos(self, done: np.ndarray) -> dict:
         eng = self._engine
-        worst = np.abs(eng.errors / self.formation.distances**2).max(axis=-1)
         infos = {
             "events": eng.events.copy(),
-            "error_norm": np.linalg.norm(eng.errors, axis=-1),
-            "converged": worst <= self.config.convergence_tol,
+            "error_norm": eng.error_norms(),
+            "converged": eng.worst <= self.config.convergence_tol,
             "done": done.copy(),
             "episode_metrics": [None] * self.num_envs,
         }

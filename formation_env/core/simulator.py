@@ -33,7 +33,7 @@ import numpy as np
 
 from .events import EventRule, PeriodicRule, make_trigger
 from .formation import Formation, check_positions, resolve_formation
-from .geometry import edge_vectors, gradient_from_edge_errors
+from .geometry import distance_errors, edge_vectors, gradient_from_edge_errors, normalized_errors
 
 __all__ = ["simulate", "SimulationResult", "ZenoError"]
 
@@ -404,7 +404,7 @@ def simulate(
     graph, n = f.graph, f.n
     tol_sq = convergence_tol * f.distances**2
 
-    e = np.einsum("kd,kd->k", *(2 * [edge_vectors(p, graph)])) - f.distances**2
+    e = distance_errors(p, graph, f.distances)
     held = -gradient_from_edge_errors(edge_vectors(p, graph), e, graph)
     fresh = np.ones(n, bool)
     t = 0.0
@@ -439,7 +439,7 @@ def simulate(
             conv_time = _first_converged(e_coef, tol_sq, s_star, t)
         e = e_coef[:, 0] + s_star * (e_coef[:, 1] + s_star * e_coef[:, 2])
         p = p + held * s_star
-        worst = np.max(np.abs(e) / f.distances**2)
+        worst = np.abs(normalized_errors(e, f.distances)).max()
         if not np.isfinite(worst) or worst > divergence_bound or not np.all(np.isfinite(p)):
             t = t + s_star
             status, message = "diverged", (f"max |e_k|/d_k^2 = {worst:.3g} passed divergence_bound="
