@@ -21,12 +21,16 @@ import numbers
 from dataclasses import dataclass, fields
 
 import numpy as np
+from gymnasium import spaces
 
 from .core import (
+    FEATURE_RANGES,
+    INVARIANT_FEATURES,
     Formation,
     check_positions,
     distance_errors,
     gradient_from_errors,
+    invariant_features,
     neighbour_offsets,
     normalized_errors,
     random_rotations,
@@ -39,6 +43,9 @@ __all__ = ["EnvConfig", "ObservationLayout", "FormationEngine", "EngineView", "s
 INIT_MODES = ("formation", "paper", "perturbed")
 #: Reward modes: one shared team reward, or each agent's own.
 REWARD_MODES = ("team", "local")
+#: Observation forms: the raw measurement row, or the frame-invariant, scale-free
+#: features of :mod:`formation_env.core.features` (the same size for every formation).
+OBSERVATION_MODES = ("raw", "invariant")
 #: How many times a perturbed start is redrawn before giving up (it is redrawn
 #: when neighbours coincide or its error is already past the divergence bound).
 _MAX_REDRAWS = 100
@@ -59,12 +66,15 @@ class EnvConfig:
 
     formation: Formation | str = "double_tetrahedron"
     dt: float = 0.01
-    max_cycles: int = 300
+    max_cycles: int = 600
     init: str | np.ndarray | None = None
     init_noise: float = 0.3
     local_frames: bool = False
-    error_weight: float = 1.0
+    observation: str = "raw"
     trigger_cost: float = 0.01
+    time_cost: float = 0.25
+    error_weight: float = 0.0
+    divergence_penalty: float = 5.0
     reward_mode: str = "team"
     convergence_tol: float = 1e-3
     terminate_on_convergence: bool = False
@@ -87,8 +97,8 @@ class EnvConfig:
         self.dt = _positive("dt", self.dt)
         self.max_cycles = _positive("max_cycles", self.max_cycles, integer=True)
         self.init_noise = _positive("init_noise", self.init_noise, allow_zero=True)
-        self.error_weight = _positive("error_weight", self.error_weight, allow_zero=True)
-        self.trigger_cost = _positive("trigger_cost", self.trigger_cost, allow_zero=True)
+        for name in ("trigger_cost", "time_cost", "error_weight", "divergence_penalty"):
+            setattr(self, name, _positive(name, getattr(self, name), allow_zero=True))
         self.convergence_tol = _positive("convergence_tol", self.convergence_tol)
         self.divergence_bound = _positive("divergence_bound", self.divergence_bound)
         if self.divergence_bound <= self.convergence_tol:
@@ -98,6 +108,8 @@ class EnvConfig:
         for flag in ("local_frames", "terminate_on_convergence"):
             if not isinstance(getattr(self, flag), (bool, np.bool_)):
                 raise TypeError(f"{flag} must be True or False, got {getattr(self, flag)!r}")
+        if self.observation not in OBSERVATION_MODES:
+            raise ValueError(f"unknown observation {self.observation!r}; expected one of {OBSERVATION_MODES}")
         if self.reward_mode not in REWARD_MODES:
             raise ValueError(f"unknown reward_mode {self.reward_mode!r}; expected one of {REWARD_MODES}")
         if self.render_mode not in (None, "human", "rgb_array"):
@@ -192,6 +204,17 @@ class ObservationLayout:
         held = self.split(np.asarray(obs, dtype=np.float64))["held_input"]
         return -held - self.gradient(obs)
 
+    def invariant(self, obs: np.ndarray) -> np.ndarray:
+        """The frame-invariant, scale-free features of raw observations: ``(..., obs_dim) -> (..., 6)``.
+
+        Exactly what ``observation="invariant"`` gives (it is computed from the
+        float32 raw row by this same call), so a policy trained on invariant
+        observations acts identically from raw ones.
+        """
+        p = self.split(np.asarray(obs, dtype=np.float64))
+        return invariant_features(p["offsets"], p["errors"], p["mask"], p["desired"], p["held_input"],
+                                  p["time_since_event"])
+
 
 @functools.lru_cache(maxsize=None)
 def _layout_slices(D: int, d: int) -> dict[str, slice]:
@@ -249,12 +272,13 @@ class FormationEngine:
         self.min_gap_steps = np.full((B, n), np.iinfo(np.int64).max)
         self.convergence_step = np.full(B, -1, dtype=np.int64)
         self.control_effort = np.zeros(B)
-        self.episode_return = np.zeros((B, n))
         self._errT = np.zeros((f.m, B))
         self.errors = self._errT.T  # (B, m) view
         self._desired_sq = self._desired_slots**2
         self._all = np.arange(B)
         self._inv_d2 = 1.0 / f.distances**2
+        #: mean_k d_k^2: the law p' = -g runs at rates proportional to it, so t * time_unit is dimensionless time.
+        self.time_unit = float(np.mean(f.distances**2))
         self.worst = np.zeros(B)  # max_k |e_k| / d_k^2 of each copy, kept current by step and reset
         D = self.graph.neighbours.shape[1]
         self._offT = np.zeros((n, D, d, B))
@@ -265,6 +289,7 @@ class FormationEngine:
         self._obs = np.zeros((B, n, self.layout.size), dtype=np.float32)
         self._obs[..., self.layout.slices()["desired"]] = self._desired_slots
         self._obs[..., self.layout.slices()["mask"]] = self.graph.mask
+        self._features = np.zeros((B, n, len(INVARIANT_FEATURES)), dtype=np.float32)
 
     # ------------------------------------------------------------ episodes
     def seed(self, index: int, seed: int | None) -> None:
@@ -302,7 +327,6 @@ class FormationEngine:
         self.min_gap_steps[idx] = np.iinfo(np.int64).max
         self.convergence_step[idx] = -1
         self.control_effort[idx] = 0.0
-        self.episode_return[idx] = 0.0
         self._refresh(idx)
         # The t = 0 update is every agent's first event (for these copies only).
         self._hT[..., idx] = -gradient_from_errors(self._offT[..., idx], self._seT[..., idx], batch_last=True)
@@ -393,7 +417,6 @@ class FormationEngine:
         self.steps += 1
         self._refresh()
         normT = self._errT * self._inv_d2[:, None]  # (m, B)
-        normalized = np.ascontiguousarray(normT.T)  # (B, m)
         with np.errstate(invalid="ignore", over="ignore"):
             worst = np.abs(normT).max(axis=0)  # a max is exact in any order: use the fast layout
         self._note_convergence(self._all, worst)
@@ -401,33 +424,53 @@ class FormationEngine:
         converged = worst <= cfg.convergence_tol
 
         if cfg.reward_mode == "team":
-            eps = np.sqrt((normalized * normalized).sum(axis=-1) / self.formation.m)[:, None]
             triggers = fire.sum(axis=-1, keepdims=True) / self.n
         else:
-            # (fancy indexing may return a non-C-ordered array; make rows contiguous)
-            sq = np.ascontiguousarray(np.where(self.graph.mask, normalized[:, self.graph.neighbour_edges] ** 2, 0.0))
-            eps = np.sqrt(sq.sum(axis=-1) / self._degree)
             triggers = fire.astype(np.float64)
+        # Each unit of dimensionless time (t * mean_k d_k^2) outside tolerance costs time_cost; each event trigger_cost.
+        cost = cfg.trigger_cost * triggers + (cfg.time_cost * dt * self.time_unit) * ~converged[:, None]
+        if cfg.error_weight:
+            normalized = np.ascontiguousarray(normT.T)  # (B, m)
+            if cfg.reward_mode == "team":
+                eps = np.sqrt((normalized * normalized).sum(axis=-1) / self.formation.m)[:, None]
+            else:
+                # (fancy indexing may return a non-C-ordered array; make rows contiguous)
+                sq = np.ascontiguousarray(np.where(self.graph.mask, normalized[:, self.graph.neighbour_edges] ** 2,
+                                                   0.0))
+                eps = np.sqrt(sq.sum(axis=-1) / self._degree)
+            with np.errstate(invalid="ignore", over="ignore"):  # (fmin: a NaN error counts as the bound)
+                cost = cost + cfg.error_weight * np.fmin(eps, cfg.divergence_bound) * dt
         rewards = np.empty(fire.shape)
-        rewards[...] = -(cfg.error_weight * eps * dt + cfg.trigger_cost * triggers)
+        rewards[...] = -cost
         if diverged.any():
-            # No better than any episode that does not diverge: the episode's
-            # return becomes the worst a live episode can reach (every step at
-            # the bound with every agent firing).
-            worst_step = cfg.error_weight * cfg.divergence_bound * dt + cfg.trigger_cost
-            rewards[diverged] = -worst_step * cfg.max_cycles - self.episode_return[diverged]
-        self.episode_return += rewards
+            # A lump cost, the same whatever the horizon or the step it happens at.
+            rewards[diverged] -= cfg.divergence_penalty
         terminated = diverged | (converged & cfg.terminate_on_convergence)
         truncated = (self.steps >= cfg.max_cycles) & ~terminated
         return rewards, terminated, truncated
 
     # ---------------------------------------------------------- observations
+    @property
+    def obs_size(self) -> int:
+        """Length of one agent's observation: the raw layout's, or one per invariant feature."""
+        return len(INVARIANT_FEATURES) if self.config.observation == "invariant" else self.layout.size
+
     def observe(self, idx=None) -> np.ndarray:
-        """``(B, n, obs_dim)`` float32 observations (a buffer reused every call: copy to keep).
+        """``(B, n, obs_size)`` float32 observations (a buffer reused every call: copy to keep).
 
         With ``idx``, only those copies' rows are rewritten (the rest keep
         what the last call wrote); the whole buffer is returned either way.
+        With ``observation="invariant"`` the features are computed from the
+        float32 raw rows (see :meth:`ObservationLayout.invariant`).
         """
+        raw = self._observe_raw(idx)
+        if self.config.observation == "raw":
+            return raw
+        sel = slice(None) if idx is None else np.atleast_1d(idx)
+        self._features[sel] = self.layout.invariant(raw[sel])
+        return self._features
+
+    def _observe_raw(self, idx=None) -> np.ndarray:
         s = self.layout.slices()
         sel = slice(None) if idx is None else np.atleast_1d(idx)
         offsets = self._offT[..., sel].transpose(3, 0, 1, 2)  # (b, n, D, d) views
@@ -506,6 +549,8 @@ class FormationEngine:
                 np.ascontiguousarray(self._pT[:, :, b]).mean(axis=0) - self.initial_centroid[b]).sum())),
             "control_effort": float(self.control_effort[b]),
             "time": float(self.steps[b] * dt),
+            "converged_at_end": bool(self.worst[b] <= self.config.convergence_tol),
+            "diverged": bool(not np.isfinite(self.worst[b]) or self.worst[b] > self.config.divergence_bound),
         }
 
 
@@ -517,7 +562,17 @@ class EngineView:
         self._engine = FormationEngine(self.config, num_envs)
         self.formation = self.config.formation
         self.layout = self._engine.layout
+        self.obs_size = self._engine.obs_size
         self.render_mode = self.config.render_mode
+
+    def _observation_box(self, lead: tuple[int, ...] = ()) -> spaces.Box:
+        """One agent's observation space (``lead`` prepends axes): unbounded raw rows, or the features' clip ranges."""
+        if self.config.observation == "raw":
+            return spaces.Box(-np.inf, np.inf, (*lead, self.obs_size), np.float32)
+        low = np.array([lo for lo, _ in FEATURE_RANGES.values()], dtype=np.float32)
+        high = np.array([hi for _, hi in FEATURE_RANGES.values()], dtype=np.float32)
+        return spaces.Box(np.broadcast_to(low, (*lead, self.obs_size)), np.broadcast_to(high, (*lead, self.obs_size)),
+                          dtype=np.float32)
 
     def _trail_restart(self) -> None:
         """A new episode: the renderer's trail (of copy 0) starts again."""

@@ -35,7 +35,7 @@ class FormationGymEnv(EngineView, gym.Env):
     def __init__(self, **kwargs):
         self._bind_engine(1, kwargs)
         n = self.formation.n
-        self.observation_space = spaces.Box(-np.inf, np.inf, (n, self.layout.size), np.float32)
+        self.observation_space = self._observation_box((n,))
         self.action_space = spaces.MultiBinary(n)
         self._renderer = FormationRenderer(self.formation, self.render_mode) if self.render_mode else None
         self._last_fired = np.ones(n, dtype=bool)

@@ -170,7 +170,7 @@ class FormationParallelEnv(EngineView, ParallelEnv):
 
     @functools.lru_cache(maxsize=None)
     def observation_space(self, agent):
-        return spaces.Box(-np.inf, np.inf, (self.layout.size,), np.float32)
+        return self._observation_box()
 
     @functools.lru_cache(maxsize=None)
     def action_space(self, agent):

@@ -52,7 +52,7 @@ class FormationVecEnv(EngineView):
         self._bind_engine(num_envs, env_kwargs)
         self.num_envs = self._engine.num_envs
         self.n_agents = self.formation.n
-        self.observation_space = spaces.Box(-np.inf, np.inf, (self.layout.size,), np.float32)
+        self.observation_space = self._observation_box()
         self.action_space = spaces.Discrete(2)
         self.state_space = spaces.Box(-np.inf, np.inf, (self._engine.state_size,), np.float64)
         self._renderer = None
@@ -127,7 +127,7 @@ class FormationVecEnv(EngineView):
             "episode_metrics": [None] * self.num_envs,
         }
         if done.any():
-            infos["final_observation"] = np.zeros((self.num_envs, self.n_agents, self.layout.size), np.float32)
+            infos["final_observation"] = np.zeros((self.num_envs, self.n_agents, self.obs_size), np.float32)
             infos["final_state"] = np.zeros((self.num_envs, eng.state_size))
         return infos
 

@@ -100,7 +100,7 @@ def test_determinism_over_hundreds_of_steps_and_resets(kwargs):
 
 
 def test_reset_performs_the_t0_event_and_first_trigger_is_free():
-    env = parallel_env(trigger_cost=1.0, error_weight=0.0)
+    env = parallel_env(trigger_cost=1.0, time_cost=0.0)
     obs, infos = env.reset(seed=0)
     f = env.formation
     g = local_gradients(f.initial_positions, f.graph, f.distances)
@@ -157,21 +157,45 @@ def test_observations_invariant_to_global_rotation_and_translation(seed, shift, 
     np.testing.assert_allclose(moved, base, rtol=1e-4, atol=1e-4 * f.scale)
 
 
-def test_divergence_terminates_with_a_penalty_no_better_than_any_live_episode():
+@pytest.mark.parametrize("max_cycles", [50, 5000])
+def test_divergence_terminates_with_a_bounded_horizon_independent_penalty(max_cycles):
     f = make_formation("hexagon")
-    kwargs = dict(formation=f, init="perturbed", init_noise=0.05, dt=0.2, max_cycles=50, divergence_bound=2.0)
+    kwargs = dict(formation=f, init="perturbed", init_noise=0.05, dt=0.2, max_cycles=max_cycles, divergence_bound=2.0,
+                  trigger_cost=0.01, time_cost=1.0, divergence_penalty=5.0)
+    unit = float(np.mean(f.distances**2))
     env = parallel_env(**kwargs)
     env.reset(seed=0)
-    ret, steps, term = 0.0, 0, False
+    ret, steps, term, last = 0.0, 0, False, 0.0
     while env.agents:
         _, rew, terms, _, infos = env.step(dict.fromkeys(env.agents, 1))
         ret += rew["agent_0"]
+        last = rew["agent_0"]
         steps += 1
         term = terms["agent_0"]
     assert term and steps < 50 and infos["agent_0"]["max_normalized_error"] > 2.0
-    worst_live = -(1.0 * 2.0 * 0.2 + 0.01) * 50  # every step at the bound, everyone firing
-    assert ret == pytest.approx(worst_live, rel=1e-12)
+    # the last step: one step of time, everyone's trigger, and the lump penalty; nothing depends on max_cycles
+    assert last == pytest.approx(-(0.2 * unit + 0.01 + 5.0), rel=1e-12)
+    assert ret == pytest.approx(-(steps * 0.2 * unit + (steps - 1) * 0.01 + 5.0), rel=1e-12)
     assert np.all(np.isfinite(np.stack(list(env._observations().values()))))
+
+
+def test_reward_charges_events_and_time_outside_tolerance_only():
+    """The default reward's return is -(trigger_cost * events/n + time_cost * dimensionless time outside tolerance)."""
+    env = parallel_env(init="perturbed", max_cycles=400, trigger_cost=0.01, time_cost=0.25)
+    env.reset(seed=4)
+    ret, k, unconverged_steps = 0.0, 0, 0
+    while env.agents:
+        _, rew, _, _, infos = env.step({a: int((k + i) % 3 == 0) for i, a in enumerate(env.agents)})
+        ret += rew["agent_0"]
+        unconverged_steps += not infos["agent_0"]["converged"]
+        k += 1
+    m = infos["agent_0"]["episode_metrics"]
+    assert m["convergence_time"] is not None and 0 < unconverged_steps < 400
+    extra_events = sum(m["events_per_agent"]) - env.formation.n  # the t = 0 events are free
+    time_unit = np.mean(env.formation.distances**2)  # 4 for the double tetrahedron (d = 2)
+    assert time_unit == pytest.approx(4.0)
+    assert ret == pytest.approx(-(0.01 * extra_events / env.formation.n + 0.25 * unconverged_steps * 0.01 * time_unit),
+                                rel=1e-9)
 
 
 def test_terminate_on_convergence_and_metrics():
@@ -190,15 +214,17 @@ def test_terminate_on_convergence_and_metrics():
 
 
 def test_local_reward_differs_per_agent_and_team_reward_is_shared():
-    team = parallel_env(formation="pentagon", init="perturbed")
-    local = parallel_env(formation="pentagon", init="perturbed", reward_mode="local")
-    team.reset(seed=1)
-    local.reset(seed=1)
-    actions = {f"agent_{i}": i % 2 for i in range(5)}
-    _, rt, *_ = team.step(actions)
-    _, rl, *_ = local.step(actions)
-    assert len(set(rt.values())) == 1
-    assert len(set(rl.values())) > 1
+    for weight in (0.0, 1.0):  # per-agent events alone, and with the per-agent error term
+        team = parallel_env(formation="pentagon", init="perturbed", error_weight=weight)
+        local = parallel_env(formation="pentagon", init="perturbed", reward_mode="local", error_weight=weight)
+        team.reset(seed=1)
+        local.reset(seed=1)
+        actions = {f"agent_{i}": i % 2 for i in range(5)}
+        for _ in range(2):  # (the first step's triggers are free: everyone fired at t = 0)
+            _, rt, *_ = team.step(actions)
+            _, rl, *_ = local.step(actions)
+        assert len(set(rt.values())) == 1
+        assert len(set(rl.values())) > 1
 
 
 def test_reward_error_term_is_scale_free():
@@ -208,7 +234,7 @@ def test_reward_error_term_is_scale_free():
     p = small.target_positions + 0.1 * rng.standard_normal(small.target_positions.shape)
     r = []
     for f, init in [(small, p), (big, p * 10)]:
-        env = parallel_env(formation=f, init=init, dt=1e-7, trigger_cost=0.0)
+        env = parallel_env(formation=f, init=init, dt=1e-7, trigger_cost=0.0, time_cost=0.0, error_weight=1.0)
         env.reset(seed=0)
         _, rew, *_ = env.step(dict.fromkeys(env.agents, 0))
         r.append(rew["agent_0"])

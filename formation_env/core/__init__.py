@@ -41,5 +41,7 @@ from .events import (  # noqa: F401  (re-exported)
     make_trigger,
     modified,
     periodic,
+    threshold,
 )
+from .features import FEATURE_RANGES, INVARIANT_FEATURES, invariant_features  # noqa: F401
 from .simulator import SimulationResult, ZenoError, simulate  # noqa: F401
