@@ -8,15 +8,18 @@ from .policies import (  # noqa: F401  (re-exported)
     POLICY_NAMES,
     AlwaysTrigger,
     CentralizedEventTrigger,
+    DescentTrigger,
     DistributedEventTrigger,
     EventTriggerPolicy,
     ModifiedEventTrigger,
     NeverTrigger,
     PeriodicTrigger,
     Policy,
+    ThresholdTrigger,
     make_policy,
 )
 from . import policies
+from .learned import SHIPPED_MODEL, LearnedPolicy
 from .rollout import run_episode
 
-__all__ = [*policies.__all__, "run_episode"]
+__all__ = [*policies.__all__, "LearnedPolicy", "SHIPPED_MODEL", "run_episode"]

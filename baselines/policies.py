@@ -25,6 +25,8 @@ __all__ = [
     "EventTriggerPolicy",
     "DistributedEventTrigger",
     "ModifiedEventTrigger",
+    "ThresholdTrigger",
+    "DescentTrigger",
     "CentralizedEventTrigger",
     "PeriodicTrigger",
     "AlwaysTrigger",
@@ -39,13 +41,18 @@ class Policy(abc.ABC):
 
     name: str = "policy"
     needs_state: bool = False
+    needs_raw: bool = True
 
     def bind(self, env) -> "Policy":
         """Read what the policy needs to parse observations from an environment.
 
         Works with the parallel env, the Gymnasium view and the vector env
-        (anything with ``layout``, ``formation`` and ``config``).
+        (anything with ``layout``, ``formation`` and ``config``). The rules
+        read the raw observation (``observation="raw"``, the default).
         """
+        if self.needs_raw and env.config.observation != "raw":
+            raise ValueError(f"{type(self).__name__} reads raw observations; the env has "
+                             f"observation={env.config.observation!r}")
         self.layout = env.layout
         self.formation: Formation = env.formation
         self.dt = float(env.config.dt)
@@ -105,6 +112,29 @@ class ModifiedEventTrigger(EventTriggerPolicy):
 
     def __init__(self, gamma=0.8, a=0.6, v=1.0, theta=10.0):
         super().__init__(make_trigger("modified", gamma=gamma, a=a, v=v, theta=theta))
+
+
+class ThresholdTrigger(EventTriggerPolicy):
+    """``|delta_i| >= c |g_i|`` for any ``c > 0`` (the distributed rule past the paper's ``c < 1``; may diverge)."""
+
+    def __init__(self, c=0.6):
+        super().__init__(make_trigger("threshold", c=c))
+
+
+class DescentTrigger(Policy):
+    """Fire when the held input is no longer a descent direction: ``u_i . (-g_i) <= 0``.
+
+    Not from the paper: the simplest rule that never holds an input that
+    increases V locally. It reads the agent's own row only.
+    """
+
+    name = "descent"
+
+    def act(self, observations, state=None):
+        obs = self._check(observations)
+        held = self.layout.split(obs)["held_input"]
+        g = self.layout.gradient(obs)
+        return (np.einsum("...d,...d->...", held, -g) <= 0).astype(np.int64)
 
 
 class CentralizedEventTrigger(Policy):
@@ -177,6 +207,8 @@ _POLICIES = {
     "distributed": DistributedEventTrigger,
     "modified": ModifiedEventTrigger,
     "centralized": CentralizedEventTrigger,
+    "threshold": ThresholdTrigger,
+    "descent": DescentTrigger,
     "periodic": PeriodicTrigger,
     "always": AlwaysTrigger,
     "never": NeverTrigger,

@@ -9,6 +9,7 @@ Every rule is ``f = |delta|^2 - c |g|^2 - b exp(-theta t)`` with the staleness
 | centralized(gamma) | team: sums over agents, all fire | gamma^2 | 0 | 0 |
 | distributed(gamma, a) | each agent alone | gamma a (2 - a) | 0 | 0 |
 | modified(gamma, a, v, theta) | each agent alone | gamma a (2 - a) | 2 a v | theta |
+| threshold(c) | each agent alone | c^2 (any c > 0, no guarantee past the paper's bound) | 0 | 0 |
 
 The centralized rule is the paper's ``||delta|| >= gamma ||R^T e||`` squared
 (both sides are non-negative). Since ``f`` is linear in ``|delta|^2`` and
@@ -22,7 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["EventRule", "PeriodicRule", "centralized", "distributed", "modified", "periodic", "make_trigger",
+__all__ = ["EventRule", "PeriodicRule", "centralized", "distributed", "modified", "periodic", "threshold",
+           "make_trigger",
            "PAPER_PARAMETERS", "TRIGGER_NAMES"]
 
 #: The paper's Section V parameters, the default of each trigger.
@@ -31,6 +33,7 @@ PAPER_PARAMETERS = {
     "distributed": {"gamma": 0.8, "a": 0.6},
     "modified": {"gamma": 0.8, "a": 0.6, "v": 1.0, "theta": 10.0},
     "periodic": {"period": 0.01},  # not in the paper: the environment's default dt
+    "threshold": {"c": 0.6},  # not in the paper: c is free (the paper's rule is c^2 = gamma a (2 - a) < 1)
 }
 TRIGGER_NAMES = tuple(PAPER_PARAMETERS)
 
@@ -172,6 +175,16 @@ def modified(gamma: float = 0.8, a: float = 0.6, v: float = 1.0, theta: float = 
                      {"gamma": g.tolist(), "a": a_.tolist(), "v": v_.tolist(), "theta": th.tolist()})
 
 
+def threshold(c: float = 0.6) -> EventRule:
+    """``|delta_i| >= c |g_i|`` for any ``c > 0``: the distributed rule without the paper's bound ``c < 1``.
+
+    ``c^2 = gamma a (2 - a)`` is the paper's distributed trigger; past ``c = 1``
+    no proof covers it (it can diverge), which is why it is a baseline to sweep.
+    """
+    c_ = _param("c", c, 0.0, None)
+    return EventRule("threshold", False, c_**2, np.zeros(()), np.zeros(()), {"c": c_.tolist()})
+
+
 def periodic(period: float = 0.05) -> PeriodicRule:
     """Every agent updates every ``period`` seconds."""
     p = _param("period", period, 0.0, None)
@@ -180,7 +193,8 @@ def periodic(period: float = 0.05) -> PeriodicRule:
     return PeriodicRule(float(p))
 
 
-_BUILDERS = {"centralized": centralized, "distributed": distributed, "modified": modified, "periodic": periodic}
+_BUILDERS = {"centralized": centralized, "distributed": distributed, "modified": modified, "periodic": periodic,
+             "threshold": threshold}
 
 
 def make_trigger(name: str, **params) -> EventRule | PeriodicRule:

@@ -288,6 +288,26 @@ def _octahedron() -> Formation:
     return Formation.from_positions(target, edges, name="octahedron")
 
 
+def _icosahedron() -> Formation:
+    """The regular icosahedron, edge 2 (as the paper's scenario): 12 agents, 30 = 3n - 6 edges (Cauchy: rigid)."""
+    phi = (1 + np.sqrt(5.0)) / 2
+    pts = []
+    for a in (-1.0, 1.0):
+        for b in (-phi, phi):
+            pts += [(0.0, a, b), (a, b, 0.0), (b, 0.0, a)]
+    target = np.array(pts)
+    d = np.linalg.norm(target[:, None] - target[None], axis=-1)
+    edges = [(i, j) for i in range(12) for j in range(i + 1, 12) if abs(d[i, j] - 2.0) < 1e-9]
+    return Formation.from_positions(target, edges, name="icosahedron")
+
+
+def _triangle_strip(n: int = 10) -> Formation:
+    """A strip of n - 2 unit equilateral triangles in the plane (2n - 3 edges): a long, thin 2-D formation."""
+    pts = np.array([(k / 2, (k % 2) * np.sqrt(3) / 2) for k in range(n)])
+    edges = [(k, k + 1) for k in range(n - 1)] + [(k, k + 2) for k in range(n - 2)]
+    return Formation.from_positions(pts, edges, name="triangle_strip")
+
+
 #: Smallest desired distance of a random formation, relative to the unit spacing.
 _MIN_RANDOM_DISTANCE = 0.3
 
@@ -339,6 +359,8 @@ _LIBRARY = {
     "tetrahedron": _tetrahedron,
     "double_tetrahedron": _double_tetrahedron,
     "octahedron": _octahedron,
+    "icosahedron": _icosahedron,
+    "triangle_strip": _triangle_strip,
 }
 _RANDOM = {"random_2d": 2, "random_3d": 3}
 
@@ -361,14 +383,27 @@ def make_formation(name: str, *, n: int | None = None, seed: int = 0) -> Formati
     return _LIBRARY[name]()
 
 
+def _random_spec(text: str) -> Formation:
+    """``"random_3d:12"`` or ``"random_3d:12:7"`` (n, then the seed, default 0), named by the spec."""
+    kind, *rest = text.split(":")
+    if len(rest) > 2 or not all(r.strip().isdigit() for r in rest):
+        raise ValueError(f"bad formation spec {text!r}; expected {kind}:N or {kind}:N:SEED with integers")
+    n, seed = int(rest[0]), int(rest[1]) if len(rest) > 1 else 0
+    f = make_formation(kind, n=n, seed=seed)
+    object.__setattr__(f, "name", f"{kind}:{n}:{seed}")
+    return f
+
+
 def resolve_formation(spec) -> Formation:
-    """A :class:`Formation` from a Formation, a library name, or a JSON path."""
+    """A :class:`Formation` from a Formation, a library name, ``"random_2d:N[:SEED]"``, or a JSON path."""
     if isinstance(spec, Formation):
         return spec
     if isinstance(spec, (str, os.PathLike)):
         text = os.fspath(spec)
         if text in FORMATION_NAMES:
             return make_formation(text)
+        if text.split(":")[0] in _RANDOM and ":" in text:
+            return _random_spec(text)
         if text.endswith(".json") or os.path.exists(text):
             if not os.path.exists(text):
                 raise ValueError(f"formation file {text!r} does not exist")
