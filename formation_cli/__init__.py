@@ -20,6 +20,8 @@ COMMANDS = {
     "reproduce": "formation_cli.reproduce",
     "compare-sampled": "formation_cli.compare_sampled",
     "bench": "formation_cli.bench",
+    "train": "formation_cli.train",
+    "evaluate": "formation_cli.evaluate",
 }
 
 

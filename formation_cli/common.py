@@ -20,3 +20,32 @@ def load_formation(args):
     if args.n is not None:
         raise ValueError(f"--n applies only to random_2d / random_3d, not {args.formation!r}")
     return resolve_formation(args.formation)
+
+
+def add_dataclass_arguments(parser: argparse.ArgumentParser, cls) -> None:
+    """One flag per field of a dataclass (``--snake-case``), typed from its default, help from ``metadata``.
+
+    Tuples take one or more values; booleans take ``--flag`` / ``--no-flag``.
+    """
+    import dataclasses
+
+    for f in dataclasses.fields(cls):
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        help_ = f.metadata.get("help", "")
+        if isinstance(default, bool):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_)
+        elif isinstance(default, tuple):
+            kind = type(default[0]) if default else str
+            parser.add_argument(flag, nargs="+", type=kind, default=default, dest=f.name,
+                                help=f"{help_} (default: {' '.join(map(str, default))})")
+        else:
+            parser.add_argument(flag, type=type(default), default=default, dest=f.name,
+                                help=f"{help_} (default: {default})")
+
+
+def dataclass_from_args(cls, args: argparse.Namespace):
+    """The dataclass ``cls`` built from the parsed flags of :func:`add_dataclass_arguments`."""
+    import dataclasses
+
+    return cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(cls)})

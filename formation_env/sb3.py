@@ -25,10 +25,10 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from .vector import FormationVecEnv
 
-__all__ = ["SB3FormationVecEnv", "SETTABLE"]
+__all__ = ["SB3FormationVecEnv", "SB3ConcatVecEnv", "SETTABLE"]
 
 #: Arguments that may change between episodes (the rest fix array shapes or the start).
-SETTABLE = ("trigger_cost", "error_weight", "reward_mode", "max_cycles", "convergence_tol",
+SETTABLE = ("trigger_cost", "time_cost", "divergence_penalty", "error_weight", "reward_mode", "max_cycles", "convergence_tol",
             "terminate_on_convergence", "divergence_bound")
 
 
@@ -124,3 +124,84 @@ class SB3FormationVecEnv(VecEnv):
     def render(self, mode: str | None = None):
         """Copy 0 as an RGB array."""
         return self.venv.render()
+
+
+class SB3ConcatVecEnv(VecEnv):
+    """Several :class:`SB3FormationVecEnv` side by side as one SB3 ``VecEnv`` (e.g. one per formation).
+
+    The parts must share one observation space (``observation="invariant"``
+    makes it the same for every formation) and action space. Slots are the
+    parts' slots in order; ``seed(s)`` seeds part k's copies from
+    ``s + (copies of the parts before k)``, so no two copies share a seed.
+    ``get_attr`` / ``env_method`` answer per slot from the slot's own part;
+    ``set_attr`` applies to every part.
+    """
+
+    def __init__(self, parts: list[SB3FormationVecEnv]):
+        parts = list(parts)
+        if not parts:
+            raise ValueError("SB3ConcatVecEnv needs at least one part")
+        first = parts[0]
+        for p in parts[1:]:
+            if p.observation_space != first.observation_space or p.action_space != first.action_space:
+                raise ValueError(
+                    f"all parts must share one observation and action space; got {first.observation_space} and "
+                    f"{p.observation_space} (use observation='invariant' to mix formations)"
+                )
+        self.parts = parts
+        self._bounds = np.cumsum([0] + [p.num_envs for p in parts])
+        self.render_mode = first.render_mode
+        super().__init__(int(self._bounds[-1]), first.observation_space, first.action_space)
+        self._actions = None
+
+    def _part_slots(self, indices):
+        """``(part, local slot)`` of each requested slot."""
+        for slot in self._get_indices(indices):
+            k = int(np.searchsorted(self._bounds, slot, side="right") - 1)
+            yield self.parts[k], slot - int(self._bounds[k])
+
+    def reset(self):
+        obs = [p.reset() for p in self.parts]
+        self.reset_infos = [info for p in self.parts for info in p.reset_infos]
+        return np.concatenate(obs)
+
+    def seed(self, seed: int | None = None):
+        out, offset = [], 0
+        for p in self.parts:
+            out += p.seed(None if seed is None else seed + offset)
+            offset += p.copies
+        return out
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions)
+
+    def step_wait(self):
+        obs, rewards, dones, infos = [], [], [], []
+        for k, p in enumerate(self.parts):
+            p.step_async(self._actions[self._bounds[k]:self._bounds[k + 1]])
+            o, r, d, i = p.step_wait()
+            obs.append(o), rewards.append(r), dones.append(d), infos.extend(i)
+        return np.concatenate(obs), np.concatenate(rewards), np.concatenate(dones), infos
+
+    def close(self) -> None:
+        for p in self.parts:
+            p.close()
+
+    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+        return [p.get_attr(attr_name, [local])[0] for p, local in self._part_slots(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        if len(set(self._get_indices(indices))) != self.num_envs:
+            raise ValueError("set_attr applies to every slot (indices=None)")
+        for p in self.parts:
+            p.set_attr(attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
+        return [p.env_method(method_name, *method_args, indices=[local], **method_kwargs)[0]
+                for p, local in self._part_slots(indices)]
+
+    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+        return [False for _ in self._get_indices(indices)]
+
+    def get_images(self):
+        return [img for p in self.parts for img in p.get_images()]

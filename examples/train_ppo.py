@@ -1,0 +1,53 @@
+"""Train a trigger policy with PPO and compare it with the paper's distributed trigger.
+
+One readable flow on the public API (``formation-env train`` / ``evaluate``
+wrap the same steps with more options)::
+
+    python examples/train_ppo.py --timesteps 3000000 --out runs/example
+
+Needs the ``train`` extra. At 3 M timesteps (under 2 minutes on 2 cores) the
+policy converges on every held-out start with fewer events than the paper's.
+"""
+
+import argparse
+
+import torch
+from stable_baselines3 import PPO
+
+from baselines import DistributedEventTrigger, LearnedPolicy
+from baselines.evaluate import EVAL_SEED, run_batch, summarize
+from baselines.train import save_run
+from formation_env.sb3 import SB3FormationVecEnv
+
+parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+parser.add_argument("--timesteps", type=int, default=3_000_000)
+parser.add_argument("--out", default="runs/example")
+cli = parser.parse_args()
+
+# 1. The environment for learning: invariant observations (one size for every formation),
+#    a fresh perturbed start per episode, the episode ends at convergence, so the return is
+#    -(trigger_cost * events per agent + time_cost * 4 * seconds to converge) (4 = mean d_k^2).
+env_kwargs = dict(formation="double_tetrahedron", observation="invariant", init="perturbed", local_frames=True,
+                  terminate_on_convergence=True, max_cycles=500, trigger_cost=0.01, time_cost=0.25)
+venv = SB3FormationVecEnv(16, **env_kwargs)  # 16 copies x 5 agents = 80 slots of one shared policy
+
+# 2. PPO, one torch thread (several times faster than two on a 2-core machine).
+torch.set_num_threads(1)
+model = PPO("MlpPolicy", venv, n_steps=128, batch_size=2048, n_epochs=5, gamma=0.995, seed=0, device="cpu",
+            policy_kwargs=dict(net_arch=[64, 64]))
+model.learn(cli.timesteps)
+run = save_run(model, cli.out, [env_kwargs], hidden=(64, 64))  # model.zip, policy.npz, config.json
+
+# 3. Evaluate on held-out perturbed starts by DESIGN.md's protocol: no termination at
+#    convergence, the same seeds for both policies, seeds disjoint from training.
+seeds = range(EVAL_SEED, EVAL_SEED + 50)
+eval_kwargs = dict(init="perturbed", local_frames=True, max_cycles=800)
+paper = run_batch(DistributedEventTrigger(), seeds, **eval_kwargs)
+learned = run_batch(LearnedPolicy(cli.out), seeds, **eval_kwargs)
+for name, episodes in (("paper", paper), ("learned", learned)):
+    s = summarize(episodes, reference=paper)
+    ev, ct, ratio = s["events_to_convergence"]["mean"], s["convergence_time"]["mean"], \
+        s["ratio_events_to_convergence"]["mean"]
+    print(f"{name:8s} converged {s['converged_fraction']:.0%}   events to convergence per agent "
+          f"{'-' if ev is None else f'{ev:.1f}'}   convergence time {'-' if ct is None else f'{ct:.3f}'} s   "
+          f"events / paper {'-' if ratio is None else f'{ratio:.3f}'}")

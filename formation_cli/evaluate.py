@@ -1,0 +1,196 @@
+"""``formation-env evaluate``: learned policies against the paper's triggers, by DESIGN.md's protocol."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import sys
+from pathlib import Path
+
+HELP = "compare trigger policies (learned and hand-designed) on events to convergence and convergence time"
+
+#: Sweeps drawn on the Pareto plot (``--plot``): the paper's gamma (a = 0.6), the threshold c, the period.
+GAMMA_SWEEP = (0.05, 0.2, 0.4, 0.6, 0.8, 0.95, 0.999)
+C_SWEEP = (0.3, 0.6, 0.9, 1.1, 1.3, 1.5, 1.7)
+PERIOD_SWEEP = (0.01, 0.02, 0.03, 0.04, 0.06)
+#: Starts of the exact simulator's reference front (each a full exact run per gamma).
+EXACT_EPISODES = 20
+
+
+def add_arguments(p) -> None:
+    from baselines.evaluate import DEFAULT_POLICIES, EVAL_SEED
+
+    p.add_argument("--policy", action="append", dest="policies", metavar="SPEC",
+                   help="repeatable: paper, modified, centralized, distributed:GAMMA, threshold:C, descent, "
+                        "periodic:PERIOD, always, never, learned (the shipped model), learned:PATH "
+                        f"(default: {' '.join(DEFAULT_POLICIES)})")
+    p.add_argument("--formation", action="append", dest="formations", metavar="NAME",
+                   help="repeatable: library name, random_3d:N[:SEED] or JSON (default: double_tetrahedron)")
+    p.add_argument("--init", choices=["formation", "perturbed"], default="perturbed")
+    p.add_argument("--init-noise", type=float, default=0.3, help="perturbation, fraction of the mean desired distance")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=EVAL_SEED, help="first evaluation seed (disjoint from training)")
+    p.add_argument("--dt", type=float, default=0.01)
+    p.add_argument("--max-cycles", type=int, default=None,
+                   help="horizon in steps (default: 32 units of dimensionless time t * mean(d_k^2), 8 s on the "
+                        "paper's double tetrahedron)")
+    p.add_argument("--json", metavar="FILE", help="write the results as JSON ('-' for stdout)")
+    p.add_argument("--csv", metavar="FILE", help="write one CSV row per policy and formation ('-' for stdout)")
+    p.add_argument("--markdown", metavar="FILE", help="write the results table as markdown ('-' for stdout)")
+    p.add_argument("--plot", metavar="DIR", help="write the Pareto plot and one episode per learned policy")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+
+
+def run(args) -> int:
+    from baselines.evaluate import DEFAULT_POLICIES, EvalArgs, evaluate
+
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
+    ev = EvalArgs(policies=tuple(args.policies or DEFAULT_POLICIES),
+                  formations=tuple(args.formations or ("double_tetrahedron",)), init=args.init,
+                  init_noise=args.init_noise, episodes=args.episodes, seed=args.seed, dt=args.dt,
+                  max_cycles=args.max_cycles)
+    say = (lambda text: None) if args.quiet else (lambda text: print(f"evaluate: {text}", file=sys.stderr, flush=True))
+    report = evaluate(ev, progress=say)
+    if args.plot:
+        report["plots"] = [str(p) for p in _plots(ev, report, Path(args.plot), say)]
+    md = markdown(report)
+    wrote = False
+    for target, text in ((args.json, json.dumps(report, indent=2) + "\n"), (args.csv, to_csv(report)),
+                         (args.markdown, md)):
+        if target:
+            wrote = True
+            if target == "-":
+                sys.stdout.write(text)
+            else:
+                Path(target).write_text(text)
+                say(f"wrote {target}")
+    if not wrote:
+        sys.stdout.write(md)
+    return 0
+
+
+def _fmt(stat, digits=2) -> str:
+    if stat is None or stat["mean"] is None:
+        return "-"
+    ci = stat["ci95"]
+    return f"{stat['mean']:.{digits}f}" + ("" if ci is None else f" ± {ci:.{digits}f}")
+
+
+def markdown(report: dict) -> str:
+    p = report["protocol"]
+    out = [f"{p['episodes']} episodes per row (seeds {p['seeds'][0]}–{p['seeds'][1]}), init `{p['init']}` "
+           f"(noise {p['init_noise']}), dt = {p['dt']} s (sampled: no inter-event time below dt), horizon "
+           f"{_horizon(report)}, no termination at convergence. Events per agent (t = 0 included); "
+           f"± is a {p['ci']}; ratios are per-seed against `{p['reference']}` (the paper's distributed trigger).", "",
+           "| formation | policy | converged | stays converged | diverged | events to convergence | convergence "
+           "time (s) | events / paper | time / paper | events over horizon | min inter-event (s) |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in report["results"]:
+        gap = r["min_inter_event_time"]
+        out.append(f"| {r['formation']} | {r['policy']} | {r['converged_fraction']:.0%} | "
+                   f"{r['stays_converged_fraction']:.0%} | {r['diverged_fraction']:.0%} | "
+                   f"{_fmt(r['events_to_convergence'], 1)} | {_fmt(r['convergence_time'], 3)} | "
+                   f"{_fmt(r['ratio_events_to_convergence'], 3)} | {_fmt(r['ratio_convergence_time'], 3)} | "
+                   f"{_fmt(r['events_per_agent'], 1)} | {'-' if gap is None else f'{gap:.2g}'} |")
+    return "\n".join(out) + "\n"
+
+
+def _horizon(report: dict) -> str:
+    by_formation = {r["formation"]: r["horizon_s"] for r in report["results"]}
+    return ", ".join(f"{h:g} s ({name})" for name, h in by_formation.items())
+
+
+def to_csv(report: dict) -> str:
+    buf = io.StringIO()
+    rows = []
+    for r in report["results"]:
+        row = {}
+        for k, v in r.items():
+            if isinstance(v, dict):
+                row[f"{k}_mean"], row[f"{k}_ci95"] = v["mean"], v["ci95"]
+            else:
+                row[k] = v
+        rows.append(row)
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
+    return buf.getvalue()
+
+
+def _plots(ev, report: dict, out: Path, say) -> list[Path]:
+    """Per formation: the Pareto plot (sweeps, exact gamma-front, the report's policies) and learned episodes."""
+    import numpy as np
+
+    from baselines.evaluate import REFERENCE, env_kwargs_for, policy_from_spec, run_batch, summarize
+    from baselines.plots import plot_episode, plot_pareto, record_episode
+    from formation_env.core import resolve_formation, simulate
+    from formation_env.vector import FormationVecEnv
+
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = list(range(ev.seed, ev.seed + ev.episodes))
+    written = []
+    for spec_f in ev.formations:
+        f = resolve_formation(spec_f)
+        kwargs = env_kwargs_for(ev, f)
+        ref = run_batch(policy_from_spec(REFERENCE), seeds, **kwargs)
+        fronts = {}
+        for kind, name, values in (("gamma", "distributed", GAMMA_SWEEP), ("c", "threshold", C_SWEEP),
+                                   ("period", "periodic", PERIOD_SWEEP)):
+            rows = []
+            for v in values:
+                say(f"{f.name}: {name}:{v:g} (Pareto sweep)")
+                s = summarize(run_batch(policy_from_spec(f"{name}:{v}"), seeds, **kwargs), ref)
+                rows.append({"param": v, **s})
+                if kind == "c" and s["diverged_fraction"] > 0.5:
+                    break  # the c-front ends where it diverges
+            fronts[kind] = rows
+        # The exact simulator's gamma-front from the first starts (continuous time: no dt floor).
+        env = FormationVecEnv(min(EXACT_EPISODES, len(seeds)), **kwargs)
+        env.reset(seed=seeds[:EXACT_EPISODES])
+        starts = env.positions
+        rows = []
+        for g in GAMMA_SWEEP:
+            say(f"{f.name}: exact simulator, gamma {g:g}")
+            ms = [simulate(f, "distributed", ev.dt * kwargs["max_cycles"], p0=p0, gamma=g).metrics for p0 in starts]
+            conv = [m for m in ms if m["convergence_time"] is not None]
+            rows.append({"param": g, "converged_fraction": len(conv) / len(ms),
+                         "events_to_convergence": {"mean": float(np.mean([np.mean(m["events_to_convergence"])
+                                                                          for m in conv])) if conv else None,
+                                                   "ci95": None},
+                         "convergence_time": {"mean": float(np.mean([m["convergence_time"] for m in conv]))
+                                              if conv else None, "ci95": None}})
+        fronts["exact_gamma"] = rows
+        points = [r for r in report["results"] if r["formation"] == f.name]
+        report.setdefault("fronts", {})[f.name] = fronts
+        report.setdefault("dominated_by", {})
+        for r in points:
+            if r["policy"].startswith("learned"):
+                report["dominated_by"][f"{f.name}/{r['policy']}"] = dominating(r, fronts, points)
+        title = (f"{f.name}: {ev.episodes} {ev.init} starts (noise {ev.init_noise}), sampled at dt = {ev.dt} s; "
+                 f"exact front: first {len(starts)} starts, continuous time")
+        written.append(plot_pareto({k: fronts[k] for k in ("exact_gamma", "gamma", "c", "period")}, points,
+                                   out / f"pareto_{_slug(f.name)}.png", title))
+        for r in points:
+            if r["policy"].startswith("learned"):
+                ep = record_episode(policy_from_spec(r["policy"]), seeds[0], **kwargs)
+                written.append(plot_episode(ep, out / f"episode_{_slug(f.name)}_{_slug(r['policy'])}.png"))
+    return written
+
+
+def dominating(point: dict, fronts: dict, others: list[dict]) -> list[str]:
+    """Sampled sweep points and other policies that converge every time with fewer events *and* less time."""
+    out = []
+    mine_e, mine_t = point["events_to_convergence"]["mean"], point["convergence_time"]["mean"]
+    cands = [(f"{k}={r['param']:g}", r) for k, rows in fronts.items() if k != "exact_gamma" for r in rows]
+    cands += [(r["policy"], r) for r in others if r is not point]
+    for label, r in cands:
+        e, t = r["events_to_convergence"]["mean"], r["convergence_time"]["mean"]
+        if r["converged_fraction"] == 1 and e is not None and e < mine_e and t < mine_t:
+            out.append(label)
+    return out
+
+
+def _slug(text: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in text).strip("_")

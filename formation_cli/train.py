@@ -1,0 +1,27 @@
+"""``formation-env train``: PPO (Stable-Baselines3) on the invariant observation, one policy for all agents."""
+
+from __future__ import annotations
+
+HELP = "train a shared trigger policy with PPO (needs the train extra); writes a run folder"
+
+
+def add_arguments(p) -> None:
+    from baselines.train import TrainArgs
+
+    from .common import add_dataclass_arguments
+
+    add_dataclass_arguments(p, TrainArgs)
+
+
+def run(args) -> int:
+    try:
+        import stable_baselines3  # noqa: F401
+    except ImportError:
+        raise ValueError("training needs Stable-Baselines3: pip install -e '.[train]' "
+                         "(the CPU build of torch first: pip install torch==2.13.0)") from None
+    from baselines.train import TrainArgs, train
+
+    from .common import dataclass_from_args
+
+    train(dataclass_from_args(TrainArgs, args))
+    return 0

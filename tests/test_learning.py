@@ -1,0 +1,299 @@
+"""Learning to trigger: the new baselines, LearnedPolicy, training and evaluation."""
+
+import json
+import runpy
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from baselines import (
+    SHIPPED_MODEL,
+    AlwaysTrigger,
+    DescentTrigger,
+    DistributedEventTrigger,
+    LearnedPolicy,
+    ThresholdTrigger,
+)
+from baselines.evaluate import EvalArgs, evaluate, policy_from_spec, run_batch, summarize
+from formation_env import parallel_env
+from formation_env.core import INVARIANT_FEATURES
+from formation_cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _obs_after(env, steps, seed=0):
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    for _ in range(steps):
+        obs, *_ = env.step({a: int(rng.random() < 0.5) for a in env.agents})
+        assert env.agents, "the episode ended early"
+    return np.stack([obs[a] for a in env.possible_agents])
+
+
+def _random_run_folder(path: Path, seed=0, hidden=(16, 16)) -> Path:
+    """A run folder with random actor weights (what LearnedPolicy reads; no training needed)."""
+    rng = np.random.default_rng(seed)
+    sizes = [len(INVARIANT_FEATURES), *hidden, 2]
+    weights = {}
+    for k in range(len(sizes) - 1):
+        weights[f"W{k}"] = rng.normal(size=(sizes[k + 1], sizes[k]))
+        weights[f"b{k}"] = rng.normal(size=sizes[k + 1])
+    path.mkdir(parents=True, exist_ok=True)
+    np.savez(path / "policy.npz", **weights)
+    (path / "config.json").write_text(json.dumps({"features": list(INVARIANT_FEATURES)}))
+    return path
+
+
+@pytest.fixture(scope="module")
+def random_policy_dir(tmp_path_factory):
+    return _random_run_folder(tmp_path_factory.mktemp("random_policy"))
+
+
+def test_threshold_rule_is_the_paper_rule_at_the_same_constant():
+    env = parallel_env(local_frames=True, init="perturbed")
+    gamma, a = 0.8, 0.6
+    paper = DistributedEventTrigger(gamma, a).bind(env)
+    thresh = ThresholdTrigger(np.sqrt(gamma * a * (2 - a))).bind(env)
+    for seed in range(10):
+        obs = _obs_after(env, 5 + seed, seed)
+        np.testing.assert_array_equal(paper.act(obs), thresh.act(obs))
+    with pytest.raises(ValueError, match="c must be greater than 0.0, got -1"):
+        ThresholdTrigger(-1)
+
+
+def test_descent_rule_fires_exactly_when_the_held_input_stops_descending():
+    env = parallel_env(local_frames=True, init="perturbed")
+    policy = DescentTrigger().bind(env)
+    fired = checked = 0
+    for seed in range(10):
+        obs, _ = env.reset(seed=seed)
+        for _ in range(60):  # hold: the inputs go stale until some stop descending
+            o = np.stack([obs[a] for a in env.possible_agents])
+            held = env.layout.split(o.astype(np.float64))["held_input"]
+            expect = (held * -env.layout.gradient(o)).sum(-1) <= 0
+            np.testing.assert_array_equal(policy.act(o), expect)
+            fired, checked = fired + expect.sum(), checked + expect.size
+            obs, *_ = env.step(dict.fromkeys(env.agents, 0))
+            if not env.agents:
+                break
+    assert 0 < fired < checked  # both branches exercised
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), agent=st.integers(0, 4), which=st.sampled_from(["threshold", "descent", "learned"]))
+def test_new_local_policies_read_only_their_own_row(seed, agent, which, random_policy_dir):
+    """Permute or corrupt the other rows: the agent's action does not change."""
+    policy = {"threshold": ThresholdTrigger(1.2), "descent": DescentTrigger(),
+              "learned": LearnedPolicy(random_policy_dir)}[which]
+    env = parallel_env(local_frames=True, init="perturbed")
+    policy.bind(env)
+    obs = _obs_after(env, 7, seed)
+    base = policy.act(obs)
+    rng = np.random.default_rng(seed)
+    scrambled = rng.standard_normal(obs.shape).astype(np.float32) * 5
+    scrambled[agent] = obs[agent]
+    assert policy.act(scrambled)[agent] == base[agent]
+    perm = rng.permutation(len(obs))
+    np.testing.assert_array_equal(policy.act(obs[perm]), base[perm])
+
+
+def test_shipped_policy_reads_only_its_own_row_and_acts_the_same_on_raw_and_invariant_observations():
+    policy = LearnedPolicy()
+    kw = dict(init="perturbed", local_frames=True)
+    raw, inv = parallel_env(**kw), parallel_env(observation="invariant", **kw)
+    p_raw, p_inv = LearnedPolicy().bind(raw), policy.bind(inv)
+    o_raw, _ = raw.reset(seed=3)
+    o_inv, _ = inv.reset(seed=3)
+    for _ in range(150):
+        a_raw = p_raw.act(np.stack(list(o_raw.values())))
+        a_inv = p_inv.act(np.stack(list(o_inv.values())))
+        np.testing.assert_array_equal(a_raw, a_inv)
+        o_raw, *_ = raw.step(dict(zip(raw.agents, a_raw.tolist())))
+        o_inv, *_ = inv.step(dict(zip(inv.agents, a_inv.tolist())))
+    with pytest.raises(ValueError, match="is not a run folder: config.json is missing"):
+        LearnedPolicy(ROOT)
+
+
+def test_paper_rules_refuse_invariant_observations():
+    with pytest.raises(ValueError, match="reads raw observations"):
+        DistributedEventTrigger().bind(parallel_env(observation="invariant"))
+
+
+@pytest.mark.parametrize("spec,cls,param", [
+    ("paper", DistributedEventTrigger, None), ("distributed:0.5", DistributedEventTrigger, 0.5),
+    ("threshold:1.3", ThresholdTrigger, 1.3), ("descent", DescentTrigger, None), ("always", AlwaysTrigger, None),
+])
+def test_policy_specs(spec, cls, param):
+    p = policy_from_spec(spec)
+    assert isinstance(p, cls) and p.name == spec
+    if param is not None:
+        assert p.rule.params.get("gamma", p.rule.params.get("c")) == param
+
+
+@pytest.mark.parametrize("spec,match", [("paper:3", "takes no parameter"), ("descent:2", "takes no parameter"),
+                                        ("threshold:x", "is not a number"), ("bogus", "unknown policy")])
+def test_bad_policy_specs(spec, match):
+    with pytest.raises(ValueError, match=match):
+        policy_from_spec(spec)
+
+
+def test_summary_intervals_and_paired_ratios_are_computed():
+    kw = dict(init="perturbed", max_cycles=400, local_frames=True)
+    seeds = range(50, 62)
+    ref = run_batch(policy_from_spec("paper"), seeds, **kw)
+    desc = run_batch(policy_from_spec("descent"), seeds, **kw)
+    s_ref, s_desc = summarize(ref, ref), summarize(desc, ref)
+    assert s_ref["ratio_events_to_convergence"] == {"mean": 1.0, "ci95": 0.0, "n": 12}
+    for s in (s_ref, s_desc):
+        assert s["events_to_convergence"]["ci95"] > 0 and s["convergence_time"]["ci95"] > 0
+    assert s_desc["ratio_events_to_convergence"]["ci95"] > 0
+    assert s_desc["events_to_convergence"]["mean"] != s_ref["events_to_convergence"]["mean"]
+    # the batch runner's episodes are the parallel env's, seed for seed
+    from baselines import run_episode
+
+    single = run_episode(policy_from_spec("descent"), seed=53, **kw)
+    assert single["events_per_agent"] == desc[3]["events_per_agent"]
+    assert single["return"] == pytest.approx(desc[3]["return"], rel=1e-12)
+
+
+def test_evaluate_json_has_every_metric_for_every_policy(capsys):
+    policies = ["learned", "paper", "descent", "threshold:1.2", "periodic:0.03", "centralized", "modified"]
+    args = ["evaluate", "--episodes", "6", "--max-cycles", "500", "--json", "-", "--quiet"]
+    for p in policies:
+        args += ["--policy", p]
+    assert main(args) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert [r["policy"] for r in report["results"]] == policies
+    keys = {"converged_fraction", "diverged_fraction", "stays_converged_fraction", "events_to_convergence",
+            "convergence_time", "events_per_agent", "return", "control_effort", "min_inter_event_time",
+            "ratio_events_to_convergence", "ratio_convergence_time"}
+    for r in report["results"]:
+        assert keys <= set(r), r["policy"]
+        for k in ("events_to_convergence", "convergence_time", "return", "control_effort"):
+            assert r[k]["mean"] is not None and r[k]["ci95"] is not None, (r["policy"], k)
+    cis = {r["policy"]: r["convergence_time"]["ci95"] for r in report["results"]}
+    assert len(set(cis.values())) > 1 and all(v > 0 for v in cis.values())
+    assert report["protocol"]["seeds"][0] >= 1_000_000
+
+
+def test_evaluate_markdown_csv_and_plot(tmp_path, capsys):
+    md, csv_, plots = tmp_path / "r.md", tmp_path / "r.csv", tmp_path / "plots"
+    assert main(["evaluate", "--policy", "learned", "--policy", "descent", "--formation", "triangle", "--episodes",
+                 "4", "--max-cycles", "300", "--markdown", str(md), "--csv", str(csv_), "--plot", str(plots),
+                 "--quiet"]) == 0
+    assert "| triangle | learned |" in md.read_text()
+    assert csv_.read_text().splitlines()[0].startswith("policy,formation,horizon_s,episodes")
+    import matplotlib.image
+
+    for name in ("pareto_triangle.png", "episode_triangle_learned.png"):
+        img = matplotlib.image.imread(plots / name)
+        assert img.shape[0] > 300 and img.std() > 0.01  # drawn, not blank
+
+
+def test_evaluate_default_horizon_lets_the_paper_converge():
+    from baselines.evaluate import horizon_steps
+
+    assert horizon_steps(EvalArgs(), "double_tetrahedron") == 800  # 8 s: the paper's slowest start needs ~2.9 s
+    assert horizon_steps(EvalArgs(), "hexagon") == 1800  # mean d_k^2 = 1.78 (unit sides): a slower shape, longer
+    assert horizon_steps(EvalArgs(max_cycles=50), "hexagon") == 50
+
+
+# ----------------------------------------------------------------- training
+sb3 = pytest.importorskip("stable_baselines3")
+
+
+def _tiny_args(out, **kw):
+    from baselines.train import TrainArgs
+
+    base = dict(timesteps=6000, copies=4, n_steps=64, batch_size=640, n_epochs=2, net_arch=(16, 16), out=str(out),
+                progress=False, verbose=0)
+    base.update(kw)
+    return TrainArgs(**base)
+
+
+def test_training_is_reproducible_and_writes_a_run_folder_evaluate_accepts(tmp_path, capsys):
+    from baselines.train import train
+
+    a = train(_tiny_args(tmp_path / "a", formations=("double_tetrahedron", "hexagon")))
+    b = train(_tiny_args(tmp_path / "b", formations=("double_tetrahedron", "hexagon")))
+    for name in ("model.zip", "policy.npz", "config.json", "progress.csv"):
+        assert (a / name).is_file(), name
+    wa, wb = np.load(a / "policy.npz"), np.load(b / "policy.npz")
+    assert sorted(wa.files) == sorted(wb.files)
+    for k in wa.files:
+        np.testing.assert_array_equal(wa[k], wb[k])
+    c = train(_tiny_args(tmp_path / "c", formations=("double_tetrahedron", "hexagon"), seed=1))
+    assert not np.array_equal(np.load(c / "policy.npz")["W0"], wa["W0"])
+    cfg = json.loads((a / "config.json").read_text())
+    assert cfg["features"] == list(INVARIANT_FEATURES) and cfg["env_kwargs"][1]["formation"] == "hexagon"
+    assert cfg["normalization"] is None and cfg["training_seeds"]["last"] < 1_000_000
+    header = (a / "progress.csv").read_text().splitlines()[0].split(",")
+    assert {"trigger/events_to_convergence", "trigger/convergence_time", "trigger/converged_fraction",
+            "trigger/diverged_fraction"} <= set(header)
+    assert main(["evaluate", "--policy", f"learned:{a}", "--episodes", "3", "--max-cycles", "300", "--json", "-",
+                 "--quiet"]) == 0
+    assert json.loads(capsys.readouterr().out)["results"][0]["policy"] == f"learned:{a}"
+
+
+def test_numpy_actor_equals_sb3_deterministic_predict(tmp_path):
+    from stable_baselines3 import PPO
+
+    from baselines.train import train
+
+    run = train(_tiny_args(tmp_path / "r"))
+    model = PPO.load(run / "model.zip", device="cpu")
+    env = parallel_env(observation="invariant", init="perturbed", local_frames=True)
+    policy = LearnedPolicy(run).bind(env)
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(env.observation_space("agent_0").low, env.observation_space("agent_0").high,
+                      size=(500, len(INVARIANT_FEATURES))).astype(np.float32)
+    sb3_actions, _ = model.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(policy.logits(obs.astype(np.float64)).argmax(-1), sb3_actions)
+
+
+def test_training_learns_to_trigger_less_than_it_started(tmp_path):
+    """Something is learned: at initialisation the policy mostly fails to converge; after a short run (about
+    20 s) it converges every time, with fewer events to convergence than the paper's trigger. (Shorter runs pass through a phase
+    that fires too rarely to converge; 600k timesteps are past it.)"""
+    from stable_baselines3 import PPO
+
+    from baselines.train import export_actor, train
+    from formation_env.sb3 import SB3FormationVecEnv
+
+    args = _tiny_args(tmp_path / "t", timesteps=600_000, copies=16, n_steps=128, batch_size=2048, n_epochs=5,
+                      net_arch=(64, 64))
+    run = train(args)
+    untrained = PPO("MlpPolicy", SB3FormationVecEnv(2, observation="invariant"), seed=0,
+                    policy_kwargs=dict(net_arch=[64, 64]), device="cpu")
+    u = tmp_path / "u"
+    u.mkdir()
+    np.savez(u / "policy.npz", **export_actor(untrained))
+    (u / "config.json").write_text(json.dumps({"features": list(INVARIANT_FEATURES)}))
+    kw = dict(init="perturbed", max_cycles=600, local_frames=True)
+    seeds = range(2_000_000, 2_000_020)
+    before = summarize(run_batch(LearnedPolicy(u), seeds, **kw))
+    after = summarize(run_batch(LearnedPolicy(run), seeds, **kw))
+    paper = summarize(run_batch(DistributedEventTrigger(), seeds, **kw))
+    assert before["converged_fraction"] < 0.5  # at initialisation it mostly fails
+    assert after["converged_fraction"] == 1.0
+    assert after["events_to_convergence"]["mean"] < paper["events_to_convergence"]["mean"]
+
+
+def test_example_script_trains_on_a_tiny_budget(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(sys, "argv", ["train_ppo.py", "--timesteps", "4000", "--out", str(tmp_path / "ex")])
+    runpy.run_path(str(ROOT / "examples" / "train_ppo.py"), run_name="__main__")
+    out = capsys.readouterr().out
+    assert "events to convergence" in out and (tmp_path / "ex" / "policy.npz").is_file()
+
+
+def test_shipped_model_is_small_and_documented():
+    files = list(SHIPPED_MODEL.iterdir())
+    assert sum(f.stat().st_size for f in files) < 1_000_000
+    cfg = json.loads((SHIPPED_MODEL / "config.json").read_text())
+    assert cfg["wall_time_s"] <= 600 and cfg["features"] == list(INVARIANT_FEATURES)
+    assert cfg["training_seeds"]["last"] < 1_000_000  # disjoint from the evaluation seeds
