@@ -20,7 +20,7 @@ from formation_env.vector import FormationVecEnv
 
 from .policies import Policy, make_policy
 
-__all__ = ["EvalArgs", "run_batch", "summarize", "evaluate", "policy_from_spec", "horizon_steps", "env_kwargs_for",
+__all__ = ["EvalArgs", "run_batch", "summarize", "evaluate", "check_disjoint_seeds", "policy_from_spec", "horizon_steps", "env_kwargs_for",
            "mean_ci", "EVAL_SEED", "REFERENCE", "DEFAULT_POLICIES", "HORIZON_UNITS"]
 
 #: First evaluation seed. Training seeds are ``seed + k`` for a few hundred k
@@ -28,9 +28,10 @@ __all__ = ["EvalArgs", "run_batch", "summarize", "evaluate", "policy_from_spec",
 EVAL_SEED = 1_000_000
 #: The policy every ratio is taken against: the paper's distributed trigger at its defaults.
 REFERENCE = "paper"
-#: Default horizon in dimensionless time ``t * mean_k d_k^2``: 8 s on the double
-#: tetrahedron (d = 2), where the paper's trigger needs at most about 2.9 s.
-HORIZON_UNITS = 32.0
+#: Default horizon in dimensionless time ``t * mean_k d_k^2``: 12 s on the double
+#: tetrahedron (d = 2), where the paper's trigger needs at most about 2.9 s and
+#: the descent rule's slowest of the default 100 starts 9.2 s.
+HORIZON_UNITS = 48.0
 #: What ``formation-env evaluate`` compares with no ``--policy``.
 DEFAULT_POLICIES = ("learned", "paper", "modified", "centralized", "descent")
 
@@ -47,7 +48,7 @@ class EvalArgs:
     seed: int = field(default=EVAL_SEED, metadata={"help": "first evaluation seed (episode k uses seed + k)"})
     dt: float = field(default=0.01, metadata={"help": "sampling period (s), the same for every policy"})
     max_cycles: int | None = field(default=None, metadata={
-        "help": "horizon in steps; default: HORIZON_UNITS of dimensionless time (8 s on the paper's scenario)"})
+        "help": "horizon in steps; default: HORIZON_UNITS of dimensionless time (12 s on the paper's scenario)"})
     local_frames: bool = field(default=True, metadata={"help": "each agent observes in its own random frame"})
 
 
@@ -61,7 +62,11 @@ def policy_from_spec(spec: str) -> Policy:
     """
     from .learned import LearnedPolicy
 
-    name, _, arg = spec.partition(":")
+    if not isinstance(spec, str):
+        raise TypeError(f"a policy spec is a string such as 'paper' or 'threshold:1.2', got {spec!r}")
+    name, colon, arg = spec.partition(":")
+    if colon and not arg:
+        raise ValueError(f"policy spec {spec!r} ends with ':'; give a parameter or drop the colon")
     if name == "learned":
         return LearnedPolicy(arg, name=f"learned:{arg}") if arg else LearnedPolicy()
     params = {"distributed": "gamma", "threshold": "c", "periodic": "period", "centralized": "gamma"}
@@ -76,6 +81,8 @@ def policy_from_spec(spec: str) -> Policy:
             value = float(arg)
         except ValueError:
             raise ValueError(f"bad parameter in policy spec {spec!r}: {arg!r} is not a number") from None
+        if not math.isfinite(value):
+            raise ValueError(f"bad parameter in policy spec {spec!r}: {arg!r} is not finite")
         policy = make_policy(name, **{params[name]: value})
     else:
         policy = make_policy(name)
@@ -107,15 +114,21 @@ def run_batch(policy: Policy, seeds, **env_kwargs) -> list[dict]:
     return results
 
 
+#: Student's t 0.975 quantiles for 1..30 degrees of freedom (beyond, the normal-approximation series below).
+_T975 = (12.7062, 4.3027, 3.1824, 2.7764, 2.5706, 2.4469, 2.3646, 2.3060, 2.2622, 2.2281, 2.2010, 2.1788, 2.1604,
+         2.1448, 2.1314, 2.1199, 2.1098, 2.1009, 2.0930, 2.0860, 2.0796, 2.0739, 2.0687, 2.0639, 2.0595, 2.0555,
+         2.0518, 2.0484, 2.0452, 2.0423)
+
+
 def _t975(df: int) -> float:
-    """The 0.975 quantile of Student's t with ``df`` degrees of freedom (Cornish-Fisher, < 0.1% off for df >= 3)."""
-    z = 1.959963984540054
+    """The 0.975 quantile of Student's t: tabulated to df = 30, then Cornish-Fisher (< 0.01% off there)."""
     if df <= 0:
         return math.nan
-    small = {1: 12.706, 2: 4.303}
-    if df in small:
-        return small[df]
-    return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+    if df <= len(_T975):
+        return _T975[df - 1]
+    z = 1.959963984540054
+    return (z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+            + (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / (384 * df**3))
 
 
 def mean_ci(values) -> dict:
@@ -127,17 +140,26 @@ def mean_ci(values) -> dict:
     return {"mean": float(v.mean()), "ci95": None if half is None else float(half), "n": int(v.size)}
 
 
+def _events_to_convergence(episodes: list[dict]) -> list[float | None]:
+    """Per episode: events to convergence per agent, or None where it never converged."""
+    return [None if m["events_to_convergence"] is None else float(np.mean(m["events_to_convergence"]))
+            for m in episodes]
+
+
 def summarize(episodes: list[dict], reference: list[dict] | None = None) -> dict:
     """One policy's episodes on one formation as DESIGN.md's evaluation metrics.
 
-    ``events_to_convergence`` and ``events`` are per agent (the mean over
-    agents of each episode); ``reference`` (the paper's episodes from the same
-    seeds) adds the paired per-seed ratios ``ratio_events_to_convergence`` and
-    ``ratio_convergence_time``.
+    ``events_to_convergence`` and ``events_per_agent`` are per agent (the mean
+    over agents of each episode). Each statistic says over how many episodes it
+    is taken (``n``): ``events_to_convergence``, ``convergence_time`` and the
+    ratios over the converged episodes only; ``events_per_agent`` and
+    ``control_effort`` over the episodes that did not diverge; ``return`` over
+    all. ``reference`` (the paper's episodes from the same seeds) adds the
+    paired per-seed ratios ``ratio_events_to_convergence`` and
+    ``ratio_convergence_time`` (over the seeds where both converged).
     """
     conv = [m["convergence_time"] is not None for m in episodes]
-    etc = [float(np.mean(m["events_to_convergence"])) if m["events_to_convergence"] is not None else None
-           for m in episodes]
+    etc = _events_to_convergence(episodes)
     gaps = [m["min_inter_event_time"] for m in episodes if m["min_inter_event_time"] is not None]
     out = {
         "episodes": len(episodes),
@@ -154,8 +176,7 @@ def summarize(episodes: list[dict], reference: list[dict] | None = None) -> dict
     if reference is not None:
         if [m["seed"] for m in reference] != [m["seed"] for m in episodes]:
             raise ValueError("paired ratios need the reference's episodes from the same seeds")
-        ref_etc = [float(np.mean(m["events_to_convergence"])) if m["events_to_convergence"] is not None else None
-                   for m in reference]
+        ref_etc = _events_to_convergence(reference)
         out["ratio_events_to_convergence"] = mean_ci(
             [a / b if a is not None and b else None for a, b in zip(etc, ref_etc)])
         out["ratio_convergence_time"] = mean_ci(
@@ -179,22 +200,40 @@ def env_kwargs_for(args: EvalArgs, formation) -> dict:
                 terminate_on_convergence=False)
 
 
-def evaluate(args: EvalArgs, progress=None) -> dict:
+def check_disjoint_seeds(policy: Policy, seeds: list[int]) -> None:
+    """Refuse to evaluate a learned policy on the seeds it was trained on (its ``config.json`` says which)."""
+    rng = getattr(policy, "config", {}).get("training_seeds")
+    if rng and max(seeds) >= rng["first"] and min(seeds) <= rng["last"]:
+        raise ValueError(f"evaluation seeds {min(seeds)}..{max(seeds)} overlap {policy.name}'s training seeds "
+                         f"{rng['first']}..{rng['last']}; use --seed {EVAL_SEED} (the default) or another disjoint range")
+
+
+def evaluate(args: EvalArgs, progress=None, references: dict | None = None) -> dict:
     """Every policy on every formation; ``{"protocol": ..., "results": [one object per policy and formation]}``.
 
-    ``progress(text)`` is called before each run, if given.
+    ``progress(text)`` is called before each run, if given; ``references``, if
+    a dict, receives the paper's episodes per formation name (for plots).
     """
+    if isinstance(args.seed, bool) or not isinstance(args.seed, (int, np.integer)) or args.seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {args.seed!r}")
+    if isinstance(args.episodes, bool) or not isinstance(args.episodes, (int, np.integer)) or args.episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {args.episodes!r}")
     seeds = list(range(args.seed, args.seed + args.episodes))
     specs = list(dict.fromkeys(args.policies))
+    policies = {spec: policy_from_spec(spec) for spec in specs}  # (every spec checked before any run)
+    for p in policies.values():
+        check_disjoint_seeds(p, seeds)
     results = []
     for spec_f in args.formations:
         f = resolve_formation(spec_f)
         kwargs = env_kwargs_for(args, f)
         ref = run_batch(policy_from_spec(REFERENCE), seeds, **kwargs)
+        if references is not None:
+            references[f.name] = ref
         for spec in specs:
             if progress is not None:
                 progress(f"{f.name}: {spec}")
-            eps = ref if spec == REFERENCE else run_batch(policy_from_spec(spec), seeds, **kwargs)
+            eps = ref if spec == REFERENCE else run_batch(policies[spec], seeds, **kwargs)
             results.append({"policy": spec, "formation": f.name, "horizon_s": round(kwargs["max_cycles"] * args.dt, 9),
                             **summarize(eps, ref)})
     protocol = {"dt": args.dt, "max_cycles": args.max_cycles, "horizon_units": HORIZON_UNITS,

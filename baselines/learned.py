@@ -26,6 +26,29 @@ __all__ = ["LearnedPolicy", "SHIPPED_MODEL"]
 SHIPPED_MODEL = Path(__file__).parent / "models" / "ppo_trigger"
 
 
+def _load_layers(path: Path, n_inputs: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``[(W, b), ...]`` from ``policy.npz``, checked: chained shapes, ``n_inputs`` in, two logits out."""
+    try:
+        with np.load(path) as w:
+            files = set(w.files)
+            k = len(files) // 2
+            if k < 1 or files != {f"{p}{i}" for i in range(k) for p in "Wb"}:
+                raise ValueError(f"{path} must hold W0, b0, ..., W{{k}}, b{{k}}, got {sorted(files)}")
+            layers = [(np.asarray(w[f"W{i}"], np.float64), np.asarray(w[f"b{i}"], np.float64)) for i in range(k)]
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"cannot read the actor weights {path}: {exc}") from None
+    width = n_inputs
+    for i, (W, b) in enumerate(layers):
+        if W.ndim != 2 or W.shape[1] != width or b.shape != (W.shape[0],):
+            raise ValueError(f"{path}: layer {i} has W {W.shape} and b {b.shape}; expected W (k, {width}), b (k,)")
+        if not (np.all(np.isfinite(W)) and np.all(np.isfinite(b))):
+            raise ValueError(f"{path}: layer {i} holds non-finite weights")
+        width = W.shape[0]
+    if width != 2:
+        raise ValueError(f"{path}: the last layer has {width} outputs, expected 2 (hold, trigger)")
+    return layers
+
+
 class LearnedPolicy(Policy):
     """The deterministic actor of a run folder; see the module docstring."""
 
@@ -36,14 +59,22 @@ class LearnedPolicy(Policy):
         cfg_file, weights_file = self.path / "config.json", self.path / "policy.npz"
         for f in (cfg_file, weights_file):
             if not f.is_file():
-                raise ValueError(f"{self.path} is not a run folder: {f.name} is missing (train one with formation-env train)")
-        self.config = json.loads(cfg_file.read_text())
-        if tuple(self.config.get("features", ())) != INVARIANT_FEATURES:
-            raise ValueError(f"{self.path} was trained on features {self.config.get('features')}, "
-                             f"this version computes {list(INVARIANT_FEATURES)}")
-        with np.load(weights_file) as w:
-            k = len(w.files) // 2
-            self.layers = [(w[f"W{i}"], w[f"b{i}"]) for i in range(k)]
+                raise ValueError(f"{self.path} is not a run folder: {f.name} is missing (formation-env train writes "
+                                 "one)")
+        try:
+            self.config = json.loads(cfg_file.read_text())
+        except ValueError as exc:
+            raise ValueError(f"{cfg_file} is not valid JSON: {exc}") from None
+        if not isinstance(self.config, dict):
+            raise ValueError(f"{cfg_file} must hold a JSON object, got {type(self.config).__name__}")
+        names = list(self.config.get("features", ()))
+        unknown = [f for f in names if f not in INVARIANT_FEATURES]
+        if not names or unknown:
+            raise ValueError(f"{self.path} was trained on features {names}; this version computes "
+                             f"{list(INVARIANT_FEATURES)}")
+        #: Columns of the invariant observation the network reads (all six, or the subset it was trained on).
+        self.columns = [INVARIANT_FEATURES.index(f) for f in names]
+        self.layers = _load_layers(weights_file, len(names))
         self.name = name or "learned"
 
     def bind(self, env) -> "LearnedPolicy":
@@ -53,19 +84,19 @@ class LearnedPolicy(Policy):
         return self
 
     def features(self, observations) -> np.ndarray:
-        """``(..., n, 6)`` invariant features of raw (or already invariant) observations ``(..., n, obs_dim)``."""
+        """``(..., n, k)`` features the network reads, from raw or invariant observations ``(..., n, obs_dim)``."""
         if not hasattr(self, "layout"):
             raise RuntimeError("LearnedPolicy.features() before bind(env)")
         obs = np.asarray(observations)
         if obs.ndim < 2 or obs.shape[-1] != self._size or obs.shape[-2] != self.formation.n:
             raise ValueError(f"observations must have shape (..., {self.formation.n}, {self._size}), got {obs.shape}")
         if self._invariant_input:
-            return obs.astype(np.float64)
+            return obs.astype(np.float64)[..., self.columns]
         # The env casts its features to float32: do the same so both paths act identically.
-        return self.layout.invariant(obs).astype(np.float32).astype(np.float64)
+        return self.layout.invariant(obs).astype(np.float32).astype(np.float64)[..., self.columns]
 
     def logits(self, features: np.ndarray) -> np.ndarray:
-        """``(..., 2)`` logits of hold / trigger from ``(..., 6)`` features (tanh hidden layers)."""
+        """``(..., 2)`` logits of hold / trigger from ``(..., k)`` features (tanh hidden layers)."""
         h = np.asarray(features, dtype=np.float64)
         for W, b in self.layers[:-1]:
             h = np.tanh(h @ W.T + b)

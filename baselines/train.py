@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from formation_env.core import INVARIANT_FEATURES
+
 __all__ = ["TrainArgs", "train", "save_run", "export_actor", "env_kwargs_of", "args_from_config", "EPISODE_METRICS"]
 
 #: The episode metrics logged during training, as ``trigger/<name>``.
@@ -38,6 +40,8 @@ class TrainArgs:
 
     formations: tuple[str, ...] = field(default=("double_tetrahedron",), metadata={
         "help": "formations trained on together, 2-D and 3-D mixed (library names, random_3d:N[:SEED], or JSON)"})
+    features: tuple[str, ...] = field(default=INVARIANT_FEATURES, metadata={
+        "help": "invariant features the policy reads (a subset of formation_env.core.INVARIANT_FEATURES)"})
     init: str = field(default="perturbed", metadata={"help": "starting state: perturbed (fresh each episode) or formation"})
     init_noise: float = field(default=0.3, metadata={"help": "perturbation, fraction of the mean desired distance"})
     dt: float = field(default=0.01, metadata={"help": "sampling period (s)"})
@@ -45,6 +49,8 @@ class TrainArgs:
     time_cost: float = field(default=0.25, metadata={
         "help": "reward: cost per unit of dimensionless time t * mean(d_k^2) outside tolerance (1/s on the paper's)"})
     divergence_penalty: float = field(default=5.0, metadata={"help": "reward: one-off cost of diverging"})
+    reward_mode: str = field(default="team", metadata={
+        "help": "team: everyone pays the mean trigger cost; local: each agent pays for its own events"})
     max_cycles: int = field(default=500, metadata={"help": "steps per episode (it ends at convergence)"})
     local_frames: bool = field(default=True, metadata={"help": "each agent observes in its own random frame"})
     timesteps: int = field(default=2_000_000, metadata={"help": "agent-steps of experience (SB3 timesteps)"})
@@ -52,7 +58,8 @@ class TrainArgs:
     n_steps: int = field(default=128, metadata={"help": "PPO rollout length per slot"})
     batch_size: int = field(default=2048, metadata={"help": "PPO minibatch size (agent-steps)"})
     n_epochs: int = field(default=5, metadata={"help": "PPO epochs per rollout"})
-    learning_rate: float = field(default=3e-4, metadata={"help": "Adam step size"})
+    learning_rate: float = field(default=3e-4, metadata={"help": "Adam step size (at the start)"})
+    lr_schedule: str = field(default="constant", metadata={"help": "constant, or linear (decays to 0 at the end)"})
     gamma: float = field(default=0.995, metadata={"help": "discount per step"})
     gae_lambda: float = field(default=0.95, metadata={"help": "GAE lambda"})
     clip_range: float = field(default=0.2, metadata={"help": "PPO clip range"})
@@ -65,27 +72,56 @@ class TrainArgs:
     verbose: int = field(default=1, metadata={"help": "SB3 verbosity (0: quiet)"})
 
     def __post_init__(self) -> None:
+        """Check every field now (before any folder is made or any torch is imported)."""
+        from formation_env.engine import EnvConfig
+
         if isinstance(self.formations, str):
             self.formations = (self.formations,)
         self.formations = tuple(self.formations)
-        self.net_arch = tuple(int(h) for h in self.net_arch)
         if not self.formations:
             raise ValueError("formations must name at least one formation")
+        self.features = (self.features,) if isinstance(self.features, str) else tuple(self.features)
+        bad = [f for f in self.features if f not in INVARIANT_FEATURES]
+        if bad or not self.features or len(set(self.features)) != len(self.features):
+            raise ValueError(f"features must be distinct names from {list(INVARIANT_FEATURES)}, got "
+                             f"{list(self.features)}")
+        if isinstance(self.net_arch, (int, np.integer)):
+            self.net_arch = (self.net_arch,)
+        arch = tuple(self.net_arch)
+        if not arch or not all(isinstance(h, (int, np.integer)) and not isinstance(h, bool) and h > 0 for h in arch):
+            raise ValueError(f"net_arch must be positive integer layer sizes, got {self.net_arch!r}")
+        self.net_arch = tuple(int(h) for h in arch)
         for name in ("timesteps", "copies", "n_steps", "batch_size", "n_epochs", "torch_threads", "max_cycles"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
-        if not all(h > 0 for h in self.net_arch):
-            raise ValueError(f"net_arch must be positive layer sizes, got {self.net_arch}")
-        if not 0 < self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
-            raise ValueError(f"gamma must lie in (0, 1] and gae_lambda in [0, 1], got {self.gamma}, {self.gae_lambda}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or not 0 <= self.seed < 2**32:
+            raise ValueError(f"seed must be an integer in [0, 2**32), got {self.seed!r}")
+        if isinstance(self.verbose, bool) or self.verbose not in (0, 1, 2):
+            raise ValueError(f"verbose must be 0, 1 or 2, got {self.verbose!r}")
+        for name in ("progress", "local_frames"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        for name, ok, want in (("learning_rate", self.learning_rate > 0, "positive"),
+                               ("gamma", 0 < self.gamma <= 1, "in (0, 1]"),
+                               ("gae_lambda", 0 <= self.gae_lambda <= 1, "in [0, 1]"),
+                               ("clip_range", self.clip_range > 0, "positive"),
+                               ("ent_coef", self.ent_coef >= 0, "non-negative")):
+            if not ok or not np.isfinite(getattr(self, name)):
+                raise ValueError(f"{name} must be {want}, got {getattr(self, name)!r}")
+        if self.lr_schedule not in ("constant", "linear"):
+            raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {self.lr_schedule!r}")
+        if self.init not in ("perturbed", "formation"):
+            raise ValueError(f"init must be 'perturbed' or 'formation', got {self.init!r}")
+        for spec in self.formations:  # the environment's own checks, now rather than after a minute of setup
+            EnvConfig.from_kwargs(**env_kwargs_of(self, spec))
 
 
 def env_kwargs_of(args: TrainArgs, formation: str) -> dict:
     """The environment arguments a training copy of ``formation`` runs with."""
     return dict(formation=formation, observation="invariant", init=args.init, init_noise=args.init_noise, dt=args.dt,
                 trigger_cost=args.trigger_cost, time_cost=args.time_cost, error_weight=0.0,
-                divergence_penalty=args.divergence_penalty, max_cycles=args.max_cycles,
+                divergence_penalty=args.divergence_penalty, reward_mode=args.reward_mode, max_cycles=args.max_cycles,
                 local_frames=args.local_frames, terminate_on_convergence=True)
 
 
@@ -124,18 +160,56 @@ def _episode_callback():
     return EpisodeMetrics()
 
 
+def _SelectFeatures(venv, columns: list[int]):
+    """``venv`` showing the policy only the invariant observation's ``columns``."""
+    from gymnasium import spaces
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    class SelectFeatures(VecEnvWrapper):
+        def __init__(self):
+            box = venv.observation_space
+            super().__init__(venv, spaces.Box(box.low[columns], box.high[columns], dtype=box.dtype))
+
+        def reset(self):
+            return self.venv.reset()[:, columns]
+
+        def step_wait(self):
+            obs, rewards, dones, infos = self.venv.step_wait()
+            for info in infos:
+                if "terminal_observation" in info:
+                    info["terminal_observation"] = info["terminal_observation"][columns]
+            return obs[:, columns], rewards, dones, infos
+
+    return SelectFeatures()
+
+
 def export_actor(model) -> dict[str, np.ndarray]:
-    """The deterministic actor of an SB3 ``MlpPolicy`` as numpy weights ``W0, b0, ..., W_out, b_out``."""
+    """The deterministic actor of an SB3 ``MlpPolicy`` as numpy weights ``W0, b0, ..., W_out, b_out``.
+
+    Only what :class:`baselines.LearnedPolicy` computes can be exported: a
+    flatten feature extractor, Linear layers with tanh between them (SB3's
+    default), a categorical action head. Anything else is a ``TypeError``.
+    """
     import torch
+    from stable_baselines3.common.torch_layers import FlattenExtractor
 
     pol = model.policy
-    if not pol.share_features_extractor and type(pol.pi_features_extractor).__name__ != "FlattenExtractor":
-        raise TypeError("only the default flatten feature extractor can be exported")
-    layers = [m for m in pol.mlp_extractor.policy_net if isinstance(m, torch.nn.Linear)] + [pol.action_net]
+    extractors = [pol.features_extractor] if pol.share_features_extractor else [pol.pi_features_extractor]
+    if not all(isinstance(e, FlattenExtractor) for e in extractors):
+        raise TypeError(f"only SB3's FlattenExtractor can be exported, got {type(extractors[0]).__name__}")
+    modules = list(pol.mlp_extractor.policy_net)
+    for k, m in enumerate(modules):
+        want = torch.nn.Linear if k % 2 == 0 else torch.nn.Tanh
+        if not isinstance(m, want):
+            raise TypeError(f"only Linear layers with tanh between them can be exported; layer {k} is "
+                            f"{type(m).__name__} (use activation_fn=torch.nn.Tanh, SB3's default)")
+    layers = [m for m in modules if isinstance(m, torch.nn.Linear)] + [pol.action_net]
     out = {}
     for k, layer in enumerate(layers):
         out[f"W{k}"] = layer.weight.detach().cpu().numpy().astype(np.float64)
         out[f"b{k}"] = layer.bias.detach().cpu().numpy().astype(np.float64)
+    if out[f"W{len(layers) - 1}"].shape[0] != 2:
+        raise TypeError("the action head must have two logits (hold, trigger)")
     return out
 
 
@@ -155,6 +229,8 @@ def train(args: TrainArgs) -> Path:
     kwargs = [env_kwargs_of(args, spec) for spec in args.formations]
     parts = [SB3FormationVecEnv(args.copies, **kw) for kw in kwargs]
     venv = parts[0] if len(parts) == 1 else SB3ConcatVecEnv(parts)
+    if args.features != INVARIANT_FEATURES:
+        venv = _SelectFeatures(venv, [INVARIANT_FEATURES.index(f) for f in args.features])
     # (SB3's rollout is n_steps per slot: say so, since slots = copies x agents)
     rollout = args.n_steps * venv.num_envs
     if args.verbose:
@@ -162,7 +238,9 @@ def train(args: TrainArgs) -> Path:
         print(f"train: {names}; {venv.num_envs} slots, rollout {rollout} agent-steps, {args.timesteps} timesteps")
 
     model = PPO(
-        "MlpPolicy", venv, learning_rate=args.learning_rate, n_steps=args.n_steps,
+        "MlpPolicy", venv, n_steps=args.n_steps,
+        learning_rate=args.learning_rate if args.lr_schedule == "constant" else
+        (lambda remaining, lr=args.learning_rate: lr * remaining),
         batch_size=min(args.batch_size, rollout), n_epochs=args.n_epochs, gamma=args.gamma,
         gae_lambda=args.gae_lambda, clip_range=args.clip_range, ent_coef=args.ent_coef,
         policy_kwargs=dict(net_arch=list(args.net_arch)), seed=args.seed, device="cpu", verbose=0,
@@ -180,7 +258,7 @@ def train(args: TrainArgs) -> Path:
     wall = time.perf_counter() - start
     venv.close()
 
-    config = save_run(model, out, kwargs, args=asdict(args), hidden=args.net_arch,
+    config = save_run(model, out, kwargs, features=args.features, args=asdict(args),
                       training_seeds={"first": args.seed, "last": args.seed + args.copies * len(parts) - 1},
                       wall_time_s=round(wall, 1), fps=round(model.num_timesteps / wall))
     if args.verbose:
@@ -188,7 +266,7 @@ def train(args: TrainArgs) -> Path:
     return out
 
 
-def save_run(model, out, env_kwargs: list[dict], hidden, **extra) -> dict:
+def save_run(model, out, env_kwargs: list[dict], features=INVARIANT_FEATURES, **extra) -> dict:
     """Write a run folder for an SB3 PPO ``MlpPolicy`` trained on ``observation="invariant"``.
 
     ``model.zip``, ``policy.npz`` (the actor for :class:`baselines.LearnedPolicy`) and
@@ -196,17 +274,20 @@ def save_run(model, out, env_kwargs: list[dict], hidden, **extra) -> dict:
     Returns the config.
     """
     import formation_env
-    from formation_env.core import INVARIANT_FEATURES
 
+    weights = export_actor(model)
+    if weights["W0"].shape[1] != len(features):
+        raise ValueError(f"the model reads {weights['W0'].shape[1]} inputs, but features lists {len(features)}")
+    hidden = [weights[f"W{k}"].shape[0] for k in range(len(weights) // 2 - 1)]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     model.save(out / "model.zip")
-    np.savez(out / "policy.npz", **export_actor(model))
+    np.savez(out / "policy.npz", **weights)
     config = {
         "format": "formation_env.learned_policy/1",
         "env_kwargs": env_kwargs,
         "observation": "invariant",
-        "features": list(INVARIANT_FEATURES),
+        "features": list(features),
         "policy": {"hidden": list(hidden), "activation": "tanh", "action": "argmax of the logits"},
         "normalization": None,
         "timesteps": int(model.num_timesteps),

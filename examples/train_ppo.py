@@ -26,7 +26,8 @@ cli = parser.parse_args()
 
 # 1. The environment for learning: invariant observations (one size for every formation),
 #    a fresh perturbed start per episode, the episode ends at convergence, so the return is
-#    -(trigger_cost * events per agent + time_cost * 4 * seconds to converge) (4 = mean d_k^2).
+#    -(trigger_cost * (events to convergence per agent - 1) + time_cost * 4 * seconds to converge)
+#    (the t = 0 event is free; 4 = mean d_k^2 on the double tetrahedron).
 env_kwargs = dict(formation="double_tetrahedron", observation="invariant", init="perturbed", local_frames=True,
                   terminate_on_convergence=True, max_cycles=500, trigger_cost=0.01, time_cost=0.25)
 venv = SB3FormationVecEnv(16, **env_kwargs)  # 16 copies x 5 agents = 80 slots of one shared policy

@@ -47,35 +47,48 @@ def run(args) -> int:
 
     if args.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
+    if args.seed < 0:
+        raise ValueError(f"--seed must be a non-negative integer, got {args.seed}")
     ev = EvalArgs(policies=tuple(args.policies or DEFAULT_POLICIES),
                   formations=tuple(args.formations or ("double_tetrahedron",)), init=args.init,
                   init_noise=args.init_noise, episodes=args.episodes, seed=args.seed, dt=args.dt,
                   max_cycles=args.max_cycles)
     say = (lambda text: None) if args.quiet else (lambda text: print(f"evaluate: {text}", file=sys.stderr, flush=True))
-    report = evaluate(ev, progress=say)
+    references: dict = {}
+    report = evaluate(ev, progress=say, references=references)
+    _write(args, report, say)  # (the tables first: a plotting failure must not lose them)
     if args.plot:
-        report["plots"] = [str(p) for p in _plots(ev, report, Path(args.plot), say)]
-    md = markdown(report)
-    wrote = False
-    for target, text in ((args.json, json.dumps(report, indent=2) + "\n"), (args.csv, to_csv(report)),
-                         (args.markdown, md)):
-        if target:
-            wrote = True
-            if target == "-":
-                sys.stdout.write(text)
-            else:
-                Path(target).write_text(text)
-                say(f"wrote {target}")
-    if not wrote:
-        sys.stdout.write(md)
+        report["plots"] = [str(p) for p in _plots(ev, report, references, Path(args.plot), say)]
+        if args.json and args.json != "-":
+            _write(args, report, say, only_json=True)
     return 0
 
 
-def _fmt(stat, digits=2) -> str:
+def _write(args, report: dict, say, only_json: bool = False) -> None:
+    md = markdown(report)
+    outputs = [(args.json, lambda: json.dumps(report, indent=2) + "\n")]
+    if not only_json:
+        outputs += [(args.csv, lambda: to_csv(report)), (args.markdown, lambda: md)]
+    wrote = False
+    for target, text in outputs:
+        if target:
+            wrote = True
+            if target == "-":
+                sys.stdout.write(text())
+            else:
+                Path(target).write_text(text())
+                say(f"wrote {target}")
+    if not wrote and not only_json:
+        sys.stdout.write(md)
+
+
+def _fmt(stat, digits=2, episodes=None) -> str:
+    """``mean ± ci``, and ``(n)`` when the mean covers fewer than all ``episodes``."""
     if stat is None or stat["mean"] is None:
         return "-"
     ci = stat["ci95"]
-    return f"{stat['mean']:.{digits}f}" + ("" if ci is None else f" ± {ci:.{digits}f}")
+    out = f"{stat['mean']:.{digits}f}" + ("" if ci is None else f" ± {ci:.{digits}f}")
+    return out + (f" (n={stat['n']})" if episodes is not None and stat["n"] < episodes else "")
 
 
 def markdown(report: dict) -> str:
@@ -83,17 +96,18 @@ def markdown(report: dict) -> str:
     out = [f"{p['episodes']} episodes per row (seeds {p['seeds'][0]}–{p['seeds'][1]}), init `{p['init']}` "
            f"(noise {p['init_noise']}), dt = {p['dt']} s (sampled: no inter-event time below dt), horizon "
            f"{_horizon(report)}, no termination at convergence. Events per agent (t = 0 included); "
-           f"± is a {p['ci']}; ratios are per-seed against `{p['reference']}` (the paper's distributed trigger).", "",
+           f"± is a {p['ci']}; ratios are per-seed against `{p['reference']}` (the paper's distributed trigger). (n=…): a mean over "
+           f"fewer episodes (the converged ones; for events over the horizon, those that did not diverge).", "",
            "| formation | policy | converged | stays converged | diverged | events to convergence | convergence "
            "time (s) | events / paper | time / paper | events over horizon | min inter-event (s) |",
            "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in report["results"]:
-        gap = r["min_inter_event_time"]
+        gap, n = r["min_inter_event_time"], r["episodes"]
         out.append(f"| {r['formation']} | {r['policy']} | {r['converged_fraction']:.0%} | "
                    f"{r['stays_converged_fraction']:.0%} | {r['diverged_fraction']:.0%} | "
-                   f"{_fmt(r['events_to_convergence'], 1)} | {_fmt(r['convergence_time'], 3)} | "
-                   f"{_fmt(r['ratio_events_to_convergence'], 3)} | {_fmt(r['ratio_convergence_time'], 3)} | "
-                   f"{_fmt(r['events_per_agent'], 1)} | {'-' if gap is None else f'{gap:.2g}'} |")
+                   f"{_fmt(r['events_to_convergence'], 1, n)} | {_fmt(r['convergence_time'], 3, n)} | "
+                   f"{_fmt(r['ratio_events_to_convergence'], 3, n)} | {_fmt(r['ratio_convergence_time'], 3, n)} | "
+                   f"{_fmt(r['events_per_agent'], 1, n)} | {'-' if gap is None else f'{gap:.2g}'} |")
     return "\n".join(out) + "\n"
 
 
@@ -119,11 +133,11 @@ def to_csv(report: dict) -> str:
     return buf.getvalue()
 
 
-def _plots(ev, report: dict, out: Path, say) -> list[Path]:
+def _plots(ev, report: dict, references: dict, out: Path, say) -> list[Path]:
     """Per formation: the Pareto plot (sweeps, exact gamma-front, the report's policies) and learned episodes."""
     import numpy as np
 
-    from baselines.evaluate import REFERENCE, env_kwargs_for, policy_from_spec, run_batch, summarize
+    from baselines.evaluate import env_kwargs_for, mean_ci, policy_from_spec, run_batch, summarize
     from baselines.plots import plot_episode, plot_pareto, record_episode
     from formation_env.core import resolve_formation, simulate
     from formation_env.vector import FormationVecEnv
@@ -134,7 +148,7 @@ def _plots(ev, report: dict, out: Path, say) -> list[Path]:
     for spec_f in ev.formations:
         f = resolve_formation(spec_f)
         kwargs = env_kwargs_for(ev, f)
-        ref = run_batch(policy_from_spec(REFERENCE), seeds, **kwargs)
+        ref = references[f.name]
         fronts = {}
         for kind, name, values in (("gamma", "distributed", GAMMA_SWEEP), ("c", "threshold", C_SWEEP),
                                    ("period", "periodic", PERIOD_SWEEP)):
@@ -156,11 +170,8 @@ def _plots(ev, report: dict, out: Path, say) -> list[Path]:
             ms = [simulate(f, "distributed", ev.dt * kwargs["max_cycles"], p0=p0, gamma=g).metrics for p0 in starts]
             conv = [m for m in ms if m["convergence_time"] is not None]
             rows.append({"param": g, "converged_fraction": len(conv) / len(ms),
-                         "events_to_convergence": {"mean": float(np.mean([np.mean(m["events_to_convergence"])
-                                                                          for m in conv])) if conv else None,
-                                                   "ci95": None},
-                         "convergence_time": {"mean": float(np.mean([m["convergence_time"] for m in conv]))
-                                              if conv else None, "ci95": None}})
+                         "events_to_convergence": mean_ci([np.mean(m["events_to_convergence"]) for m in conv]),
+                         "convergence_time": mean_ci([m["convergence_time"] for m in conv])})
         fronts["exact_gamma"] = rows
         points = [r for r in report["results"] if r["formation"] == f.name]
         report.setdefault("fronts", {})[f.name] = fronts
@@ -183,6 +194,8 @@ def dominating(point: dict, fronts: dict, others: list[dict]) -> list[str]:
     """Sampled sweep points and other policies that converge every time with fewer events *and* less time."""
     out = []
     mine_e, mine_t = point["events_to_convergence"]["mean"], point["convergence_time"]["mean"]
+    if mine_e is None or mine_t is None:
+        return ["(never converged)"]
     cands = [(f"{k}={r['param']:g}", r) for k, rows in fronts.items() if k != "exact_gamma" for r in rows]
     cands += [(r["policy"], r) for r in others if r is not point]
     for label, r in cands:

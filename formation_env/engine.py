@@ -18,13 +18,15 @@ from __future__ import annotations
 import functools
 import math
 import numbers
+import warnings
 from dataclasses import dataclass, fields
 
 import numpy as np
 from gymnasium import spaces
 
 from .core import (
-    FEATURE_RANGES,
+    FEATURE_HIGH,
+    FEATURE_LOW,
     INVARIANT_FEATURES,
     Formation,
     check_positions,
@@ -74,7 +76,7 @@ class EnvConfig:
     trigger_cost: float = 0.01
     time_cost: float = 0.25
     error_weight: float = 0.0
-    divergence_penalty: float = 5.0
+    divergence_penalty: float = 10.0
     reward_mode: str = "team"
     convergence_tol: float = 1e-3
     terminate_on_convergence: bool = False
@@ -101,6 +103,12 @@ class EnvConfig:
             setattr(self, name, _positive(name, getattr(self, name), allow_zero=True))
         self.convergence_tol = _positive("convergence_tol", self.convergence_tol)
         self.divergence_bound = _positive("divergence_bound", self.divergence_bound)
+        if self.divergence_penalty < self.time_cost * float(np.mean(f.distances**2)) * self.dt * self.max_cycles:
+            warnings.warn(
+                f"divergence_penalty={self.divergence_penalty} is less than the time cost of a whole episode away from "
+                f"the shape (time_cost * mean(d_k^2) * dt * max_cycles = "
+                f"{self.time_cost * float(np.mean(f.distances**2)) * self.dt * self.max_cycles:.3g}): diverging can "
+                "then return more than never converging", UserWarning, stacklevel=4)
         if self.divergence_bound <= self.convergence_tol:
             raise ValueError(
                 f"divergence_bound ({self.divergence_bound}) must exceed convergence_tol ({self.convergence_tol})"
@@ -419,6 +427,7 @@ class FormationEngine:
         normT = self._errT * self._inv_d2[:, None]  # (m, B)
         with np.errstate(invalid="ignore", over="ignore"):
             worst = np.abs(normT).max(axis=0)  # a max is exact in any order: use the fast layout
+        away = self.worst > cfg.convergence_tol  # outside tolerance at the step's start: its dt is charged
         self._note_convergence(self._all, worst)
         diverged = ~np.isfinite(worst) | (worst > cfg.divergence_bound)
         converged = worst <= cfg.convergence_tol
@@ -428,7 +437,7 @@ class FormationEngine:
         else:
             triggers = fire.astype(np.float64)
         # Each unit of dimensionless time (t * mean_k d_k^2) outside tolerance costs time_cost; each event trigger_cost.
-        cost = cfg.trigger_cost * triggers + (cfg.time_cost * dt * self.time_unit) * ~converged[:, None]
+        cost = cfg.trigger_cost * triggers + (cfg.time_cost * dt * self.time_unit) * away[:, None]
         if cfg.error_weight:
             normalized = np.ascontiguousarray(normT.T)  # (B, m)
             if cfg.reward_mode == "team":
@@ -569,10 +578,9 @@ class EngineView:
         """One agent's observation space (``lead`` prepends axes): unbounded raw rows, or the features' clip ranges."""
         if self.config.observation == "raw":
             return spaces.Box(-np.inf, np.inf, (*lead, self.obs_size), np.float32)
-        low = np.array([lo for lo, _ in FEATURE_RANGES.values()], dtype=np.float32)
-        high = np.array([hi for _, hi in FEATURE_RANGES.values()], dtype=np.float32)
-        return spaces.Box(np.broadcast_to(low, (*lead, self.obs_size)), np.broadcast_to(high, (*lead, self.obs_size)),
-                          dtype=np.float32)
+        shape = (*lead, self.obs_size)
+        return spaces.Box(np.broadcast_to(FEATURE_LOW, shape).astype(np.float32),
+                          np.broadcast_to(FEATURE_HIGH, shape).astype(np.float32), dtype=np.float32)
 
     def _trail_restart(self) -> None:
         """A new episode: the renderer's trail (of copy 0) starts again."""

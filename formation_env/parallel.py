@@ -74,28 +74,59 @@ class FormationParallelEnv(EngineView, ParallelEnv):
     ``local_frames=True`` each agent's frame is a random rotation, redrawn each
     episode; physics is unaffected (the law is SE(d)-invariant).
 
+    ``observation="invariant"``: ``Box(low, high, (6,), float32)`` per agent,
+    the same size for every formation, 2-D or 3-D, computed from the raw row
+    above (agent i's own measurements only; :mod:`formation_env.core.features`):
+
+    | # | name | meaning | range |
+    |---|---|---|---|
+    | 0 | descent_cosine | ``cos(u_i, -g_i)``: is the held input still a descent direction? | [-1, 1] |
+    | 1 | log_staleness_ratio | ``log10(|delta_i| / |g_i|)``, what the paper's rules threshold | [-4, 2] |
+    | 2 | log_input_ratio | ``log10(|u_i| / |g_i|)`` | [-4, 2] |
+    | 3 | staleness_cosine | ``cos(delta_i, g_i)`` (0 while ``|delta_i| < 1e-4 |g_i|``) | [-1, 1] |
+    | 4 | scaled_time_since_event | seconds since the last event times ``mean_j d_ij^2`` (dimensionless) | [0, 10] |
+    | 5 | log_local_error | ``log10`` RMS of ``e_ij / d_ij^2`` over agent i's edges | [-2, 1] |
+
+    Each is invariant to rotations, reflections and translations of the agent's
+    frame and to scaling the formation (lengths by s, time by 1/s^2). Below
+    ``1e-2`` the local error is clipped, so near the target a policy sees only
+    scale-free ratios and behaves the same at every error level.
+
     ``state()``: ``Box(-inf, inf, (2 n d + 1,), float64)``: all positions and
     held inputs in the world frame, then the time (float64 so a centralized
     rule can evaluate errors from it near convergence).
 
     ## Rewards
 
-    With ``eps = sqrt(mean_k (e_k / d_k^2)^2)`` the scale-free RMS distance
-    error after the step and ``a_i`` the actions:
+    The reward states the research question: events cost, time away from the
+    shape costs, divergence costs a fixed amount. With ``a_i`` the actions,
+    ``tau_unit = mean_k d_k^2`` (the law runs at rates proportional to it, so
+    ``t * tau_unit`` is dimensionless time) and ``[not converged]`` 1 when
+    ``max_k |e_k| / d_k^2 > convergence_tol`` at the step's start (so a step
+    spent reaching the tolerance is charged, the steps after it are not, as
+    long as the formation stays within tolerance):
 
     - ``reward_mode="team"`` (default): every agent gets
-      ``-(error_weight * eps * dt + trigger_cost * mean_i a_i)``;
+      ``-(trigger_cost * mean_j a_j + time_cost * dt * tau_unit * [not converged])``;
     - ``reward_mode="local"``: agent i gets
-      ``-(error_weight * eps_i * dt + trigger_cost * a_i)`` with ``eps_i`` the
-      RMS over agent i's own edges.
+      ``-(trigger_cost * a_i + time_cost * dt * tau_unit * [not converged])``.
 
-    The error term is a time integral (so its meaning does not change with
-    ``dt``), the trigger term a cost per event; both are dimensionless, so a
-    given ``trigger_cost`` means a similar trade-off for any formation size and
-    scale. On divergence the step's reward brings the episode's return to
-    ``-(error_weight * divergence_bound * dt + trigger_cost) * max_cycles``,
-    the worst return a live episode can reach (every step at the bound, every
-    agent firing), so a diverging episode never beats one that does not diverge.
+    With ``terminate_on_convergence=True`` an episode's team return is
+    therefore exactly ``-(trigger_cost * (events to convergence per agent - 1)
+    + time_cost * tau_unit * convergence_time)``: the evaluation's two metrics.
+    On the paper's double tetrahedron (``d = 2``, ``tau_unit = 4``) the default
+    ``time_cost = 0.25`` costs 1 per second. On divergence the step also costs
+    ``divergence_penalty`` (default 10), whatever the step or the horizon; a
+    diverging episode is worse than any live one that spends less than
+    ``divergence_penalty / (time_cost * tau_unit)`` seconds away from the shape
+    (10 s at the defaults; a ``UserWarning`` says so when a whole episode is
+    longer than that). A lump much larger than an episode's other costs
+    dominates PPO's advantage normalisation: with 25, PPO had not learned to
+    converge after 600k steps where 5 and 10 had. An
+    optional ``error_weight`` adds ``error_weight * eps * dt`` with ``eps =
+    sqrt(mean_k (e_k/d_k^2)^2)`` (team; agent i's own edges with "local"),
+    the integrated scale-free error (off by default). Every term is
+    dimensionless.
 
     ## Starting State
 
@@ -126,12 +157,15 @@ class FormationParallelEnv(EngineView, ParallelEnv):
     |---|---|---|
     | formation | ``"double_tetrahedron"`` | library name, :class:`Formation`, or JSON path |
     | dt | 0.01 | sampling period (s) |
-    | max_cycles | 300 | steps per episode |
+    | max_cycles | 600 | steps per episode (6 s at the default dt: past the paper's slowest perturbed start, 2.9 s) |
     | init | see above | ``"formation"``/``"paper"``, ``"perturbed"``, or an (n, d) array |
     | init_noise | 0.3 | perturbation scale, fraction of the mean desired distance |
     | local_frames | False | each agent observes in its own random frame |
-    | error_weight | 1.0 | weight of the integrated error |
+    | observation | ``"raw"`` | ``"raw"`` (the row above) or ``"invariant"`` (6 features, any formation) |
     | trigger_cost | 0.01 | cost of one event |
+    | time_cost | 0.25 | cost per unit of dimensionless time ``t * mean_k d_k^2`` outside tolerance |
+    | divergence_penalty | 10.0 | one-off cost of diverging |
+    | error_weight | 0.0 | weight of the integrated scale-free error |
     | reward_mode | ``"team"`` | ``"team"`` or ``"local"`` |
     | convergence_tol | 1e-3 | converged when ``max_k |e_k|/d_k^2`` is at most this |
     | terminate_on_convergence | False | end the episode once converged |

@@ -163,7 +163,9 @@ def test_divergence_terminates_with_a_bounded_horizon_independent_penalty(max_cy
     kwargs = dict(formation=f, init="perturbed", init_noise=0.05, dt=0.2, max_cycles=max_cycles, divergence_bound=2.0,
                   trigger_cost=0.01, time_cost=1.0, divergence_penalty=5.0)
     unit = float(np.mean(f.distances**2))
-    env = parallel_env(**kwargs)
+    # both horizons (10 s, 1000 s) exceed the penalty's break-even, 5 / (1.0 * 1.78) = 2.8 s: construction says so
+    with pytest.warns(UserWarning, match="diverging can then return more than never converging"):
+        env = parallel_env(**kwargs)
     env.reset(seed=0)
     ret, steps, term, last = 0.0, 0, False, 0.0
     while env.agents:
@@ -182,12 +184,12 @@ def test_divergence_terminates_with_a_bounded_horizon_independent_penalty(max_cy
 def test_reward_charges_events_and_time_outside_tolerance_only():
     """The default reward's return is -(trigger_cost * events/n + time_cost * dimensionless time outside tolerance)."""
     env = parallel_env(init="perturbed", max_cycles=400, trigger_cost=0.01, time_cost=0.25)
-    env.reset(seed=4)
+    _, infos = env.reset(seed=4)
     ret, k, unconverged_steps = 0.0, 0, 0
     while env.agents:
+        unconverged_steps += not infos["agent_0"]["converged"]  # (at the step's start)
         _, rew, _, _, infos = env.step({a: int((k + i) % 3 == 0) for i, a in enumerate(env.agents)})
         ret += rew["agent_0"]
-        unconverged_steps += not infos["agent_0"]["converged"]
         k += 1
     m = infos["agent_0"]["episode_metrics"]
     assert m["convergence_time"] is not None and 0 < unconverged_steps < 400
@@ -196,6 +198,19 @@ def test_reward_charges_events_and_time_outside_tolerance_only():
     assert time_unit == pytest.approx(4.0)
     assert ret == pytest.approx(-(0.01 * extra_events / env.formation.n + 0.25 * unconverged_steps * 0.01 * time_unit),
                                 rel=1e-9)
+
+
+def test_return_at_termination_on_convergence_is_the_evaluation_metrics():
+    env = parallel_env(init="perturbed", terminate_on_convergence=True, trigger_cost=0.01, time_cost=0.25)
+    env.reset(seed=11)
+    ret, k = 0.0, 0
+    while env.agents:
+        _, rew, _, _, infos = env.step({a: int((k + i) % 4 == 0) for i, a in enumerate(env.agents)})
+        ret += rew["agent_0"]
+        k += 1
+    m = infos["agent_0"]["episode_metrics"]
+    expected = -(0.01 * (np.mean(m["events_to_convergence"]) - 1) + 0.25 * 4.0 * m["convergence_time"])
+    assert ret == pytest.approx(expected, rel=1e-9)
 
 
 def test_terminate_on_convergence_and_metrics():

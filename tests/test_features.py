@@ -72,6 +72,30 @@ def test_features_mean_what_they_say():
     assert reverse["scaled_time_since_event"] == pytest.approx(0.5 * scale_sq)
 
 
+@pytest.mark.parametrize("formation", ["triangle", "hexagon", "double_tetrahedron", "icosahedron"])
+def test_env_features_do_not_depend_on_the_agents_frames(formation):
+    """From the env's own float32 rows: random local frames and world frames give the same features."""
+    kw = dict(formation=formation, init="perturbed", observation="invariant")
+    world, local = FormationVecEnv(4, **kw), FormationVecEnv(4, local_frames=True, **kw)
+    a, _ = world.reset(seed=9)
+    b, _ = local.reset(seed=9)
+    assert not np.allclose(local._engine.frames, np.eye(local.formation.dim))  # the frames really are rotated
+    for _ in range(60):
+        np.testing.assert_allclose(a, b, atol=2e-3)  # float32 roundoff in rotated offsets only
+        act = (a[..., 0] < 0.7).astype(np.int64)  # fire when the input stops descending well
+        a, *_ = world.step(act)
+        b, *_ = local.step(act)
+
+
+def test_features_of_non_finite_measurements_are_finite_and_never_look_converged():
+    rng = np.random.default_rng(1)
+    offsets, errors, mask, desired, held, since = _random_row(rng)
+    for bad in (np.nan, np.inf, 3e38):
+        f = dict(zip(INVARIANT_FEATURES, invariant_features(offsets, errors + bad, mask, desired, held * bad, since)))
+        assert all(np.isfinite(v) for v in f.values())
+        assert f["log_local_error"] == FEATURE_RANGES["log_local_error"][1]  # worst, not "converged"
+
+
 @pytest.mark.parametrize("formation", ["triangle", "hexagon", "double_tetrahedron", "random_3d:12:1"])
 def test_invariant_observation_is_the_features_of_the_raw_one(formation):
     """observation="invariant" is layout.invariant of the raw row, one size for every formation."""

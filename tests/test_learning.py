@@ -198,13 +198,15 @@ def test_evaluate_markdown_csv_and_plot(tmp_path, capsys):
 def test_evaluate_default_horizon_lets_the_paper_converge():
     from baselines.evaluate import horizon_steps
 
-    assert horizon_steps(EvalArgs(), "double_tetrahedron") == 800  # 8 s: the paper's slowest start needs ~2.9 s
-    assert horizon_steps(EvalArgs(), "hexagon") == 1800  # mean d_k^2 = 1.78 (unit sides): a slower shape, longer
+    assert horizon_steps(EvalArgs(), "double_tetrahedron") == 1200  # 12 s: the paper's slowest start needs ~2.9 s
+    assert horizon_steps(EvalArgs(), "hexagon") == 2700  # mean d_k^2 = 1.78 (unit sides): a slower shape, longer
     assert horizon_steps(EvalArgs(max_cycles=50), "hexagon") == 50
 
 
-# ----------------------------------------------------------------- training
-sb3 = pytest.importorskip("stable_baselines3")
+# ----------------------------------------------------------------- training (needs the train extra)
+@pytest.fixture(autouse=False)
+def sb3():
+    return pytest.importorskip("stable_baselines3")
 
 
 def _tiny_args(out, **kw):
@@ -216,7 +218,7 @@ def _tiny_args(out, **kw):
     return TrainArgs(**base)
 
 
-def test_training_is_reproducible_and_writes_a_run_folder_evaluate_accepts(tmp_path, capsys):
+def test_training_is_reproducible_and_writes_a_run_folder_evaluate_accepts(sb3, tmp_path, capsys):
     from baselines.train import train
 
     a = train(_tiny_args(tmp_path / "a", formations=("double_tetrahedron", "hexagon")))
@@ -240,7 +242,7 @@ def test_training_is_reproducible_and_writes_a_run_folder_evaluate_accepts(tmp_p
     assert json.loads(capsys.readouterr().out)["results"][0]["policy"] == f"learned:{a}"
 
 
-def test_numpy_actor_equals_sb3_deterministic_predict(tmp_path):
+def test_numpy_actor_equals_sb3_deterministic_predict(sb3, tmp_path):
     from stable_baselines3 import PPO
 
     from baselines.train import train
@@ -254,9 +256,19 @@ def test_numpy_actor_equals_sb3_deterministic_predict(tmp_path):
                       size=(500, len(INVARIANT_FEATURES))).astype(np.float32)
     sb3_actions, _ = model.predict(obs, deterministic=True)
     np.testing.assert_array_equal(policy.logits(obs.astype(np.float64)).argmax(-1), sb3_actions)
+    # what numpy does not compute is refused, not exported wrong
+    import torch
+
+    from baselines.train import export_actor
+    from formation_env.sb3 import SB3FormationVecEnv
+
+    relu = PPO("MlpPolicy", SB3FormationVecEnv(1, observation="invariant"), device="cpu",
+               policy_kwargs=dict(activation_fn=torch.nn.ReLU))
+    with pytest.raises(TypeError, match="layer 1 is ReLU"):
+        export_actor(relu)
 
 
-def test_training_learns_to_trigger_less_than_it_started(tmp_path):
+def test_training_learns_to_trigger_less_than_it_started(sb3, tmp_path):
     """Something is learned: at initialisation the policy mostly fails to converge; after a short run (about
     20 s) it converges every time, with fewer events to convergence than the paper's trigger. (Shorter runs pass through a phase
     that fires too rarely to converge; 600k timesteps are past it.)"""
@@ -284,7 +296,7 @@ def test_training_learns_to_trigger_less_than_it_started(tmp_path):
     assert after["events_to_convergence"]["mean"] < paper["events_to_convergence"]["mean"]
 
 
-def test_example_script_trains_on_a_tiny_budget(tmp_path, monkeypatch, capsys):
+def test_example_script_trains_on_a_tiny_budget(sb3, tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(sys, "argv", ["train_ppo.py", "--timesteps", "4000", "--out", str(tmp_path / "ex")])
     runpy.run_path(str(ROOT / "examples" / "train_ppo.py"), run_name="__main__")
     out = capsys.readouterr().out
@@ -297,3 +309,37 @@ def test_shipped_model_is_small_and_documented():
     cfg = json.loads((SHIPPED_MODEL / "config.json").read_text())
     assert cfg["wall_time_s"] <= 600 and cfg["features"] == list(INVARIANT_FEATURES)
     assert cfg["training_seeds"]["last"] < 1_000_000  # disjoint from the evaluation seeds
+
+
+def test_train_cli_builds_its_flags_from_the_dataclass(sb3, tmp_path, capsys):
+    out = tmp_path / "cli"
+    assert main(["train", "--formations", "triangle", "tetrahedron", "--timesteps", "3000", "--copies", "2",
+                 "--n-steps", "32", "--batch-size", "64", "--net-arch", "8", "--no-progress", "--no-local-frames",
+                 "--out", str(out)]) == 0
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["args"]["formations"] == ["triangle", "tetrahedron"] and cfg["args"]["net_arch"] == [8]
+    assert cfg["args"]["local_frames"] is False and cfg["env_kwargs"][0]["local_frames"] is False
+    assert "train: triangle (n=3, 2-D), tetrahedron (n=4, 3-D)" in capsys.readouterr().out
+    assert main(["train", "--timesteps", "0", "--out", str(out)]) == 2
+    assert "timesteps must be a positive integer, got 0" in capsys.readouterr().err
+
+
+def test_readme_sb3_snippet_trains_a_policy_that_converges(sb3, tmp_path):
+    """The README's SB3 block, run verbatim, gives a policy that converges and beats the paper on events."""
+    import re
+
+    from baselines.train import save_run
+
+    text = (ROOT / "README.md").read_text()
+    blocks = [b for b in re.findall(r"```python\n(.*?)```", text, re.S) if "SB3FormationVecEnv(" in b]
+    assert len(blocks) == 1
+    scope: dict = {}
+    exec(blocks[0], scope)  # noqa: S102 - the README's own code
+    model = scope["model"]
+    save_run(model, tmp_path / "readme", [{}], hidden=(64, 64))
+    kw = dict(init="perturbed", max_cycles=600, local_frames=True)
+    seeds = range(3_000_000, 3_000_020)
+    learned = summarize(run_batch(LearnedPolicy(tmp_path / "readme"), seeds, **kw))
+    paper = summarize(run_batch(DistributedEventTrigger(), seeds, **kw))
+    assert learned["converged_fraction"] == 1.0
+    assert learned["events_to_convergence"]["mean"] < paper["events_to_convergence"]["mean"]

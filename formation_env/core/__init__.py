@@ -43,5 +43,5 @@ from .events import (  # noqa: F401  (re-exported)
     periodic,
     threshold,
 )
-from .features import FEATURE_RANGES, INVARIANT_FEATURES, invariant_features  # noqa: F401
+from .features import FEATURE_HIGH, FEATURE_LOW, FEATURE_RANGES, INVARIANT_FEATURES, invariant_features  # noqa: F401
 from .simulator import SimulationResult, ZenoError, simulate  # noqa: F401

@@ -34,7 +34,7 @@ import numpy as np
 
 from .geometry import gradient_from_errors
 
-__all__ = ["INVARIANT_FEATURES", "FEATURE_RANGES", "invariant_features"]
+__all__ = ["INVARIANT_FEATURES", "FEATURE_RANGES", "FEATURE_LOW", "FEATURE_HIGH", "invariant_features"]
 
 #: Name and clip range of each feature, in order.
 FEATURE_RANGES = {
@@ -46,8 +46,9 @@ FEATURE_RANGES = {
     "log_local_error": (-2.0, 1.0),
 }
 INVARIANT_FEATURES = tuple(FEATURE_RANGES)
-_LOW = np.array([lo for lo, _ in FEATURE_RANGES.values()])
-_HIGH = np.array([hi for _, hi in FEATURE_RANGES.values()])
+#: ``(6,)`` lower and upper clip bounds, in the order of :data:`INVARIANT_FEATURES`.
+FEATURE_LOW = np.array([lo for lo, _ in FEATURE_RANGES.values()])
+FEATURE_HIGH = np.array([hi for _, hi in FEATURE_RANGES.values()])
 
 
 def _cosine(x: np.ndarray, y: np.ndarray, xn: np.ndarray, yn: np.ndarray) -> np.ndarray:
@@ -58,11 +59,12 @@ def _cosine(x: np.ndarray, y: np.ndarray, xn: np.ndarray, yn: np.ndarray) -> np.
 
 
 def _log_ratio(num: np.ndarray, den: np.ndarray, low: float, high: float) -> np.ndarray:
-    """``log10(num / den)`` clipped to ``[low, high]``; ``0/0`` gives ``low``, ``x/0`` gives ``high``."""
+    """``log10(num / den)`` clipped to ``[low, high]``; ``0/0`` gives ``low``, ``x/0`` and NaN give ``high``."""
     with np.errstate(invalid="ignore", divide="ignore"):
         r = np.log10(num) - np.log10(den)
     r = np.where(den > 0, r, np.where(num > 0, high, low))
-    return np.where(num > 0, r, low)
+    r = np.where(num > 0, r, low)
+    return np.where(np.isnan(num) | np.isnan(den), high, r)  # a NaN is never "small"
 
 
 def invariant_features(offsets, errors, mask, desired, held, time_since_event) -> np.ndarray:
@@ -86,29 +88,30 @@ def invariant_features(offsets, errors, mask, desired, held, time_since_event) -
     held = np.asarray(held, dtype=np.float64)
     since = np.asarray(time_since_event, dtype=np.float64)
 
-    g = gradient_from_errors(offsets, errors, mask)
-    delta = -held - g
-    gn = np.sqrt(np.einsum("...d,...d->...", g, g))
-    un = np.sqrt(np.einsum("...d,...d->...", held, held))
-    dn = np.sqrt(np.einsum("...d,...d->...", delta, delta))
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):  # non-finite input: clipped below
+        g = gradient_from_errors(offsets, errors, mask)
+        delta = -held - g
+        gn = np.sqrt(np.einsum("...d,...d->...", g, g))
+        un = np.sqrt(np.einsum("...d,...d->...", held, held))
+        dn = np.sqrt(np.einsum("...d,...d->...", delta, delta))
 
-    degree = np.maximum(mask.sum(axis=-1), 1.0)
-    d2 = np.where(mask > 0, desired * desired, 1.0)  # padding: any positive value, masked below
-    scale_sq = (mask * d2).sum(axis=-1) / degree
-    rel = mask * errors / d2
-    local_error = np.sqrt((rel * rel).sum(axis=-1) / degree)
+        degree = np.maximum(mask.sum(axis=-1), 1.0)
+        d2 = np.where(mask > 0, desired * desired, 1.0)  # padding: any positive value, masked below
+        scale_sq = (mask * d2).sum(axis=-1) / degree
+        rel = mask * errors / d2
+        local_error = np.sqrt((rel * rel).sum(axis=-1) / degree)
 
-    out = np.stack(
-        [
-            _cosine(held, -g, un, gn),
-            _log_ratio(dn, gn, *FEATURE_RANGES["log_staleness_ratio"]),
-            _log_ratio(un, gn, *FEATURE_RANGES["log_input_ratio"]),
-            # (a staleness below the ratio's clip is float32 roundoff: its direction means nothing)
-            np.where(dn > 10.0 ** FEATURE_RANGES["log_staleness_ratio"][0] * gn, _cosine(delta, g, dn, gn), 0.0),
-            since * scale_sq,
-            _log_ratio(local_error, np.ones_like(local_error), *FEATURE_RANGES["log_local_error"]),
-        ],
-        axis=-1,
-    )
-    out = np.nan_to_num(out, nan=0.0, posinf=np.inf, neginf=-np.inf)
-    return np.clip(out, _LOW, _HIGH)
+        out = np.stack(
+            [
+                _cosine(held, -g, un, gn),
+                _log_ratio(dn, gn, *FEATURE_RANGES["log_staleness_ratio"]),
+                _log_ratio(un, gn, *FEATURE_RANGES["log_input_ratio"]),
+                # (a staleness below the ratio's clip is float32 roundoff: its direction means nothing)
+                np.where(dn > 10.0 ** FEATURE_RANGES["log_staleness_ratio"][0] * gn, _cosine(delta, g, dn, gn), 0.0),
+                since * scale_sq,
+                _log_ratio(local_error, np.ones_like(local_error), *FEATURE_RANGES["log_local_error"]),
+            ],
+            axis=-1,
+        )
+    out = np.nan_to_num(out, nan=0.0)  # (only cosines and time can still be NaN: no direction, no time)
+    return np.clip(out, FEATURE_LOW, FEATURE_HIGH)
