@@ -36,7 +36,11 @@ EPISODE_METRICS = ("events_to_convergence", "convergence_time", "converged_fract
 
 @dataclass
 class TrainArgs:
-    """Arguments of ``formation-env train`` (each field is a flag: ``--timesteps``, ``--formations``, ...)."""
+    """Arguments of ``formation-env train`` (each field is a flag: ``--timesteps``, ``--formations``, ...).
+
+    The defaults are the recipe of the shipped policy (``baselines/models/ppo_trigger``):
+    ``formation-env train --out baselines/models/ppo_trigger`` retrains it.
+    """
 
     formations: tuple[str, ...] = field(default=("double_tetrahedron",), metadata={
         "help": "formations trained on together, 2-D and 3-D mixed (library names, random_3d:N[:SEED], or JSON)"})
@@ -45,7 +49,7 @@ class TrainArgs:
     init: str = field(default="perturbed", metadata={"help": "starting state: perturbed (fresh each episode) or formation"})
     init_noise: float = field(default=0.3, metadata={"help": "perturbation, fraction of the mean desired distance"})
     dt: float = field(default=0.01, metadata={"help": "sampling period (s)"})
-    trigger_cost: float = field(default=0.01, metadata={"help": "reward: cost of one event (team mean per step)"})
+    trigger_cost: float = field(default=0.15, metadata={"help": "reward: cost of one event (team mean per step)"})
     time_cost: float = field(default=0.25, metadata={
         "help": "reward: cost per unit of dimensionless time t * mean(d_k^2) outside tolerance (1/s on the paper's)"})
     divergence_penalty: float = field(default=5.0, metadata={"help": "reward: one-off cost of diverging"})
@@ -53,7 +57,7 @@ class TrainArgs:
         "help": "team: everyone pays the mean trigger cost; local: each agent pays for its own events"})
     max_cycles: int = field(default=500, metadata={"help": "steps per episode (it ends at convergence)"})
     local_frames: bool = field(default=True, metadata={"help": "each agent observes in its own random frame"})
-    timesteps: int = field(default=2_000_000, metadata={"help": "agent-steps of experience (SB3 timesteps)"})
+    timesteps: int = field(default=15_000_000, metadata={"help": "agent-steps of experience (SB3 timesteps)"})
     copies: int = field(default=16, metadata={"help": "environment copies per formation (slots: copies x n)"})
     n_steps: int = field(default=128, metadata={"help": "PPO rollout length per slot"})
     batch_size: int = field(default=2048, metadata={"help": "PPO minibatch size (agent-steps)"})
@@ -64,7 +68,7 @@ class TrainArgs:
     gae_lambda: float = field(default=0.95, metadata={"help": "GAE lambda"})
     clip_range: float = field(default=0.2, metadata={"help": "PPO clip range"})
     ent_coef: float = field(default=0.0, metadata={"help": "entropy bonus"})
-    net_arch: tuple[int, ...] = field(default=(64, 64), metadata={"help": "hidden layer sizes (actor and critic)"})
+    net_arch: tuple[int, ...] = field(default=(128, 128), metadata={"help": "hidden layer sizes (actor and critic)"})
     seed: int = field(default=0, metadata={"help": "seed of PPO and of the training copies (seed + k)"})
     torch_threads: int = field(default=1, metadata={"help": "torch threads (1 is fastest on 2 cores)"})
     out: str = field(default="runs/ppo", metadata={"help": "run folder (created)"})
