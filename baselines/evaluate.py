@@ -24,8 +24,10 @@ __all__ = ["EvalArgs", "run_batch", "summarize", "evaluate", "check_disjoint_see
            "mean_ci", "EVAL_SEED", "REFERENCE", "DEFAULT_POLICIES", "HORIZON_UNITS"]
 
 #: First evaluation seed. Training seeds are ``seed + k`` for a few hundred k
-#: at most (``config.json`` records the range), far below this.
-EVAL_SEED = 1_000_000
+#: at most (``config.json`` records the range), far below this. (Seeds
+#: 1,000,000-1,000,099 were used to choose the shipped policy's recipe among
+#: candidates; these were used for nothing before its reported numbers.)
+EVAL_SEED = 10_000_000
 #: The policy every ratio is taken against: the paper's distributed trigger at its defaults.
 REFERENCE = "paper"
 #: Default horizon in dimensionless time ``t * mean_k d_k^2``: 12 s on the double
@@ -195,9 +197,16 @@ def horizon_steps(args: EvalArgs, formation) -> int:
 
 
 def env_kwargs_for(args: EvalArgs, formation) -> dict:
-    return dict(formation=formation, init=args.init, init_noise=args.init_noise, dt=args.dt,
-                max_cycles=horizon_steps(args, formation), local_frames=args.local_frames,
-                terminate_on_convergence=False)
+    """The evaluation environment: the env's default reward, except a divergence penalty at least the time cost of
+    the whole horizon (so that ``return`` never ranks a diverging episode above one that never converges)."""
+    from formation_env.engine import EnvConfig
+
+    f = resolve_formation(formation)
+    steps = horizon_steps(args, f)
+    base = EnvConfig()
+    penalty = max(base.divergence_penalty, base.time_cost * float(np.mean(f.distances**2)) * args.dt * steps)
+    return dict(formation=f, init=args.init, init_noise=args.init_noise, dt=args.dt, max_cycles=steps,
+                local_frames=args.local_frames, terminate_on_convergence=False, divergence_penalty=penalty)
 
 
 def check_disjoint_seeds(policy: Policy, seeds: list[int]) -> None:
@@ -239,5 +248,6 @@ def evaluate(args: EvalArgs, progress=None, references: dict | None = None) -> d
     protocol = {"dt": args.dt, "max_cycles": args.max_cycles, "horizon_units": HORIZON_UNITS,
                 "init": args.init, "init_noise": args.init_noise, "episodes": args.episodes,
                 "seeds": [seeds[0], seeds[-1]], "local_frames": args.local_frames, "reference": REFERENCE,
-                "events": "per agent, t = 0 included", "ci": "95% t interval of the mean"}
+                "events": "per agent, t = 0 included", "ci": "95% t interval of the mean",
+                "return": "the env's default reward; divergence_penalty at least the whole horizon's time cost"}
     return {"protocol": protocol, "results": results}

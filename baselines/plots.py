@@ -35,7 +35,7 @@ def plot_pareto(fronts: dict, points: list[dict], path, title: str = "") -> Path
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(8.0, 5.6), dpi=110)
+    fig, ax = plt.subplots(figsize=(10.5, 5.6), dpi=110)
     for kind, rows in fronts.items():
         rows = [r for r in rows if r["events_to_convergence"]["mean"] is not None]
         if not rows:
@@ -63,7 +63,7 @@ def plot_pareto(fronts: dict, points: list[dict], path, title: str = "") -> Path
     ax.set_ylabel("events to convergence per agent")
     ax.set_yscale("log")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, loc="upper right")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
     path = Path(path)
@@ -137,7 +137,7 @@ def plot_episode(ep: dict, path, title: str = "") -> Path:
 
     ax3 = fig.add_subplot(1, 3, 3)
     rel = np.abs(e) / f.distances**2
-    ax3.semilogy(t, np.maximum(rel, 1e-12), lw=0.8)
+    ax3.semilogy(t, np.maximum(rel, 1e-18), lw=0.8)  # (float64 roundoff sits near 1e-16)
     ax3.axhline(1e-3, color="k", ls=":", lw=1)
     ax3.set_xlabel("t (s)")
     ax3.set_ylabel("|e_k| / d_k²")

@@ -179,8 +179,8 @@ def _plots(ev, report: dict, references: dict, out: Path, say) -> list[Path]:
         for r in points:
             if r["policy"].startswith("learned"):
                 report["dominated_by"][f"{f.name}/{r['policy']}"] = dominating(r, fronts, points)
-        title = (f"{f.name}: {ev.episodes} {ev.init} starts (noise {ev.init_noise}), sampled at dt = {ev.dt} s; "
-                 f"exact front: first {len(starts)} starts, continuous time")
+        title = (f"{f.name}: {ev.episodes} {ev.init} starts (noise {ev.init_noise}), sampled at dt = {ev.dt} s; bars: 95% "
+                 f"intervals of the means\nexact front: the first {len(starts)} starts in continuous time (no dt floor)")
         written.append(plot_pareto({k: fronts[k] for k in ("exact_gamma", "gamma", "c", "period")}, points,
                                    out / f"pareto_{_slug(f.name)}.png", title))
         for r in points:
@@ -191,7 +191,8 @@ def _plots(ev, report: dict, references: dict, out: Path, say) -> list[Path]:
 
 
 def dominating(point: dict, fronts: dict, others: list[dict]) -> list[str]:
-    """Sampled sweep points and other policies that converge every time with fewer events *and* less time."""
+    """Sampled sweep points and other policies with fewer events *and* less time (means), among those that
+    converge at least as often as ``point`` (a rule that converges less often does not dominate)."""
     out = []
     mine_e, mine_t = point["events_to_convergence"]["mean"], point["convergence_time"]["mean"]
     if mine_e is None or mine_t is None:
@@ -200,7 +201,7 @@ def dominating(point: dict, fronts: dict, others: list[dict]) -> list[str]:
     cands += [(r["policy"], r) for r in others if r is not point]
     for label, r in cands:
         e, t = r["events_to_convergence"]["mean"], r["convergence_time"]["mean"]
-        if r["converged_fraction"] == 1 and e is not None and e < mine_e and t < mine_t:
+        if r["converged_fraction"] >= point["converged_fraction"] and e is not None and e < mine_e and t < mine_t:
             out.append(label)
     return out
 

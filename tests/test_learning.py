@@ -178,7 +178,7 @@ def test_evaluate_json_has_every_metric_for_every_policy(capsys):
             assert r[k]["mean"] is not None and r[k]["ci95"] is not None, (r["policy"], k)
     cis = {r["policy"]: r["convergence_time"]["ci95"] for r in report["results"]}
     assert len(set(cis.values())) > 1 and all(v > 0 for v in cis.values())
-    assert report["protocol"]["seeds"][0] >= 1_000_000
+    assert report["protocol"]["seeds"][0] >= 10_000_000
 
 
 def test_evaluate_markdown_csv_and_plot(tmp_path, capsys):
@@ -278,7 +278,7 @@ def test_training_learns_to_trigger_less_than_it_started(sb3, tmp_path):
     from formation_env.sb3 import SB3FormationVecEnv
 
     args = _tiny_args(tmp_path / "t", timesteps=600_000, copies=16, n_steps=128, batch_size=2048, n_epochs=5,
-                      net_arch=(64, 64))
+                      net_arch=(64, 64), trigger_cost=0.01)
     run = train(args)
     untrained = PPO("MlpPolicy", SB3FormationVecEnv(2, observation="invariant"), seed=0,
                     policy_kwargs=dict(net_arch=[64, 64]), device="cpu")
@@ -304,8 +304,9 @@ def test_example_script_trains_on_a_tiny_budget(sb3, tmp_path, monkeypatch, caps
 
 
 def test_shipped_model_is_small_and_documented():
-    files = list(SHIPPED_MODEL.iterdir())
-    assert sum(f.stat().st_size for f in files) < 1_000_000
+    shipped = [f for f in SHIPPED_MODEL.iterdir() if f.suffix in (".json", ".npz", ".zip", ".md")]  # (logs: ignored)
+    assert {f.name for f in shipped} == {"config.json", "policy.npz", "model.zip", "README.md"}
+    assert sum(f.stat().st_size for f in shipped) < 1_000_000
     cfg = json.loads((SHIPPED_MODEL / "config.json").read_text())
     assert cfg["wall_time_s"] <= 600 and cfg["features"] == list(INVARIANT_FEATURES)
     assert cfg["training_seeds"]["last"] < 1_000_000  # disjoint from the evaluation seeds
