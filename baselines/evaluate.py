@@ -18,7 +18,7 @@ import numpy as np
 from formation_env.core import resolve_formation
 from formation_env.vector import FormationVecEnv
 
-from .policies import Policy, make_policy
+from .policies import POLICY_NAMES, Policy, make_policy
 
 __all__ = ["EvalArgs", "run_batch", "summarize", "evaluate", "check_disjoint_seeds", "policy_from_spec", "horizon_steps", "env_kwargs_for",
            "mean_ci", "EVAL_SEED", "REFERENCE", "DEFAULT_POLICIES", "HORIZON_UNITS"]
@@ -69,6 +69,10 @@ def policy_from_spec(spec: str) -> Policy:
     name, colon, arg = spec.partition(":")
     if colon and not arg:
         raise ValueError(f"policy spec {spec!r} ends with ':'; give a parameter or drop the colon")
+    known = ("paper", "learned", *POLICY_NAMES)
+    if name not in known:
+        raise ValueError(f"unknown policy {spec!r}; expected one of {', '.join(known)} (some take ':PARAM', e.g. "
+                         "threshold:1.2, learned:PATH)")
     if name == "learned":
         return LearnedPolicy(arg, name=f"learned:{arg}") if arg else LearnedPolicy()
     params = {"distributed": "gamma", "threshold": "c", "periodic": "period", "centralized": "gamma"}

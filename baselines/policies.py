@@ -175,6 +175,13 @@ class PeriodicTrigger(Policy):
         self.period = make_trigger("periodic", period=period).period
         self.name = "periodic"
 
+    def bind(self, env) -> "PeriodicTrigger":
+        super().bind(env)
+        if self.period < self.dt * (1 - 1e-9):
+            raise ValueError(f"period {self.period} s is shorter than the environment's dt = {self.dt} s: a sampled "
+                             "environment cannot trigger more often than every step")
+        return self
+
     def act(self, observations, state=None):
         obs = self._check(observations)
         since = self.layout.split(obs)["time_since_event"]

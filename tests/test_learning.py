@@ -136,10 +136,17 @@ def test_policy_specs(spec, cls, param):
 
 
 @pytest.mark.parametrize("spec,match", [("paper:3", "takes no parameter"), ("descent:2", "takes no parameter"),
-                                        ("threshold:x", "is not a number"), ("bogus", "unknown policy")])
+                                        ("threshold:x", "is not a number"), ("bogus", "unknown policy"),
+                                        ("threshold:inf", "is not finite"), ("learned:", "ends with ':'")])
 def test_bad_policy_specs(spec, match):
     with pytest.raises(ValueError, match=match):
         policy_from_spec(spec)
+
+
+def test_periodic_policy_refuses_a_period_below_dt():
+    with pytest.raises(ValueError, match=r"period 0.005 s is shorter than the environment's dt = 0.01 s"):
+        policy_from_spec("periodic:0.005").bind(parallel_env())
+    policy_from_spec("periodic:0.01").bind(parallel_env())  # exactly every step is fine
 
 
 def test_summary_intervals_and_paired_ratios_are_computed():
