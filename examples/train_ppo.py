@@ -42,7 +42,7 @@ run = save_run(model, cli.out, [env_kwargs], hidden=(64, 64))  # model.zip, poli
 # 3. Evaluate on held-out perturbed starts by DESIGN.md's protocol: no termination at
 #    convergence, the same seeds for both policies, seeds disjoint from training.
 seeds = range(EVAL_SEED, EVAL_SEED + 50)
-eval_kwargs = dict(init="perturbed", local_frames=True, max_cycles=800)
+eval_kwargs = dict(init="perturbed", local_frames=True, max_cycles=1200)  # 12 s: every policy converges
 paper = run_batch(DistributedEventTrigger(), seeds, **eval_kwargs)
 learned = run_batch(LearnedPolicy(cli.out), seeds, **eval_kwargs)
 for name, episodes in (("paper", paper), ("learned", learned)):

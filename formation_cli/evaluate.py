@@ -33,7 +33,7 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=EVAL_SEED, help="first evaluation seed (disjoint from training)")
     p.add_argument("--dt", type=float, default=0.01)
     p.add_argument("--max-cycles", type=int, default=None,
-                   help="horizon in steps (default: 32 units of dimensionless time t * mean(d_k^2), 8 s on the "
+                   help="horizon in steps (default: 48 units of dimensionless time t * mean(d_k^2), 12 s on the "
                         "paper's double tetrahedron)")
     p.add_argument("--json", metavar="FILE", help="write the results as JSON ('-' for stdout)")
     p.add_argument("--csv", metavar="FILE", help="write one CSV row per policy and formation ('-' for stdout)")
