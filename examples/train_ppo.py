@@ -3,10 +3,12 @@
 One readable flow on the public API (``formation-env train`` / ``evaluate``
 wrap the same steps with more options)::
 
-    python examples/train_ppo.py --timesteps 3000000 --out runs/example
+    python examples/train_ppo.py --timesteps 600000 --out runs/example
 
-Needs the ``train`` extra. At 3 M timesteps (under 2 minutes on 2 cores) the
-policy converges on every held-out start with fewer events than the paper's.
+Needs the ``train`` extra. At the default 600k timesteps (about 20 s on 2
+cores) the policy converges on every held-out start with about 0.75x the
+paper's events at its convergence time; the shipped policy's recipe
+(``formation-env train``) gets 0.65x at 0.91x.
 """
 
 import argparse
@@ -15,12 +17,12 @@ import torch
 from stable_baselines3 import PPO
 
 from baselines import DistributedEventTrigger, LearnedPolicy
-from baselines.evaluate import EVAL_SEED, run_batch, summarize
+from baselines.evaluate import EVAL_SEED, EvalArgs, env_kwargs_for, run_batch, summarize
 from baselines.train import save_run
 from formation_env.sb3 import SB3FormationVecEnv
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-parser.add_argument("--timesteps", type=int, default=3_000_000)
+parser.add_argument("--timesteps", type=int, default=600_000)
 parser.add_argument("--out", default="runs/example")
 cli = parser.parse_args()
 
@@ -29,7 +31,8 @@ cli = parser.parse_args()
 #    -(trigger_cost * (events to convergence per agent - 1) + time_cost * 4 * seconds to converge)
 #    (the t = 0 event is free; 4 = mean d_k^2 on the double tetrahedron).
 env_kwargs = dict(formation="double_tetrahedron", observation="invariant", init="perturbed", local_frames=True,
-                  terminate_on_convergence=True, max_cycles=500, trigger_cost=0.01, time_cost=0.25)
+                  terminate_on_convergence=True, max_cycles=500, trigger_cost=0.01, time_cost=0.25,
+                  divergence_penalty=5.0)
 venv = SB3FormationVecEnv(16, **env_kwargs)  # 16 copies x 5 agents = 80 slots of one shared policy
 
 # 2. PPO, one torch thread (several times faster than two on a 2-core machine).
@@ -42,7 +45,7 @@ run = save_run(model, cli.out, [env_kwargs], hidden=(64, 64))  # model.zip, poli
 # 3. Evaluate on held-out perturbed starts by DESIGN.md's protocol: no termination at
 #    convergence, the same seeds for both policies, seeds disjoint from training.
 seeds = range(EVAL_SEED, EVAL_SEED + 50)
-eval_kwargs = dict(init="perturbed", local_frames=True, max_cycles=1200)  # 12 s: every policy converges
+eval_kwargs = env_kwargs_for(EvalArgs(), "double_tetrahedron")  # the protocol's env: 12 s, no termination
 paper = run_batch(DistributedEventTrigger(), seeds, **eval_kwargs)
 learned = run_batch(LearnedPolicy(cli.out), seeds, **eval_kwargs)
 for name, episodes in (("paper", paper), ("learned", learned)):
