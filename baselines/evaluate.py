@@ -197,7 +197,7 @@ def horizon_steps(args: EvalArgs, formation) -> int:
     if args.max_cycles is not None:
         return args.max_cycles
     f = resolve_formation(formation)
-    return int(math.ceil(HORIZON_UNITS / (float(np.mean(f.distances**2)) * args.dt) - 1e-9))
+    return int(math.ceil(HORIZON_UNITS / (f.time_unit * args.dt) - 1e-9))
 
 
 def env_kwargs_for(args: EvalArgs, formation) -> dict:
@@ -208,7 +208,7 @@ def env_kwargs_for(args: EvalArgs, formation) -> dict:
     f = resolve_formation(formation)
     steps = horizon_steps(args, f)
     base = EnvConfig()
-    penalty = max(base.divergence_penalty, base.time_cost * float(np.mean(f.distances**2)) * args.dt * steps)
+    penalty = max(base.divergence_penalty, base.time_cost * f.time_unit * args.dt * steps)
     return dict(formation=f, init=args.init, init_noise=args.init_noise, dt=args.dt, max_cycles=steps,
                 local_frames=args.local_frames, terminate_on_convergence=False, divergence_penalty=penalty)
 

@@ -103,11 +103,11 @@ class EnvConfig:
             setattr(self, name, _positive(name, getattr(self, name), allow_zero=True))
         self.convergence_tol = _positive("convergence_tol", self.convergence_tol)
         self.divergence_bound = _positive("divergence_bound", self.divergence_bound)
-        if self.divergence_penalty < self.time_cost * float(np.mean(f.distances**2)) * self.dt * self.max_cycles:
+        episode_time_cost = self.time_cost * f.time_unit * self.dt * self.max_cycles
+        if self.divergence_penalty < episode_time_cost:
             warnings.warn(
                 f"divergence_penalty={self.divergence_penalty} is less than the time cost of a whole episode away from "
-                f"the shape (time_cost * mean(d_k^2) * dt * max_cycles = "
-                f"{self.time_cost * float(np.mean(f.distances**2)) * self.dt * self.max_cycles:.3g}): diverging can "
+                f"the shape (time_cost * mean(d_k^2) * dt * max_cycles = {episode_time_cost:.3g}): diverging can "
                 "then return more than never converging", UserWarning, stacklevel=4)
         if self.divergence_bound <= self.convergence_tol:
             raise ValueError(
@@ -285,8 +285,7 @@ class FormationEngine:
         self._desired_sq = self._desired_slots**2
         self._all = np.arange(B)
         self._inv_d2 = 1.0 / f.distances**2
-        #: mean_k d_k^2: the law p' = -g runs at rates proportional to it, so t * time_unit is dimensionless time.
-        self.time_unit = float(np.mean(f.distances**2))
+        self.time_unit = f.time_unit  # t * time_unit is dimensionless time
         self.worst = np.zeros(B)  # max_k |e_k| / d_k^2 of each copy, kept current by step and reset
         D = self.graph.neighbours.shape[1]
         self._offT = np.zeros((n, D, d, B))

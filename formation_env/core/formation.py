@@ -176,6 +176,12 @@ class Formation:
         """Mean desired distance (length units): the formation's size."""
         return float(self.distances.mean())
 
+    @cached_property
+    def time_unit(self) -> float:
+        """``mean_k d_k^2`` (length^2): the law ``p' = -g`` runs at rates proportional to it, so
+        ``t * time_unit`` is dimensionless time (4 per second on the paper's double tetrahedron)."""
+        return float(np.mean(self.distances**2))
+
     def __repr__(self) -> str:
         return f"Formation(name={self.name!r}, dim={self.dim}, n={self.n}, m={self.m})"
 
