@@ -269,8 +269,6 @@ class FormationEngine:
         # contiguous rows; ``positions`` / ``held`` are (B, n, d) views of it.
         self._pT = np.zeros((n, d, B))
         self._hT = np.zeros((n, d, B))
-        self.positions = self._pT.transpose(2, 0, 1)
-        self.held = self._hT.transpose(2, 0, 1)
         self.frames = np.broadcast_to(np.eye(d), (B, n, d, d)).copy()
         self.initial_centroid = np.zeros((B, d))
         self.steps = np.zeros(B, dtype=np.int64)
@@ -281,7 +279,6 @@ class FormationEngine:
         self.convergence_step = np.full(B, -1, dtype=np.int64)
         self.control_effort = np.zeros(B)
         self._errT = np.zeros((f.m, B))
-        self.errors = self._errT.T  # (B, m) view
         self._desired_sq = self._desired_slots**2
         self._all = np.arange(B)
         self._inv_d2 = 1.0 / f.distances**2
@@ -297,6 +294,23 @@ class FormationEngine:
         self._obs[..., self.layout.slices()["desired"]] = self._desired_slots
         self._obs[..., self.layout.slices()["mask"]] = self.graph.mask
         self._features = np.zeros((B, n, len(INVARIANT_FEATURES)), dtype=np.float32)
+
+    # Views of the batch-last storage, made on each access: a view kept as an
+    # attribute would detach from the storage in a copy (pickle, deepcopy).
+    @property
+    def positions(self) -> np.ndarray:
+        """``(B, n, d)`` world positions (a view: writes go to the physics)."""
+        return self._pT.transpose(2, 0, 1)
+
+    @property
+    def held(self) -> np.ndarray:
+        """``(B, n, d)`` held inputs, world frame (a view)."""
+        return self._hT.transpose(2, 0, 1)
+
+    @property
+    def errors(self) -> np.ndarray:
+        """``(B, m)`` squared-distance errors (a view)."""
+        return self._errT.T
 
     # ------------------------------------------------------------ episodes
     def seed(self, index: int, seed: int | None) -> None:
