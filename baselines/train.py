@@ -164,7 +164,7 @@ def _episode_callback():
     return EpisodeMetrics()
 
 
-def _SelectFeatures(venv, columns: list[int]):
+def _select_features(venv, columns: list[int]):
     """``venv`` showing the policy only the invariant observation's ``columns``."""
     from gymnasium import spaces
     from stable_baselines3.common.vec_env import VecEnvWrapper
@@ -234,7 +234,7 @@ def train(args: TrainArgs) -> Path:
     parts = [SB3FormationVecEnv(args.copies, **kw) for kw in kwargs]
     venv = parts[0] if len(parts) == 1 else SB3ConcatVecEnv(parts)
     if args.features != INVARIANT_FEATURES:
-        venv = _SelectFeatures(venv, [INVARIANT_FEATURES.index(f) for f in args.features])
+        venv = _select_features(venv, [INVARIANT_FEATURES.index(f) for f in args.features])
     # (SB3's rollout is n_steps per slot: say so, since slots = copies x agents)
     rollout = args.n_steps * venv.num_envs
     if args.verbose:
