@@ -22,6 +22,7 @@ COMMANDS = {
     "bench": "formation_cli.bench",
     "train": "formation_cli.train",
     "evaluate": "formation_cli.evaluate",
+    "soak": "formation_cli.soak",
 }
 
 
