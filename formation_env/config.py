@@ -1,12 +1,27 @@
 """The environment's configuration: :class:`EnvConfig`, every argument validated at construction.
 
 Kept apart from :mod:`formation_env.engine` (which imports it back), so the
-engine holds only the batched physics, observations and rewards.
+engine holds only the batched physics, observations and rewards. Every bad
+value is refused here, naming the argument, the value and what was expected,
+so that nothing a user chose can fail later in ``reset()`` or ``step()``
+(e.g. in an auto-reset after thousands of episodes):
+
+- numbers must be real numbers (not strings, not booleans), finite, and
+  within the ranges below; counts must be integers;
+- flags must be ``True``/``False``; mode names must be exactly one of the
+  listed strings;
+- the reward coefficients are bounded together (:data:`MAX_STEP_REWARD`),
+  so no accepted configuration gives a non-finite reward;
+- a perturbed start never fails (:func:`perturbed_start`), whatever ``init_noise``.
 """
 
 from __future__ import annotations
 
+import difflib
+import math
 import numbers
+import os
+import sys
 import warnings
 from dataclasses import dataclass, fields
 
@@ -14,7 +29,8 @@ import numpy as np
 
 from .core import Formation, check_positions, distance_errors, normalized_errors, resolve_formation
 
-__all__ = ["EnvConfig", "INIT_MODES", "REWARD_MODES", "OBSERVATION_MODES"]
+__all__ = ["EnvConfig", "INIT_MODES", "REWARD_MODES", "OBSERVATION_MODES", "RENDER_MODES", "MAX_STEP_REWARD",
+           "MAX_CYCLES", "MAX_DIVERGENCE_BOUND", "MAX_INIT_NOISE", "perturbed_start"]
 
 #: Initial-condition names accepted by ``init``.
 INIT_MODES = ("formation", "paper", "perturbed")
@@ -23,18 +39,124 @@ REWARD_MODES = ("team", "local")
 #: Observation forms: the raw measurement row, or the frame-invariant, scale-free
 #: features of :mod:`formation_env.core.features` (the same size for every formation).
 OBSERVATION_MODES = ("raw", "invariant")
-#: How many times a perturbed start is redrawn before giving up (it is redrawn
-#: when neighbours coincide or its error is already past the divergence bound).
+#: Render modes accepted by ``render_mode``.
+RENDER_MODES = (None, "human", "rgb_array")
+#: How many times a perturbed start is redrawn before it is shrunk instead (it
+#: is redrawn when neighbours coincide or its error is already past the
+#: divergence bound; see :func:`perturbed_start`).
 _MAX_REDRAWS = 100
+#: Largest magnitude one step's reward may reach in the worst case: an event by
+#: every agent, a step outside tolerance, the error term at the divergence bound
+#: and the divergence penalty, all at once. Learners keep rewards and returns in
+#: float32 (SB3's buffers); with :data:`MAX_CYCLES` steps an episode's return
+#: stays below 1e15, far inside float32's range (3.4e38), so no accepted
+#: configuration can give an infinite or NaN reward or return.
+MAX_STEP_REWARD = 1e6
+#: Longest accepted episode (steps). Far beyond any training run; it keeps the
+#: step counters and episode returns (see :data:`MAX_STEP_REWARD`) finite.
+MAX_CYCLES = 10**9
+#: Largest accepted ``divergence_bound`` (on max_k |e_k| / d_k^2). A copy that is
+#: not yet diverged then has squared distances of at most (1 + 1e12) d_k^2, which
+#: float32 observations hold with 26 orders of magnitude to spare for the
+#: formation's own scale (a larger bound only lets positions run off to
+#: overflow before the episode ends).
+MAX_DIVERGENCE_BOUND = 1e12
+#: Largest accepted ``init_noise`` (std of the perturbation, in units of the mean
+#: desired distance). Beyond a perturbation of a million mean distances a start
+#: says nothing about the shape, and its squared distances approach float64's
+#: precision limits relative to d_k^2.
+MAX_INIT_NOISE = 1e6
+#: A perturbed start is redrawn when two neighbours are closer than this
+#: fraction of their desired distance (the gradient's direction is then
+#: roundoff; the target itself, at d_k, always passes).
+_COINCIDENT_FRACTION = 1e-9
+#: Halvings, then bisection steps, of the fallback's shrink factor (see
+#: :func:`perturbed_start`): 1100 halvings reach below float64's smallest
+#: positive number, 60 bisections resolve the factor to float64 precision.
+_SHRINK_HALVINGS, _SHRINK_BISECTIONS = 1100, 60
 
 
-def _positive(name: str, value, *, integer: bool = False, allow_zero: bool = False):
+def _positive(name: str, value, *, integer: bool = False, allow_zero: bool = False, maximum=None):
+    """``value`` as a float (or int), refused unless a real number (not a bool or a string), finite, positive
+    (or zero with ``allow_zero``) and at most ``maximum`` (a named constant)."""
     kind = numbers.Integral if integer else numbers.Real
-    if isinstance(value, bool) or not isinstance(value, kind):
-        raise TypeError(f"{name} must be {'an integer' if integer else 'a number'}, got {value!r}")
-    if not np.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, kind):
+        what = "an integer" if integer else "a number"
+        hint = "; strings are not parsed" if isinstance(value, str) else ""
+        raise TypeError(f"{name} must be {what}, got {value!r} (type {type(value).__name__}{hint})")
+    finite = True if integer else math.isfinite(float(value))
+    if not finite or value < 0 or (value == 0 and not allow_zero):
         raise ValueError(f"{name} must be {'non-negative' if allow_zero else 'positive'} and finite, got {value!r}")
+    if maximum is not None and value > maximum:
+        raise ValueError(f"{name} must be at most {maximum:g}, got {value!r}")
     return int(value) if integer else float(value)
+
+
+def _choice(name: str, value, options: tuple) -> None:
+    """Refuse ``value`` unless it is exactly one of ``options`` (strings compared as strings, no coercion)."""
+    ok = any(value is o for o in options if o is None) or (isinstance(value, str) and value in options)
+    if not ok:
+        close = difflib.get_close_matches(str(value).strip().lower(), [o for o in options if o is not None], n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise ValueError(f"unknown {name} {value!r}; expected one of {options}{hint}")
+
+
+def _flag(name: str, value) -> None:
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be True or False, got {value!r} (type {type(value).__name__})")
+
+
+def _caller_stacklevel() -> int:
+    """The ``stacklevel`` of the first frame outside this package (and dataclass-made code): a warning points
+    at the user's line, however deep the construction path."""
+    level, frame = 1, sys._getframe(1)
+    while frame is not None and (frame.f_globals.get("__name__", "").startswith("formation_env")
+                                 or frame.f_code.co_filename.startswith("<")):
+        frame, level = frame.f_back, level + 1
+    return level
+
+
+def perturbed_start(formation: Formation, rng: np.random.Generator, noise: float, bound: float) -> np.ndarray:
+    """A perturbed start of ``formation`` that is never past ``bound`` (max_k |e_k|/d_k^2) and has no
+    coincident neighbours: ``(n, d)``.
+
+    Up to ``_MAX_REDRAWS`` draws of the target plus Gaussian noise (std ``noise * scale``), the first that
+    passes (rejection sampling: the noise conditioned on starting inside the bound). If all fail (an
+    ``init_noise`` large against ``divergence_bound``), the last draw's perturbation is shrunk toward the
+    target by the largest factor found by bisection that passes; the target itself (factor 0) always passes,
+    so a reset never fails. Deterministic in ``rng``.
+    """
+    f = formation
+    target = np.asarray(f.target_positions, dtype=np.float64)
+    d_sq = f.distances**2
+
+    def passes(p: np.ndarray) -> bool:
+        with np.errstate(over="ignore", invalid="ignore"):
+            e = distance_errors(p, f.graph, f.distances)
+            lengths_sq = e + d_sq  # |z_k|^2 = e_k + d_k^2
+            worst = np.abs(normalized_errors(e, f.distances)).max(initial=0.0)
+            return bool(np.all(lengths_sq > (_COINCIDENT_FRACTION**2) * d_sq) and worst <= bound)
+
+    for _ in range(_MAX_REDRAWS):
+        p = f.perturbed_positions(rng, noise)
+        if passes(p):
+            return p
+    delta = p - target
+    hi = 1.0  # fails
+    lo = 0.5
+    for _ in range(_SHRINK_HALVINGS):
+        if passes(target + lo * delta):
+            break
+        hi, lo = lo, lo / 2
+    else:
+        return target.copy()
+    for _ in range(_SHRINK_BISECTIONS):
+        mid = 0.5 * (lo + hi)
+        if passes(target + mid * delta):
+            lo = mid
+        else:
+            hi = mid
+    return target + lo * delta
 
 
 @dataclass
@@ -58,50 +180,58 @@ class EnvConfig:
     divergence_bound: float = 10.0
     render_mode: str | None = None
 
+    def __post_init__(self) -> None:
+        self.validate()
+
     @classmethod
     def from_kwargs(cls, **kwargs) -> "EnvConfig":
+        """The config of these keyword arguments; an unknown one is refused with the closest known name."""
         known = [f.name for f in fields(cls)]
         unknown = sorted(set(kwargs) - set(known))
         if unknown:
-            raise TypeError(f"unknown argument(s) {', '.join(map(repr, unknown))}; known arguments: {', '.join(known)}")
-        cfg = cls(**kwargs)
-        cfg.validate()
-        return cfg
+            close = [c for name in unknown for c in difflib.get_close_matches(name, known, n=1)]
+            hint = f"; did you mean {', '.join(map(repr, close))}?" if close else ""
+            raise TypeError(f"unknown argument(s) {', '.join(map(repr, unknown))}; known arguments: "
+                            f"{', '.join(known)}{hint}")
+        return cls(**kwargs)
 
     def validate(self) -> None:
+        """Check and normalise every field (idempotent; run at construction)."""
+        if not isinstance(self.formation, (Formation, str, os.PathLike)):
+            raise TypeError(f"formation must be a Formation, a library name or a JSON path, got {self.formation!r} "
+                            f"(type {type(self.formation).__name__})")
         self.formation = resolve_formation(self.formation)
         f = self.formation
         self.dt = _positive("dt", self.dt)
-        self.max_cycles = _positive("max_cycles", self.max_cycles, integer=True)
-        self.init_noise = _positive("init_noise", self.init_noise, allow_zero=True)
+        self.max_cycles = _positive("max_cycles", self.max_cycles, integer=True, maximum=MAX_CYCLES)
+        self.init_noise = _positive("init_noise", self.init_noise, allow_zero=True, maximum=MAX_INIT_NOISE)
         for name in ("trigger_cost", "time_cost", "error_weight", "divergence_penalty"):
             setattr(self, name, _positive(name, getattr(self, name), allow_zero=True))
         self.convergence_tol = _positive("convergence_tol", self.convergence_tol)
-        self.divergence_bound = _positive("divergence_bound", self.divergence_bound)
+        self.divergence_bound = _positive("divergence_bound", self.divergence_bound, maximum=MAX_DIVERGENCE_BOUND)
+        self._check_reward_range()
         episode_time_cost = self.time_cost * f.time_unit * self.dt * self.max_cycles
         if self.divergence_penalty < episode_time_cost:
             warnings.warn(
                 f"divergence_penalty={self.divergence_penalty} is less than the time cost of a whole episode away from "
                 f"the shape (time_cost * mean(d_k^2) * dt * max_cycles = {episode_time_cost:.3g}): diverging can "
-                "then return more than never converging", UserWarning, stacklevel=4)
+                "then return more than never converging", UserWarning, stacklevel=_caller_stacklevel())
         if self.divergence_bound <= self.convergence_tol:
             raise ValueError(
                 f"divergence_bound ({self.divergence_bound}) must exceed convergence_tol ({self.convergence_tol})"
             )
         for flag in ("local_frames", "terminate_on_convergence"):
-            if not isinstance(getattr(self, flag), (bool, np.bool_)):
-                raise TypeError(f"{flag} must be True or False, got {getattr(self, flag)!r}")
-        if self.observation not in OBSERVATION_MODES:
-            raise ValueError(f"unknown observation {self.observation!r}; expected one of {OBSERVATION_MODES}")
-        if self.reward_mode not in REWARD_MODES:
-            raise ValueError(f"unknown reward_mode {self.reward_mode!r}; expected one of {REWARD_MODES}")
-        if self.render_mode not in (None, "human", "rgb_array"):
-            raise ValueError(f"unknown render_mode {self.render_mode!r}; expected None, 'human' or 'rgb_array'")
+            _flag(flag, getattr(self, flag))
+            setattr(self, flag, bool(getattr(self, flag)))  # (np.bool_ -> bool; only booleans get here)
+        _choice("observation", self.observation, OBSERVATION_MODES)
+        _choice("reward_mode", self.reward_mode, REWARD_MODES)
+        _choice("render_mode", self.render_mode, RENDER_MODES)
+        if isinstance(self.init, (bool, np.bool_, numbers.Number)):
+            raise TypeError(f"init must be one of {INIT_MODES}, None or an (n, d) array, got {self.init!r}")
         if self.init is None:
             self.init = "formation" if f.initial_positions is not None else "perturbed"
         if isinstance(self.init, str):
-            if self.init not in INIT_MODES:
-                raise ValueError(f"unknown init {self.init!r}; expected one of {INIT_MODES} or an (n, d) array")
+            _choice("init", self.init, INIT_MODES)
             if self.init in ("formation", "paper") and f.initial_positions is None:
                 raise ValueError(
                     f"init={self.init!r} needs the formation's initial_positions, and {f.name!r} has none; "
@@ -119,3 +249,19 @@ class EnvConfig:
                     f"the initial condition is already diverged: max |e_k|/d_k^2 = {worst:.3g} exceeds "
                     f"divergence_bound={self.divergence_bound}"
                 )
+
+    def _check_reward_range(self) -> None:
+        """Refuse reward coefficients whose worst one-step reward exceeds :data:`MAX_STEP_REWARD`."""
+        f = self.formation
+        terms = {  # each term at its worst: every agent fires, outside tolerance, the error at the bound, diverged
+            "trigger_cost": self.trigger_cost,
+            "time_cost * dt * mean(d_k^2)": self.time_cost * self.dt * f.time_unit,
+            "error_weight * divergence_bound * dt": self.error_weight * self.divergence_bound * self.dt,
+            "divergence_penalty": self.divergence_penalty,
+        }
+        total = math.fsum(terms.values()) if all(map(math.isfinite, terms.values())) else math.inf
+        if not total <= MAX_STEP_REWARD:
+            detail = ", ".join(f"{k} = {v:.3g}" for k, v in terms.items())
+            raise ValueError(f"the reward's worst one-step magnitude {total:.3g} exceeds MAX_STEP_REWARD = "
+                             f"{MAX_STEP_REWARD:g} ({detail}): lower the largest term (rewards must stay finite "
+                             "in float32 learners)")

@@ -27,15 +27,21 @@ from .core import (
     FEATURE_LOW,
     INVARIANT_FEATURES,
     Formation,
-    distance_errors,
     gradient_from_errors,
     invariant_features,
     neighbour_offsets,
-    normalized_errors,
     random_rotations,
     resolve_formation,
 )
-from .config import _MAX_REDRAWS, INIT_MODES, OBSERVATION_MODES, REWARD_MODES, EnvConfig, _positive  # noqa: F401
+from .config import (  # noqa: F401  (re-exported: ``from formation_env.engine import EnvConfig`` keeps working)
+    _MAX_REDRAWS,
+    INIT_MODES,
+    OBSERVATION_MODES,
+    REWARD_MODES,
+    EnvConfig,
+    _positive,
+    perturbed_start,
+)
 
 __all__ = ["EnvConfig", "ObservationLayout", "FormationEngine", "EngineView", "split_observation"]
 
@@ -216,16 +222,7 @@ class FormationEngine:
             return cfg.init.copy()
         if cfg.init in ("formation", "paper"):
             return np.array(f.initial_positions)
-        for _ in range(_MAX_REDRAWS):
-            p = f.perturbed_positions(rng, cfg.init_noise)
-            e = distance_errors(p, f.graph, f.distances)
-            shortest = np.sqrt((e + f.distances**2).min())  # |z_k|^2 = e_k + d_k^2
-            if shortest > 1e-9 * f.scale and np.abs(normalized_errors(e, f.distances)).max() <= cfg.divergence_bound:
-                return p
-        raise ValueError(
-            f"init_noise={cfg.init_noise} is too large: {_MAX_REDRAWS} perturbed starts in a row were "
-            f"past divergence_bound={cfg.divergence_bound}"
-        )
+        return perturbed_start(f, rng, cfg.init_noise, cfg.divergence_bound)  # (never fails: see its doc)
 
     def reset(self, indices) -> None:
         """Start new episodes in the copies ``indices`` (each draws from its own generator)."""
