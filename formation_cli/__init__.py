@@ -36,9 +36,29 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return modules[args.command].run(args)
-    except (ValueError, TypeError) as exc:
+    except (ValueError, TypeError) as exc:  # (json.JSONDecodeError is a ValueError)
         print(f"formation-env {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        if not _names_a_given_path(exc, args):
+            raise  # a file the user did not name: a bug, keep its traceback
+        print(f"formation-env {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _names_a_given_path(exc: OSError, args: argparse.Namespace) -> bool:
+    """Whether ``exc`` is about a path given on the command line (or one inside a given folder)."""
+    import os
+
+    given = [os.path.abspath(v) for v in vars(args).values() if isinstance(v, str) and v]
+    given += [os.path.abspath(x) for v in vars(args).values() if isinstance(v, (list, tuple))
+              for x in v if isinstance(x, str) and x]
+    for name in (exc.filename, exc.filename2):
+        if isinstance(name, (str, os.PathLike)):
+            path = os.path.abspath(os.fspath(name))
+            if any(path == g or path.startswith(g.rstrip(os.sep) + os.sep) for g in given):
+                return True
+    return False
 
 
 if __name__ == "__main__":  # pragma: no cover

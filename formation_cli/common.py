@@ -3,23 +3,84 @@
 from __future__ import annotations
 
 import argparse
+import math
+import os
+import tempfile
+from pathlib import Path
+
+#: Image formats ``--out`` may name (``matplotlib.image.imsave`` writes each;
+#: others, e.g. ``.tif`` or ``.raw``, fail inside it after the work is done).
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tiff", ".webp", ".pdf", ".svg", ".eps", ".ps")
 
 
 def add_formation_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--formation", default="double_tetrahedron", help="library name or a formation JSON file")
     parser.add_argument("--n", type=int, default=None, help="number of agents (random_2d / random_3d only)")
-    parser.add_argument("--formation-seed", type=int, default=0, help="seed of a random formation")
+    parser.add_argument("--formation-seed", type=int, default=None,
+                        help="seed of a random formation (random_2d / random_3d only; default 0)")
 
 
 def load_formation(args):
+    """The formation of ``--formation``/``--n``/``--formation-seed``; a flag that does not apply is refused."""
     from formation_env.core import FORMATION_NAMES, make_formation, resolve_formation
 
     if args.formation in FORMATION_NAMES:
-        kwargs = {"n": args.n, "seed": args.formation_seed} if args.formation.startswith("random") else {}
+        kwargs = {} if args.n is None else {"n": args.n}  # (a fixed shape refuses n: make_formation says so)
+        if args.formation_seed is not None:
+            if not args.formation.startswith("random"):
+                raise ValueError(f"--formation-seed applies only to random_2d / random_3d, not {args.formation!r}")
+            kwargs["seed"] = args.formation_seed
         return make_formation(args.formation, **kwargs)
-    if args.n is not None:
-        raise ValueError(f"--n applies only to random_2d / random_3d, not {args.formation!r}")
+    for flag, value in (("--n", args.n), ("--formation-seed", args.formation_seed)):
+        if value is not None:
+            raise ValueError(f"{flag} {value} applies only to random_2d / random_3d, not {args.formation!r} "
+                             "(a spec random_3d:N:SEED or a JSON file carries its own)")
+    if os.path.isdir(args.formation):
+        raise ValueError(f"--formation {args.formation!r} is a directory; expected a library name "
+                         "or a formation JSON file")
     return resolve_formation(args.formation)
+
+
+def check_positive(**values) -> None:
+    """Refuse any ``--flag value`` that is not a positive finite number (keyword: the flag's name)."""
+    for name, value in values.items():
+        for v in value if isinstance(value, (list, tuple)) else [value]:
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"--{name.replace('_', '-')} must be positive and finite, got {v}")
+
+
+def _probe_directory(directory: Path, flag: str, path) -> None:
+    """Create ``directory`` (as the command would) and check that a file can be written in it."""
+    if directory.exists() and not directory.is_dir():
+        raise ValueError(f"{flag} {str(path)!r}: {str(directory)!r} is a file, not a directory")
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=directory):
+            pass
+    except OSError as exc:
+        raise ValueError(f"{flag} {str(path)!r} is not writable: {exc.strerror or exc}") from None
+
+
+def check_output_dir(path, flag: str) -> Path:
+    """``path`` as an output folder, created and checked writable now, before any work."""
+    out = Path(path)
+    _probe_directory(out, flag, path)
+    return out
+
+
+def check_output_file(path, flag: str, suffixes: tuple[str, ...] | None = None) -> Path | None:
+    """``path`` as an output file (``-``/None: stdout, returned as None), checked now, before any work:
+    its folder is created and writable, it is not a folder, and its suffix is one of ``suffixes``."""
+    if path is None or path == "-":
+        return None
+    out = Path(path)
+    if suffixes is not None and out.suffix.lower() not in suffixes:
+        raise ValueError(f"{flag} {str(path)!r} has an unknown extension {out.suffix or '(none)'!r}; "
+                         f"expected one of {', '.join(suffixes)}")
+    if out.is_dir():
+        raise ValueError(f"{flag} {str(path)!r} is a directory; expected a file name")
+    _probe_directory(out.parent, flag, path)
+    return out
 
 
 def add_dataclass_arguments(parser: argparse.ArgumentParser, cls) -> None:

@@ -17,6 +17,9 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     from baselines.compare import compare_sampled, sampled_markdown
 
+    from .common import check_positive
+
+    check_positive(dt=args.dt, horizon=args.horizon)
     rows = compare_sampled(args.trigger, args.dt, horizon=args.horizon)
     print(json.dumps(rows) if args.json else sampled_markdown(rows, args.trigger, args.horizon))
     return 0

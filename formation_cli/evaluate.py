@@ -49,6 +49,12 @@ def run(args) -> int:
         raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
     if args.seed < 0:
         raise ValueError(f"--seed must be a non-negative integer, got {args.seed}")
+    from .common import check_output_dir, check_output_file
+
+    for flag in ("json", "csv", "markdown"):  # (checked before the evaluation, not after)
+        check_output_file(getattr(args, flag), f"--{flag}")
+    if args.plot:
+        check_output_dir(args.plot, "--plot")
     ev = EvalArgs(policies=tuple(args.policies or DEFAULT_POLICIES),
                   formations=tuple(args.formations or ("double_tetrahedron",)), init=args.init,
                   init_noise=args.init_noise, episodes=args.episodes, seed=args.seed, dt=args.dt,

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 HELP = "write PNG counterparts of the paper's Figs. 2-7 and claims.md / claims.json on its scenario"
 
@@ -20,8 +19,10 @@ def run(args) -> int:
     from formation_env.claims import PAPER_TRIGGERS, check_claims, claims_markdown
     from formation_env.core import simulate
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    from .common import check_output_dir, check_positive
+
+    check_positive(horizon=args.horizon)
+    out = check_output_dir(args.out, "--out")  # (before the runs, not after)
     results = {name: simulate("double_tetrahedron", name, args.horizon) for name in PAPER_TRIGGERS}
     written = [
         plots.plot_trajectories(results["centralized"], out / "fig2_trajectories_centralized.png"),

@@ -3,11 +3,9 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
-
 import numpy as np
 
-from .common import add_formation_arguments, load_formation
+from .common import IMAGE_SUFFIXES, add_formation_arguments, check_output_file, load_formation
 
 HELP = "run a policy-free demo rollout, print its metrics, write a PNG"
 
@@ -24,7 +22,8 @@ def add_arguments(p) -> None:
     p.add_argument("--noise", type=float, default=0.3, help="perturbation scale (fraction of mean distance)")
     p.add_argument("--local-frames", action="store_true", help="each agent observes in a random frame")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default="rollout.png", help="PNG to write (first and last frame side by side)")
+    p.add_argument("--out", default="rollout.png",
+                   help=f"image to write, first and last frame side by side ({', '.join(IMAGE_SUFFIXES)})")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
 
 
@@ -34,7 +33,8 @@ def run(args) -> int:
     from formation_env import parallel_env
 
     if not 0.0 <= args.p <= 1.0:
-        raise SystemExit(f"--p must be a probability in [0, 1], got {args.p}")
+        raise ValueError(f"--p must be a probability in [0, 1], got {args.p}")
+    out = check_output_file(args.out, "--out", IMAGE_SUFFIXES)  # (before the rollout, not after)
     env = parallel_env(
         formation=load_formation(args), dt=args.dt, max_cycles=args.max_cycles, init=args.init,
         init_noise=args.noise, local_frames=args.local_frames, render_mode="rgb_array",
@@ -55,8 +55,6 @@ def run(args) -> int:
     env.close()
     metrics = info[env.possible_agents[0]]["episode_metrics"]
     metrics["return_agent_0"] = total
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     matplotlib.image.imsave(out, np.concatenate([first, last], axis=1))
     if args.json:
         print(json.dumps(metrics))

@@ -21,7 +21,9 @@ def run(args) -> int:
                          "(the CPU build of torch first: pip install torch==2.13.0)") from None
     from baselines.train import TrainArgs, train
 
-    from .common import dataclass_from_args
+    from .common import check_output_dir, dataclass_from_args
 
-    train(dataclass_from_args(TrainArgs, args))
+    targs = dataclass_from_args(TrainArgs, args)  # (every field checked)
+    check_output_dir(targs.out, "--out")  # (before the training, not after)
+    train(targs)
     return 0

@@ -59,3 +59,78 @@ def test_reproduce_writes_figures_and_claims(tmp_path, capsys):
                                             "positive minimum inter-event time (no Zeno)", "SE(d) invariance"}
     assert all(c["holds"] for c in claims)
     assert matplotlib.image.imread(tmp_path / "fig6_distributed.png").shape[2] in (3, 4)
+
+
+# ------------------------------------------------------------ user mistakes: exit 2, one line, no traceback
+from formation_cli import COMMANDS  # noqa: E402
+
+
+@pytest.mark.parametrize("command", sorted(COMMANDS))
+def test_every_subcommand_has_help(command, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main([command, "--help"])
+    assert exc.value.code == 0
+    assert f"usage: formation-env {command}" in capsys.readouterr().out
+
+
+def _mistakes(tmp):
+    """(argv, excerpt of the message) for user mistakes; files are set up in ``tmp``."""
+    (tmp / "adir").mkdir()
+    (tmp / "afile").write_text("x")
+    (tmp / "bad.json").write_text('{"dim": 2, "edges": [[0, 1]')
+    (tmp / "list.json").write_text("[1, 2]")
+    png = str(tmp / "r.png")
+    d, f = str(tmp / "adir"), str(tmp / "afile")
+    return [
+        (["rollout", "--formation", d, "--out", png], f"--formation {d!r} is a directory"),
+        (["simulate", "--formation", d], f"--formation {d!r} is a directory"),
+        (["rollout", "--formation", str(tmp / "nope.json"), "--out", png], "nope.json' does not exist"),
+        (["simulate", "--formation", str(tmp / "bad.json")], "bad.json is not valid JSON"),
+        (["simulate", "--formation", str(tmp / "list.json")], "must hold a JSON object, got list"),
+        (["evaluate", "--formation", d, "--policy", "never", "--episodes", "1"], "Is a directory"),
+        (["rollout", "--formation", "hexagon", "--n", "7", "--out", png], "n=7 applies only to random_2d"),
+        (["simulate", "--formation", "double_tetrahedron", "--n", "4"], "n=4 applies only to random_2d"),
+        (["simulate", "--formation", "random_3d:6", "--n", "4"], "--n 4 applies only to random_2d / random_3d"),
+        (["simulate", "--formation", "hexagon", "--formation-seed", "1"], "--formation-seed applies only"),
+        (["rollout", "--out", str(tmp / "r.txt")], "unknown extension '.txt'"),
+        (["rollout", "--out", str(tmp / "r.tif")], "unknown extension '.tif'"),
+        (["rollout", "--out", d], "unknown extension"),
+        (["rollout", "--out", f + "/r.png"], "is a file, not a directory"),
+        (["rollout", "--p", "nan", "--out", png], "--p must be a probability in [0, 1], got nan"),
+        (["reproduce", "--out", f], f"--out {f!r}: {f!r} is a file, not a directory"),
+        (["reproduce", "--out", str(tmp / "o"), "--horizon", "0"], "--horizon must be positive and finite, got 0.0"),
+        (["compare-sampled", "--dt", "0"], "--dt must be positive and finite, got 0.0"),
+        (["compare-sampled", "--dt", "-0.01"], "--dt must be positive and finite, got -0.01"),
+        (["compare-sampled", "--dt", "0.01", "nan"], "--dt must be positive and finite, got nan"),
+        (["compare-sampled", "--horizon", "inf"], "--horizon must be positive and finite, got inf"),
+        (["evaluate", "--policy", "bogus", "--episodes", "1"], "unknown policy 'bogus'"),
+        (["evaluate", "--policy", f"learned:{tmp / 'norun'}", "--episodes", "1"], "norun"),
+        (["evaluate", "--policy", "never", "--episodes", "1", "--json", f + "/x.json"], "is a file, not a directory"),
+        (["evaluate", "--policy", "never", "--episodes", "1", "--csv", d], f"--csv {d!r} is a directory"),
+        (["evaluate", "--policy", "never", "--episodes", "1", "--plot", f], f"--plot {f!r}"),
+        (["evaluate", "--policy", "never", "--episodes", "1", "--init-noise", "nan"], "init_noise must be"),
+        (["rollout", "--dt", "nan", "--out", png], "dt must be positive and finite, got nan"),
+        (["train", "--out", f + "/run", "--timesteps", "10"], "is not writable"),
+        (["train", "--dt", "0", "--out", str(tmp / "run")], "dt must be positive"),
+    ]
+
+
+def test_user_mistakes_are_one_line_errors_before_any_work(tmp_path, capsys):
+    for argv, excerpt in _mistakes(tmp_path):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith(f"formation-env {argv[0]}: error: ") and excerpt in err, (argv, err)
+        assert "Traceback" not in err and err.count("\n") == 1, (argv, err)
+    assert not (tmp_path / "r.png").exists() and not (tmp_path / "run").exists()  # no work, no output
+
+
+def test_an_oserror_about_a_file_the_user_did_not_name_keeps_its_traceback(monkeypatch, tmp_path):
+    """A bug (e.g. a missing package file) must not be reported as a user mistake."""
+    import formation_cli.simulate as sim
+
+    def broken(args):
+        open(tmp_path / "not_given" / "data.npz")
+
+    monkeypatch.setattr(sim, "run", broken)
+    with pytest.raises(FileNotFoundError):
+        main(["simulate"])
