@@ -203,3 +203,9 @@ def test_numpy_scalars_are_accepted_as_their_values():
                                 observation=np.str_("invariant"))
     assert type(cfg.dt) is float and type(cfg.max_cycles) is int and cfg.local_frames is True
     assert cfg.observation == "invariant"
+
+
+def test_the_penalty_warning_points_at_the_callers_line():
+    with pytest.warns(UserWarning, match="divergence_penalty=0.01 is less than the time cost") as rec:
+        parallel_env(divergence_penalty=0.01)
+    assert rec[0].filename == __file__
