@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
-from pathlib import Path
-
-from .common import add_formation_arguments, load_formation
+from .common import add_formation_arguments, check_output_file, load_formation
 
 HELP = ("drive FormationVecEnv with random triggers, auto-reset, perturbed starts and local frames for --seconds; "
         "report agent-steps, episodes, divergences, non-finite values and resident memory")
@@ -26,14 +24,13 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     from formation_env.soak import soak, soak_markdown
 
-    if args.markdown is not None and not Path(args.markdown).parent.is_dir():
-        raise ValueError(f"--markdown {args.markdown!r}: its directory does not exist")
+    markdown = check_output_file(args.markdown, "--markdown", (".md",))
     report = soak(args.seconds, num_envs=args.num_envs, seed=args.seed, formation=load_formation(args),
                   observation=args.observation, init_noise=args.init_noise,
                   progress=lambda msg: print(msg, file=sys.stderr, flush=True))
     table = soak_markdown(report)
-    if args.markdown is not None:
-        Path(args.markdown).write_text(
+    if markdown is not None:
+        markdown.write_text(
             "# Soak run\n\nWritten by `formation-env soak "
             + " ".join(sys.argv[2:]) + "`.\n\n" + table)
     print(json.dumps(report, indent=2) if args.json else table, end="" if not args.json else "\n")
