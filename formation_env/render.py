@@ -28,6 +28,15 @@ class FormationRenderer:
         self.trail: deque[np.ndarray] = deque(maxlen=TRAIL_LENGTH)
         self._fig = None
 
+    def __getstate__(self) -> dict:
+        # A copy (pickle, deepcopy) keeps the trail but not the matplotlib
+        # figure: a figure does not survive a copy with its canvas (an Agg
+        # canvas comes back as a bare FigureCanvasBase, a window not at all),
+        # so the copy draws a new one on its first render.
+        state = self.__dict__.copy()
+        state["_fig"] = None
+        return state
+
     def reset(self) -> None:
         self.trail.clear()
 
