@@ -12,9 +12,8 @@ Layers (each calls only the ones above it in this list):
 from __future__ import annotations
 
 import gymnasium
-from pettingzoo.utils import parallel_to_aec, wrappers
-from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
+from .aec import FormationAECEnv, FormationOrderEnforcingWrapper
 from .core import FORMATION_NAMES, Formation, SimulationResult, ZenoError, make_formation, make_trigger, simulate
 from .engine import ObservationLayout, split_observation
 from .gym_env import FormationGymEnv
@@ -41,18 +40,19 @@ __all__ = [
 
 
 def raw_env(**kwargs):
-    """The AEC form of :func:`parallel_env` (``parallel_to_aec``), unwrapped."""
-    return parallel_to_aec_wrapper(parallel_env(**kwargs))
+    """The AEC form of :func:`parallel_env` (``parallel_to_aec``), checking each action as it is given."""
+    return FormationAECEnv(parallel_env(**kwargs))
 
 
 def env(**kwargs):
-    """The AEC form with PettingZoo's standard wrappers (bounds check, call order)."""
-    e = raw_env(**kwargs)
-    e = wrappers.AssertOutOfBoundsWrapper(e)
-    return wrappers.OrderEnforcingWrapper(e)
+    """The AEC form with PettingZoo's call-order checks.
+
+    Each action is checked by :class:`formation_env.aec.FormationAECEnv`
+    (``ValueError`` / ``TypeError`` naming the agent and the value), in place
+    of PettingZoo's ``AssertOutOfBoundsWrapper`` (a bare ``AssertionError``).
+    """
+    return FormationOrderEnforcingWrapper(raw_env(**kwargs))
 
 
 if "formation_env/Formation-v0" not in gymnasium.registry:
     gymnasium.register(id="formation_env/Formation-v0", entry_point="formation_env.gym_env:FormationGymEnv")
-
-del parallel_to_aec

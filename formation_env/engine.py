@@ -290,6 +290,10 @@ class FormationEngine:
         self._desired_sqT = self._desired_sq[:, :, None]
         self._maskT = self.graph.mask[:, :, None]
         self.rngs = [np.random.default_rng() for _ in range(B)]
+        # Copies reset at least once; stepping before every copy has a start
+        # would move agents sitting at the origin (``_ready``: all have one).
+        self._started = np.zeros(B, dtype=bool)
+        self._ready = False
         self._obs = np.zeros((B, n, self.layout.size), dtype=np.float32)
         self._obs[..., self.layout.slices()["desired"]] = self._desired_slots
         self._obs[..., self.layout.slices()["mask"]] = self.graph.mask
@@ -341,6 +345,9 @@ class FormationEngine:
             if self.config.local_frames:
                 self.frames[b] = random_rotations(rng, (self.n,), self.dim)
         idx = np.atleast_1d(indices)
+        if not self._ready:
+            self._started[idx] = True
+            self._ready = bool(self._started.all())
         self.initial_centroid[idx] = np.ascontiguousarray(self.positions[idx]).mean(axis=1)
         self.steps[idx] = 0
         self.events[idx] = 0
@@ -423,6 +430,9 @@ class FormationEngine:
         Returns:
             rewards ``(B, n)`` float64, terminated ``(B,)`` bool, truncated ``(B,)`` bool.
         """
+        if not self._ready:
+            never = "" if self.num_envs == 1 else f" (copies never reset: {np.flatnonzero(~self._started).tolist()})"
+            raise RuntimeError(f"step() called before reset(): call reset() first{never}")
         cfg = self.config
         # An agent that already fired at this instant (every agent at t = 0,
         # by reset) has u = -g(p(t)) already: a trigger adds no event.

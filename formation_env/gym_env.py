@@ -27,7 +27,15 @@ class FormationGymEnv(EngineView, gym.Env):
     - ``info`` holds ``events`` ``(n,)``, ``error_norm``, ``max_normalized_error``,
       ``converged``, ``time``; at the episode's end also ``episode_metrics``.
 
-    Registered as ``formation_env/Formation-v0``.
+    ``step`` before the first ``reset`` raises ``RuntimeError``.
+
+    Registered as ``formation_env/Formation-v0`` when :mod:`formation_env` is
+    imported. A process that has not imported it (a ``SubprocVecEnv`` worker
+    started by spawn or forkserver, e.g. from a notebook or under pytest) does
+    not know that id: Gymnasium 1.x loads no plugin entry points. Use
+    ``gymnasium.make("formation_env:formation_env/Formation-v0")`` there (the
+    ``module:`` prefix imports the package first), or pass the class itself
+    (``make_vec_env(FormationGymEnv, ...)``).
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 30}

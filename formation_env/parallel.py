@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
@@ -173,6 +171,9 @@ class FormationParallelEnv(EngineView, ParallelEnv):
     | render_mode | None | ``"rgb_array"`` or ``"human"`` |
 
     Unknown arguments raise ``TypeError``; bad values raise ``ValueError``.
+    ``step`` before the first ``reset`` raises ``RuntimeError``. The env can
+    be copied (pickle, ``copy.deepcopy``, cloudpickle) at any point: the copy
+    continues exactly as the original would.
     """
 
     metadata = {
@@ -187,6 +188,9 @@ class FormationParallelEnv(EngineView, ParallelEnv):
         self.possible_agents = [f"agent_{i}" for i in range(self.formation.n)]
         self.agents: list[str] = []
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        self._observation_spaces: dict = {}
+        self._action_spaces: dict = {}
+        self._has_reset = False
         self.state_space = spaces.Box(-np.inf, np.inf, (self._engine.state_size,), np.float64)
         self._renderer = FormationRenderer(self.formation, self.render_mode) if self.render_mode else None
         self._last_fired = np.zeros(self.formation.n, dtype=bool)
@@ -202,13 +206,23 @@ class FormationParallelEnv(EngineView, ParallelEnv):
 
         self.config.max_cycles = _positive("max_cycles", value, integer=True)
 
-    @functools.lru_cache(maxsize=None)
+    # One space object per agent, the same on every call (PettingZoo's
+    # convention), built on first use and kept by this env alone (a cache on
+    # the method would hold every env ever made).
     def observation_space(self, agent):
-        return self._observation_box()
+        return self._space(self._observation_spaces, agent, self._observation_box)
 
-    @functools.lru_cache(maxsize=None)
     def action_space(self, agent):
-        return spaces.Discrete(2)
+        return self._space(self._action_spaces, agent, lambda: spaces.Discrete(2))
+
+    def _space(self, cache: dict, agent, build):
+        space = cache.get(agent)
+        if space is None:
+            if agent not in self._index:
+                raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents[0]!r} .. "
+                                 f"{self.possible_agents[-1]!r}")
+            space = cache[agent] = build()
+        return space
 
     def _observations(self) -> dict:
         # One fresh copy; each agent gets a row of it (they don't share memory with the engine).
@@ -222,12 +236,15 @@ class FormationParallelEnv(EngineView, ParallelEnv):
             self._engine.seed(0, seed)
         self._engine.reset([0])
         self.agents = self.possible_agents[:]
+        self._has_reset = True
         self._last_fired[:] = True
         self._trail_restart()
         return self._observations(), self._infos()
 
     def step(self, actions):
         if not self.agents:
+            if not self._has_reset:
+                raise RuntimeError("step() called before reset(): call reset() first")
             raise RuntimeError("step() called on a finished episode; call reset() first")
         if not isinstance(actions, dict):
             raise TypeError(f"actions must be a dict {{agent: 0 or 1}}, got {type(actions).__name__}")

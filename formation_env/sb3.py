@@ -13,7 +13,12 @@ slot ``b * n + i`` is agent i of copy b), so PPO trains one policy shared by
 all agents on their local observations. Episodes end for all agents of a copy
 together; the finished slots carry ``terminal_observation`` and
 ``TimeLimit.truncated`` (True when the episode was cut at ``max_cycles``
-rather than terminated), so truncated episodes are bootstrapped.
+rather than terminated), so truncated episodes are bootstrapped. As in SB3's
+own vector envs, a finished slot's info describes only the ended episode
+(``terminal_observation``, ``TimeLimit.truncated``, ``episode_metrics``),
+while the observation returned for it is the new episode's first; other
+slots' infos are empty. ``step`` before the first ``reset`` raises
+``RuntimeError``.
 """
 
 from __future__ import annotations
@@ -60,7 +65,10 @@ class SB3FormationVecEnv(VecEnv):
         return [seed + b for b in range(self.copies) for _ in range(self.n_agents)]
 
     def step_async(self, actions: np.ndarray) -> None:
-        self._actions = np.asarray(actions).reshape(self.copies, self.n_agents)
+        a = np.asarray(actions)
+        if a.shape not in ((self.num_envs,), (self.num_envs, 1)):
+            raise ValueError(f"expected {self.num_envs} actions (one per slot), shape ({self.num_envs},); got shape {a.shape}")
+        self._actions = a.reshape(self.copies, self.n_agents)
 
     def step_wait(self):
         obs, rewards, terms, truncs, info = self.venv.step(self._actions)

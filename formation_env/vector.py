@@ -29,18 +29,23 @@ class FormationVecEnv(EngineView):
 
     A copy whose episode ends is reset in the same step (drawing from its own
     generator, as ``parallel_env.reset()`` without a seed does): the returned
-    observation is the new episode's first, and ``infos`` carries the old
-    one's end:
+    observation is the new episode's first. Each key of ``infos`` describes one
+    episode: the current-episode keys describe the episode the returned
+    observation belongs to (for a copy that just ended: the new one, at its
+    t = 0), and the ended episode is only in the ``final_*`` keys and
+    ``episode_metrics`` (its ``events_per_agent``, ``final_error_norm`` and
+    ``converged_at_end`` are the ended episode's ``events``, ``error_norm``
+    and ``converged``):
 
-    | key | shape | meaning |
-    |---|---|---|
-    | ``events`` | (B, n) | events so far in the current episode |
-    | ``error_norm`` | (B,) | ``||e||`` now |
-    | ``converged`` | (B,) | converged now |
-    | ``done`` | (B,) | the copy's episode ended this step (and it was reset) |
-    | ``final_observation`` | (B, n, obs_dim) | the ended episode's last observation (rows where ``done``) |
-    | ``final_state`` | (B, 2 n d + 1) | its last global state (rows where ``done``) |
-    | ``episode_metrics`` | list of B | DESIGN.md's metrics of each ended episode, else None |
+    | key | shape | episode | meaning |
+    |---|---|---|---|
+    | ``events`` | (B, n) | current | events so far (1 for a copy just reset: its t = 0 event) |
+    | ``error_norm`` | (B,) | current | ``||e||`` now |
+    | ``converged`` | (B,) | current | converged now |
+    | ``done`` | (B,) | ended | the copy's episode ended this step (and it was reset) |
+    | ``final_observation`` | (B, n, obs_dim) | ended | its last observation (rows where ``done``; present when any is) |
+    | ``final_state`` | (B, 2 n d + 1) | ended | its last global state (rows where ``done``; present when any is) |
+    | ``episode_metrics`` | list of B | ended | DESIGN.md's metrics of each ended episode, else None |
 
     The arrays returned are fresh copies. ``observation_space`` /
     ``action_space`` are one agent's (``Box``, ``Discrete(2)``).
@@ -76,7 +81,9 @@ class FormationVecEnv(EngineView):
         self._engine.reset(np.arange(self.num_envs))
         self._last_fired[:] = True
         self._trail_restart()
-        return self._engine.observe().copy(), self._infos(np.zeros(self.num_envs, dtype=bool))
+        infos = self._current_infos()
+        infos.update(done=np.zeros(self.num_envs, dtype=bool), episode_metrics=[None] * self.num_envs)
+        return self._engine.observe().copy(), infos
 
     # ------------------------------------------------------------------ step
     def _check_actions(self, actions) -> np.ndarray:
@@ -97,39 +104,38 @@ class FormationVecEnv(EngineView):
         rewards, terminated, truncated = eng.step(a)
         self._last_fired = a.astype(bool)
         done = terminated | truncated
-        infos = self._infos(done)
         obs = eng.observe()
+        ended = {"done": done.copy(), "episode_metrics": [None] * self.num_envs}
         if done.any():
+            # The ended episodes' last words, taken before their copies restart.
             idx = np.flatnonzero(done)
-            infos["final_observation"][idx] = obs[idx]
-            infos["final_state"][idx] = eng.state()[idx]
+            ended["final_observation"] = np.zeros((self.num_envs, self.n_agents, self.obs_size), np.float32)
+            ended["final_state"] = np.zeros((self.num_envs, eng.state_size))
+            ended["final_observation"][idx] = obs[idx]
+            ended["final_state"][idx] = eng.state()[idx]
             for b in idx:
-                infos["episode_metrics"][b] = eng.metrics(int(b))
+                ended["episode_metrics"][b] = eng.metrics(int(b))
             eng.reset(idx)
             obs = eng.observe(idx)  # only the restarted copies change
-            infos["events"] = eng.events.copy()
         if done[0]:
             self._trail_restart()
         else:
             self._trail_record()
+        infos = self._current_infos()
+        infos.update(ended)
         obs = obs.copy()
         n = self.n_agents
         return (obs, rewards, np.repeat(terminated[:, None], n, axis=1),
                 np.repeat(truncated[:, None], n, axis=1), infos)
 
-    def _infos(self, done: np.ndarray) -> dict:
+    def _current_infos(self) -> dict:
+        """The current-episode keys (for a copy just reset: its new episode's)."""
         eng = self._engine
-        infos = {
+        return {
             "events": eng.events.copy(),
             "error_norm": eng.error_norms(),
             "converged": eng.worst <= self.config.convergence_tol,
-            "done": done.copy(),
-            "episode_metrics": [None] * self.num_envs,
         }
-        if done.any():
-            infos["final_observation"] = np.zeros((self.num_envs, self.n_agents, self.obs_size), np.float32)
-            infos["final_state"] = np.zeros((self.num_envs, eng.state_size))
-        return infos
 
     # ----------------------------------------------------------------- views
     def state(self) -> np.ndarray:

@@ -1,0 +1,60 @@
+"""The AEC (agent-by-agent) form of the parallel environment, with our own checks.
+
+PettingZoo's ``parallel_to_aec`` buffers each agent's action until the last
+agent of the cycle has acted, so a bad action would be reported late, under
+the parallel env's step; its ``AssertOutOfBoundsWrapper`` and
+``OrderEnforcingWrapper`` report mistakes as bare ``AssertionError``. Here
+every action is checked when it is given (``ValueError`` / ``TypeError``
+naming the agent and the value), and stepping before ``reset()`` is a
+``RuntimeError``, as in every other form of the environment.
+"""
+
+from __future__ import annotations
+
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+from pettingzoo.utils.wrappers import OrderEnforcingWrapper
+
+from .parallel import FormationParallelEnv, validate_action_value
+
+__all__ = ["FormationAECEnv", "FormationOrderEnforcingWrapper"]
+
+_BEFORE_RESET = "step() called before reset(): call reset() first"
+
+
+class FormationAECEnv(parallel_to_aec_wrapper):
+    """``parallel_to_aec`` of :class:`FormationParallelEnv`, checking each action as it is given.
+
+    A live agent's action must be 0 (hold) or 1 (trigger) (as in the parallel
+    env: Python or numpy integers, or booleans); a done agent's must be None.
+    """
+
+    def __init__(self, parallel_env: FormationParallelEnv):
+        super().__init__(parallel_env)
+        self._has_reset = False
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed, options=options)
+        self._has_reset = True
+
+    def step(self, action):
+        if not self._has_reset:
+            raise RuntimeError(_BEFORE_RESET)
+        agent = self.agent_selection
+        if self.terminations[agent] or self.truncations[agent]:
+            if action is not None:
+                raise ValueError(f"{agent!r} is done (terminated or truncated): its action must be None, got {action!r}")
+        else:
+            if action is None:
+                raise TypeError(f"action for {agent!r} must be 0 (hold) or 1 (trigger), got None (None is only "
+                                "for an agent that is done)")
+            action = validate_action_value(agent, action)
+        super().step(action)
+
+
+class FormationOrderEnforcingWrapper(OrderEnforcingWrapper):
+    """PettingZoo's call-order checks, except that stepping before ``reset()`` is a ``RuntimeError``."""
+
+    def step(self, action) -> None:
+        if not self._has_reset:
+            raise RuntimeError(_BEFORE_RESET)
+        super().step(action)
