@@ -5,8 +5,8 @@ agent of the cycle has acted, so a bad action would be reported late, under
 the parallel env's step; its ``AssertOutOfBoundsWrapper`` and
 ``OrderEnforcingWrapper`` report mistakes as bare ``AssertionError``. Here
 every action is checked when it is given (``ValueError`` / ``TypeError``
-naming the agent and the value), and stepping before ``reset()`` is a
-``RuntimeError``, as in every other form of the environment.
+naming the agent and the value), and stepping (or observing) before
+``reset()`` is a ``RuntimeError``, as in every other form of the environment.
 """
 
 from __future__ import annotations
@@ -18,7 +18,9 @@ from .parallel import FormationParallelEnv, validate_action_value
 
 __all__ = ["FormationAECEnv", "FormationOrderEnforcingWrapper"]
 
-_BEFORE_RESET = "step() called before reset(): call reset() first"
+
+def _before_reset(call: str) -> RuntimeError:
+    return RuntimeError(f"{call} called before reset(): call reset() first")
 
 
 class FormationAECEnv(parallel_to_aec_wrapper):
@@ -38,7 +40,7 @@ class FormationAECEnv(parallel_to_aec_wrapper):
 
     def step(self, action):
         if not self._has_reset:
-            raise RuntimeError(_BEFORE_RESET)
+            raise _before_reset("step()")
         agent = self.agent_selection
         if self.terminations[agent] or self.truncations[agent]:
             if action is not None:
@@ -50,11 +52,49 @@ class FormationAECEnv(parallel_to_aec_wrapper):
             action = validate_action_value(agent, action)
         super().step(action)
 
+    def observe(self, agent):
+        if not self._has_reset:
+            raise _before_reset("observe()")
+        return super().observe(agent)
+
+    def last(self, observe=True):
+        if not self._has_reset:
+            raise _before_reset("last()")
+        return super().last(observe)
+
+    def state(self):
+        if not self._has_reset:
+            raise _before_reset("state()")
+        return super().state()
+
 
 class FormationOrderEnforcingWrapper(OrderEnforcingWrapper):
-    """PettingZoo's call-order checks, except that stepping before ``reset()`` is a ``RuntimeError``."""
+    """PettingZoo's call-order checks, raising ``RuntimeError`` (not ``AssertionError``) before ``reset()``."""
+
+    def _require_reset(self, call: str) -> None:
+        if not self._has_reset:
+            raise _before_reset(call)
 
     def step(self, action) -> None:
-        if not self._has_reset:
-            raise RuntimeError(_BEFORE_RESET)
+        self._require_reset("step()")
         super().step(action)
+
+    def observe(self, agent):
+        self._require_reset("observe()")
+        return super().observe(agent)
+
+    def last(self, observe: bool = True):
+        self._require_reset("last()")
+        return super().last(observe)
+
+    def state(self):
+        self._require_reset("state()")
+        return super().state()
+
+    def render(self):
+        self._require_reset("render()")
+        return super().render()
+
+    def agent_iter(self, max_iter: int = 2**63):
+        self._require_reset("agent_iter()")
+        return super().agent_iter(max_iter)

@@ -317,6 +317,12 @@ class FormationEngine:
         return self._errT.T
 
     # ------------------------------------------------------------ episodes
+    def require_reset(self, call: str) -> None:
+        """Refuse ``call`` until every copy has been reset (before that, agents sit at the origin)."""
+        if not self._ready:
+            never = "" if self.num_envs == 1 else f" (copies never reset: {np.flatnonzero(~self._started).tolist()})"
+            raise RuntimeError(f"{call} called before reset(): call reset() first{never}")
+
     def seed(self, index: int, seed: int | None) -> None:
         self.rngs[index] = np.random.default_rng(seed)
 
@@ -430,9 +436,7 @@ class FormationEngine:
         Returns:
             rewards ``(B, n)`` float64, terminated ``(B,)`` bool, truncated ``(B,)`` bool.
         """
-        if not self._ready:
-            never = "" if self.num_envs == 1 else f" (copies never reset: {np.flatnonzero(~self._started).tolist()})"
-            raise RuntimeError(f"step() called before reset(): call reset() first{never}")
+        self.require_reset("step()")
         cfg = self.config
         # An agent that already fired at this instant (every agent at t = 0,
         # by reset) has u = -g(p(t)) already: a trigger adds no event.

@@ -85,6 +85,7 @@ class FormationGymEnv(EngineView, gym.Env):
         if self._renderer is None:
             gym.logger.warn("render() called without a render_mode")
             return None
+        self._engine.require_reset("render()")
         t = self._engine.steps[0] * self.config.dt
         return self._renderer.draw(self._engine.positions[0], self._last_fired, f"{self.formation.name}  t = {t:.2f} s")
 

@@ -278,10 +278,12 @@ class FormationParallelEnv(EngineView, ParallelEnv):
         return obs, rew, terms, truncs, infos
 
     def state(self) -> np.ndarray:
+        self._engine.require_reset("state()")
         return self._engine.state()[0]
 
     def metrics(self) -> dict:
         """DESIGN.md's metrics of the current episode so far."""
+        self._engine.require_reset("metrics()")
         return self._engine.metrics(0)
 
     @property
@@ -295,6 +297,7 @@ class FormationParallelEnv(EngineView, ParallelEnv):
 
             gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
             return None
+        self._engine.require_reset("render()")
         t = self._engine.steps[0] * self.config.dt
         worst = float(self._engine.worst[0])
         title = f"{self.formation.name}  t = {t:.2f} s  max|e|/d² = {worst:.2e}"

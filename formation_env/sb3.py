@@ -37,6 +37,14 @@ SETTABLE = ("trigger_cost", "time_cost", "divergence_penalty", "error_weight", "
             "terminate_on_convergence", "divergence_bound")
 
 
+def _slot_actions(actions, num_slots: int) -> np.ndarray:
+    """One action per slot, ``(num_slots,)`` (or ``(num_slots, 1)``), or a clear error."""
+    a = np.asarray(actions)
+    if a.shape not in ((num_slots,), (num_slots, 1)):
+        raise ValueError(f"expected {num_slots} actions (one per slot), shape ({num_slots},); got shape {a.shape}")
+    return a.reshape(num_slots)
+
+
 class SB3FormationVecEnv(VecEnv):
     """``num_envs`` copies of the environment as ``num_envs * n`` SB3 slots."""
 
@@ -65,10 +73,7 @@ class SB3FormationVecEnv(VecEnv):
         return [seed + b for b in range(self.copies) for _ in range(self.n_agents)]
 
     def step_async(self, actions: np.ndarray) -> None:
-        a = np.asarray(actions)
-        if a.shape not in ((self.num_envs,), (self.num_envs, 1)):
-            raise ValueError(f"expected {self.num_envs} actions (one per slot), shape ({self.num_envs},); got shape {a.shape}")
-        self._actions = a.reshape(self.copies, self.n_agents)
+        self._actions = _slot_actions(actions, self.num_envs).reshape(self.copies, self.n_agents)
 
     def step_wait(self):
         obs, rewards, terms, truncs, info = self.venv.step(self._actions)
@@ -181,7 +186,7 @@ class SB3ConcatVecEnv(VecEnv):
         return out
 
     def step_async(self, actions: np.ndarray) -> None:
-        self._actions = np.asarray(actions)
+        self._actions = _slot_actions(actions, self.num_envs)
 
     def step_wait(self):
         obs, rewards, dones, infos = [], [], [], []

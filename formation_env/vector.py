@@ -140,6 +140,7 @@ class FormationVecEnv(EngineView):
     # ----------------------------------------------------------------- views
     def state(self) -> np.ndarray:
         """``(B, 2 n d + 1)`` float64 global states."""
+        self._engine.require_reset("state()")
         return self._engine.state()
 
     @property
@@ -149,12 +150,14 @@ class FormationVecEnv(EngineView):
 
     def metrics(self, index: int) -> dict:
         """DESIGN.md's metrics of copy ``index``'s current episode so far."""
+        self._engine.require_reset("metrics()")
         return self._engine.metrics(index)
 
     def render(self):
         """An ``rgb_array`` frame of copy 0."""
         from .render import FormationRenderer
 
+        self._engine.require_reset("render()")
         if self._renderer is None:
             self._renderer = FormationRenderer(self.formation, "rgb_array")
             self._renderer.record(self._engine.positions[0])

@@ -15,6 +15,8 @@ import cloudpickle
 import gymnasium
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import formation_env
 from formation_env import FormationGymEnv, parallel_env, split_observation
@@ -202,6 +204,17 @@ def test_parallel_env_copy_continues_on_other_formations(how, observation):
         a = {agent: (i + j) % 2 for j, agent in enumerate(env.agents)}
         np.testing.assert_equal(twin.step(a), env.step(a))
     np.testing.assert_array_equal(twin.positions, env.positions)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), before=st.integers(0, 3 * MAX_CYCLES), how=st.sampled_from(sorted(COPIERS)))
+def test_a_copy_at_any_step_continues_like_its_twin(seed, before, how):
+    """For any seed and any copy point (start, mid-episode, at an episode end), the copy is the twin."""
+    env = ParallelKind.make()
+    env.reset(seed=seed)
+    _run(ParallelKind, env, before)
+    twin = COPIERS[how](env)
+    np.testing.assert_equal(_run(ParallelKind, twin, RUN_STEPS, before), _run(ParallelKind, env, RUN_STEPS, before))
 
 
 # --------------------------------------------------------------- rendering

@@ -59,6 +59,30 @@ def test_step_before_the_first_reset_raises(name, copied):
         step(env)
 
 
+# Reads that would describe agents sitting at the origin: (kind, call).
+READS_BEFORE_RESET = [
+    ("parallel", lambda e: e.state()), ("parallel", lambda e: e.metrics()), ("parallel", lambda e: e.render()),
+    ("aec", lambda e: e.observe("agent_0")), ("aec", lambda e: e.last()), ("aec", lambda e: e.state()),
+    ("aec", lambda e: e.render()), ("aec", lambda e: e.agent_iter()),
+    ("raw_aec", lambda e: e.observe("agent_0")), ("raw_aec", lambda e: e.last()), ("raw_aec", lambda e: e.state()),
+    ("raw_aec", lambda e: e.render()),
+    ("gym", lambda e: e.render()),
+    ("vector", lambda e: e.state()), ("vector", lambda e: e.metrics(0)), ("vector", lambda e: e.render()),
+]
+
+
+@pytest.mark.parametrize("name,call", READS_BEFORE_RESET,
+                         ids=[f"{k}-{i}" for i, (k, _) in enumerate(READS_BEFORE_RESET)])
+def test_reads_before_the_first_reset_raise(name, call):
+    make = {"parallel": lambda: parallel_env(**KW, render_mode="rgb_array"),
+            "aec": lambda: formation_env.env(**KW, render_mode="rgb_array"),
+            "raw_aec": lambda: formation_env.raw_env(**KW, render_mode="rgb_array"),
+            "gym": lambda: FormationGymEnv(**KW, render_mode="rgb_array"),
+            "vector": lambda: FormationVecEnv(2, **KW)}[name]
+    with pytest.raises(RuntimeError, match=r"called before reset\(\)"):
+        call(make())
+
+
 def test_gymnasium_make_refuses_step_before_reset():
     env = gymnasium.make("formation_env/Formation-v0", **KW)
     with pytest.raises(gymnasium.error.ResetNeeded, match="before calling env.reset"):
@@ -224,9 +248,12 @@ def test_sb3_done_slots_describe_the_ended_episode_and_obs_the_new_one():
 
 
 @pytest.mark.parametrize("shape", [(5,), (2, 3), (7, 1)])
-def test_sb3_wrong_number_of_actions(shape):
-    pytest.importorskip("stable_baselines3")
-    venv = _sb3()
+@pytest.mark.parametrize("name", ["sb3", "sb3_concat"])
+def test_sb3_wrong_number_of_actions(name, shape):
+    make, _ = _make(name)
+    venv = make()
     venv.reset()
-    with pytest.raises(ValueError, match=r"6 actions \(one per slot\)"):
+    slots = venv.num_envs
+    shape = (shape[0] * slots // 6, *shape[1:])  # the same mistakes, scaled to the adapter's slots
+    with pytest.raises(ValueError, match=rf"{slots} actions \(one per slot\)"):
         venv.step(np.ones(shape, dtype=np.int64))
