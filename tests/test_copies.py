@@ -268,6 +268,20 @@ def test_supersuit_concat_path_moves_the_agents_toward_the_shape():
     assert np.all(start > 1e-2) and np.all(end < start / 10), (start, end)
 
 
+def test_supersuit_clones_share_one_generator_until_seeded():
+    """Documented behaviour: SuperSuit's clones are exact copies, generators included, so unseeded resets
+    (what ``PPO.learn`` does) give every clone the same start; seeding the inner env once separates them."""
+    ss = pytest.importorskip("supersuit")
+    pytest.importorskip("stable_baselines3")
+    venv = ss.concat_vec_envs_v1(ss.pettingzoo_env_to_vec_env_v1(parallel_env(**KW)), 2, num_cpus=0,
+                                 base_class="stable_baselines3")
+    obs = venv.reset()
+    np.testing.assert_array_equal(obs[:3], obs[3:])
+    venv.venv.reset(seed=0)
+    obs = venv.reset()  # unseeded again, but from separate generators now
+    assert not np.array_equal(obs[:3], obs[3:])
+
+
 # ------------------------------------------------------- subprocess workers
 GYM_ID_WITH_MODULE = "formation_env:formation_env/Formation-v0"
 
@@ -293,6 +307,26 @@ def test_make_vec_env_with_subprocesses_and_the_module_id():
                         vec_env_kwargs=dict(start_method=method))
     try:
         obs = venv.reset()
+        local = [FormationGymEnv(**kw) for _ in range(2)]
+        np.testing.assert_array_equal(obs, np.stack([e.reset(seed=4 + k)[0] for k, e in enumerate(local)]))
+        for _ in range(3):
+            obs, rewards, *_ = venv.step(np.ones((2, 3), dtype=np.int8))
+            expected = [e.step(np.ones(3, dtype=np.int8)) for e in local]
+            np.testing.assert_array_equal(obs, np.stack([x[0] for x in expected]))
+            np.testing.assert_array_equal(rewards, [x[1] for x in expected])
+    finally:
+        venv.close()
+
+
+def test_gymnasium_async_vector_env_in_fresh_processes():
+    """``gymnasium.make_vec(..., "async")`` sends the spec (entry point "formation_env.gym_env:...") to its
+    workers, which import the package themselves: the plain id works there without a prefix."""
+    method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+    kw = dict(formation="triangle", init="perturbed", max_cycles=MAX_CYCLES)
+    venv = gymnasium.make_vec("formation_env/Formation-v0", num_envs=2, vectorization_mode="async",
+                              vector_kwargs={"context": method}, **kw)
+    try:
+        obs, _ = venv.reset(seed=4)
         local = [FormationGymEnv(**kw) for _ in range(2)]
         np.testing.assert_array_equal(obs, np.stack([e.reset(seed=4 + k)[0] for k, e in enumerate(local)]))
         for _ in range(3):
