@@ -69,6 +69,8 @@ class FormationVecEnv(EngineView):
             return [None] * self.num_envs
         if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
             return [int(seed) + b for b in range(self.num_envs)]
+        if isinstance(seed, (str, bytes, bool)) or not hasattr(seed, "__len__"):
+            raise TypeError(f"seed must be None, an int or a sequence of {self.num_envs} ints, got {seed!r}")
         seeds = list(seed)
         if len(seeds) != self.num_envs:
             raise ValueError(f"seed must be an int or {self.num_envs} seeds, got {len(seeds)}")

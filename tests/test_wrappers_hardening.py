@@ -257,3 +257,32 @@ def test_sb3_wrong_number_of_actions(name, shape):
     shape = (shape[0] * slots // 6, *shape[1:])  # the same mistakes, scaled to the adapter's slots
     with pytest.raises(ValueError, match=rf"{slots} actions \(one per slot\)"):
         venv.step(np.ones(shape, dtype=np.int64))
+
+
+# ----------------------------------------------------------------- seeds
+BAD_SEEDS = [(True, TypeError), (1.5, TypeError), ("3", TypeError), (-1, ValueError), (np.float64(2.0), TypeError),
+             ([1, 2], TypeError)]
+
+
+@pytest.mark.parametrize("seed,error", BAD_SEEDS, ids=[repr(s) for s, _ in BAD_SEEDS])
+@pytest.mark.parametrize("name", ["parallel", "aec", "gym", "vector"])
+def test_bad_seeds_are_refused_with_their_name(name, seed, error):
+    make, _ = _make(name)
+    env = make()
+    if name == "vector" and isinstance(seed, list):
+        seed = [1, 2, 3]  # a sequence of the wrong length
+        error = ValueError
+    with pytest.raises((error, gymnasium.error.Error), match="[Ss]eed"):
+        env.reset(seed=seed)
+
+
+@pytest.mark.parametrize("seed", [[0, 1.5], [0, "1"], [0, -3], [True, 1]])
+def test_vector_per_copy_seeds_are_checked(seed):
+    with pytest.raises((TypeError, ValueError), match="seed must be None or a non-negative integer"):
+        FormationVecEnv(2, **KW).reset(seed=seed)
+
+
+def test_good_seeds_are_accepted():
+    for seed in (0, np.int64(3), 2**40):
+        parallel_env(**KW).reset(seed=seed)
+    FormationVecEnv(2, **KW).reset(seed=[np.int32(1), None])
