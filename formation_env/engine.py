@@ -324,9 +324,11 @@ class FormationEngine:
             raise RuntimeError(f"{call} called before reset(): call reset() first{never}")
 
     def seed(self, index: int, seed: int | None) -> None:
-        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0):
-            raise (ValueError if isinstance(seed, numbers.Integral) and not isinstance(seed, bool) else TypeError)(
-                f"seed must be None or a non-negative integer, got {seed!r}")
+        if seed is not None:
+            if isinstance(seed, bool) or not isinstance(seed, numbers.Integral):
+                raise TypeError(f"seed must be None or a non-negative integer, got {seed!r}")
+            if seed < 0:
+                raise ValueError(f"seed must be None or a non-negative integer, got {seed!r}")
         self.rngs[index] = np.random.default_rng(seed)
 
     def _initial_positions(self, rng: np.random.Generator) -> np.ndarray:

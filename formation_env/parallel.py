@@ -190,7 +190,6 @@ class FormationParallelEnv(EngineView, ParallelEnv):
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
         self._observation_spaces: dict = {}
         self._action_spaces: dict = {}
-        self._has_reset = False
         self.state_space = spaces.Box(-np.inf, np.inf, (self._engine.state_size,), np.float64)
         self._renderer = FormationRenderer(self.formation, self.render_mode) if self.render_mode else None
         self._last_fired = np.zeros(self.formation.n, dtype=bool)
@@ -236,15 +235,13 @@ class FormationParallelEnv(EngineView, ParallelEnv):
             self._engine.seed(0, seed)
         self._engine.reset([0])
         self.agents = self.possible_agents[:]
-        self._has_reset = True
         self._last_fired[:] = True
         self._trail_restart()
         return self._observations(), self._infos()
 
     def step(self, actions):
         if not self.agents:
-            if not self._has_reset:
-                raise RuntimeError("step() called before reset(): call reset() first")
+            self._engine.require_reset("step()")
             raise RuntimeError("step() called on a finished episode; call reset() first")
         if not isinstance(actions, dict):
             raise TypeError(f"actions must be a dict {{agent: 0 or 1}}, got {type(actions).__name__}")
