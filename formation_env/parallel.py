@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
@@ -173,6 +171,9 @@ class FormationParallelEnv(EngineView, ParallelEnv):
     | render_mode | None | ``"rgb_array"`` or ``"human"`` |
 
     Unknown arguments raise ``TypeError``; bad values raise ``ValueError``.
+    ``step`` before the first ``reset`` raises ``RuntimeError``. The env can
+    be copied (pickle, ``copy.deepcopy``, cloudpickle) at any point: the copy
+    continues exactly as the original would.
     """
 
     metadata = {
@@ -187,6 +188,8 @@ class FormationParallelEnv(EngineView, ParallelEnv):
         self.possible_agents = [f"agent_{i}" for i in range(self.formation.n)]
         self.agents: list[str] = []
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        self._observation_spaces: dict = {}
+        self._action_spaces: dict = {}
         self.state_space = spaces.Box(-np.inf, np.inf, (self._engine.state_size,), np.float64)
         self._renderer = FormationRenderer(self.formation, self.render_mode) if self.render_mode else None
         self._last_fired = np.zeros(self.formation.n, dtype=bool)
@@ -202,13 +205,23 @@ class FormationParallelEnv(EngineView, ParallelEnv):
 
         self.config.max_cycles = _positive("max_cycles", value, integer=True)
 
-    @functools.lru_cache(maxsize=None)
+    # One space object per agent, the same on every call (PettingZoo's
+    # convention), built on first use and kept by this env alone (a cache on
+    # the method would hold every env ever made).
     def observation_space(self, agent):
-        return self._observation_box()
+        return self._space(self._observation_spaces, agent, self._observation_box)
 
-    @functools.lru_cache(maxsize=None)
     def action_space(self, agent):
-        return spaces.Discrete(2)
+        return self._space(self._action_spaces, agent, lambda: spaces.Discrete(2))
+
+    def _space(self, cache: dict, agent, build):
+        space = cache.get(agent)
+        if space is None:
+            if agent not in self._index:
+                raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents[0]!r} .. "
+                                 f"{self.possible_agents[-1]!r}")
+            space = cache[agent] = build()
+        return space
 
     def _observations(self) -> dict:
         # One fresh copy; each agent gets a row of it (they don't share memory with the engine).
@@ -228,6 +241,7 @@ class FormationParallelEnv(EngineView, ParallelEnv):
 
     def step(self, actions):
         if not self.agents:
+            self._engine.require_reset("step()")
             raise RuntimeError("step() called on a finished episode; call reset() first")
         if not isinstance(actions, dict):
             raise TypeError(f"actions must be a dict {{agent: 0 or 1}}, got {type(actions).__name__}")
@@ -261,10 +275,12 @@ class FormationParallelEnv(EngineView, ParallelEnv):
         return obs, rew, terms, truncs, infos
 
     def state(self) -> np.ndarray:
+        self._engine.require_reset("state()")
         return self._engine.state()[0]
 
     def metrics(self) -> dict:
         """DESIGN.md's metrics of the current episode so far."""
+        self._engine.require_reset("metrics()")
         return self._engine.metrics(0)
 
     @property
@@ -278,6 +294,7 @@ class FormationParallelEnv(EngineView, ParallelEnv):
 
             gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
             return None
+        self._engine.require_reset("render()")
         t = self._engine.steps[0] * self.config.dt
         worst = float(self._engine.worst[0])
         title = f"{self.formation.name}  t = {t:.2f} s  max|e|/d² = {worst:.2e}"

@@ -13,7 +13,12 @@ slot ``b * n + i`` is agent i of copy b), so PPO trains one policy shared by
 all agents on their local observations. Episodes end for all agents of a copy
 together; the finished slots carry ``terminal_observation`` and
 ``TimeLimit.truncated`` (True when the episode was cut at ``max_cycles``
-rather than terminated), so truncated episodes are bootstrapped.
+rather than terminated), so truncated episodes are bootstrapped. As in SB3's
+own vector envs, a finished slot's info describes only the ended episode
+(``terminal_observation``, ``TimeLimit.truncated``, ``episode_metrics``),
+while the observation returned for it is the new episode's first; other
+slots' infos are empty. ``step`` before the first ``reset`` raises
+``RuntimeError``.
 """
 
 from __future__ import annotations
@@ -30,6 +35,14 @@ __all__ = ["SB3FormationVecEnv", "SB3ConcatVecEnv", "SETTABLE"]
 #: Arguments that may change between episodes (the rest fix array shapes or the start).
 SETTABLE = ("trigger_cost", "time_cost", "divergence_penalty", "error_weight", "reward_mode", "max_cycles", "convergence_tol",
             "terminate_on_convergence", "divergence_bound")
+
+
+def _slot_actions(actions, num_slots: int) -> np.ndarray:
+    """One action per slot, ``(num_slots,)`` (or ``(num_slots, 1)``), or a clear error."""
+    a = np.asarray(actions)
+    if a.shape not in ((num_slots,), (num_slots, 1)):
+        raise ValueError(f"expected {num_slots} actions (one per slot), shape ({num_slots},); got shape {a.shape}")
+    return a.reshape(num_slots)
 
 
 class SB3FormationVecEnv(VecEnv):
@@ -60,7 +73,7 @@ class SB3FormationVecEnv(VecEnv):
         return [seed + b for b in range(self.copies) for _ in range(self.n_agents)]
 
     def step_async(self, actions: np.ndarray) -> None:
-        self._actions = np.asarray(actions).reshape(self.copies, self.n_agents)
+        self._actions = _slot_actions(actions, self.num_envs).reshape(self.copies, self.n_agents)
 
     def step_wait(self):
         obs, rewards, terms, truncs, info = self.venv.step(self._actions)
@@ -173,7 +186,7 @@ class SB3ConcatVecEnv(VecEnv):
         return out
 
     def step_async(self, actions: np.ndarray) -> None:
-        self._actions = np.asarray(actions)
+        self._actions = _slot_actions(actions, self.num_envs)
 
     def step_wait(self):
         obs, rewards, dones, infos = [], [], [], []
