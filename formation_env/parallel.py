@@ -201,9 +201,9 @@ class FormationParallelEnv(EngineView, ParallelEnv):
 
     @max_cycles.setter
     def max_cycles(self, value: int) -> None:
-        from .engine import _positive
+        from .config import MAX_CYCLES, _positive
 
-        self.config.max_cycles = _positive("max_cycles", value, integer=True)
+        self.config.max_cycles = _positive("max_cycles", value, integer=True, maximum=MAX_CYCLES)
 
     # One space object per agent, the same on every call (PettingZoo's
     # convention), built on first use and kept by this env alone (a cache on

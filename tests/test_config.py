@@ -209,3 +209,18 @@ def test_the_penalty_warning_points_at_the_callers_line():
     with pytest.warns(UserWarning, match="divergence_penalty=0.01 is less than the time cost") as rec:
         parallel_env(divergence_penalty=0.01)
     assert rec[0].filename == __file__
+
+
+def test_settable_arguments_are_validated_after_construction_too():
+    from formation_env import parallel_env
+    from formation_env.sb3 import SB3FormationVecEnv
+
+    env = parallel_env()
+    with pytest.raises(ValueError, match="max_cycles must be at most"):
+        env.max_cycles = 10**12
+    with pytest.raises(TypeError, match="max_cycles"):
+        env.max_cycles = "100"
+    venv = SB3FormationVecEnv(2)
+    with pytest.raises(ValueError, match="MAX_STEP_REWARD"):
+        venv.set_attr("trigger_cost", 1e9)
+    assert venv.get_attr("trigger_cost")[0] == 0.01  # refused, so unchanged
