@@ -89,8 +89,15 @@ def test_supersuit_path_trains_too():
     venv = _supersuit_venv()
     assert venv.num_envs == 6
     model = PPO("MlpPolicy", venv, n_steps=32, batch_size=96, n_epochs=1, device="cpu")
+    before = [p.detach().clone() for p in model.policy.parameters()]
     model.learn(total_timesteps=2 * 32 * 6)
     assert model.num_timesteps >= 2 * 32 * 6
+    # What PPO saw: agents spread in space (at the origin every relative position is 0), and rows that differ.
+    obs = model.rollout_buffer.observations.reshape(-1, venv.observation_space.shape[0])
+    assert np.isfinite(obs).all() and np.abs(obs).max() > 0.1
+    assert len(np.unique(obs.round(6), axis=0)) > obs.shape[0] // 2
+    # And it updated the policy from it.
+    assert any(not np.allclose(b.numpy(), p.detach().numpy()) for b, p in zip(before, model.policy.parameters()))
 
 
 def test_supersuit_known_shortcomings_documented_in_readme():
