@@ -49,3 +49,9 @@ def test_soak_cli_writes_its_table(tmp_path, capsys):
     text = out.read_text()
     assert "| agent-steps |" in text and "triangle (3 agents), 4 copies" in text
     assert "| non-finite rewards | 0 |" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("path", ["table.txt", "missing_dir_is_made/../table.csv"])
+def test_soak_cli_refuses_a_bad_markdown_path(tmp_path, capsys, path):
+    assert main(["soak", "--seconds", "0.1", "--markdown", str(tmp_path / path)]) == 2
+    assert "--markdown" in capsys.readouterr().err
