@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["EventRule", "PeriodicRule", "centralized", "distributed", "modified", "periodic", "threshold",
-           "make_trigger",
+           "make_trigger", "check_real",
            "PAPER_PARAMETERS", "TRIGGER_NAMES"]
 
 #: The paper's Section V parameters, the default of each trigger.
@@ -38,12 +38,44 @@ PAPER_PARAMETERS = {
 TRIGGER_NAMES = tuple(PAPER_PARAMETERS)
 
 
+def _numeric_array(name: str, value) -> np.ndarray:
+    """``value`` as float64, refusing what only looks numeric: strings, booleans, objects.
+
+    ``np.asarray("0.5", float)`` is 0.5 and ``True`` is 1.0; accepting either
+    hides a mistake (a parameter read from text, a flag passed by position).
+    """
+    raw = np.asarray(value)
+    mixed = isinstance(value, (list, tuple)) and any(isinstance(x, (str, bytes, bool, np.bool_)) for x in value)
+    if raw.dtype.kind not in "iuf" or mixed or isinstance(value, (str, bytes, bool, np.bool_)):
+        raise TypeError(f"{name} must be a number or an array of numbers, got {value!r}"
+                        f" ({type(value).__name__})")
+    return raw.astype(np.float64)
+
+
+def check_real(name: str, value, *, low: float | None = None, inclusive: bool = False,
+               allow_inf: bool = False) -> float:
+    """A scalar real parameter: a number (not a string or bool), not NaN, above ``low``.
+
+    ``inclusive`` accepts ``low`` itself; ``allow_inf`` accepts ``+inf``.
+    Raises ``TypeError``/``ValueError`` naming ``name`` and the value.
+    """
+    arr = _numeric_array(name, value)
+    if arr.ndim:
+        raise ValueError(f"{name} must be a scalar, got shape {arr.shape}")
+    x = float(arr)
+    bad = np.isnan(x) or (np.isinf(x) and not (allow_inf and x > 0))
+    if low is not None and not bad:
+        bad = x < low if inclusive else x <= low
+    if bad:
+        what = "a number" if low is None else (f"{'>=' if inclusive else '>'} {low:g}")
+        what += ", finite" if not allow_inf else " (inf allowed)"
+        raise ValueError(f"{name} must be {what}, got {value!r}")
+    return x
+
+
 def _param(name: str, value, low: float | None, high: float | None) -> np.ndarray:
     """A scalar or per-agent parameter, checked to lie in the open interval (low, high)."""
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"{name} must be a number or an array of numbers, got {value!r}") from exc
+    arr = _numeric_array(name, value)
     if arr.ndim > 1:
         raise ValueError(f"{name} must be a scalar or a per-agent vector, got shape {arr.shape}")
     bad = ~np.isfinite(arr)

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .events import EventRule, PeriodicRule, make_trigger
+from .events import EventRule, PeriodicRule, check_real, make_trigger
 from .formation import Formation, check_positions, resolve_formation
 from .geometry import distance_errors, edge_vectors, gradient_from_edge_errors, normalized_errors
 
@@ -59,6 +59,25 @@ for _i in range(4):
 #: Extra break points, geometric in (0, 1] times the time left: they only
 #: narrow the monotone pieces, so Newton starts within a factor ~1.8 of the root.
 _GRID = np.geomspace(1e-12, 1.0, 48)
+#: The event polynomial of a row that cannot fire: negative everywhere.
+_NEVER = np.array([-1.0, 0, 0, 0, 0, 0, 0])
+
+
+#: Carry errors and inputs in units of 2^-k once max_k |e_k| / d_k^2 falls below
+#: 2^-RESCALE_EXPONENT. |g|^2 (the leading term of f) is then about
+#: 2^-2*RESCALE_EXPONENT d^6, still far above float64's 2^-1022; and the paper's
+#: scenario gets there only after ~45 s, so every earlier instant is bit for bit
+#: what it was before rescaling existed (the rescale itself is exact anyway).
+RESCALE_EXPONENT = 400
+_RESCALE_BELOW = 2.0**-RESCALE_EXPONENT
+_LN2 = math.log(2.0)
+#: Roundings in |z_k|^2 - d_k^2 from positions (d + 1 for the squared norm, one
+#: for the subtraction, doubled for margin): the start is "at the target" when
+#: every |e_k| is within this many eps of the terms' size.
+_ROUNDOFF_ROUNDINGS = 8.0
+#: Default budget of agent events: about 100k * (2nd + n + m) * 8 bytes (~30 MB for
+#: the paper's scenario) and tens of seconds, so that a huge horizon stops clearly.
+DEFAULT_MAX_EVENTS = 100_000
 
 
 class ZenoError(RuntimeError):
@@ -82,6 +101,8 @@ class SimulationResult:
         end_time: the horizon, or the time the run stopped.
         status: ``"ok"``, or ``"zeno"`` / ``"event_budget"`` / ``"diverged"``
             with ``message``.
+        at_rest_from: the time from which the formation is an exact
+            equilibrium (errors and inputs zero, no event), or None.
         convergence_tol: the tolerance used for ``convergence_time``.
     """
 
@@ -100,6 +121,7 @@ class SimulationResult:
     convergence_tol: float
     status: str = "ok"
     message: str = ""
+    at_rest_from: float | None = None
     _metrics: dict = field(default=None, repr=False)
 
     @property
@@ -161,7 +183,7 @@ def _horner(coef: np.ndarray, s: np.ndarray) -> np.ndarray:
     return out
 
 
-def _segment_polynomials(z0, w, e0, held, graph, fresh=None):
+def _segment_polynomials(z0, w, e0, held, graph, fresh=None, scale_exp: int = 0):
     """Coefficients (ascending in s) of ``|delta_i|^2`` and ``|g_i|^2``: two ``(n, 7)``.
 
     ``z_k(s) = z0 + w s``, ``e_k(s) = e0 + 2 (z0.w) s + |w|^2 s^2`` (e0 carried
@@ -169,11 +191,19 @@ def _segment_polynomials(z0, w, e0, held, graph, fresh=None):
     ``delta_i(s) = -u_i - g_i(s)``. Agents in ``fresh`` fired at ``s = 0``:
     their ``delta_i(0)`` is exactly zero by definition (not ``-u_i - g_i(0)``
     left to roundoff, which near convergence would fire them again at once).
+
+    With ``scale_exp = k``, ``w``, ``e0`` and ``held`` are given times ``2^k``
+    (see :func:`simulate`); the results are then the same polynomials times
+    ``2^k`` (errors) and ``4^k`` (squared norms), bit for bit what unscaled
+    arithmetic would give wherever that does not underflow.
     """
+    wz = np.ldexp(w, -scale_exp) if scale_exp else w  # the true relative velocity, for z(s)
     e1 = 2.0 * np.einsum("kd,kd->k", z0, w)
     e2 = np.einsum("kd,kd->k", w, w)
-    ze = np.stack([z0 * e0[:, None], z0 * e1[:, None] + w * e0[:, None],
-                   z0 * e2[:, None] + w * e1[:, None], w * e2[:, None]], axis=-1)  # (m, d, 4)
+    if scale_exp:
+        e2 = np.ldexp(e2, -scale_exp)
+    ze = np.stack([z0 * e0[:, None], z0 * e1[:, None] + wz * e0[:, None],
+                   z0 * e2[:, None] + wz * e1[:, None], wz * e2[:, None]], axis=-1)  # (m, d, 4)
     g = np.einsum("kn,kdc->ndc", graph.incidence, ze)  # (n, d, 4)
     delta = -g
     delta[..., 0] -= held
@@ -226,8 +256,13 @@ class _EventSearch:
         comp[:, :, -1] = -c[:, :-1] / lead
         return np.linalg.eigvals(comp).real * upper
 
-    def next_event(self, F: np.ndarray, t0: float, upper: float):
+    def next_event(self, F: np.ndarray, t0: float, upper: float, log_gain: float = 0.0, idle=None):
         """``(s, rows that fire)`` of the next event, or ``(upper, None)`` if none by the horizon.
+
+        ``log_gain`` multiplies the decay term by ``exp(log_gain)`` (``F``
+        given times ``4^k`` in :func:`simulate`'s scaled units: ``2 k ln 2``).
+        Rows in ``idle`` (a staleness identically zero on the segment) cannot
+        fire: an update there would leave the input as it is.
 
         1. The geometric grid alone, all rows in one product, gives ``T``: the
            first grid point where any row has ``f >= 0`` (the next event is at
@@ -240,10 +275,12 @@ class _EventSearch:
            polynomial positive there (almost always, measured) — then a
            bracket of their first crossing and a refinement.
         """
+        if idle is not None and idle.any():
+            F = np.where(idle[:, None], _NEVER, F)
         grid = upper * _GRID
         vals = F @ (grid[None, :] ** self.powers7[:, None])
         if self.decay:
-            vals -= self.b[:, None] * np.exp(-self.theta[:, None] * (t0 + grid))
+            vals -= self.b[:, None] * np.exp(-self.theta[:, None] * (t0 + grid) + log_gain)
         nonneg = vals >= 0
         hit = nonneg.any(axis=1)
         T = float(grid[nonneg[hit].argmax(axis=1)].min()) if hit.any() else upper
@@ -270,7 +307,7 @@ class _EventSearch:
         pts.sort(axis=1)
         pv = _horner(Fc, pts)
         if self.decay:
-            pv -= self.b[cand, None] * np.exp(-self.theta[cand, None] * (t0 + pts))
+            pv -= self.b[cand, None] * np.exp(-self.theta[cand, None] * (t0 + pts) + log_gain)
         above = pv[:, 1:] >= 0
         has = above.any(axis=1)
         if not has.any():
@@ -288,14 +325,15 @@ class _EventSearch:
                 break
             r = cand[j]
             found[r] = _refine(Fc[j].tolist(), float(self.b[r]), float(self.theta[r]), t0,
-                               float(lo[j]), float(hi[j]), float(f_lo[j]), float(f_hi[j]))
+                               float(lo[j]), float(hi[j]), float(f_lo[j]), float(f_hi[j]), log_gain)
             best = min(best, found[r])
         s_star = float(found.min())
         return s_star, found <= s_star + SIMULTANEOUS_RTOL * s_star
 
 
-def _refine(c: list, b: float, theta: float, t0: float, lo: float, hi: float, f_lo: float, f_hi: float) -> float:
-    """The crossing in ``(lo, hi]`` of ``f(s) = sum_k c_k s^k - b exp(-theta (t0 + s))``.
+def _refine(c: list, b: float, theta: float, t0: float, lo: float, hi: float, f_lo: float, f_hi: float,
+            log_gain: float = 0.0) -> float:
+    """The crossing in ``(lo, hi]`` of ``f(s) = sum_k c_k s^k - b exp(log_gain - theta (t0 + s))``.
 
     ``f(lo) < 0 <= f(hi)`` with one sign change in between. Safeguarded Newton
     from the secant point (bisection whenever Newton leaves the bracket); it
@@ -313,7 +351,7 @@ def _refine(c: list, b: float, theta: float, t0: float, lo: float, hi: float, f_
         for x in rdc:
             d = d * s + x
         if b:
-            ex = b * math.exp(-theta * (t0 + s))
+            ex = b * math.exp(-theta * (t0 + s) + log_gain)
             v -= ex
             d += theta * ex
         return v, d
@@ -352,7 +390,7 @@ def simulate(
     *,
     convergence_tol: float = 1e-3,
     min_inter_event_time: float = 1e-9,
-    max_events: int = 1_000_000,
+    max_events: int = DEFAULT_MAX_EVENTS,
     on_zeno: str = "flag",
     divergence_bound: float = 1e3,
     **trigger_params,
@@ -362,38 +400,72 @@ def simulate(
     Args:
         formation: a :class:`Formation`, library name or JSON path.
         trigger: ``"centralized"``, ``"distributed"``, ``"modified"``,
-            ``"periodic"`` or a rule from :mod:`formation_env.core.events`.
-        horizon: end time (s), positive.
+            ``"threshold"``, ``"periodic"`` or a rule from
+            :mod:`formation_env.core.events`.
+        horizon: end time (s), positive and finite.
         p0: ``(n, d)`` initial positions; default the formation's
             ``initial_positions``.
         convergence_tol: converged when ``max_k |e_k| / d_k^2 <= tol``.
         min_inter_event_time: Zeno floor (s): two events of one agent closer
             than this stop the run.
-        max_events: budget on the total number of agent events.
+        max_events: budget on the total number of agent events (an int, at
+            least ``n``: the update at t = 0 is n events). It bounds time and
+            memory: every event instant stores about ``(2 n d + n + m) * 8``
+            bytes, and after convergence the paper's triggers fire at a
+            constant rate for ever, so a long horizon ends with
+            ``status="event_budget"`` rather than running on.
         on_zeno: ``"flag"`` (stop, set ``status`` and ``message``) or ``"raise"``
             (:class:`ZenoError`).
         divergence_bound: stop with ``status="diverged"`` once
             ``max_k |e_k| / d_k^2`` exceeds this (or anything is non-finite);
             a too-long periodic sampling does that.
         **trigger_params: the trigger's parameters (``gamma``, ``a``, ``v``,
-            ``theta``, ``period``); the paper's are the defaults.
+            ``theta``, ``c``, ``period``); the paper's are the defaults.
+
+    After convergence (docs/simulator.md):
+
+    - The paper's triggers are homogeneous: ``|delta|^2`` and ``c |g|^2``
+      both scale as ``e^2``, so once the formation is near its target the
+      events keep coming at a constant rate, at any size of the errors (the
+      convention of DESIGN.md). The errors are carried exactly, so that rate
+      holds far below roundoff of the positions; to keep it below float64's
+      range too (``|g|^2`` underflows near ``e ~ 1e-154``, once a false
+      "zeno"), errors and inputs are carried in units of ``2^-k``: whenever
+      ``max_k |e_k| / d_k^2`` falls below ``2^-RESCALE_EXPONENT`` they are
+      multiplied by a power of two, which is exact, so every result is what
+      arithmetic without an exponent range would give (and, before the first
+      rescale, bit for bit what it was). Returned errors and inputs are in true
+      units (they underflow to 0 in the end; event times do not).
+    - No event is needed where an update would change nothing: an agent whose
+      staleness ``delta_i`` is identically zero on a segment does not fire,
+      even though ``0 >= c * 0``. This differs from the paper's ``f >= 0`` only
+      where ``delta_i = g_i = 0``, i.e. at an equilibrium.
+    - A start that the positions cannot tell from the target (every
+      ``|e_k|`` within the roundoff of computing ``|z_k|^2 - d_k^2`` from
+      them, a bound relative to ``|z_k|^2``, ``d_k^2`` and ``|p|``) is the
+      target: errors and inputs are exactly zero, nothing moves, no agent
+      fires after ``t = 0``, and the run reaches the horizon with
+      ``status="ok"``, ``at_rest_from = 0`` and a message saying so.
     """
     f = resolve_formation(formation)
     rule = make_trigger(trigger, **trigger_params) if isinstance(trigger, str) else trigger
     if not isinstance(rule, (EventRule, PeriodicRule)):
         raise TypeError(f"trigger must be a name or an event rule, got {type(trigger).__name__}")
+    if isinstance(trigger, (EventRule, PeriodicRule)) and trigger_params:
+        raise TypeError(f"trigger parameters {sorted(trigger_params)} given with a ready-made rule; "
+                        f"build the rule with them instead")
     rule.check_agents(f.n)
     if isinstance(horizon, bool) or not isinstance(horizon, (int, float, np.floating, np.integer)):
         raise TypeError(f"horizon must be a number of seconds, got {horizon!r}")
     if not np.isfinite(horizon) or horizon <= 0:
         raise ValueError(f"horizon must be positive and finite, got {horizon}")
-    if not convergence_tol > 0:
-        raise ValueError(f"convergence_tol must be positive, got {convergence_tol}")
-    if not min_inter_event_time >= 0:
-        raise ValueError(f"min_inter_event_time must be non-negative, got {min_inter_event_time}")
+    convergence_tol = check_real("convergence_tol", convergence_tol, low=0.0)
+    min_inter_event_time = check_real("min_inter_event_time", min_inter_event_time, low=0.0, inclusive=True)
+    divergence_bound = check_real("divergence_bound", divergence_bound, low=0.0, allow_inf=True)
     if not divergence_bound > convergence_tol:
         raise ValueError(f"divergence_bound must exceed convergence_tol, got {divergence_bound}")
-    if on_zeno not in ("flag", "raise"):
+    max_events = _check_max_events(max_events, f.n)
+    if not isinstance(on_zeno, str) or on_zeno not in ("flag", "raise"):
         raise ValueError(f"on_zeno must be 'flag' or 'raise', got {on_zeno!r}")
     if p0 is None:
         if f.initial_positions is None:
@@ -402,9 +474,13 @@ def simulate(
     p = check_positions(p0, f.n, f.dim, "p0", f.graph)
     horizon = float(horizon)
     graph, n = f.graph, f.n
-    tol_sq = convergence_tol * f.distances**2
+    d_sq = f.distances**2
+    tol_sq = convergence_tol * d_sq
 
     e = distance_errors(p, graph, f.distances)
+    at_rest = bool(np.all(np.abs(e) <= _roundoff_floor(p, graph, f.distances)))
+    if at_rest:
+        e = np.zeros_like(e)
     held = -gradient_from_edge_errors(edge_vectors(p, graph), e, graph)
     fresh = np.ones(n, bool)
     t = 0.0
@@ -413,33 +489,45 @@ def simulate(
     n_events = n
     conv_time = 0.0 if np.all(np.abs(e) <= tol_sq) else None
     status, message = "ok", ""
+    # e and held are carried times 2^k (k = 0 until the errors get tiny; see the docstring).
+    k = 0
 
     periods_done = 0
     search = _EventSearch(rule, n) if isinstance(rule, EventRule) else None
     while t < horizon:
+        worst_now = float(np.max(np.abs(e) / d_sq)) if len(e) else 0.0
+        if 0.0 < worst_now < _RESCALE_BELOW:
+            j = -math.frexp(worst_now)[1]  # brings max |e_k| / d_k^2 into [1/2, 1)
+            k += j
+            e, held = np.ldexp(e, j), np.ldexp(held, j)
+        log_gain = 2 * k * _LN2  # the decay term in the units of |g|^2 (times 4^k)
         upper = horizon - t
         z0 = edge_vectors(p, graph)
         w = edge_vectors(held, graph)
         fire = None
         if isinstance(rule, PeriodicRule):
-            e_coef = np.stack([e, 2 * np.einsum("kd,kd->k", z0, w), np.einsum("kd,kd->k", w, w)], -1)
+            e2 = np.einsum("kd,kd->k", w, w)
+            e_coef = np.stack([e, 2 * np.einsum("kd,kd->k", z0, w), np.ldexp(e2, -k) if k else e2], -1)
             s_star = rule.period * (periods_done + 1) - t
             if s_star <= upper:
                 fire = np.ones(n, bool)
                 periods_done += 1
         else:
-            dd, gg, e_coef = _segment_polynomials(z0, w, e, held, graph, fresh)
-            s_star, fire = search.next_event(rule.combine(dd, gg, axis=-2), t, upper)
+            dd, gg, e_coef = _segment_polynomials(z0, w, e, held, graph, fresh, k)
+            idle = ~dd.any(axis=1)  # staleness identically zero: an update would change nothing
+            if rule.team:
+                idle = np.array([idle.all()])
+            s_star, fire = search.next_event(rule.combine(dd, gg, axis=-2), t, upper, log_gain, idle)
             if fire is not None and rule.team:
                 fire = np.ones(n, bool)
         if fire is None:
             s_star = upper
         # convergence inside this segment (exact: e is quadratic in s)
         if conv_time is None:
-            conv_time = _first_converged(e_coef, tol_sq, s_star, t)
+            conv_time = _first_converged(e_coef, np.ldexp(tol_sq, k) if k else tol_sq, s_star, t)
         e = e_coef[:, 0] + s_star * (e_coef[:, 1] + s_star * e_coef[:, 2])
-        p = p + held * s_star
-        worst = np.abs(normalized_errors(e, f.distances)).max()
+        p = p + (np.ldexp(held, -k) if k else held) * s_star
+        worst = np.abs(normalized_errors(np.ldexp(e, -k) if k else e, f.distances)).max()
         if not np.isfinite(worst) or worst > divergence_bound or not np.all(np.isfinite(p)):
             t = t + s_star
             status, message = "diverged", (f"max |e_k|/d_k^2 = {worst:.3g} passed divergence_bound="
@@ -451,14 +539,15 @@ def simulate(
         t = t + s_star
         g_now = gradient_from_edge_errors(edge_vectors(p, graph), e, graph)
         if isinstance(rule, EventRule) and not rule.team:
-            # Agents at their threshold at this instant fire too (a relative test).
+            # Agents at their threshold at this instant fire too (a relative test),
+            # unless their staleness is exactly zero (nothing to update).
             delta = -held - g_now
             dsq = np.einsum("nd,nd->n", delta, delta)
             gsq = np.einsum("nd,nd->n", g_now, g_now)
-            decay = rule.decay_rows(np.full((n, 1), t), n)[:, 0]
+            decay = _decay_now(rule, t, n, log_gain)
             fval = rule.combine(dsq, gsq) - decay
             size = dsq + np.broadcast_to(rule.c, (n,)) * gsq + decay
-            fire = fire | (fval >= -THRESHOLD_RTOL * size)
+            fire = fire | ((fval >= -THRESHOLD_RTOL * size) & (dsq > 0))
         gaps = t - last
         zeno = fire & (gaps < min_inter_event_time)
         if zeno.any():
@@ -468,7 +557,8 @@ def simulate(
             break
         if n_events + int(fire.sum()) > max_events:
             i = int(np.argmax(fire))
-            status, message = "event_budget", f"event budget of {max_events} spent: agent {i} at t = {t:.12g}"
+            status, message = "event_budget", (f"event budget of max_events={max_events} spent: agent {i} at "
+                                               f"t = {t:.12g} of horizon {horizon:g}; raise max_events to go on")
             break
         held = held.copy()
         held[fire] = -g_now[fire]
@@ -477,17 +567,56 @@ def simulate(
         n_events += int(fire.sum())
         times.append(t)
         positions.append(p.copy())
-        inputs.append(held.copy())
+        inputs.append(np.ldexp(held, -k) if k else held.copy())
         fired.append(fire.copy())
-        errors.append(e.copy())
+        errors.append(np.ldexp(e, -k) if k else e.copy())
 
+    if at_rest:
+        message = ("the start is the target up to roundoff of the positions (every |e_k| within it): "
+                   "at rest, no event after t = 0")
     if status in ("zeno", "event_budget") and on_zeno == "raise":
         raise ZenoError(message)
     return SimulationResult(
         formation=f, trigger=rule, horizon=horizon, times=np.asarray(times), positions=np.asarray(positions),
         inputs=np.asarray(inputs), fired=np.asarray(fired), errors=np.asarray(errors), final_positions=p,
-        final_errors=e, end_time=t, convergence_time=conv_time, convergence_tol=convergence_tol, status=status, message=message,
+        final_errors=np.ldexp(e, -k) if k else e, end_time=t, convergence_time=conv_time,
+        convergence_tol=convergence_tol, status=status, message=message, at_rest_from=0.0 if at_rest else None,
     )
+
+
+def _decay_now(rule: EventRule, t: float, n: int, log_gain: float) -> np.ndarray:
+    """``b_i exp(log_gain - theta_i t)`` per agent (zeros without a decay term)."""
+    if not rule.has_decay:
+        return np.zeros(n)
+    b = np.broadcast_to(rule.b, (n,))
+    theta = np.broadcast_to(rule.theta, (n,))
+    return b * np.exp(-theta * np.full(n, t) + log_gain)
+
+
+def _roundoff_floor(p: np.ndarray, graph, distances: np.ndarray) -> np.ndarray:
+    """``(m,)`` how far ``|z_k|^2 - d_k^2`` computed from ``p`` can be from the true value.
+
+    Relative, so scale- and translation-aware: each coordinate of ``z_k``
+    is rounded once (at most ``ulp`` of ``|p_i| + |p_j|``), which moves
+    ``|z_k|^2`` by up to ``2 |z_k| eps (|p_i| + |p_j|)``; squaring, summing and
+    subtracting ``d_k^2`` add a few ``eps (|z_k|^2 + d_k^2)``.
+    """
+    z = edge_vectors(p, graph)
+    zn = np.linalg.norm(z, axis=-1)
+    size = np.abs(p).max(axis=-1)
+    reach = size[graph.edges[:, 0]] + size[graph.edges[:, 1]]
+    eps = np.finfo(np.float64).eps
+    return _ROUNDOFF_ROUNDINGS * eps * (zn**2 + distances**2 + 2 * zn * reach)
+
+
+def _check_max_events(value, n: int) -> int:
+    """``max_events`` as an int >= n (the t = 0 update is n events); refuses bools, floats, strings."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"max_events must be an int (a number of agent events), got {value!r}"
+                        f" ({type(value).__name__})")
+    if value < n:
+        raise ValueError(f"max_events must be at least n = {n} (the update at t = 0 is n events), got {value}")
+    return int(value)
 
 
 def _first_converged(e_coef: np.ndarray, tol_sq: np.ndarray, length: float, t0: float) -> float | None:
