@@ -13,17 +13,26 @@ from __future__ import annotations
 import numpy as np
 
 from .core import EventRule, local_gradients, make_trigger, resolve_formation
+from .core.events import check_real
+from .core.formation import check_positions
+from .core.simulator import _check_max_events
 
 __all__ = ["simulate_scipy"]
 
 
 def simulate_scipy(formation, trigger="distributed", horizon=3.0, p0=None, *, max_step=1e-2,
-                   rtol=1e-12, atol=1e-12, **trigger_params):
+                   rtol=1e-12, atol=1e-12, max_events=20_000, **trigger_params):
     """Event times per agent, from ``solve_ivp`` with event functions.
 
     ``max_step`` bounds the integrator's steps: with a constant right-hand side
     its error control would otherwise take one step to the horizon and see only
     the event functions' values at its ends, missing crossings in between.
+
+    It evaluates the event functions from positions, so it is meaningful only
+    while the errors are well above roundoff of the positions (a few seconds
+    on the paper's scenario), where :func:`formation_env.simulate` carries
+    them exactly. ``max_events`` (agent events, t = 0 included) bounds a long
+    run: past it a ``RuntimeError`` says so (one ``solve_ivp`` per event).
 
     Returns:
         ``(event_times, final_positions)``: a list of n arrays, and ``(n, d)``.
@@ -34,8 +43,17 @@ def simulate_scipy(formation, trigger="distributed", horizon=3.0, p0=None, *, ma
     rule = make_trigger(trigger, **trigger_params)
     if not isinstance(rule, EventRule):
         raise ValueError("the SciPy reference covers the event-triggered rules only")
+    rule.check_agents(f.n)
+    horizon = check_real("horizon", horizon, low=0.0)
+    max_step = check_real("max_step", max_step, low=0.0)
+    rtol = check_real("rtol", rtol, low=0.0)
+    atol = check_real("atol", atol, low=0.0)
+    max_events = _check_max_events(max_events, f.n)
     n, d = f.n, f.dim
-    p = np.array(f.initial_positions if p0 is None else p0, dtype=float)
+    if p0 is None and f.initial_positions is None:
+        raise ValueError(f"formation {f.name!r} has no initial_positions; pass p0 as an (n, d) array")
+    p = check_positions(f.initial_positions if p0 is None else p0, n, d, "p0", f.graph)
+    total = n
     held = -local_gradients(p, f.graph, f.distances)
     events = [[0.0] for _ in range(n)]
     t = 0.0
@@ -68,6 +86,10 @@ def simulate_scipy(formation, trigger="distributed", horizon=3.0, p0=None, *, ma
         firing = range(n) if rule.team else [r for r in hit if abs(sol.t_events[r][0] - t_ev) <= 1e-10 * t_ev]
         g = local_gradients(p, f.graph, f.distances)
         held = held.copy()
+        total += len(firing)
+        if total > max_events:
+            raise RuntimeError(f"simulate_scipy: event budget of max_events={max_events} spent at t = {t:.6g} "
+                               f"of horizon {horizon:g}")
         for i in firing:
             held[i] = -g[i]
             events[i].append(t)

@@ -68,3 +68,40 @@ def test_unknown_trigger_and_parameter():
     with pytest.raises(TypeError, match="gamma must be a number"):
         distributed(gamma="high")
     assert periodic(0.02).period == 0.02
+
+
+@pytest.mark.parametrize(
+    "name,kwargs,error,match",
+    [
+        ("distributed", dict(gamma="0.5"), TypeError, r"gamma must be a number or an array of numbers, got '0.5'"),
+        ("centralized", dict(gamma=True), TypeError, "gamma must be a number.*got True"),
+        ("distributed", dict(a=[0.5, True]), TypeError, r"a must be a number.*got \[0.5, True\]"),
+        ("modified", dict(v=np.bool_(True)), TypeError, "v must be a number"),
+        ("modified", dict(theta=np.inf), ValueError, "theta must be greater than 0.0, got inf"),
+        ("modified", dict(v=-1.0), ValueError, "v must be greater than 0.0, got -1.0"),
+        ("threshold", dict(c=np.nan), ValueError, "c must be greater than 0.0, got nan"),
+        ("threshold", dict(c=-0.5), ValueError, "c must be greater than 0.0, got -0.5"),
+        ("threshold", dict(c="1"), TypeError, "c must be a number"),
+        ("periodic", dict(period=np.inf), ValueError, "period must be greater than 0.0, got inf"),
+        ("periodic", dict(period=False), TypeError, "period must be a number"),
+        ("distributed", dict(gamma=1 + 0j), TypeError, "gamma must be a number"),
+    ],
+)
+def test_lenient_parameters_are_refused(name, kwargs, error, match):
+    with pytest.raises(error, match=match):
+        make_trigger(name, **kwargs)
+
+
+@pytest.mark.parametrize(
+    "value,error,match",
+    [("1", TypeError, "x must be a number"), (True, TypeError, "x must be a number"),
+     (np.nan, ValueError, "x must be > 0, finite, got nan"), (np.inf, ValueError, "got inf"),
+     (-1.0, ValueError, "x must be > 0"), (0.0, ValueError, "x must be > 0"), ([1.0], ValueError, "x must be a scalar")],
+)
+def test_check_real(value, error, match):
+    from formation_env.core.events import check_real
+
+    with pytest.raises(error, match=match):
+        check_real("x", value, low=0.0)
+    assert check_real("x", 0.0, low=0.0, inclusive=True) == 0.0
+    assert check_real("x", np.inf, low=0.0, allow_inf=True) == np.inf

@@ -164,6 +164,28 @@ def test_no_events_are_invented_near_roundoff():
         (dict(trigger="modified", theta=0), ValueError, "theta must be greater than 0.0, got 0"),
         (dict(trigger="periodic", period=-0.1), ValueError, "period must be greater than 0.0, got -0.1"),
         (dict(on_zeno="ignore"), ValueError, "on_zeno must be 'flag' or 'raise'"),
+        (dict(horizon=np.nan), ValueError, "horizon must be positive and finite, got nan"),
+        (dict(horizon=np.inf), ValueError, "horizon must be positive and finite, got inf"),
+        (dict(horizon=True), TypeError, "horizon must be a number of seconds, got True"),
+        (dict(gamma="0.5"), TypeError, "gamma must be a number or an array of numbers, got '0.5'"),
+        (dict(gamma=True), TypeError, "gamma must be a number"),
+        (dict(trigger="threshold", c=-1.0), ValueError, "c must be greater than 0.0, got -1.0"),
+        (dict(max_events=0), ValueError, r"max_events must be at least n = 5 .*got 0"),
+        (dict(max_events=-1), ValueError, "max_events must be at least n = 5"),
+        (dict(max_events=4), ValueError, "max_events must be at least n = 5"),
+        (dict(max_events=2.5), TypeError, r"max_events must be an int .*got 2.5"),
+        (dict(max_events=True), TypeError, "max_events must be an int .*got True"),
+        (dict(max_events="10"), TypeError, "max_events must be an int .*got '10'"),
+        (dict(max_events=1e6), TypeError, "max_events must be an int"),
+        (dict(convergence_tol="1e-3"), TypeError, "convergence_tol must be a number"),
+        (dict(convergence_tol=np.nan), ValueError, "convergence_tol must be > 0, finite, got nan"),
+        (dict(convergence_tol=0.0), ValueError, "convergence_tol must be > 0"),
+        (dict(min_inter_event_time=-1e-9), ValueError, "min_inter_event_time must be >= 0"),
+        (dict(min_inter_event_time=np.inf), ValueError, "min_inter_event_time must be >= 0, finite, got inf"),
+        (dict(min_inter_event_time=True), TypeError, "min_inter_event_time must be a number"),
+        (dict(divergence_bound=np.nan), ValueError, "divergence_bound must be > 0 .*got nan"),
+        (dict(divergence_bound="big"), TypeError, "divergence_bound must be a number"),
+        (dict(on_zeno=1), ValueError, "on_zeno must be 'flag' or 'raise', got 1"),
     ],
 )
 def test_bad_input(kwargs, error, match):
@@ -190,3 +212,48 @@ def test_simultaneous_events_of_symmetric_agents(trigger, rotated):
     for t in r.event_times[1:]:
         np.testing.assert_allclose(t, r.event_times[0], rtol=0, atol=1e-12)
     assert r.fired[1:].all()  # every instant fired every agent
+
+
+def test_huge_max_events_is_only_a_budget():
+    r = simulate("double_tetrahedron", "distributed", 0.5, max_events=10**30)
+    assert r.status == "ok"
+
+
+def test_a_ready_made_rule_refuses_extra_parameters():
+    from formation_env.core import distributed
+
+    with pytest.raises(TypeError, match=r"trigger parameters \['gamma'\] given with a ready-made rule"):
+        simulate("double_tetrahedron", distributed(), 1.0, gamma=0.5)
+
+
+def test_solve_ivp_agrees_on_a_long_run_while_both_are_meaningful():
+    """The 100 s exact run, cut where its errors reach 1e-6 of d_k^2 (solve_ivp reads them from
+    positions, so below roundoff it would see noise), has the reference's events there."""
+    r = simulate("double_tetrahedron", "distributed", 100.0)
+    rel = np.abs(r.errors) / r.formation.distances**2
+    cut = float(r.times[np.argmax(rel.max(axis=1) < 1e-6)])
+    ref, _ = scipy_reference.simulate_scipy("double_tetrahedron", "distributed", cut)
+    ours = [t[t <= cut] for t in r.event_times]
+    assert [len(t) for t in ours] == [len(t) for t in ref]
+    for a, b in zip(ours, ref):
+        np.testing.assert_allclose(a, b, atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize(
+    "kwargs,error,match",
+    [(dict(horizon=np.nan), ValueError, "horizon must be > 0, finite, got nan"),
+     (dict(max_step=0.0), ValueError, "max_step must be > 0"),
+     (dict(rtol="1e-12"), TypeError, "rtol must be a number"),
+     (dict(atol=-1.0), ValueError, "atol must be > 0"),
+     (dict(max_events=2.5), TypeError, "max_events must be an int"),
+     (dict(gamma="0.8"), TypeError, "gamma must be a number"),
+     (dict(p0=np.zeros((4, 3))), ValueError, r"p0 must have shape \(5, 3\)")],
+)
+def test_scipy_reference_bad_input(kwargs, error, match):
+    with pytest.raises(error, match=match):
+        scipy_reference.simulate_scipy("double_tetrahedron", **kwargs)
+
+
+def test_scipy_reference_budget_is_clear():
+    with pytest.raises(RuntimeError, match="event budget of max_events=20 spent"):
+        scipy_reference.simulate_scipy("double_tetrahedron", "distributed", 100.0, max_events=20)
