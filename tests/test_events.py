@@ -105,3 +105,16 @@ def test_check_real(value, error, match):
         check_real("x", value, low=0.0)
     assert check_real("x", 0.0, low=0.0, inclusive=True) == 0.0
     assert check_real("x", np.inf, low=0.0, allow_inf=True) == np.inf
+
+
+@pytest.mark.parametrize("name", ["centralized", "distributed", "modified", "threshold"])
+def test_no_event_where_the_update_would_change_nothing(name):
+    """At an equilibrium (delta = g = 0) '0 >= c * 0' would fire every step; only a stale input fires."""
+    rule = make_trigger(name)
+    zero = np.zeros((4, 3))
+    fires = rule.fires(zero, zero, 100.0)  # late: the modified rule's decay term has underflowed
+    assert fires.shape == (4,) and not fires.any()
+    delta = zero.copy()
+    delta[1, 0] = 1e-100  # any staleness at all, with g = 0, is an event
+    expect = [True] * 4 if rule.team else [False, True, False, False]
+    np.testing.assert_array_equal(rule.fires(delta, zero, 100.0), expect)

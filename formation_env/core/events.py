@@ -2,7 +2,12 @@
 
 Every rule is ``f = |delta|^2 - c |g|^2 - b exp(-theta t)`` with the staleness
 ``delta_i = g_i(t_h) - g_i(t)`` (``= -u_i - g_i(t)``) and the local gradient
-``g_i``; an agent fires when ``f >= 0``:
+``g_i``; an agent fires when ``f >= 0`` and ``delta_i != 0``. The second
+condition changes nothing where ``g != 0`` (``f >= 0`` then forces
+``|delta|^2 >= c |g|^2 > 0``, or ``>=`` the decay term); at an equilibrium
+``g_i = delta_i = 0`` it says that no event is needed, since the update would
+leave the input as it is (``0 >= c * 0`` would otherwise fire every step, or in
+continuous time accumulate at once). See docs/simulator.md.
 
 | rule | scope | c | b | theta |
 |---|---|---|---|---|
@@ -161,12 +166,16 @@ class EventRule:
     def fires(self, delta: np.ndarray, grad: np.ndarray, t, per_agent: bool = False) -> np.ndarray:
         """Which agents fire, from ``(..., n, d)`` staleness and gradients: ``(..., n)`` bool.
 
+        ``f >= 0`` with a non-zero staleness (the team's, for a team rule): an
+        agent whose held input is already its gradient has nothing to update.
+
         ``t`` is ``(...)``, or each agent's own ``(..., n)`` with ``per_agent=True``.
         """
         delta_sq = np.einsum("...d,...d->...", delta, delta)
         grad_sq = np.einsum("...d,...d->...", grad, grad)
         f = self.value(delta_sq, grad_sq, t, per_agent)
-        return np.broadcast_to(f >= 0, delta_sq.shape)
+        stale = delta_sq.sum(axis=-1, keepdims=True) > 0 if self.team else delta_sq > 0
+        return np.broadcast_to((f >= 0) & stale, delta_sq.shape)
 
 
 @dataclass(frozen=True)
