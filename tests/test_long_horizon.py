@@ -115,3 +115,18 @@ def test_a_huge_horizon_stops_at_the_event_budget_clearly():
     assert r.status == "event_budget" and r.end_time < 1e6
     assert "max_events=2000" in r.message and "raise max_events" in r.message
     assert sum(r.metrics["events_per_agent"]) <= 2_000
+
+
+@pytest.mark.parametrize("trigger,status", [("distributed", "zeno"), ("threshold", "zeno"),
+                                            ("modified", "ok"), ("centralized", "ok")])
+def test_an_agent_at_its_own_equilibrium_beside_moving_neighbours_is_true_zeno(trigger, status):
+    """Only agent 4 off the target: agent 3's edges are exact, g_3 = 0 and u_3 = 0 at t = 0, and then
+    |delta_3| = |g_3| >= c |g_3| for every s > 0: the paper's distributed rule accumulates events at
+    t = 0+ (a geometric sequence). Correctly "zeno", with the reason; the decay term prevents it."""
+    f = make_formation("double_tetrahedron")
+    p0 = f.target_positions.copy()
+    p0[4] += [0.1, -0.05, 0.02]
+    r = simulate(f, trigger, 2.0, p0)
+    assert r.status == status
+    if status == "zeno":
+        assert r.message.startswith("agent 3 fired twice") and "gradient was exactly zero" in r.message

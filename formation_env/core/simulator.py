@@ -554,6 +554,12 @@ def simulate(
             i = int(np.argmax(zeno))
             status, message = "zeno", (f"agent {i} fired twice within {gaps[i]:.3g} s "
                                        f"(floor {min_inter_event_time:g} s) at t = {t:.12g}")
+            if not held[i].any():
+                # Its gradient was exactly zero at its last event while its neighbours moved:
+                # |delta_i| = |g_i| >= c |g_i| from then on, events accumulate there (true Zeno).
+                message += ("; its gradient was exactly zero at its previous event while its neighbours "
+                            "moved, where a rule without a decay term fires at once (the modified rule's "
+                            "decay term prevents it)")
             break
         if n_events + int(fire.sum()) > max_events:
             i = int(np.argmax(fire))
