@@ -167,6 +167,7 @@ def test_no_events_are_invented_near_roundoff():
         (dict(horizon=np.nan), ValueError, "horizon must be positive and finite, got nan"),
         (dict(horizon=np.inf), ValueError, "horizon must be positive and finite, got inf"),
         (dict(horizon=True), TypeError, "horizon must be a number of seconds, got True"),
+        (dict(horizon=10**400), ValueError, "horizon must be positive and finite, got 400-digit int 10000000"),
         (dict(gamma="0.5"), TypeError, "gamma must be a number or an array of numbers, got '0.5'"),
         (dict(gamma=True), TypeError, "gamma must be a number"),
         (dict(trigger="threshold", c=-1.0), ValueError, "c must be greater than 0.0, got -1.0"),

@@ -457,8 +457,12 @@ def simulate(
     rule.check_agents(f.n)
     if isinstance(horizon, bool) or not isinstance(horizon, (int, float, np.floating, np.integer)):
         raise TypeError(f"horizon must be a number of seconds, got {horizon!r}")
-    if not np.isfinite(horizon) or horizon <= 0:
-        raise ValueError(f"horizon must be positive and finite, got {horizon}")
+    try:
+        finite, shown = math.isfinite(horizon), horizon
+    except OverflowError:  # an int too large for a float
+        finite, shown = False, f"{len(str(abs(horizon))) - 1}-digit int {str(horizon)[:8]}..."
+    if not finite or horizon <= 0:
+        raise ValueError(f"horizon must be positive and finite, got {shown}")
     convergence_tol = check_real("convergence_tol", convergence_tol, low=0.0)
     min_inter_event_time = check_real("min_inter_event_time", min_inter_event_time, low=0.0, inclusive=True)
     divergence_bound = check_real("divergence_bound", divergence_bound, low=0.0, allow_inf=True)
