@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -17,17 +18,45 @@ from pathlib import Path
 import numpy as np
 
 from .geometry import Graph, edge_vectors
+from .realization import REALIZATION_RTOL, cayley_menger_violations, find_realization
 from .rigidity import (
+    generic_rigidity_rank,
     is_connected,
     is_generically_rigid,
     is_infinitesimally_rigid,
     rigid_rank,
+    rigidity_rank,
 )
 
-__all__ = ["Formation", "make_formation", "resolve_formation", "FORMATION_NAMES", "check_positions"]
+__all__ = ["UnrealisedDistancesWarning", "Formation", "make_formation", "resolve_formation", "FORMATION_NAMES", "check_positions"]
 
 #: Relative tolerance when checking that target positions realize the distances.
 DISTANCE_RTOL = 1e-6
+class UnrealisedDistancesWarning(UserWarning):
+    """No realization of a formation's distances was found (they may admit no shape)."""
+
+
+#: Seed of the Generator that draws the generic realizations of the rigidity
+#: test and the starts of the realization search: a formation's validation is
+#: deterministic.
+VALIDATION_SEED = 0
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
+
+
+def _reject_non_numbers(value, what: str, allow_float: bool = True) -> None:
+    """Refuse strings, booleans and other non-numbers anywhere inside ``value`` (numpy would coerce them)."""
+    arr = np.asarray(value, dtype=object) if not isinstance(value, np.ndarray) else value
+    if isinstance(arr, np.ndarray) and arr.dtype != object:
+        kinds = "iuf" if allow_float else "iu"
+        if arr.dtype.kind not in kinds:
+            raise TypeError(f"{what} must hold numbers, got dtype {arr.dtype} ({value!r:.200})")
+        return
+    for x in np.ravel(arr):
+        if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, float, np.integer, np.floating)):
+            raise TypeError(f"{what} must hold numbers, got {x!r} ({type(x).__name__}) in {value!r:.200}")
 
 
 def check_positions(positions, n: int, dim: int, what: str, graph: Graph | None = None) -> np.ndarray:
@@ -38,9 +67,10 @@ def check_positions(positions, n: int, dim: int, what: str, graph: Graph | None 
     gradient would be undefined in direction.
     """
     try:
+        _reject_non_numbers(positions, what)
         p = np.array(positions, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise TypeError(f"{what} must be a numeric array of shape ({n}, {dim}), got {positions!r}") from exc
+        raise TypeError(f"{what} must be a numeric array of shape ({n}, {dim}), got {positions!r:.200}") from exc
     if p.shape != (n, dim):
         raise ValueError(f"{what} must have shape ({n}, {dim}) (n agents, dim), got shape {p.shape}")
     if not np.all(np.isfinite(p)):
@@ -70,6 +100,13 @@ class Formation:
         allow_redundant: accept a rigid graph with more than the minimal number
             of edges (the paper's analysis assumes minimal rigidity).
         n: number of agents; inferred from the edges or the positions if omitted.
+
+    ``realization`` (not an argument) is a realization of the distances:
+    ``target_positions`` when given, else one found at construction
+    (:func:`~formation_env.core.realization.find_realization`). Distances that
+    fail an exact Cayley-Menger check (a triangle or tetrahedron with no
+    proper shape) are refused; when the search finds no realization,
+    ``realization`` is None and an :class:`UnrealisedDistancesWarning` says so.
     """
 
     dim: int
@@ -82,24 +119,36 @@ class Formation:
     n: int | None = None
     graph: Graph = field(init=False, repr=False)
 
+    realization: np.ndarray | None = field(init=False, repr=False, default=None)
+
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        if isinstance(self.dim, bool) or not isinstance(self.dim, (int, np.integer)) or self.dim not in (2, 3):
+        if not _is_int(self.dim) or self.dim not in (2, 3):
             raise ValueError(f"dim must be 2 or 3, got {self.dim!r}")
         set_(self, "dim", int(self.dim))
-        edges = np.asarray(self.edges)
+        if not isinstance(self.allow_redundant, (bool, np.bool_)):
+            raise TypeError(f"allow_redundant must be True or False, got {self.allow_redundant!r}")
+        if not isinstance(self.name, str):
+            raise TypeError(f"name must be a string, got {self.name!r}")
+        if self.n is not None and not _is_int(self.n):
+            raise TypeError(f"n must be an integer number of agents, got {self.n!r}")
+        try:
+            edges = np.asarray(self.edges)
+        except ValueError as exc:
+            raise ValueError(f"edges must be an (m, 2) array of vertex pairs, got {self.edges!r:.200}") from exc
         if edges.size == 0:
             raise ValueError("edges must hold at least one pair, got none")
         if edges.ndim != 2 or edges.shape[1] != 2:
             raise ValueError(f"edges must be an (m, 2) array of vertex pairs, got shape {edges.shape}")
+        if edges.dtype.kind == "O" or not isinstance(self.edges, np.ndarray):
+            _reject_non_numbers(self.edges, "edges")
         if edges.dtype.kind not in "iu":
             if edges.dtype.kind == "f" and np.all(edges == np.round(edges)):
                 edges = edges.astype(np.int64)
             else:
                 raise TypeError(f"edges must be integer vertex indices, got dtype {edges.dtype}")
         edges = edges.astype(np.int64)
-        n = int(edges.max()) + 1 if self.n is None else self.n
-        n = int(n)
+        n = int(edges.max()) + 1 if self.n is None else int(self.n)
         if n < 2:
             raise ValueError(f"a formation needs at least 2 agents, got n={n}")
         bad = (edges < 0) | (edges >= n)
@@ -111,40 +160,29 @@ class Formation:
             k = int(np.argmax(loops))
             raise ValueError(f"edge {k} = {tuple(edges[k].tolist())} is a self-loop")
         seen: dict[tuple[int, int], int] = {}
-        for k, (i, j) in enumerate(edges):
-            key = (int(min(i, j)), int(max(i, j)))
+        for k, (i, j) in enumerate(edges.tolist()):
+            key = (min(i, j), max(i, j))
             if key in seen:
-                raise ValueError(f"edge {k} = {(int(i), int(j))} duplicates edge {seen[key]}")
+                raise ValueError(f"edge {k} = {(i, j)} duplicates edge {seen[key]}")
             seen[key] = k
+        lonely = np.setdiff1d(np.arange(n), edges.ravel())
+        if lonely.size:
+            raise ValueError(f"agent {int(lonely[0])} has no edge (n={n}; every agent needs a neighbour)")
         m = len(edges)
+        _reject_non_numbers(self.distances, "distances")
         try:
             distances = np.array(self.distances, dtype=np.float64).reshape(-1)
         except (TypeError, ValueError) as exc:
-            raise TypeError(f"distances must be numbers, got {self.distances!r}") from exc
+            raise TypeError(f"distances must be numbers, got {self.distances!r:.200}") from exc
         if distances.shape != (m,):
             raise ValueError(f"distances must have one entry per edge ({m}), got {distances.size}")
         if not np.all(np.isfinite(distances)) or np.any(distances <= 0):
             k = int(np.argmax(~np.isfinite(distances) | (distances <= 0)))
             raise ValueError(f"distances must be positive and finite, got d[{k}] = {distances[k]}")
         if not is_connected(n, edges):
-            raise ValueError(f"the graph is disconnected (n={n}, edges={edges.tolist()})")
-        need = rigid_rank(n, self.dim)
-        if not is_generically_rigid(n, edges, self.dim):
-            raise ValueError(
-                f"the graph is not rigid in {self.dim}-D: its generic rigidity rank is below "
-                f"{need}, so the shape can flex (n={n}, m={m})"
-            )
-        if m != need and not self.allow_redundant:
-            raise ValueError(
-                f"the graph is rigid but not minimally rigid: m={m} edges, a minimally rigid "
-                f"graph on n={n} agents in {self.dim}-D has {need}; pass allow_redundant=True to accept it"
-            )
+            raise ValueError(f"the graph is disconnected (n={n}, edges={str(edges.tolist())[:200]})")
         graph = Graph.from_edges(n, edges)
-        set_(self, "n", n)
-        set_(self, "edges", graph.edges)
-        distances.setflags(write=False)
-        set_(self, "distances", distances)
-        set_(self, "graph", graph)
+        target = None
         if self.target_positions is not None:
             target = check_positions(self.target_positions, n, self.dim, "target_positions", graph)
             lengths = np.linalg.norm(edge_vectors(target, graph), axis=-1)
@@ -155,15 +193,59 @@ class Formation:
                     f"target_positions do not realize the distances: edge {k} has length "
                     f"{lengths[k]:.6g}, desired {distances[k]:.6g}"
                 )
-            if not is_infinitesimally_rigid(target, edges):
-                raise ValueError("target_positions are not infinitesimally rigid (rank R(p) too low)")
-            target.setflags(write=False)
+        # An infinitesimally rigid target proves the graph generically rigid; only
+        # without one (or when it fails) is the exact modular test needed.
+        need = rigid_rank(n, self.dim)
+        target_rank = None if target is None else rigidity_rank(target, edges)
+        if target_rank != need and not is_generically_rigid(n, edges, self.dim, np.random.default_rng(VALIDATION_SEED)):
+            rank = generic_rigidity_rank(n, edges, self.dim, np.random.default_rng(VALIDATION_SEED))
+            raise ValueError(
+                f"the graph is not rigid in {self.dim}-D: its generic rigidity rank is {rank} < "
+                f"{need}, so the shape can flex (n={n}, m={m})"
+            )
+        if m != need and not self.allow_redundant:
+            raise ValueError(
+                f"the graph is rigid but not minimally rigid: m={m} edges, a minimally rigid "
+                f"graph on n={n} agents in {self.dim}-D has {need}; pass allow_redundant=True to accept it"
+            )
+        if target is not None and target_rank != need:
+            raise ValueError(
+                f"target_positions are not infinitesimally rigid (rank R(p) = {target_rank} < {need}: "
+                "a degenerate shape, e.g. collinear in 2-D, where the formation can flex to first order)"
+            )
+        if target is None:
+            flat = cayley_menger_violations(n, edges, distances, self.dim)
+            if flat:
+                raise ValueError(f"distances admit no {self.dim}-D shape: {flat[0]}"
+                                 + (f" (and {len(flat) - 1} more)" if len(flat) > 1 else ""))
+            found, residual, ok = find_realization(
+                n, self.dim, edges, distances, np.random.default_rng(VALIDATION_SEED),
+                accept=lambda p: is_infinitesimally_rigid(p, edges))
+            if not ok:
+                # Finding a realization is NP-hard in general and the search can miss one
+                # that exists (large 3-D graphs): only the exact checks above refuse.
+                warnings.warn(
+                    f"formation {self.name!r}: no infinitesimally rigid {self.dim}-D realization of the distances "
+                    f"was found (the best of several searches leaves max_k |e_k| / d_k^2 = {residual:.3g}, accepted "
+                    f"at {REALIZATION_RTOL:g}); if the distances are unrealisable the agents will never converge. "
+                    "Check the distances, or pass target_positions", UnrealisedDistancesWarning, stacklevel=3)
+                found = None
+        else:
+            found = target
+        set_(self, "n", n)
+        set_(self, "edges", graph.edges)
+        distances.setflags(write=False)
+        set_(self, "distances", distances)
+        set_(self, "graph", graph)
+        if found is not None:
+            found.setflags(write=False)
+        set_(self, "realization", found)
+        if target is not None:
             set_(self, "target_positions", target)
         if self.initial_positions is not None:
             init = check_positions(self.initial_positions, n, self.dim, "initial_positions", graph)
             init.setflags(write=False)
             set_(self, "initial_positions", init)
-        set_(self, "name", str(self.name))
 
     # ------------------------------------------------------------------ views
     @property
@@ -189,19 +271,31 @@ class Formation:
     @classmethod
     def from_positions(cls, positions, edges, name: str = "formation", **kwargs) -> "Formation":
         """The formation whose desired distances are those of ``positions``."""
-        p = np.asarray(positions, dtype=np.float64)
+        try:
+            _reject_non_numbers(positions, "positions")
+            p = np.asarray(positions, dtype=np.float64)
+        except ValueError as exc:
+            raise ValueError(f"positions must be an (n, 2) or (n, 3) array, got {positions!r:.200}") from exc
         if p.ndim != 2 or p.shape[1] not in (2, 3):
             raise ValueError(f"positions must be (n, 2) or (n, 3), got shape {p.shape}")
-        e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
-        if e.size and (e.min() < 0 or e.max() >= len(p)):
+        if not np.all(np.isfinite(p)):
+            raise ValueError(f"positions must be finite, got {p.tolist()!r:.200}")
+        e = np.asarray(edges)
+        if e.ndim != 2 or e.shape[-1] != 2 or e.size == 0 or e.dtype.kind not in "iu":
+            # Let the constructor name the problem (shape, type, emptiness).
+            return cls(p.shape[1], edges, np.ones(max(len(e), 1)), target_positions=p, name=name, **kwargs)
+        if e.min() < 0 or e.max() >= len(p):
             raise ValueError(f"edges index agents 0..{len(p) - 1}, got {e.min()}..{e.max()}")
         d = np.linalg.norm(p[e[:, 0]] - p[e[:, 1]], axis=-1)
+        kwargs.setdefault("n", len(p))
         return cls(p.shape[1], e, d, target_positions=p, name=name, **kwargs)
 
     def perturbed_positions(self, rng: np.random.Generator, noise: float) -> np.ndarray:
         """The target shape plus Gaussian noise of std ``noise * scale`` per coordinate: ``(n, d)``."""
         if self.target_positions is None:
             raise ValueError(f"formation {self.name!r} has no target_positions to perturb")
+        if isinstance(noise, (bool, np.bool_)) or not isinstance(noise, (int, float, np.integer, np.floating)):
+            raise TypeError(f"noise must be a number, got {noise!r}")
         if not np.isfinite(noise) or noise < 0:
             raise ValueError(f"noise must be non-negative and finite, got {noise}")
         return self.target_positions + rng.normal(scale=noise * self.scale, size=(self.n, self.dim))
@@ -216,6 +310,8 @@ class Formation:
 
     @classmethod
     def from_dict(cls, data: dict, **kwargs) -> "Formation":
+        if not isinstance(data, dict):
+            raise TypeError(f"a formation dict must be a dict, got {type(data).__name__}")
         known = {"name", "dim", "edges", "distances", "target_positions", "initial_positions"}
         unknown = set(data) - known
         if unknown:
@@ -316,6 +412,18 @@ def _triangle_strip(n: int = 10) -> Formation:
 
 #: Smallest desired distance of a random formation, relative to the unit spacing.
 _MIN_RANDOM_DISTANCE = 0.3
+#: Fraction of Henneberg steps that are edge splits (type II) rather than type I.
+_EDGE_SPLIT_FRACTION = 0.3
+#: Redraws of one new vertex (same anchors) before new anchors are picked.
+_VERTEX_REDRAWS = 20
+#: Whole-graph redraws if the grown realization is still not infinitesimally rigid.
+_GRAPH_ATTEMPTS = 10
+
+
+def _check_seed(seed, what: str = "seed") -> int:
+    if not _is_int(seed) or seed < 0:
+        raise TypeError(f"{what} must be a non-negative integer, got {seed!r}")
+    return int(seed)
 
 
 def _random_henneberg(dim: int, n: int, seed: int, name: str) -> Formation:
@@ -324,14 +432,20 @@ def _random_henneberg(dim: int, n: int, seed: int, name: str) -> Formation:
     Starts from a simplex (triangle / tetrahedron) and repeatedly adds a vertex:
     type I joins it to ``dim`` existing vertices; type II (edge split) removes
     an edge (a, b) and joins the new vertex to a, b and ``dim - 1`` others.
-    Both keep the graph minimally rigid; each new point is drawn near its
-    anchors, and a realization that is not infinitesimally rigid or has a
-    too-short edge is redrawn.
+    Both keep the graph minimally rigid. Each new point is drawn near its
+    anchors, and only that point is redrawn while one of its new edges is
+    shorter than ``_MIN_RANDOM_DISTANCE`` (new anchors after
+    ``_VERTEX_REDRAWS`` tries), so the growth succeeds at any n. When no point
+    is redrawn the random draws are exactly those of the former whole-graph
+    rejection sampler, whose first attempt therefore gives the same shape.
     """
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < dim + 1:
+    if not _is_int(n) or n < dim + 1:
         raise ValueError(f"{name} needs an integer n >= {dim + 1}, got n={n!r}")
+    seed = _check_seed(seed)
+    n = int(n)
     rng = np.random.default_rng(seed)
-    for _attempt in range(100):
+    last_error = None
+    for _attempt in range(_GRAPH_ATTEMPTS):
         if dim == 2:
             pts = list(_regular_polygon(3))
         else:
@@ -339,20 +453,31 @@ def _random_henneberg(dim: int, n: int, seed: int, name: str) -> Formation:
         edges = [(i, j) for i in range(dim + 1) for j in range(i + 1, dim + 1)]
         while len(pts) < n:
             v = len(pts)
-            if rng.random() < 0.3 and len(pts) > dim + 1:
-                a, b = edges.pop(int(rng.integers(len(edges))))
-                others = [k for k in range(v) if k not in (a, b)]
+            split = rng.random() < _EDGE_SPLIT_FRACTION and len(pts) > dim + 1
+            if split:
+                k_split = int(rng.integers(len(edges)))
+                a, b = edges[k_split]
+                others = np.setdiff1d(np.arange(v), (a, b))
                 anchors = [a, b, *rng.choice(others, size=dim - 1, replace=False).tolist()]
             else:
                 anchors = rng.choice(v, size=dim, replace=False).tolist()
-            centre = np.mean([pts[k] for k in anchors], axis=0)
-            pts.append(centre + rng.normal(scale=1.0, size=dim))
+            anchor_pts = np.array([pts[k] for k in anchors])
+            centre = anchor_pts.mean(axis=0)
+            for _redraw in range(_VERTEX_REDRAWS):
+                point = centre + rng.normal(scale=1.0, size=dim)
+                if np.linalg.norm(anchor_pts - point, axis=1).min() >= _MIN_RANDOM_DISTANCE:
+                    break
+            else:
+                continue  # this vertex's anchors leave no room: pick new ones
+            if split:
+                edges.pop(k_split)
+            pts.append(point)
             edges += [(int(k), v) for k in anchors]
-        p = np.asarray(pts)
-        d = np.linalg.norm(p[[i for i, _ in edges]] - p[[j for _, j in edges]], axis=-1)
-        if d.min() >= _MIN_RANDOM_DISTANCE and is_infinitesimally_rigid(p, edges):
-            return Formation.from_positions(p, edges, name=name)
-    raise RuntimeError(f"could not draw an infinitesimally rigid {name} with n={n}, seed={seed}")
+        try:
+            return Formation.from_positions(np.asarray(pts), edges, name=name)
+        except ValueError as exc:  # a realization that is not infinitesimally rigid (measure zero)
+            last_error = exc
+    raise RuntimeError(f"could not draw an infinitesimally rigid {name} with n={n}, seed={seed}: {last_error}")
 
 
 _LIBRARY = {
@@ -380,12 +505,16 @@ def make_formation(name: str, *, n: int | None = None, seed: int = 0) -> Formati
     ``random_2d`` / ``random_3d`` take ``n`` (number of agents, default 8) and
     ``seed``; the fixed shapes take neither.
     """
+    if not isinstance(name, str):
+        raise TypeError(f"formation name must be a string, got {name!r}")
     if name in _RANDOM:
         return _random_henneberg(_RANDOM[name], 8 if n is None else n, seed, name)
     if name not in _LIBRARY:
         raise ValueError(f"unknown formation {name!r}; known formations: {', '.join(FORMATION_NAMES)}")
     if n is not None:
-        raise ValueError(f"formation {name!r} has a fixed size; n={n} applies only to random_2d / random_3d")
+        raise ValueError(f"formation {name!r} has a fixed size; n={n!r} applies only to random_2d / random_3d")
+    if seed != 0:
+        raise ValueError(f"formation {name!r} is fixed; seed={seed!r} applies only to random_2d / random_3d")
     return _LIBRARY[name]()
 
 

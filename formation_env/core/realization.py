@@ -1,0 +1,208 @@
+"""Do the desired distances describe a shape at all? Exact pre-checks and a search.
+
+A set of distances on a rigid graph need not be realisable: a triangle that
+violates the triangle inequality, a tetrahedron with one edge far too long.
+Such a formation would make the environment and the simulator run forever
+without converging (``V`` has no zero). Before a formation without target
+positions is accepted:
+
+1. every triangle (and, in 3-D, every tetrahedron) of the graph is checked
+   with its Cayley-Menger determinant: exact conditions, fast;
+2. a realization is searched for by minimising ``V = 1/4 sum_k e_k^2``
+   (Levenberg-Marquardt on ``e``, Jacobian ``2 R(p)``) from several starts
+   drawn from a passed Generator, alternately random positions and an
+   incremental placement (one agent at a time, each re-solve warm-started);
+   it is accepted when
+   ``max_k |e_k| / d_k^2`` is below :data:`REALIZATION_RTOL`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .geometry import Graph, distance_errors, edge_vectors, normalized_errors, rigidity_matrix
+
+__all__ = ["cayley_menger_violations", "find_realization", "REALIZATION_RTOL", "REALIZATION_STARTS"]
+
+#: A realization is accepted when ``max_k |e_k| / d_k^2`` is at most this
+#: (dimensionless: invariant under scaling every distance).
+REALIZATION_RTOL = 1e-10
+#: Random starts of the search before the distances are declared unrealisable.
+REALIZATION_STARTS = 8
+#: Levenberg-Marquardt iterations of the final solve of each start.
+_LM_ITERATIONS = 200
+#: Levenberg-Marquardt iterations after each agent placed by the incremental search.
+_INCREMENTAL_ITERATIONS = 30
+#: Initial damping of Levenberg-Marquardt, relative to the largest diagonal entry of R^T R.
+_LM_DAMPING = 1e-3
+#: A triangle's 16 A^2 / d_max^4 (or a tetrahedron's 288 V^2 / d_max^6) at or
+#: below this counts as flat: such a shape is realised only degenerately (not
+#: infinitesimally rigid) or not at all. Roundoff of the products is ~1e-15.
+CM_RTOL = 1e-12
+
+
+def _adjacency(n: int, edges: np.ndarray) -> tuple[list[set[int]], dict[tuple[int, int], int]]:
+    adj: list[set[int]] = [set() for _ in range(n)]
+    index = {}
+    for k, (i, j) in enumerate(edges.tolist()):
+        adj[i].add(j)
+        adj[j].add(i)
+        index[(min(i, j), max(i, j))] = k
+    return adj, index
+
+
+def _triangle_area_term(a: float, b: float, c: float) -> float:
+    """``16 A^2`` by Heron in its factored form (accurate for thin triangles), any side order."""
+    return (a + b + c) * (-a + b + c) * (a - b + c) * (a + b - c)
+
+
+def _tetra_volume_term(d2: np.ndarray) -> float:
+    """``288 V^2`` from the 4x4 matrix of squared distances (the Cayley-Menger determinant)."""
+    cm = np.ones((5, 5))
+    cm[0, 0] = 0.0
+    cm[1:, 1:] = d2
+    return float(np.linalg.det(cm))
+
+
+def cayley_menger_violations(n: int, edges, distances, dim: int) -> list[str]:
+    """Messages for every triangle (and, in 3-D, tetrahedron) whose distances admit no proper shape.
+
+    A triangle needs ``16 A^2 > 0`` (the strict triangle inequality); in 3-D
+    a tetrahedron needs ``288 V^2 > 0``; in 2-D four mutually joined agents
+    are not checked here (their condition is an equality, left to the search).
+    Flat counts as a violation (see :data:`CM_RTOL`): the paper's local
+    convergence needs an infinitesimally rigid target.
+    """
+    edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    d = np.asarray(distances, dtype=np.float64)
+    adj, index = _adjacency(n, edges)
+
+    def dist(i: int, j: int) -> float:
+        return float(d[index[(min(i, j), max(i, j))]])
+
+    out: list[str] = []
+    triangles = []
+    for i, j in edges.tolist():
+        i, j = min(i, j), max(i, j)
+        for k in sorted(adj[i] & adj[j]):
+            if k > j:
+                triangles.append((i, j, k))
+    for i, j, k in triangles:
+        a, b, c = dist(i, j), dist(j, k), dist(i, k)
+        big = max(a, b, c)
+        if _triangle_area_term(a, b, c) <= CM_RTOL * big**4:
+            out.append(f"triangle ({i}, {j}, {k}) with sides {a:.6g}, {b:.6g}, {c:.6g} violates the strict "
+                       f"triangle inequality (longest {big:.6g} >= sum of the others {a + b + c - big:.6g})")
+    if dim == 3:
+        for i, j, k in triangles:
+            for h in sorted(adj[i] & adj[j] & adj[k]):
+                if h > k:
+                    q = (i, j, k, h)
+                    d2 = np.array([[0.0 if x == y else dist(x, y) ** 2 for y in q] for x in q])
+                    big = float(np.sqrt(d2.max()))
+                    if _tetra_volume_term(d2) <= CM_RTOL * big**6:
+                        out.append(f"tetrahedron {q} has no proper shape: its Cayley-Menger determinant "
+                                   f"(288 V^2) is {_tetra_volume_term(d2):.6g} <= 0")
+    return out
+
+
+def _levenberg_marquardt(p: np.ndarray, graph: Graph, distances: np.ndarray, iterations: int) -> np.ndarray:
+    """Minimise ``|e(p)|^2`` from ``p`` (Jacobian ``2 R(p)``); returns the best positions found."""
+    d2 = distances**2
+    e = distance_errors(p, graph, distances)
+    cost = float(e @ e)
+    lam = None
+    for _ in range(iterations):
+        if np.max(np.abs(e) / d2) <= REALIZATION_RTOL:
+            break
+        j = 2.0 * rigidity_matrix(p, graph)
+        jtj = j.T @ j
+        if lam is None:
+            lam = _LM_DAMPING * float(np.max(np.diag(jtj)))
+        grad = j.T @ e
+        while True:
+            step = np.linalg.solve(jtj + lam * np.eye(len(jtj)), -grad)
+            trial = p + step.reshape(p.shape)
+            e_trial = distance_errors(trial, graph, distances)
+            c_trial = float(e_trial @ e_trial)
+            if c_trial < cost:
+                p, e, cost = trial, e_trial, c_trial
+                lam = max(lam / 3.0, 1e-300)
+                break
+            lam *= 4.0
+            if not np.isfinite(lam) or lam > 1e300:
+                return p
+    return p
+
+
+def _greedy_order(n: int, adj: list[set[int]]) -> list[int]:
+    """Vertices in an order where each joins as many already placed ones as possible (ties: lowest index)."""
+    start = max(range(n), key=lambda v: len(adj[v]))
+    order, placed = [start], {start}
+    links = np.zeros(n, dtype=np.int64)
+    for u in adj[start]:
+        links[u] += 1
+    links[start] = -1
+    while len(order) < n:
+        v = int(np.argmax(links))
+        order.append(v)
+        placed.add(v)
+        links[v] = -1
+        for u in adj[v]:
+            if u not in placed:
+                links[u] += 1
+    return order
+
+
+def _incremental(n: int, dim: int, edges: np.ndarray, distances: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Place the agents one at a time (greedy order), re-solving the placed subgraph after each.
+
+    Each new agent starts near its placed neighbours, so every solve starts
+    close to a realization of the subgraph: far fewer local minima than a
+    random start of the whole formation.
+    """
+    adj, _ = _adjacency(n, edges)
+    order = _greedy_order(n, adj)
+    spread = float(distances.mean())
+    p = np.zeros((n, dim))
+    rank = np.empty(n, dtype=np.int64)
+    rank[order] = np.arange(n)
+    for k, v in enumerate(order):
+        nbrs = [u for u in adj[v] if rank[u] < k]
+        centre = p[nbrs].mean(axis=0) if nbrs else np.zeros(dim)
+        p[v] = centre + rng.normal(scale=spread, size=dim)
+        if k < 1:
+            continue
+        sub = order[: k + 1]
+        keep = (rank[edges[:, 0]] <= k) & (rank[edges[:, 1]] <= k)
+        local = rank[edges[keep]]
+        graph = Graph.from_edges(k + 1, local)
+        p[sub] = _levenberg_marquardt(p[sub], graph, distances[keep], _INCREMENTAL_ITERATIONS)
+    return _levenberg_marquardt(p, Graph.from_edges(n, edges), distances, _LM_ITERATIONS)
+
+
+def find_realization(n: int, dim: int, edges, distances, rng: np.random.Generator,
+                     starts: int = REALIZATION_STARTS, accept=None) -> tuple[np.ndarray, float, bool]:
+    """Search for positions ``(n, dim)`` realising the distances.
+
+    Returns ``(positions, residual, accepted)``: the best positions found, their
+    residual ``max_k |e_k| / d_k^2``, and whether they realise the distances
+    (residual at most :data:`REALIZATION_RTOL`) and pass ``accept(positions)``
+    (e.g. infinitesimal rigidity; a degenerate solution sends the search on to
+    the next start). Starts are drawn from ``rng`` at the formation's own scale.
+    """
+    edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    graph = Graph.from_edges(n, edges)
+    distances = np.asarray(distances, dtype=np.float64)
+    spread = float(distances.mean())
+    best, best_res = None, np.inf
+    for start in range(max(int(starts), 1)):
+        p0 = rng.normal(scale=spread, size=(n, dim))
+        p = _incremental(n, dim, edges, distances, rng) if start % 2 else _levenberg_marquardt(p0, graph, distances, _LM_ITERATIONS)
+        res = float(np.max(np.abs(normalized_errors(distance_errors(p, graph, distances), distances))))
+        ok = res <= REALIZATION_RTOL and (accept is None or accept(p))
+        if ok:
+            return p, res, True
+        if res < best_res:
+            best, best_res = p, res
+    return best, best_res, False
