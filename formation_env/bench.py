@@ -386,13 +386,13 @@ def format_scale(res: dict) -> str:
             f"| {r['formation']} | {r['n']} | {r['m']} | {r['max_degree']} | {r['build_s'] * 1e3:,.1f} ms | "
             f"{r['parallel_step_s'] * 1e3:,.2f} ms | {r['vector_step_s'] * 1e3:,.2f} ms | {per * 1e9:,.0f} ns | "
             f"{r['obs_size']} | {r['graph_bytes'] / 2**20:,.2f} MiB | {r['vector_peak_bytes'] / 2**20:,.1f} MiB |")
-    lines += ["", f"| peer: {res['peer']} parallel env, one step | N | time | parallel_env (ours, random_2d) / peer time |",
+    lines += ["", f"| peer: {res['peer']} parallel env, one step | N | time | peer time / parallel_env step (ours, random_2d, same N) |",
               "|---|---|---|---|"]
     ours = {r["n"]: r["parallel_step_s"] for r in res["rows"] if r["dim"] == 2}
     for n, t in res["peer_step_s"].items():
         if isinstance(t, str):
             lines.append(f"| {res['peer']} | {n} | {t} | n/a |")
         else:
-            ratio = _ratio(ours.get(n), t)
+            ratio = _ratio(t, ours.get(n))
             lines.append(f"| {res['peer']} | {n} | {t * 1e3:,.2f} ms | {'n/a' if ratio is None else f'{ratio:.2f}x'} |")
     return "\n".join(lines)
