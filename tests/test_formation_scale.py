@@ -211,3 +211,14 @@ def test_constructors_refuse_lenient_values(call, error, match):
 def test_modular_prime_is_below_2_23():
     # Exactness of the float64 updates rests on this (see GENERIC_PRIME).
     assert GENERIC_PRIME < 2**23 and all(GENERIC_PRIME % q for q in range(2, int(GENERIC_PRIME**0.5) + 1))
+
+
+def test_a_realization_the_search_misses_is_a_warning_not_a_silent_pass():
+    # Realisable (they come from a target) but the search from random starts misses them:
+    # only exact evidence refuses, and the miss is said out loud.
+    from formation_env.core.formation import UnrealisedDistancesWarning
+
+    r = make_formation("random_2d", n=30, seed=1)
+    with pytest.warns(UnrealisedDistancesWarning, match=r"no infinitesimally rigid 2-D realization .* max_k"):
+        f = Formation(2, r.edges, r.distances)
+    assert f.realization is None
