@@ -356,6 +356,7 @@ SCALE_PEER_MAX_N = 100
 def run_scale(sizes=SCALE_SIZES, dims=(2, 3), progress: Callable[[str], None] | None = None) -> dict:
     """The "formations at scale" section: build/validate and step times at each size, with the peer."""
     say = progress or (lambda msg: None)
+    bench_scale_one(2, 4)  # warm-up: first imports and caches are not the formation's build time
     rows = []
     for n in sizes:
         for dim in dims:
