@@ -4,8 +4,6 @@ import json
 import sys
 import types
 
-import pytest
-
 from formation_cli import main
 from formation_env import bench
 from formation_env.bench import find_versioned_module, format_report, format_scale, run_benchmarks, run_scale

@@ -218,7 +218,7 @@ def test_a_realization_the_search_misses_is_a_warning_not_a_silent_pass():
     # only exact evidence refuses, and the miss is said out loud.
     from formation_env.core.formation import UnrealisedDistancesWarning
 
-    r = make_formation("random_2d", n=30, seed=1)
-    with pytest.warns(UnrealisedDistancesWarning, match=r"no infinitesimally rigid 2-D realization .* max_k"):
-        f = Formation(2, r.edges, r.distances)
+    r = make_formation("random_3d", n=30, seed=0)
+    with pytest.warns(UnrealisedDistancesWarning, match=r"no infinitesimally rigid 3-D realization .* max_k"):
+        f = Formation(3, r.edges, r.distances)
     assert f.realization is None

@@ -513,7 +513,7 @@ def make_formation(name: str, *, n: int | None = None, seed: int = 0) -> Formati
         raise ValueError(f"unknown formation {name!r}; known formations: {', '.join(FORMATION_NAMES)}")
     if n is not None:
         raise ValueError(f"formation {name!r} has a fixed size; n={n!r} applies only to random_2d / random_3d")
-    if seed != 0:
+    if not (_is_int(seed) and seed == 0):
         raise ValueError(f"formation {name!r} is fixed; seed={seed!r} applies only to random_2d / random_3d")
     return _LIBRARY[name]()
 

@@ -9,18 +9,21 @@ positions is accepted:
 1. every triangle (and, in 3-D, every tetrahedron) of the graph is checked
    with its Cayley-Menger determinant: exact conditions, fast;
 2. a realization is searched for by minimising ``V = 1/4 sum_k e_k^2``
-   (Levenberg-Marquardt on ``e``, Jacobian ``2 R(p)``) from several starts
-   drawn from a passed Generator, alternately random positions and an
-   incremental placement (one agent at a time, each re-solve warm-started);
-   it is accepted when
+   (Levenberg-Marquardt on ``e``, Jacobian ``2 R(p)``) from several random
+   starts drawn from a passed Generator; it is accepted when
    ``max_k |e_k| / d_k^2`` is below :data:`REALIZATION_RTOL`.
+
+The search can miss a realization that exists: V has local minima, and
+deciding realisability is NP-hard in general (random 3-D formations of 20-30
+agents are found from only some starts). So only the exact checks of step 1
+refuse a formation; a miss is reported (see ``Formation``), not refused.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .geometry import Graph, distance_errors, edge_vectors, normalized_errors, rigidity_matrix
+from .geometry import Graph, distance_errors, normalized_errors, rigidity_matrix
 
 __all__ = ["cayley_menger_violations", "find_realization", "REALIZATION_RTOL", "REALIZATION_STARTS"]
 
@@ -28,11 +31,17 @@ __all__ = ["cayley_menger_violations", "find_realization", "REALIZATION_RTOL", "
 #: (dimensionless: invariant under scaling every distance).
 REALIZATION_RTOL = 1e-10
 #: Random starts of the search before the distances are declared unrealisable.
-REALIZATION_STARTS = 8
-#: Levenberg-Marquardt iterations of the final solve of each start.
+REALIZATION_STARTS = 32
+#: Levenberg-Marquardt iterations of one start, and of the whole search (so a
+#: miss costs a bounded time: ~1 s at 50 agents).
 _LM_ITERATIONS = 200
-#: Levenberg-Marquardt iterations after each agent placed by the incremental search.
-_INCREMENTAL_ITERATIONS = 30
+_SEARCH_ITERATIONS = 1500
+#: A step that lowers |e|^2 by less than this fraction counts as stalled ...
+_LM_STALL = 1e-3
+#: ... and a stalled run still this far from a realization (max_k |e_k| / d_k^2)
+#: is in a local minimum of V, abandoned for the next start. Near a
+#: realization the convergence is quadratic, so a stall there is not abandoned.
+_LM_LOCAL_MINIMUM = 1e-4
 #: Initial damping of Levenberg-Marquardt, relative to the largest diagonal entry of R^T R.
 _LM_DAMPING = 1e-3
 #: A triangle's 16 A^2 / d_max^4 (or a tetrahedron's 288 V^2 / d_max^6) at or
@@ -106,13 +115,14 @@ def cayley_menger_violations(n: int, edges, distances, dim: int) -> list[str]:
     return out
 
 
-def _levenberg_marquardt(p: np.ndarray, graph: Graph, distances: np.ndarray, iterations: int) -> np.ndarray:
-    """Minimise ``|e(p)|^2`` from ``p`` (Jacobian ``2 R(p)``); returns the best positions found."""
+def _levenberg_marquardt(p: np.ndarray, graph: Graph, distances: np.ndarray, iterations: int) -> tuple[np.ndarray, int]:
+    """Minimise ``|e(p)|^2`` from ``p`` (Jacobian ``2 R(p)``); returns the best positions found and the iterations used."""
     d2 = distances**2
     e = distance_errors(p, graph, distances)
     cost = float(e @ e)
     lam = None
-    for _ in range(iterations):
+    used = 0
+    for used in range(1, iterations + 1):
         if np.max(np.abs(e) / d2) <= REALIZATION_RTOL:
             break
         j = 2.0 * rigidity_matrix(p, graph)
@@ -126,59 +136,16 @@ def _levenberg_marquardt(p: np.ndarray, graph: Graph, distances: np.ndarray, ite
             e_trial = distance_errors(trial, graph, distances)
             c_trial = float(e_trial @ e_trial)
             if c_trial < cost:
+                stalled = c_trial > (1.0 - _LM_STALL) * cost
                 p, e, cost = trial, e_trial, c_trial
                 lam = max(lam / 3.0, 1e-300)
                 break
             lam *= 4.0
             if not np.isfinite(lam) or lam > 1e300:
-                return p
-    return p
-
-
-def _greedy_order(n: int, adj: list[set[int]]) -> list[int]:
-    """Vertices in an order where each joins as many already placed ones as possible (ties: lowest index)."""
-    start = max(range(n), key=lambda v: len(adj[v]))
-    order, placed = [start], {start}
-    links = np.zeros(n, dtype=np.int64)
-    for u in adj[start]:
-        links[u] += 1
-    links[start] = -1
-    while len(order) < n:
-        v = int(np.argmax(links))
-        order.append(v)
-        placed.add(v)
-        links[v] = -1
-        for u in adj[v]:
-            if u not in placed:
-                links[u] += 1
-    return order
-
-
-def _incremental(n: int, dim: int, edges: np.ndarray, distances: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Place the agents one at a time (greedy order), re-solving the placed subgraph after each.
-
-    Each new agent starts near its placed neighbours, so every solve starts
-    close to a realization of the subgraph: far fewer local minima than a
-    random start of the whole formation.
-    """
-    adj, _ = _adjacency(n, edges)
-    order = _greedy_order(n, adj)
-    spread = float(distances.mean())
-    p = np.zeros((n, dim))
-    rank = np.empty(n, dtype=np.int64)
-    rank[order] = np.arange(n)
-    for k, v in enumerate(order):
-        nbrs = [u for u in adj[v] if rank[u] < k]
-        centre = p[nbrs].mean(axis=0) if nbrs else np.zeros(dim)
-        p[v] = centre + rng.normal(scale=spread, size=dim)
-        if k < 1:
-            continue
-        sub = order[: k + 1]
-        keep = (rank[edges[:, 0]] <= k) & (rank[edges[:, 1]] <= k)
-        local = rank[edges[keep]]
-        graph = Graph.from_edges(k + 1, local)
-        p[sub] = _levenberg_marquardt(p[sub], graph, distances[keep], _INCREMENTAL_ITERATIONS)
-    return _levenberg_marquardt(p, Graph.from_edges(n, edges), distances, _LM_ITERATIONS)
+                return p, used
+        if stalled and np.max(np.abs(e) / d2) > _LM_LOCAL_MINIMUM:
+            return p, used  # creeping into a local minimum of V: give the next start the time
+    return p, used
 
 
 def find_realization(n: int, dim: int, edges, distances, rng: np.random.Generator,
@@ -196,9 +163,13 @@ def find_realization(n: int, dim: int, edges, distances, rng: np.random.Generato
     distances = np.asarray(distances, dtype=np.float64)
     spread = float(distances.mean())
     best, best_res = None, np.inf
-    for start in range(max(int(starts), 1)):
+    budget = _SEARCH_ITERATIONS
+    for _ in range(max(int(starts), 1)):
+        if budget <= 0:
+            break
         p0 = rng.normal(scale=spread, size=(n, dim))
-        p = _incremental(n, dim, edges, distances, rng) if start % 2 else _levenberg_marquardt(p0, graph, distances, _LM_ITERATIONS)
+        p, used = _levenberg_marquardt(p0, graph, distances, min(_LM_ITERATIONS, budget))
+        budget -= used
         res = float(np.max(np.abs(normalized_errors(distance_errors(p, graph, distances), distances))))
         ok = res <= REALIZATION_RTOL and (accept is None or accept(p))
         if ok:
