@@ -222,3 +222,12 @@ def test_a_realization_the_search_misses_is_a_warning_not_a_silent_pass():
     with pytest.warns(UnrealisedDistancesWarning, match=r"no infinitesimally rigid 3-D realization .* max_k"):
         f = Formation(3, r.edges, r.distances)
     assert f.realization is None
+
+
+def test_rigidity_margin_is_scale_free_and_zero_when_degenerate():
+    from formation_env.core.rigidity import rigidity_margin
+
+    tri = np.array([[0, 0], [1, 0], [0.5, 0.8]])
+    assert rigidity_margin(tri, TRI) > 0.1
+    assert rigidity_margin(tri * 1e-7, TRI) == pytest.approx(rigidity_margin(tri, TRI), rel=1e-9)
+    assert rigidity_margin([[0, 0], [1, 0], [2, 0]], TRI) < 1e-15
