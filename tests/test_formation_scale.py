@@ -231,3 +231,21 @@ def test_rigidity_margin_is_scale_free_and_zero_when_degenerate():
     assert rigidity_margin(tri, TRI) > 0.1
     assert rigidity_margin(tri * 1e-7, TRI) == pytest.approx(rigidity_margin(tri, TRI), rel=1e-9)
     assert rigidity_margin([[0, 0], [1, 0], [2, 0]], TRI) < 1e-15
+
+
+def test_large_graphs_gather_the_same_bits_as_the_dense_products(monkeypatch):
+    from formation_env.core import geometry
+
+    f = make_formation("random_3d", n=geometry.DENSE_GRAPH_MAX_N + 20, seed=0)
+    assert f.graph.offset_matrix is None  # no n^2 D matrix for a large graph
+    monkeypatch.setattr(geometry, "DENSE_GRAPH_MAX_N", 10**9)
+    dense = geometry.Graph.from_edges(f.n, f.edges)
+    rng = np.random.default_rng(0)
+    p, p_last = rng.standard_normal((3, f.n, 3)), rng.standard_normal((f.n, 3, 5))
+    want = (geometry.neighbour_offsets(p, dense), geometry.neighbour_offsets(p_last, dense, batch_last=True),
+            geometry.edge_vectors(p, dense))
+    monkeypatch.undo()
+    got = (geometry.neighbour_offsets(p, f.graph), geometry.neighbour_offsets(p_last, f.graph, batch_last=True),
+           geometry.edge_vectors(p, f.graph))
+    for a, b in zip(got, want):
+        np.testing.assert_array_equal(a, b)

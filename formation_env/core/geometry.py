@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 __all__ = [
+    "DENSE_GRAPH_MAX_N",
     "Graph",
     "edge_vectors",
     "distance_errors",
@@ -32,6 +33,14 @@ __all__ = [
     "align_shape",
     "random_rotations",
 ]
+
+
+#: Largest graph whose neighbour offsets and edge vectors are dense products
+#: with ``offset_matrix`` / ``incidence``; above it they are gathered by index.
+#: Both give the same bits (one subtraction per entry); the dense product is
+#: faster for small graphs, the gather from about 200 agents on (70x at 1,000
+#: agents, one copy), and the dense matrix would take n^2 D floats of memory.
+DENSE_GRAPH_MAX_N = 200
 
 
 @dataclass(frozen=True, eq=False)
@@ -52,7 +61,9 @@ class Graph:
             ``-1`` at (slot, i) for each real slot of agent i: ``offset_matrix @ p``
             gives all neighbour offsets as one dense product (much faster than
             fancy indexing for batched positions, and exact: one subtraction
-            per entry, the rest exact zeros).
+            per entry, the rest exact zeros). None when ``n >``
+            :data:`DENSE_GRAPH_MAX_N`: its size and cost grow as ``n^2 D``, and
+            the offsets are then gathered instead (the same values, bit for bit).
         edge_slots: ``(m,)`` flat slot index ``i * D + slot`` of each edge's
             first endpoint, to read per-edge values out of per-slot ones.
     """
@@ -83,20 +94,23 @@ class Graph:
         neighbour_edges = np.zeros((n, max(max_degree, 1)), dtype=np.int64)
         mask = np.zeros((n, max(max_degree, 1)), dtype=bool)
         width = max(max_degree, 1)
-        offset_matrix = np.zeros((n * width, n))
+        dense = n <= DENSE_GRAPH_MAX_N
+        offset_matrix = np.zeros((n * width, n)) if dense else None
         edge_slots = np.zeros(m, dtype=np.int64)
         for i, row in enumerate(adjacency):
             for slot, (j, k) in enumerate(row):
                 neighbours[i, slot] = j
                 neighbour_edges[i, slot] = k
                 mask[i, slot] = True
-                offset_matrix[i * width + slot, j] = 1.0
-                offset_matrix[i * width + slot, i] = -1.0
+                if dense:
+                    offset_matrix[i * width + slot, j] = 1.0
+                    offset_matrix[i * width + slot, i] = -1.0
                 if edges[k, 0] == i:
                     edge_slots[k] = i * width + slot
         arrays = (edges, incidence, neighbours, neighbour_edges, mask, offset_matrix, edge_slots)
         for a in arrays:
-            a.setflags(write=False)
+            if a is not None:
+                a.setflags(write=False)
         return cls(n, edges, incidence, max_degree, neighbours, neighbour_edges, mask, offset_matrix, edge_slots)
 
     @property
@@ -110,7 +124,10 @@ class Graph:
 
 def edge_vectors(positions: np.ndarray, graph: Graph) -> np.ndarray:
     """``z_k = p_i - p_j`` for every edge: ``(..., n, d) -> (..., m, d)``."""
-    return graph.incidence @ np.asarray(positions, dtype=np.float64)
+    p = np.asarray(positions, dtype=np.float64)
+    if graph.n <= DENSE_GRAPH_MAX_N:
+        return graph.incidence @ p
+    return np.take(p, graph.edges[:, 0], axis=-2) - np.take(p, graph.edges[:, 1], axis=-2)
 
 
 def distance_errors(positions: np.ndarray, graph: Graph, distances: np.ndarray) -> np.ndarray:
@@ -143,6 +160,10 @@ def neighbour_offsets(positions: np.ndarray, graph: Graph, batch_last: bool = Fa
     """
     p = np.asarray(positions, dtype=np.float64)
     D = graph.neighbours.shape[1]
+    if graph.offset_matrix is None:  # a large graph: gather (the same values as the product)
+        if batch_last:
+            return p[graph.neighbours] - p[:, None]
+        return np.take(p, graph.neighbours, axis=-2) - p[..., :, None, :]
     if batch_last:
         n, d, *batch = p.shape
         flat = graph.offset_matrix @ p.reshape(n, -1)
