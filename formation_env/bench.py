@@ -331,7 +331,8 @@ def bench_scale_one(dim: int, n: int, seed: int = 0) -> dict:
     tracemalloc.stop()
     out["vector_step_s"] = _median_time(lambda: venv.step(acts), _SCALE_STEPS)
     graph = f.graph
-    out["graph_bytes"] = int(sum(a.nbytes for a in (graph.incidence, graph.offset_matrix, graph.neighbours)))
+    arrays = (graph.incidence, graph.offset_matrix, graph.neighbours, graph.neighbour_edges, graph.mask)
+    out["graph_bytes"] = int(sum(a.nbytes for a in arrays if a is not None))
     return out
 
 
