@@ -199,6 +199,8 @@ def test_lenient_values_are_refused_with_their_name(kwargs, error, match):
     (lambda: make_formation(["hexagon"]), TypeError, "formation name must be a string"),
     (lambda: Formation.from_positions([["a", "b"]] * 3, TRI), TypeError, "positions must hold numbers"),
     (lambda: Formation.from_positions([[0, 0], [1, 0], [np.nan, 1]], TRI), ValueError, "positions must be finite"),
+    (lambda: Formation.from_positions([[0, 0], [1, 0], [0, 1]], [(0, 1), (1, 2), (0, True)]), TypeError,
+     "edges must hold numbers, got True"),
     (lambda: Formation.from_dict([1, 2]), TypeError, "a formation dict must be a dict, got list"),
     (lambda: make_formation("triangle").perturbed_positions(np.random.default_rng(0), "0.1"), TypeError,
      "noise must be a number"),

@@ -280,6 +280,8 @@ class Formation:
             raise ValueError(f"positions must be (n, 2) or (n, 3), got shape {p.shape}")
         if not np.all(np.isfinite(p)):
             raise ValueError(f"positions must be finite, got {p.tolist()!r:.200}")
+        if not isinstance(edges, np.ndarray):
+            _reject_non_numbers(edges, "edges")
         e = np.asarray(edges)
         if e.ndim != 2 or e.shape[-1] != 2 or e.size == 0 or e.dtype.kind not in "iu":
             # Let the constructor name the problem (shape, type, emptiness).
