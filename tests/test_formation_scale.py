@@ -251,3 +251,21 @@ def test_large_graphs_gather_the_same_bits_as_the_dense_products(monkeypatch):
            geometry.edge_vectors(p, f.graph))
     for a, b in zip(got, want):
         np.testing.assert_array_equal(a, b)
+
+
+def test_a_formation_too_large_to_search_warns_at_once_instead_of_searching_for_minutes(monkeypatch):
+    from formation_env.core import formation as formation_module
+    from formation_env.core.formation import UnrealisedDistancesWarning
+    from formation_env.core.realization import SEARCH_MAX_UNKNOWNS
+
+    def no_search(*args, **kwargs):  # the search it skips took 66 s at n = 300 in 2-D
+        raise AssertionError("searched a formation past SEARCH_MAX_UNKNOWNS")
+
+    monkeypatch.setattr(formation_module, "find_realization", no_search)
+    r = make_formation("random_2d", n=SEARCH_MAX_UNKNOWNS // 2 + 1, seed=0)
+    with pytest.warns(UnrealisedDistancesWarning, match="SEARCH_MAX_UNKNOWNS"):
+        f = Formation(2, r.edges, r.distances)
+    assert f.realization is None
+    small = make_formation("random_2d", n=8, seed=0)
+    with pytest.raises(AssertionError, match="searched"):  # below the limit it does search
+        Formation(2, small.edges, small.distances)

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .geometry import Graph, edge_vectors
-from .realization import REALIZATION_RTOL, cayley_menger_violations, find_realization
+from .realization import REALIZATION_RTOL, SEARCH_MAX_UNKNOWNS, cayley_menger_violations, find_realization
 from .rigidity import (
     generic_rigidity_rank,
     is_connected,
@@ -218,9 +218,17 @@ class Formation:
             if flat:
                 raise ValueError(f"distances admit no {self.dim}-D shape: {flat[0]}"
                                  + (f" (and {len(flat) - 1} more)" if len(flat) > 1 else ""))
-            found, residual, ok = find_realization(
-                n, self.dim, edges, distances, np.random.default_rng(VALIDATION_SEED),
-                accept=lambda p: is_infinitesimally_rigid(p, edges))
+            if n * self.dim > SEARCH_MAX_UNKNOWNS:
+                warnings.warn(
+                    f"formation {self.name!r}: no realization of the distances was searched for ({n} agents in "
+                    f"{self.dim}-D is {n * self.dim} unknowns, more than SEARCH_MAX_UNKNOWNS = {SEARCH_MAX_UNKNOWNS}); "
+                    "only triangles and tetrahedra were checked. If the distances are unrealisable the agents will "
+                    "never converge: pass target_positions", UnrealisedDistancesWarning, stacklevel=3)
+                found, ok = None, True
+            else:
+                found, residual, ok = find_realization(
+                    n, self.dim, edges, distances, np.random.default_rng(VALIDATION_SEED),
+                    accept=lambda p: is_infinitesimally_rigid(p, edges))
             if not ok:
                 # Finding a realization is NP-hard in general and the search can miss one
                 # that exists (large 3-D graphs): only the exact checks above refuse.

@@ -25,13 +25,18 @@ import numpy as np
 
 from .geometry import Graph, distance_errors, normalized_errors, rigidity_matrix
 
-__all__ = ["cayley_menger_violations", "find_realization", "REALIZATION_RTOL", "REALIZATION_STARTS"]
+__all__ = ["cayley_menger_violations", "find_realization", "REALIZATION_RTOL", "REALIZATION_STARTS",
+           "SEARCH_MAX_UNKNOWNS"]
 
 #: A realization is accepted when ``max_k |e_k| / d_k^2`` is at most this
 #: (dimensionless: invariant under scaling every distance).
 REALIZATION_RTOL = 1e-10
 #: Random starts of the search before the distances are declared unrealisable.
 REALIZATION_STARTS = 32
+#: Largest search, in unknowns n * dim: each iteration solves a dense system of
+#: that size, so beyond it the search would take minutes (n = 300 in 2-D took
+#: 66 s) and is skipped, with a warning (pass ``target_positions``).
+SEARCH_MAX_UNKNOWNS = 300
 #: Levenberg-Marquardt iterations of one start, and of the whole search (so a
 #: miss costs a bounded time: ~1 s at 50 agents).
 _LM_ITERATIONS = 200
