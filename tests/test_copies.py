@@ -286,6 +286,18 @@ def test_supersuit_clones_share_one_generator_until_seeded():
 GYM_ID_WITH_MODULE = "formation_env:formation_env/Formation-v0"
 
 
+def _assert_workers_match_local_envs(venv, obs, kw: dict, first_seed: int) -> None:
+    """Two worker envs (seeded first_seed + k) against two local ``FormationGymEnv``: same first observations,
+    then the same observations and rewards for three always-trigger steps."""
+    local = [FormationGymEnv(**kw) for _ in range(2)]
+    np.testing.assert_array_equal(obs, np.stack([e.reset(seed=first_seed + k)[0] for k, e in enumerate(local)]))
+    for _ in range(3):
+        obs, rewards, *_ = venv.step(np.ones((2, 3), dtype=np.int8))
+        expected = [e.step(np.ones(3, dtype=np.int8)) for e in local]
+        np.testing.assert_array_equal(obs, np.stack([x[0] for x in expected]))
+        np.testing.assert_array_equal(rewards, [x[1] for x in expected])
+
+
 def test_make_vec_env_with_subprocesses_and_the_module_id():
     """``make_vec_env`` with ``SubprocVecEnv``: the id form that imports the package works in fresh workers.
 
@@ -307,13 +319,7 @@ def test_make_vec_env_with_subprocesses_and_the_module_id():
                         vec_env_kwargs=dict(start_method=method))
     try:
         obs = venv.reset()
-        local = [FormationGymEnv(**kw) for _ in range(2)]
-        np.testing.assert_array_equal(obs, np.stack([e.reset(seed=4 + k)[0] for k, e in enumerate(local)]))
-        for _ in range(3):
-            obs, rewards, *_ = venv.step(np.ones((2, 3), dtype=np.int8))
-            expected = [e.step(np.ones(3, dtype=np.int8)) for e in local]
-            np.testing.assert_array_equal(obs, np.stack([x[0] for x in expected]))
-            np.testing.assert_array_equal(rewards, [x[1] for x in expected])
+        _assert_workers_match_local_envs(venv, obs, kw, first_seed=4)
     finally:
         venv.close()
 
@@ -327,13 +333,7 @@ def test_gymnasium_async_vector_env_in_fresh_processes():
                               vector_kwargs={"context": method}, **kw)
     try:
         obs, _ = venv.reset(seed=4)
-        local = [FormationGymEnv(**kw) for _ in range(2)]
-        np.testing.assert_array_equal(obs, np.stack([e.reset(seed=4 + k)[0] for k, e in enumerate(local)]))
-        for _ in range(3):
-            obs, rewards, *_ = venv.step(np.ones((2, 3), dtype=np.int8))
-            expected = [e.step(np.ones(3, dtype=np.int8)) for e in local]
-            np.testing.assert_array_equal(obs, np.stack([x[0] for x in expected]))
-            np.testing.assert_array_equal(rewards, [x[1] for x in expected])
+        _assert_workers_match_local_envs(venv, obs, kw, first_seed=4)
     finally:
         venv.close()
 
