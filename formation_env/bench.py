@@ -289,8 +289,9 @@ SCALE_SIZES = (10, 100, 1000)
 #: Copies of the vector environment in the scale section.
 SCALE_BATCH = 64
 #: Perturbation of the starts in the scale section (relative to the mean
-#: distance). The default 0.3 is refused at n = 1000: the engine's start
-#: check bounds the *largest* relative error over m ~ 3n edges.
+#: distance). With the default 0.3 at n = 1000 the *largest* relative error
+#: over m ~ 3n edges exceeds divergence_bound on almost every draw, so starts
+#: are shrunk to sit right at the bound (and diverge at once).
 SCALE_INIT_NOISE = 0.05
 #: Steps timed per environment measurement (median reported).
 _SCALE_STEPS = 5
