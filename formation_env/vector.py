@@ -12,7 +12,10 @@ from gymnasium import spaces
 
 from .engine import EngineView
 
-__all__ = ["FormationVecEnv"]
+__all__ = ["FormationVecEnv", "AUTORESET_MODES"]
+
+#: When a finished copy restarts: in the step it ended, or in the step after (gymnasium's names).
+AUTORESET_MODES = ("same_step", "next_step")
 
 
 class FormationVecEnv(EngineView):
@@ -47,13 +50,32 @@ class FormationVecEnv(EngineView):
     | ``final_state`` | (B, 2 n d + 1) | ended | its last global state (rows where ``done``; present when any is) |
     | ``episode_metrics`` | list of B | ended | DESIGN.md's metrics of each ended episode, else None |
 
+    ``autoreset`` chooses when a copy whose episode ended starts its next one
+    (the two modes of ``gymnasium.vector.AutoresetMode``):
+
+    | ``autoreset`` | the step an episode ends returns | the step after it, for that copy |
+    |---|---|---|
+    | ``"same_step"`` (default) | the new episode's first observation (the last one in ``final_observation``) | an ordinary step of the new episode |
+    | ``"next_step"`` | the ended episode's last observation (no ``final_*`` keys) | the reset: the action is ignored, the observation is the new episode's first, reward 0, not terminated or truncated, ``autoreset`` True |
+
+    With ``"next_step"`` the infos of a copy that just ended describe the
+    ended episode (``events``, ``error_norm``, ``converged`` at its end, and
+    ``episode_metrics``), and there is one more key, ``autoreset`` ``(B,)``:
+    this step was the copy's reset. Each copy draws its new start from its own
+    generator in both modes, so for the same seeds and actions both modes
+    give the same episodes (the reset steps of ``"next_step"`` removed). This
+    is the mode gymnasium's vector API and RLlib expect.
+
     The arrays returned are fresh copies. ``observation_space`` /
     ``action_space`` are one agent's (``Box``, ``Discrete(2)``).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
 
-    def __init__(self, num_envs: int, **env_kwargs):
+    def __init__(self, num_envs: int, autoreset: str = "same_step", **env_kwargs):
+        if not isinstance(autoreset, str) or autoreset not in AUTORESET_MODES:
+            raise ValueError(f"autoreset must be one of {', '.join(map(repr, AUTORESET_MODES))}, got {autoreset!r}")
+        self.autoreset = autoreset
         self._bind_engine(num_envs, env_kwargs)
         self.num_envs = self._engine.num_envs
         self.n_agents = self.formation.n
@@ -62,6 +84,8 @@ class FormationVecEnv(EngineView):
         self.state_space = spaces.Box(-np.inf, np.inf, (self._engine.state_size,), np.float64)
         self._renderer = None
         self._last_fired = np.ones((self.num_envs, self.n_agents), dtype=bool)
+        # next_step mode: copies whose episode ended at the last step, to be reset at this one.
+        self._pending = np.zeros(self.num_envs, dtype=bool)
 
     # --------------------------------------------------------------- seeding
     def _seeds(self, seed):
@@ -81,10 +105,13 @@ class FormationVecEnv(EngineView):
             if s is not None:
                 self._engine.seed(b, s)
         self._engine.reset(np.arange(self.num_envs))
+        self._pending[:] = False
         self._last_fired[:] = True
         self._trail_restart()
         infos = self._current_infos()
         infos.update(done=np.zeros(self.num_envs, dtype=bool), episode_metrics=[None] * self.num_envs)
+        if self.autoreset == "next_step":
+            infos["autoreset"] = np.zeros(self.num_envs, dtype=bool)
         return self._engine.observe().copy(), infos
 
     # ------------------------------------------------------------------ step
@@ -102,6 +129,8 @@ class FormationVecEnv(EngineView):
 
     def step(self, actions):
         a = self._check_actions(actions)
+        if self.autoreset == "next_step":
+            return self._step_next(a)
         eng = self._engine
         rewards, terminated, truncated = eng.step(a)
         self._last_fired = a.astype(bool)
@@ -128,6 +157,42 @@ class FormationVecEnv(EngineView):
         obs = obs.copy()
         n = self.n_agents
         return (obs, rewards, np.repeat(terminated[:, None], n, axis=1),
+                np.repeat(truncated[:, None], n, axis=1), infos)
+
+    def _step_next(self, a: np.ndarray):
+        """One step in ``autoreset="next_step"`` mode (see the class docstring)."""
+        eng = self._engine
+        pending = self._pending.copy()
+        idx = np.flatnonzero(pending)
+        if idx.size:
+            # The ended copies are stepped with the rest (the engine steps all
+            # copies) and then restarted, so that step is discarded; a diverged
+            # copy may hold huge or non-finite values, hence the errstate.
+            a = a.copy()
+            a[idx] = 0
+            with np.errstate(over="ignore", invalid="ignore"):
+                rewards, terminated, truncated = eng.step(a)
+            eng.reset(idx)
+            rewards[idx] = 0.0
+            terminated[idx] = False
+            truncated[idx] = False
+        else:
+            rewards, terminated, truncated = eng.step(a)
+        self._last_fired = a.astype(bool)
+        self._last_fired[idx] = True
+        done = terminated | truncated
+        metrics = [None] * self.num_envs
+        for b in np.flatnonzero(done):
+            metrics[b] = eng.metrics(int(b))
+        self._pending = done.copy()
+        if pending[0]:
+            self._trail_restart()
+        else:
+            self._trail_record()
+        infos = self._current_infos()
+        infos.update(done=done.copy(), episode_metrics=metrics, autoreset=pending)
+        n = self.n_agents
+        return (eng.observe().copy(), rewards, np.repeat(terminated[:, None], n, axis=1),
                 np.repeat(truncated[:, None], n, axis=1), infos)
 
     def _current_infos(self) -> dict:
