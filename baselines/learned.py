@@ -1,7 +1,8 @@
 """A trained policy as a baseline :class:`~baselines.policies.Policy`, acting in numpy.
 
 ``LearnedPolicy(run_folder)`` reads ``config.json`` and ``policy.npz`` (written
-by :func:`baselines.train.train`) and acts for each agent from that agent's own
+by :func:`baselines.train.train`, either backend; for an RLlib run the
+checkpoint folder inside it, ``RUN/checkpoint``, names the run too) and acts for each agent from that agent's own
 observation row only: the row's invariant features (the very call the
 environment's ``observation="invariant"`` makes) through the actor network,
 then the argmax of its two logits (deterministic). It needs no torch, and it
@@ -49,13 +50,26 @@ def _load_layers(path: Path, n_inputs: int) -> list[tuple[np.ndarray, np.ndarray
     return layers
 
 
+def _run_folder(path: Path) -> Path:
+    """``path``, or the run folder holding it when ``path`` is that run's RLlib checkpoint folder."""
+    parent = path.parent
+    if path.is_dir() and not (path / "config.json").is_file() and (parent / "config.json").is_file():
+        try:
+            checkpoint = json.loads((parent / "config.json").read_text()).get("checkpoint")
+        except (ValueError, AttributeError):
+            return path  # (the run folder's own checks report a bad config.json)
+        if checkpoint and (parent / checkpoint).resolve() == path.resolve():
+            return parent
+    return path
+
+
 class LearnedPolicy(Policy):
     """The deterministic actor of a run folder; see the module docstring."""
 
     needs_raw = False
 
     def __init__(self, path: str | os.PathLike = SHIPPED_MODEL, name: str | None = None):
-        self.path = Path(path)
+        self.path = _run_folder(Path(path))
         cfg_file, weights_file = self.path / "config.json", self.path / "policy.npz"
         for f in (cfg_file, weights_file):
             if not f.is_file():

@@ -13,7 +13,10 @@ folder::
     RUN/progress.csv   SB3's logger (and RUN/events.out.tfevents.* for TensorBoard)
 
 Needs the ``train`` extra (stable-baselines3, torch). ``train(TrainArgs(...))``
-is the same as ``formation-env train ...``.
+is the same as ``formation-env train ...``. With ``backend="rllib"`` the same
+arguments train on Ray RLlib instead (:mod:`baselines.train_rllib`, the
+``rllib`` extra), writing the same layout with ``RUN/checkpoint/`` (RLlib's)
+in place of ``model.zip``.
 """
 
 from __future__ import annotations
@@ -28,10 +31,14 @@ import numpy as np
 
 from formation_env.core import INVARIANT_FEATURES
 
-__all__ = ["TrainArgs", "train", "save_run", "export_actor", "env_kwargs_of", "args_from_config", "EPISODE_METRICS"]
+__all__ = ["TrainArgs", "train", "save_run", "write_run", "export_actor", "env_kwargs_of", "args_from_config",
+           "EPISODE_METRICS", "BACKENDS"]
 
 #: The episode metrics logged during training, as ``trigger/<name>``.
 EPISODE_METRICS = ("events_to_convergence", "convergence_time", "converged_fraction", "diverged_fraction")
+
+#: Training libraries ``train`` can run on.
+BACKENDS = ("sb3", "rllib")
 
 
 @dataclass
@@ -72,6 +79,14 @@ class TrainArgs:
     seed: int = field(default=0, metadata={"help": "seed of PPO and of the training copies (seed + k)"})
     torch_threads: int = field(default=1, metadata={"help": "torch threads (1 is fastest on 2 cores)"})
     out: str = field(default="runs/ppo", metadata={"help": "run folder (created)"})
+    backend: str = field(default="sb3", metadata={
+        "help": "sb3 (Stable-Baselines3, the train extra) or rllib (Ray RLlib, the rllib extra)"})
+    num_env_runners: int = field(default=0, metadata={
+        "help": "rllib: Ray actors sampling in parallel (0: sample in the driver)"})
+    envs_per_runner: int = field(default=0, metadata={
+        "help": "rllib: environment copies per formation in each env runner (0: --copies)"})
+    ray_address: str = field(default="", metadata={
+        "help": "rllib: address of a running Ray cluster (e.g. auto or HOST:6379; empty: start a local Ray)"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
     verbose: int = field(default=1, metadata={"help": "SB3 verbosity (0: quiet)"})
 
@@ -115,6 +130,19 @@ class TrainArgs:
                 raise ValueError(f"{name} must be {want}, got {getattr(self, name)!r}")
         if self.lr_schedule not in ("constant", "linear"):
             raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {self.lr_schedule!r}")
+        if not isinstance(self.backend, str) or self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
+        for name in ("num_env_runners", "envs_per_runner"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+                raise ValueError(f"{name} must be a non-negative integer, got {v!r}")
+        if not isinstance(self.ray_address, str):
+            raise TypeError(f"ray_address must be a string (empty: a local Ray), got {self.ray_address!r}")
+        if self.backend != "rllib":
+            for name, default in (("num_env_runners", 0), ("envs_per_runner", 0), ("ray_address", "")):
+                if getattr(self, name) != default:
+                    raise ValueError(f"{name} applies to backend='rllib' only, got {getattr(self, name)!r} with "
+                                     f"backend={self.backend!r}")
         if self.init not in ("perturbed", "formation"):
             raise ValueError(f"init must be 'perturbed' or 'formation', got {self.init!r}")
         for spec in self.formations:  # the environment's own checks, now rather than after a minute of setup
@@ -218,7 +246,15 @@ def export_actor(model) -> dict[str, np.ndarray]:
 
 
 def train(args: TrainArgs) -> Path:
-    """Train PPO as ``args`` says; returns the run folder."""
+    """Train PPO as ``args`` says (on ``args.backend``); returns the run folder."""
+    if args.backend == "rllib":
+        from .train_rllib import train_rllib
+
+        return train_rllib(args)
+    return _train_sb3(args)
+
+
+def _train_sb3(args: TrainArgs) -> Path:
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.logger import configure
@@ -277,15 +313,26 @@ def save_run(model, out, env_kwargs: list[dict], features=INVARIANT_FEATURES, **
     ``config.json`` (``env_kwargs``, the features, the network, anything in ``extra``).
     Returns the config.
     """
-    import formation_env
+    import stable_baselines3
+    import torch
 
     weights = export_actor(model)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    model.save(out / "model.zip")
+    return write_run(out, weights, env_kwargs, features, int(model.num_timesteps),
+                     {"stable_baselines3": stable_baselines3.__version__, "torch": torch.__version__}, **extra)
+
+
+def write_run(out, weights: dict[str, np.ndarray], env_kwargs: list[dict], features, timesteps: int, libraries: dict,
+              **extra) -> dict:
+    """``policy.npz`` and ``config.json`` of a run folder, for either backend (the model itself is the caller's)."""
+    import formation_env
+
     if weights["W0"].shape[1] != len(features):
         raise ValueError(f"the model reads {weights['W0'].shape[1]} inputs, but features lists {len(features)}")
     hidden = [weights[f"W{k}"].shape[0] for k in range(len(weights) // 2 - 1)]
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    model.save(out / "model.zip")
     np.savez(out / "policy.npz", **weights)
     config = {
         "format": "formation_env.learned_policy/1",
@@ -294,22 +341,18 @@ def save_run(model, out, env_kwargs: list[dict], features=INVARIANT_FEATURES, **
         "features": list(features),
         "policy": {"hidden": list(hidden), "activation": "tanh", "action": "argmax of the logits"},
         "normalization": None,
-        "timesteps": int(model.num_timesteps),
+        "timesteps": int(timesteps),
         **extra,
-        "versions": _versions(formation_env.__version__),
+        "versions": _versions(formation_env.__version__, libraries),
     }
     (out / "config.json").write_text(json.dumps(config, indent=2) + "\n")
     return config
 
 
-def _versions(own: str) -> dict:
+def _versions(own: str, libraries: dict) -> dict:
     import platform
 
-    import stable_baselines3
-    import torch
-
-    return {"formation_env": own, "stable_baselines3": stable_baselines3.__version__, "torch": torch.__version__,
-            "numpy": np.__version__, "python": platform.python_version()}
+    return {"formation_env": own, **libraries, "numpy": np.__version__, "python": platform.python_version()}
 
 
 def args_from_config(path: str | os.PathLike) -> TrainArgs:

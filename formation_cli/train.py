@@ -1,8 +1,9 @@
-"""``formation-env train``: PPO (Stable-Baselines3) on the invariant observation, one policy for all agents."""
+"""``formation-env train``: PPO (Stable-Baselines3, or Ray RLlib) on the invariant observation, one policy for all agents."""
 
 from __future__ import annotations
 
-HELP = "train a shared trigger policy with PPO (needs the train extra); writes a run folder"
+HELP = ("train a shared trigger policy with PPO (needs the train extra, or the rllib extra with --backend rllib); "
+        "writes a run folder")
 
 
 def add_arguments(p) -> None:
@@ -14,16 +15,24 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    try:
-        import stable_baselines3  # noqa: F401
-    except ImportError:
-        raise ValueError("training needs Stable-Baselines3: pip install -e '.[train]' "
-                         "(the CPU build of torch first: pip install torch==2.13.0)") from None
     from baselines.train import TrainArgs, train
 
     from .common import check_output_dir, dataclass_from_args
 
     targs = dataclass_from_args(TrainArgs, args)  # (every field checked)
+    if targs.backend == "rllib":
+        try:
+            import ray.rllib  # noqa: F401
+        except ImportError:
+            raise ValueError("--backend rllib needs Ray RLlib: pip install -e '.[rllib]' in its own virtual "
+                             "environment (RLlib pins gymnasium; the CPU build of torch first: "
+                             "pip install torch==2.13.0)") from None
+    else:
+        try:
+            import stable_baselines3  # noqa: F401
+        except ImportError:
+            raise ValueError("training needs Stable-Baselines3: pip install -e '.[train]' "
+                             "(the CPU build of torch first: pip install torch==2.13.0)") from None
     check_output_dir(targs.out, "--out")  # (before the training, not after)
     train(targs)
     return 0

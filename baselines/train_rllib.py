@@ -1,0 +1,270 @@
+"""``train`` on Ray RLlib (new API stack): the same :class:`~baselines.train.TrainArgs`, the same run folder.
+
+The flow: arguments -> Ray (``ray_address``, or a local one) -> PPO with one
+RLModule shared by every agent, sampling the batched adapter
+:class:`formation_env.rllib.FormationSlotVectorEnv` (one slot per (copy, agent),
+``gym_env_vectorize_mode="vector_entry_point"``) in ``num_env_runners`` Ray
+actors (0: in the driver), each holding ``envs_per_runner`` (default
+``copies``) copies of every formation -> a run folder::
+
+    RUN/checkpoint/    RLlib's checkpoint (Algorithm.from_checkpoint / save_to_path)
+    RUN/policy.npz     the RLModule's actor (encoder + pi head), for numpy inference (baselines.LearnedPolicy)
+    RUN/config.json    as the SB3 backend's (arguments, env kwargs, features, network, seeds, versions, fps)
+    RUN/progress.csv   one row per RLlib iteration: time/total_timesteps, time/fps,
+                       rollout/ep_rew_mean (per agent), rollout/ep_len_mean and trigger/... (EPISODE_METRICS),
+                       over the episodes that ended in that iteration
+
+The network matches the SB3 backend's and :class:`~baselines.LearnedPolicy`:
+``net_arch`` hidden layers with tanh, separate actor and critic (no shared
+layers), a linear pi head with two logits. PPO's settings follow SB3's
+defaults where RLlib's differ (no KL penalty, ``vf_loss_coeff=0.5``, gradients
+clipped to global norm 0.5, value loss unclipped); RLlib has no per-minibatch
+advantage normalisation switch, so the two backends are close, not identical.
+The rollout is ``n_steps`` per slot, on every runner.
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from formation_env.core import INVARIANT_FEATURES
+
+from .train import EPISODE_METRICS, TrainArgs, env_kwargs_of, write_run
+
+__all__ = ["train_rllib", "build_config", "export_rl_module", "episode_callback_class", "CSV_FIELDS",
+           "training_seed_range"]
+
+#: Columns of ``progress.csv`` (the names SB3's logger uses for the same quantities).
+CSV_FIELDS = ("training_iteration", "time/total_timesteps", "time/fps", "time/time_elapsed", "rollout/ep_rew_mean",
+              "rollout/ep_len_mean", "trigger/episodes", *(f"trigger/{m}" for m in EPISODE_METRICS))
+
+#: Per-iteration sums the env runners log (summed over runners, reset each iteration).
+_COUNTS = ("formation_episodes", "formation_converged", "formation_diverged", "formation_events_sum",
+           "formation_time_sum", "formation_length_sum")
+#: Per-iteration sums over every slot's episode (one per agent): the returns.
+_SLOT_COUNTS = ("formation_slot_episodes", "formation_return_sum")
+
+#: A value loss clip this large never binds (SB3 does not clip the value loss by default).
+_NO_VF_CLIP = 1e9
+#: SB3's PPO defaults where RLlib's differ.
+_SB3_VF_COEF = 0.5
+_SB3_MAX_GRAD_NORM = 0.5
+
+
+def _set_torch_threads(threads: int) -> None:
+    import torch
+
+    if torch.get_num_threads() != threads:
+        torch.set_num_threads(threads)
+
+
+def episode_callback_class(torch_threads: int = 1):
+    """An ``RLlibCallback`` that sets torch threads in each runner and logs each ended episode's metrics.
+
+    Each episode counts once: only the slot of agent 0 of a copy logs (every
+    slot of the copy carries the same ``episode_metrics``).
+    """
+    from ray.rllib.callbacks.callbacks import RLlibCallback
+
+    class FormationMetrics(RLlibCallback):
+        def on_environment_created(self, *, env_runner, metrics_logger=None, env=None, env_context=None, **kw):
+            _set_torch_threads(torch_threads)  # (2 cores: one thread per runner is 8x faster than torch's default)
+
+        def on_episode_end(self, *, episode, prev_episode_chunks=None, metrics_logger=None, **kwargs):
+            # (RLlib's own episode_len_mean counted some cut episodes twice, 102 steps at max_cycles=100: the
+            # lengths and returns here are the whole episodes', from the final chunk and the earlier ones.)
+            infos = episode.get_infos(-1)
+            if not isinstance(infos, dict) or "episode_metrics" not in infos:  # a MultiAgentEpisode: {agent: info}
+                infos = next(iter(infos.values()), {}) if isinstance(infos, dict) else {}
+            m = infos.get("episode_metrics")
+            if m is None or metrics_logger is None:
+                return
+            ret = float(episode.get_return()) + sum(float(c.get_return()) for c in prev_episode_chunks or ())
+            for key, v in zip(_SLOT_COUNTS, (1, ret)):
+                metrics_logger.log_value(key, v, reduce="sum")
+            if int(infos.get("agent", 0)) != 0:
+                return
+            converged = m["convergence_time"] is not None
+            values = (1, int(converged), int(m["diverged"]),
+                      float(np.mean(m["events_to_convergence"])) if converged else 0.0,
+                      float(m["convergence_time"]) if converged else 0.0, int(episode.t))
+            for key, v in zip(_COUNTS, values):
+                metrics_logger.log_value(key, v, reduce="sum")
+
+    return FormationMetrics
+
+
+def training_seed_range(args: TrainArgs, copies_total: int) -> dict:
+    """The environment seeds the runners start from: runner w seeds its copies from ``(seed + w) * copies_total``."""
+    from formation_env.rllib import slot_seeds
+
+    first_runner = 0 if args.num_env_runners == 0 else 1
+    last_runner = args.num_env_runners
+    return {"first": slot_seeds(args.seed + first_runner, copies_total)[0],
+            "last": slot_seeds(args.seed + last_runner, copies_total)[-1]}
+
+
+def _layout(args: TrainArgs) -> tuple[list[dict], int, int]:
+    """Env kwargs per formation, copies per runner, slots per runner."""
+    from formation_env.core import resolve_formation
+
+    kwargs = [env_kwargs_of(args, spec) for spec in args.formations]
+    copies = args.envs_per_runner or args.copies
+    agents = sum(resolve_formation(spec).n for spec in args.formations)
+    return kwargs, copies, copies * agents
+
+
+def build_config(args: TrainArgs):
+    """RLlib's ``PPOConfig`` for ``args`` (the batched adapter, a shared module)."""
+    from ray.rllib.algorithms.ppo import PPOConfig
+    from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
+
+    from formation_env.rllib import SLOTS_ENV, register_envs
+
+    register_envs()
+    kwargs, copies, slots = _layout(args)
+    env_config = {"parts": kwargs, "copies": copies}
+    if args.features != INVARIANT_FEATURES:
+        env_config["features"] = list(args.features)
+    batch = args.n_steps * slots * max(1, args.num_env_runners)
+    lr = args.learning_rate if args.lr_schedule == "constant" else [[0, args.learning_rate], [args.timesteps, 0.0]]
+    return (
+        PPOConfig()
+        .environment(SLOTS_ENV, env_config=env_config)
+        .env_runners(num_env_runners=args.num_env_runners, num_envs_per_env_runner=slots,
+                     gym_env_vectorize_mode="vector_entry_point", rollout_fragment_length=args.n_steps)
+        .training(train_batch_size_per_learner=batch, minibatch_size=min(args.batch_size, batch),
+                  num_epochs=args.n_epochs, lr=lr, gamma=args.gamma, lambda_=args.gae_lambda,
+                  clip_param=args.clip_range, entropy_coeff=args.ent_coef, use_kl_loss=False,
+                  vf_loss_coeff=_SB3_VF_COEF, vf_clip_param=_NO_VF_CLIP, grad_clip=_SB3_MAX_GRAD_NORM,
+                  grad_clip_by="global_norm")
+        .rl_module(model_config=DefaultModelConfig(fcnet_hiddens=list(args.net_arch), fcnet_activation="tanh",
+                                                   vf_share_layers=False, head_fcnet_hiddens=[]))
+        .callbacks(episode_callback_class(args.torch_threads))
+        .debugging(seed=args.seed)
+    )
+
+
+def export_rl_module(module) -> dict[str, np.ndarray]:
+    """The actor of RLlib's default PPO torch RLModule as numpy weights ``W0, b0, ..., W_out, b_out``.
+
+    Only what :class:`baselines.LearnedPolicy` computes can be exported: an MLP
+    actor encoder of Linear layers with tanh between and after them, then a
+    linear pi head with two logits (``fcnet_activation="tanh"``,
+    ``head_fcnet_hiddens=[]``); anything else is a ``TypeError``.
+    """
+    import torch
+
+    try:
+        encoder = list(module.encoder.actor_encoder.net.mlp)
+        head = list(module.pi.net.mlp)
+    except AttributeError as exc:
+        raise TypeError(f"only RLlib's default PPO MLP module can be exported ({exc})") from None
+    for k, m in enumerate(encoder):
+        want = torch.nn.Linear if k % 2 == 0 else torch.nn.Tanh
+        if not isinstance(m, want):
+            raise TypeError(f"only Linear layers with tanh between them can be exported; encoder layer {k} is "
+                            f"{type(m).__name__} (use fcnet_activation='tanh')")
+    if len(head) != 1 or not isinstance(head[0], torch.nn.Linear):
+        raise TypeError(f"the pi head must be one Linear layer (head_fcnet_hiddens=[]), got {head}")
+    layers = [m for m in encoder if isinstance(m, torch.nn.Linear)] + head
+    out = {}
+    for k, layer in enumerate(layers):
+        out[f"W{k}"] = layer.weight.detach().cpu().numpy().astype(np.float64)
+        out[f"b{k}"] = layer.bias.detach().cpu().numpy().astype(np.float64)
+    if out[f"W{len(layers) - 1}"].shape[0] != 2:
+        raise TypeError("the action head must have two logits (hold, trigger)")
+    return out
+
+
+def _count(er: dict, key: str) -> float:
+    """A per-iteration sum the runners logged (0 when none did: RLlib then reports nothing, or NaN)."""
+    v = er.get(key, 0)
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        return 0.0
+    return v if np.isfinite(v) else 0.0
+
+
+def _row(result: dict, iteration: int, wall: float) -> dict:
+    er = result.get("env_runners", {})
+    steps = int(result.get("num_env_steps_sampled_lifetime", er.get("num_env_steps_sampled_lifetime", 0)))
+    row = {"training_iteration": iteration, "time/total_timesteps": steps, "time/fps": round(steps / max(wall, 1e-9)),
+           "time/time_elapsed": round(wall, 3)}
+    episodes = _count(er, "formation_episodes")
+    row["trigger/episodes"] = int(episodes)
+    slot_episodes = _count(er, "formation_slot_episodes")
+    if slot_episodes:
+        row["rollout/ep_rew_mean"] = _count(er, "formation_return_sum") / slot_episodes
+    if episodes:
+        row["rollout/ep_len_mean"] = _count(er, "formation_length_sum") / episodes
+        conv = _count(er, "formation_converged")
+        row["trigger/converged_fraction"] = conv / episodes
+        row["trigger/diverged_fraction"] = _count(er, "formation_diverged") / episodes
+        if conv:
+            row["trigger/events_to_convergence"] = _count(er, "formation_events_sum") / conv
+            row["trigger/convergence_time"] = _count(er, "formation_time_sum") / conv
+    return {k: row.get(k, "") for k in CSV_FIELDS}
+
+
+def train_rllib(args: TrainArgs) -> Path:
+    """Train PPO on RLlib as ``args`` says; returns the run folder (see the module docstring)."""
+    import ray
+    import torch
+
+    _set_torch_threads(args.torch_threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    kwargs, copies, slots = _layout(args)
+    started = False
+    if not ray.is_initialized():
+        # A local Ray gets one CPU per runner plus the driver; a cluster brings its own.
+        init = {"address": args.ray_address} if args.ray_address else {"num_cpus": max(1, args.num_env_runners) + 1}
+        ray.init(include_dashboard=False, log_to_driver=bool(args.verbose > 1), **init)
+        started = True
+    algo = None
+    try:
+        config = build_config(args)
+        algo = config.build_algo()
+        if args.verbose:
+            print(f"train (rllib): {len(kwargs)} formation(s); {max(1, args.num_env_runners)} runner(s) x {slots} "
+                  f"slots ({copies} copies each), rollout {config.train_batch_size_per_learner} agent-steps, "
+                  f"{args.timesteps} timesteps; Ray at {ray.get_runtime_context().gcs_address}")
+        steps, iteration = 0, 0
+        start = time.perf_counter()
+        with open(out / "progress.csv", "w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=CSV_FIELDS)
+            writer.writeheader()
+            while steps < args.timesteps:
+                result = algo.train()
+                iteration += 1
+                row = _row(result, iteration, time.perf_counter() - start)
+                writer.writerow(row)
+                fh.flush()
+                steps = row["time/total_timesteps"]
+                if args.verbose:
+                    print(f"  iter {iteration}: {steps} timesteps, {row['time/fps']} agent-steps/s, "
+                          f"return {row['rollout/ep_rew_mean']}, converged {row['trigger/converged_fraction']}")
+        wall = time.perf_counter() - start
+        algo.save_to_path(str((out / "checkpoint").resolve()))
+        weights = export_rl_module(algo.get_module())
+        copies_total = copies * len(kwargs)
+        write_run(out, weights, kwargs, args.features, steps, {"ray": ray.__version__, "torch": torch.__version__},
+                  args=asdict(args), backend="rllib", checkpoint="checkpoint",
+                  training_seeds=training_seed_range(args, copies_total), wall_time_s=round(wall, 1),
+                  fps=round(steps / wall))
+        if args.verbose:
+            print(f"train (rllib): {steps} timesteps in {wall:.0f} s ({round(steps / wall)} agent-steps/s) -> {out}")
+    finally:
+        if algo is not None:
+            algo.stop()
+        if started:
+            ray.shutdown()
+    return out
+
