@@ -79,12 +79,15 @@ def episode_callback_class(torch_threads: int = 1):
             # (RLlib's own episode_len_mean counted some cut episodes twice, 102 steps at max_cycles=100: the
             # lengths and returns here are the whole episodes', from the final chunk and the earlier ones.)
             infos = episode.get_infos(-1)
+            agents = 1
             if not isinstance(infos, dict) or "episode_metrics" not in infos:  # a MultiAgentEpisode: {agent: info}
+                agents = max(1, len(infos)) if isinstance(infos, dict) else 1
                 infos = next(iter(infos.values()), {}) if isinstance(infos, dict) else {}
             m = infos.get("episode_metrics")
             if m is None or metrics_logger is None:
                 return
-            ret = float(episode.get_return()) + sum(float(c.get_return()) for c in prev_episode_chunks or ())
+            # (a MultiAgentEpisode's return is the sum over its agents: log the mean per agent)
+            ret = (float(episode.get_return()) + sum(float(c.get_return()) for c in prev_episode_chunks or ())) / agents
             for key, v in zip(_SLOT_COUNTS, (1, ret)):
                 metrics_logger.log_value(key, v, reduce="sum")
             if int(infos.get("agent", 0)) != 0:
@@ -92,7 +95,8 @@ def episode_callback_class(torch_threads: int = 1):
             converged = m["convergence_time"] is not None
             values = (1, int(converged), int(m["diverged"]),
                       float(np.mean(m["events_to_convergence"])) if converged else 0.0,
-                      float(m["convergence_time"]) if converged else 0.0, int(episode.t))
+                      float(m["convergence_time"]) if converged else 0.0,
+                      int(episode.env_t if hasattr(episode, "env_t") else episode.t))
             for key, v in zip(_COUNTS, values):
                 metrics_logger.log_value(key, v, reduce="sum")
 

@@ -184,7 +184,7 @@ def _make_slot_class():
             return self.parts[0].render()
 
         def close_extras(self, **kwargs):
-            for p in self.parts:
+            for p in getattr(self, "parts", ()):  # (also when the constructor failed)
                 p.close()
 
     return FormationSlotVectorEnv
