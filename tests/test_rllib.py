@@ -260,3 +260,33 @@ def test_rllib_run_folder_learns_and_loads_in_evaluate(local_ray, tmp_path):
 
     res = evaluate(EvalArgs(policies=(f"learned:{out}",), formations=("triangle",), episodes=2, max_cycles=50))
     assert res["results"][0]["policy"] == f"learned:{out}"
+
+
+def test_slot_env_bad_calls_are_clear_errors():
+    venv = make_slot_vector_env(dict(FIXED), num_envs=5)
+    with pytest.raises(TypeError, match=r"seed must be None or a non-negative int, got 1.5"):
+        venv.reset(seed=1.5)
+    venv.reset(seed=0)
+    with pytest.raises(ValueError, match=r"actions must have shape \(5,\) \(one per slot\), got \(4,\)"):
+        venv.step(np.zeros(4, dtype=int))
+    with pytest.raises(TypeError, match=r"env_config must be a dict of environment arguments, got list"):
+        make_slot_vector_env([("formation", "triangle")])
+    with pytest.raises(ValueError, match=r"copies=2 gives 10 slots, but num_envs is 5"):
+        make_slot_vector_env({**FIXED, "copies": 2}, num_envs=5)
+    with pytest.raises(ValueError, match=r"features must be distinct names"):
+        make_slot_vector_env({**FIXED, "features": ["nope"]}, num_envs=5)
+
+
+def test_slot_env_selects_features_and_spans_formations():
+    from formation_env.core import INVARIANT_FEATURES
+
+    venv = make_slot_vector_env({"parts": [dict(FIXED), {**FIXED, "formation": "hexagon", "init": "perturbed"}],
+                                 "features": ["log_staleness_ratio", "descent_cosine"], "copies": 2})
+    assert venv.num_envs == 2 * 5 + 2 * 6 and venv.single_observation_space.shape == (2,)
+    full = make_slot_vector_env({"parts": [dict(FIXED), {**FIXED, "formation": "hexagon", "init": "perturbed"}],
+                                 "copies": 2})
+    cols = [INVARIANT_FEATURES.index("log_staleness_ratio"), INVARIANT_FEATURES.index("descent_cosine")]
+    obs, info = venv.reset(seed=4)
+    ref, _ = full.reset(seed=4)
+    np.testing.assert_array_equal(obs, ref[:, cols])
+    assert list(info["copy"]) == [0] * 5 + [1] * 5 + [2] * 6 + [3] * 6  # copies numbered over all parts
