@@ -113,6 +113,14 @@ def training_seed_range(args: TrainArgs, copies_total: int) -> dict:
             "last": slot_seeds(args.seed + last_runner, copies_total)[-1]}
 
 
+def _own_packages() -> list:
+    """The project's packages, for Ray's ``runtime_env`` ``py_modules``."""
+    import baselines
+    import formation_env
+
+    return [formation_env, baselines]
+
+
 def _layout(args: TrainArgs) -> tuple[list[dict], int, int]:
     """Env kwargs per formation, copies per runner, slots per runner."""
     from formation_env.core import resolve_formation
@@ -229,8 +237,13 @@ def train_rllib(args: TrainArgs) -> Path:
     started = False
     if not ray.is_initialized():
         # A local Ray gets one CPU per runner plus the driver; a cluster brings its own.
-        init = {"address": args.ray_address} if args.ray_address else {"num_cpus": max(1, args.num_env_runners) + 1}
-        ray.init(include_dashboard=False, log_to_driver=bool(args.verbose > 1), **init)
+        if args.ray_address:
+            # The cluster's workers run this driver's formation_env and baselines (shipped to every node), not
+            # whatever version the nodes have installed; their dependencies must be installed on each node.
+            init = {"address": args.ray_address, "runtime_env": {"py_modules": _own_packages()}}
+        else:
+            init = {"num_cpus": max(1, args.num_env_runners) + 1, "include_dashboard": False}
+        ray.init(log_to_driver=bool(args.verbose > 1), **init)
         started = True
     algo = None
     try:
