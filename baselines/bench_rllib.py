@@ -113,7 +113,7 @@ def run_training_benchmarks(timesteps: int = BENCH_ARGS.timesteps, runners: tupl
                          "rate": _train_rate(args, os.path.join(tmp, "sb3"))})
         except ImportError:
             rows.append({"path": "sb3 (SB3FormationVecEnv)", "runners": "-", "rate": None})
-        ray.init(num_cpus=max(runners) + 1, include_dashboard=False, log_to_driver=False)
+        ray.init(address="local", num_cpus=max(runners) + 1, include_dashboard=False, log_to_driver=False)
         try:
             register_envs()
             register_env(STOCK_ENV, lambda cfg: ParallelPettingZooEnv(parallel_env(**cfg)))

@@ -76,8 +76,8 @@ def episode_callback_class(torch_threads: int = 1):
             _set_torch_threads(torch_threads)  # (2 cores: one thread per runner is 8x faster than torch's default)
 
         def on_episode_end(self, *, episode, prev_episode_chunks=None, metrics_logger=None, **kwargs):
-            # (RLlib's own episode_len_mean counted some cut episodes twice, 102 steps at max_cycles=100: the
-            # lengths and returns here are the whole episodes', from the final chunk and the earlier ones.)
+            # (RLlib's own episode_len_mean read 102 at max_cycles=100, above the horizon: the lengths and
+            # returns here are the whole episodes', from the final chunk and the earlier ones.)
             infos = episode.get_infos(-1)
             agents = 1
             if not isinstance(infos, dict) or "episode_metrics" not in infos:  # a MultiAgentEpisode: {agent: info}
@@ -242,7 +242,8 @@ def train_rllib(args: TrainArgs) -> Path:
             # whatever version the nodes have installed; their dependencies must be installed on each node.
             init = {"address": args.ray_address, "runtime_env": {"py_modules": _own_packages()}}
         else:
-            init = {"num_cpus": max(1, args.num_env_runners) + 1, "include_dashboard": False}
+            # (address="local": a new Ray of our own, never a cluster some `ray start` left on this machine)
+            init = {"address": "local", "num_cpus": max(1, args.num_env_runners) + 1, "include_dashboard": False}
         ray.init(log_to_driver=bool(args.verbose > 1), **init)
         started = True
     algo = None

@@ -34,9 +34,11 @@ pytestmark = pytest.mark.rllib
 # Short episodes that end all three ways over a few hundred steps (truncated, converged, diverged).
 KW = dict(formation="square", init="perturbed", init_noise=0.5, local_frames=True, max_cycles=30,
           terminate_on_convergence=True, convergence_tol=0.05, dt=0.08)
-#: For "lengths as configured": the formation's own start, random triggers, no convergence stop: every
-#: episode runs exactly max_cycles steps.
-FIXED = dict(formation="double_tetrahedron", init="formation", observation="invariant", max_cycles=16)
+#: For "lengths as configured": the formation's own start, no convergence stop and a divergence bound out of
+#: reach (the paper's start under an untrained policy's stale inputs diverged in 13 steps at the default bound):
+#: every episode runs exactly max_cycles steps.
+FIXED = dict(formation="double_tetrahedron", init="formation", observation="invariant", max_cycles=16,
+             divergence_bound=1e6)
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +46,7 @@ def local_ray():
     import torch
 
     torch.set_num_threads(1)
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     register_envs()
     yield
     ray.shutdown()
