@@ -43,8 +43,6 @@ overlap between runners ``s`` and ``s + 1``).
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
-
 import numpy as np
 
 __all__ = ["FormationSlotVectorEnv", "FormationMultiAgentEnv", "make_slot_vector_env", "make_multi_agent_env",
@@ -53,9 +51,6 @@ __all__ = ["FormationSlotVectorEnv", "FormationMultiAgentEnv", "make_slot_vector
 #: Names the two adapters are registered under (``ray.tune.register_env``) by :func:`register_envs`.
 SLOTS_ENV = "formation_env_slots"
 MULTI_AGENT_ENV = "formation_env_multi_agent"
-
-#: ``env_config`` keys that are not environment arguments.
-_SLOT_KEYS = ("copies", "num_envs", "parts", "features")
 
 
 def slot_seeds(seed: int, copies_total: int) -> range:
@@ -131,11 +126,9 @@ def _make_slot_class():
             self.observation_space = gym.vector.utils.batch_space(box, self.num_envs)
             self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
             self.render_mode = "rgb_array"
-            ones = [np.ones(p.num_envs * p.n_agents, dtype=int) for p in self.parts]
             self._copy = np.concatenate([np.repeat(np.arange(p.num_envs), p.n_agents) + k * self.copies
                                          for k, p in enumerate(self.parts)])
             self._agent = np.concatenate([np.tile(np.arange(p.n_agents), p.num_envs) for p in self.parts])
-            self._ones = ones
 
         def _obs(self, rows: list[np.ndarray]) -> np.ndarray:
             obs = np.concatenate([r.reshape(-1, r.shape[-1]) for r in rows])

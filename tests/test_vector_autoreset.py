@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from formation_env.vector import AUTORESET_MODES, FormationVecEnv
+from formation_env.vector import FormationVecEnv
 
 # Short episodes that end all three ways: truncated, converged (terminated) and, with a big dt, diverged.
 KW = dict(formation="square", init="perturbed", init_noise=0.4, local_frames=True, max_cycles=40,
