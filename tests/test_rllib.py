@@ -292,3 +292,45 @@ def test_slot_env_selects_features_and_spans_formations():
     ref, _ = full.reset(seed=4)
     np.testing.assert_array_equal(obs, ref[:, cols])
     assert list(info["copy"]) == [0] * 5 + [1] * 5 + [2] * 6 + [3] * 6  # copies numbered over all parts
+
+
+def test_one_ppo_iteration_with_one_module_per_agent(local_ray):
+    """The MultiAgentEnv's ordered agents map to their own policies (the stock wrapper's set order would not
+    name the same agent the same way from one PYTHONHASHSEED to the next)."""
+    from ray.rllib.algorithms.ppo import PPOConfig
+    from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
+
+    from baselines.train_rllib import episode_callback_class
+
+    agents = make_multi_agent_env(dict(FIXED)).possible_agents
+    fragment = 32
+    config = (PPOConfig().environment(MULTI_AGENT_ENV, env_config=dict(FIXED))
+              .callbacks(episode_callback_class(1))
+              .env_runners(num_env_runners=0, rollout_fragment_length=fragment)
+              .multi_agent(policies=set(agents), policy_mapping_fn=lambda agent, episode, **kw: agent)
+              .training(train_batch_size_per_learner=fragment * len(agents), minibatch_size=fragment, num_epochs=1)
+              .rl_module(model_config=DefaultModelConfig(fcnet_hiddens=[8], fcnet_activation="tanh",
+                                                         vf_share_layers=False)))
+    algo = config.build_algo()
+    try:
+        result = algo.train()
+        modules = set(algo.env_runner.module.keys())
+    finally:
+        algo.stop()
+    assert modules == set(agents)
+    trained = {m for m, v in result["learners"].items() if m in agents and v.get("num_module_steps_trained", 0) > 0}
+    assert trained == set(agents)
+    assert result["env_runners"]["formation_length_sum"] == result["env_runners"]["formation_episodes"] * 16
+
+
+def test_stock_wrapper_rough_edges_stated_in_docs_rllib_md():
+    """What docs/rllib.md says of RLlib's ParallelPettingZooEnv (if RLlib fixes it, update the docs)."""
+    from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
+
+    stock = ParallelPettingZooEnv(parallel_env(formation="double_tetrahedron", render_mode="rgb_array"))
+    assert stock.observation_spaces is None and stock.action_spaces is None
+    with pytest.raises(TypeError, match="positional argument"):
+        stock.render()
+    ours = make_multi_agent_env({"formation": "double_tetrahedron"})
+    ours.reset(seed=0)
+    assert ours.observation_spaces and ours.render() is not None
