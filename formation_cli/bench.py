@@ -5,18 +5,24 @@ from __future__ import annotations
 import json
 import sys
 
-HELP = "benchmark the environments and the simulator against mpe2, VMAS and solve_ivp (ratios in one run)"
+HELP = ("benchmark the environments and the simulator against mpe2, VMAS and solve_ivp (ratios in one run); "
+        "--section rllib: training throughput, SB3 vs RLlib's stock wrapper vs the batched adapter")
 
 #: The sections ``--section`` can pick.
-SECTIONS = ("main", "scale")
+SECTIONS = ("main", "scale", "rllib")
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--seconds", type=float, default=1.0, help="minimum time per measurement (each repeated 3x)")
     p.add_argument("--section", choices=SECTIONS, default="main",
-                   help="main: throughput against the peers; scale: formations at n = 10, 100, 1000")
+                   help="main: environment steps and the simulator against the peers (default); scale: formations "
+                        "at n = 10, 100, 1000; rllib: PPO training throughput (needs the rllib extra)")
+    p.add_argument("--seconds", type=float, default=1.0, help="main: minimum time per measurement (each repeated 3x)")
     p.add_argument("--sizes", default=None,
-                   help="comma-separated formation sizes for --section scale (default 10,100,1000)")
+                   help="scale: comma-separated formation sizes (default 10,100,1000)")
+    p.add_argument("--timesteps", type=int, default=None,
+                   help="rllib: agent-steps of training per row (default: baselines.bench_rllib.BENCH_ARGS)")
+    p.add_argument("--runners", type=int, nargs="+", default=None,
+                   help="rllib: env-runner counts to measure (default: 0 2)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -35,6 +41,13 @@ def _sizes(text: str | None) -> tuple[int, ...]:
 
 
 def run(args) -> int:
+    stray = [flag for flag, value, section in (("--sizes", args.sizes, "scale"), ("--timesteps", args.timesteps, "rllib"),
+                                               ("--runners", args.runners, "rllib"))
+             if value is not None and args.section != section]
+    if stray:
+        raise ValueError(f"{stray[0]} does not apply to --section {args.section}")
+    if args.section == "rllib":
+        return _run_rllib(args)
     from formation_env.bench import format_report, format_scale, run_benchmarks, run_scale
 
     if not args.seconds > 0:
@@ -44,8 +57,27 @@ def run(args) -> int:
         res = run_scale(_sizes(args.sizes), progress=say)
         print(json.dumps(res, indent=2) if args.json else format_scale(res))
         return 0
-    if args.sizes is not None:
-        raise ValueError("--sizes applies only to --section scale")
     res = run_benchmarks(args.seconds, progress=say)
     print(json.dumps(res, indent=2) if args.json else format_report(res))
+    return 0
+
+
+def _run_rllib(args) -> int:
+    try:
+        import ray.rllib  # noqa: F401
+    except ImportError:
+        raise ValueError("--section rllib needs Ray RLlib: pip install -e '.[rllib,train]' in its own virtual "
+                         "environment (RLlib pins gymnasium)") from None
+    from baselines.bench_rllib import BENCH_ARGS, format_training_report, run_training_benchmarks
+
+    timesteps = BENCH_ARGS.timesteps if args.timesteps is None else args.timesteps
+    if isinstance(timesteps, bool) or timesteps <= 0:
+        raise ValueError(f"--timesteps must be a positive integer, got {timesteps}")
+    runners = (0, 2) if args.runners is None else tuple(args.runners)
+    bad = [r for r in runners if r < 0]
+    if bad:
+        raise ValueError(f"--runners must be non-negative integers, got {bad[0]}")
+    res = run_training_benchmarks(timesteps, runners,
+                                  progress=lambda msg: print(msg, file=sys.stderr, flush=True))
+    print(json.dumps(res, indent=2) if args.json else format_training_report(res))
     return 0

@@ -79,4 +79,6 @@ def test_bench_cli_scale_refuses_bad_sizes(capsys):
     assert main(["bench", "--section", "scale", "--sizes", "ten"]) != 0
     assert "--sizes must be comma-separated integers, got 'ten'" in capsys.readouterr().err
     assert main(["bench", "--sizes", "10"]) != 0
-    assert "--sizes applies only to --section scale" in capsys.readouterr().err
+    assert "--sizes does not apply to --section main" in capsys.readouterr().err
+    assert main(["bench", "--section", "scale", "--runners", "2"]) != 0
+    assert "--runners does not apply to --section scale" in capsys.readouterr().err
