@@ -35,16 +35,32 @@ def main(argv: list[str] | None = None) -> int:
         modules[name] = mod
         mod.add_arguments(sub.add_parser(name, help=mod.HELP, description=mod.HELP))
     args = parser.parse_args(argv)
+    from .common import remove_created_dirs
+
     try:
         return modules[args.command].run(args)
     except (ValueError, TypeError) as exc:  # (json.JSONDecodeError is a ValueError)
+        remove_created_dirs()
+        if _is_numeric_failure(exc):
+            raise  # numpy's LinAlgError is a ValueError, but no user mistake: keep its traceback
         print(f"formation-env {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:
+        remove_created_dirs()
         if not _names_a_given_path(exc, args):
             raise  # a file the user did not name: a bug, keep its traceback
         print(f"formation-env {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except BaseException:
+        remove_created_dirs()
+        raise
+
+
+def _is_numeric_failure(exc: Exception) -> bool:
+    """A failure of the numerics (numpy's ``LinAlgError``), not a bad argument."""
+    import numpy as np
+
+    return isinstance(exc, np.linalg.LinAlgError)
 
 
 def _names_a_given_path(exc: OSError, args: argparse.Namespace) -> bool:

@@ -13,10 +13,35 @@ from pathlib import Path
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tiff", ".webp", ".pdf", ".svg", ".eps", ".ps")
 
 
+def seed_type(text: str) -> int:
+    """argparse ``type`` of a seed: a non-negative integer (argparse names the flag in its error)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {value}")
+    return value
+
+
+#: Folders that output checks created in this process: removed again (when still empty) if the command fails.
+CREATED_DIRS: list[Path] = []
+
+
+def remove_created_dirs() -> None:
+    """Remove the folders :func:`check_output_dir` / :func:`check_output_file` made, deepest first, if empty."""
+    while CREATED_DIRS:
+        folder = CREATED_DIRS.pop()
+        try:
+            folder.rmdir()
+        except OSError:  # not empty (the command wrote into it) or already gone
+            pass
+
+
 def add_formation_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--formation", default="double_tetrahedron", help="library name or a formation JSON file")
     parser.add_argument("--n", type=int, default=None, help="number of agents (random_2d / random_3d only)")
-    parser.add_argument("--formation-seed", type=int, default=None,
+    parser.add_argument("--formation-seed", type=seed_type, default=None,
                         help="seed of a random formation (random_2d / random_3d only; default 0)")
 
 
@@ -53,8 +78,14 @@ def _probe_directory(directory: Path, flag: str, path) -> None:
     """Create ``directory`` (as the command would) and check that a file can be written in it."""
     if directory.exists() and not directory.is_dir():
         raise ValueError(f"{flag} {str(path)!r}: {str(directory)!r} is a file, not a directory")
+    missing = []
+    parent = directory
+    while not parent.exists() and parent != parent.parent:
+        missing.append(parent)
+        parent = parent.parent
     try:
         directory.mkdir(parents=True, exist_ok=True)
+        CREATED_DIRS.extend(reversed(missing))
         with tempfile.TemporaryFile(dir=directory):
             pass
     except OSError as exc:

@@ -19,7 +19,16 @@ def run(args) -> int:
 
     from .common import check_positive
 
+    from formation_env.config import MAX_CYCLES
+
     check_positive(dt=args.dt, horizon=args.horizon)
+    for dt in args.dt:
+        steps = args.horizon / dt
+        if steps < 1:
+            raise ValueError(f"--dt {dt} is longer than --horizon {args.horizon}: not one step to take")
+        if steps > MAX_CYCLES:
+            raise ValueError(f"--dt {dt:g} over --horizon {args.horizon:g} is {steps:.3g} steps, more than the "
+                             f"environment's MAX_CYCLES = {MAX_CYCLES:.0e}")
     rows = compare_sampled(args.trigger, args.dt, horizon=args.horizon)
     print(json.dumps(rows) if args.json else sampled_markdown(rows, args.trigger, args.horizon))
     return 0

@@ -8,6 +8,8 @@ import json
 import sys
 from pathlib import Path
 
+from .common import seed_type
+
 HELP = "compare trigger policies (learned and hand-designed) on events to convergence and convergence time"
 
 #: Sweeps drawn on the Pareto plot (``--plot``): the paper's gamma (a = 0.6), the threshold c, the period.
@@ -30,7 +32,7 @@ def add_arguments(p) -> None:
     p.add_argument("--init", choices=["formation", "perturbed"], default="perturbed")
     p.add_argument("--init-noise", type=float, default=0.3, help="perturbation, fraction of the mean desired distance")
     p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--seed", type=int, default=EVAL_SEED, help="first evaluation seed (disjoint from training)")
+    p.add_argument("--seed", type=seed_type, default=EVAL_SEED, help="first evaluation seed (disjoint from training)")
     p.add_argument("--dt", type=float, default=0.01)
     p.add_argument("--max-cycles", type=int, default=None,
                    help="horizon in steps (default: 48 units of dimensionless time t * mean(d_k^2), 12 s on the "

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import json
 
+from .common import seed_type
+
 HELP = "write PNG counterparts of the paper's Figs. 2-7 and claims.md / claims.json on its scenario"
 
 
 def add_arguments(p) -> None:
     p.add_argument("--out", default="paper_figures", help="output directory")
     p.add_argument("--horizon", type=float, default=3.0, help="simulated time (s)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the invariance check's rotation")
+    p.add_argument("--seed", type=seed_type, default=0, help="seed of the invariance check's rotation")
 
 
 def run(args) -> int:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import numpy as np
 
-from .common import IMAGE_SUFFIXES, add_formation_arguments, check_output_file, load_formation
+from .common import IMAGE_SUFFIXES, add_formation_arguments, check_output_file, load_formation, seed_type
 
 HELP = "run a policy-free demo rollout, print its metrics, write a PNG"
 
@@ -21,7 +21,7 @@ def add_arguments(p) -> None:
     p.add_argument("--init", default=None, help="'formation'/'paper' or 'perturbed' (default: the formation's own)")
     p.add_argument("--noise", type=float, default=0.3, help="perturbation scale (fraction of mean distance)")
     p.add_argument("--local-frames", action="store_true", help="each agent observes in a random frame")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_type, default=0)
     p.add_argument("--out", default="rollout.png",
                    help=f"image to write, first and last frame side by side ({', '.join(IMAGE_SUFFIXES)})")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")

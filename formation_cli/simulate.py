@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 
-from .common import add_formation_arguments, load_formation
+from .common import add_formation_arguments, load_formation, seed_type
 
 HELP = "simulate the event-triggered formation exactly (no time grid) and print DESIGN.md's metrics"
 
@@ -25,7 +25,7 @@ def add_arguments(p) -> None:
     p.add_argument("--init", choices=["formation", "perturbed"], default=None,
                    help="start: the formation's initial_positions (default when it has them) or a perturbed target")
     p.add_argument("--noise", type=float, default=0.3, help="perturbation scale, fraction of the mean distance")
-    p.add_argument("--seed", type=int, default=0, help="seed of the perturbation")
+    p.add_argument("--seed", type=seed_type, default=0, help="seed of the perturbation")
     p.add_argument("--convergence-tol", type=float, default=1e-3)
     p.add_argument("--json", action="store_true", help="print one JSON object (metrics and event_times)")
 

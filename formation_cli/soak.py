@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
-from .common import add_formation_arguments, check_output_file, load_formation
+from .common import add_formation_arguments, check_output_file, load_formation, seed_type
 
 HELP = ("drive FormationVecEnv with random triggers, auto-reset, perturbed starts and local frames for --seconds; "
         "report agent-steps, episodes, divergences, non-finite values and resident memory")
@@ -16,7 +16,7 @@ def add_arguments(p) -> None:
     p.add_argument("--num-envs", type=int, default=64, help="copies stepped together")
     p.add_argument("--observation", choices=["raw", "invariant"], default="raw")
     p.add_argument("--init-noise", type=float, default=0.3, help="perturbation, fraction of the mean desired distance")
-    p.add_argument("--seed", type=int, default=0, help="seed of the starts and of the random triggers")
+    p.add_argument("--seed", type=seed_type, default=0, help="seed of the starts and of the random triggers")
     p.add_argument("--markdown", metavar="FILE", help="also write the report as a markdown table")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
 

@@ -47,6 +47,7 @@ class FormationGymEnv(EngineView, gym.Env):
         self.action_space = spaces.MultiBinary(n)
         self._renderer = FormationRenderer(self.formation, self.render_mode) if self.render_mode else None
         self._last_fired = np.ones(n, dtype=bool)
+        self._finished = False  # the episode ended: step() refuses until reset(), like the parallel env
 
     def _info(self) -> dict:
         per_agent = self._engine.agent_info(0)
@@ -59,11 +60,14 @@ class FormationGymEnv(EngineView, gym.Env):
         if seed is not None:
             self._engine.seed(0, seed)
         self._engine.reset([0])
+        self._finished = False
         self._last_fired[:] = True
         self._trail_restart()
         return self._engine.observe()[0].copy(), self._info()
 
     def step(self, action):
+        if self._finished:
+            raise RuntimeError("step() called on a finished episode (terminated or truncated); call reset() first")
         a = np.asarray(action)
         n = self.formation.n
         if a.shape != (n,) or a.dtype.kind not in "biu":
@@ -75,6 +79,7 @@ class FormationGymEnv(EngineView, gym.Env):
         info = self._info()
         if terminated[0] or truncated[0]:
             info["episode_metrics"] = self._engine.metrics(0)
+            self._finished = True
         self._trail_record()
         if self.render_mode == "human":
             self.render()

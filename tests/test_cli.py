@@ -112,6 +112,10 @@ def _mistakes(tmp):
         (["rollout", "--dt", "nan", "--out", png], "dt must be positive and finite, got nan"),
         (["train", "--out", f + "/run", "--timesteps", "10"], "is not writable"),
         (["train", "--dt", "0", "--out", str(tmp / "run")], "dt must be positive"),
+        (["compare-sampled", "--dt", "1e-300"], "is 3e+300 steps, more than the environment's MAX_CYCLES"),
+        (["compare-sampled", "--dt", "10", "--horizon", "1"], "--dt 10.0 is longer than --horizon 1.0"),
+        (["rollout", "--formation", "bogus", "--out", str(tmp / "new" / "deeper" / "r.png")], "bogus"),
+        (["evaluate", "--formation", "bogus", "--json", str(tmp / "e_new" / "e.json")], "bogus"),
     ]
 
 
@@ -122,6 +126,32 @@ def test_user_mistakes_are_one_line_errors_before_any_work(tmp_path, capsys):
         assert err.startswith(f"formation-env {argv[0]}: error: ") and excerpt in err, (argv, err)
         assert "Traceback" not in err and err.count("\n") == 1, (argv, err)
     assert not (tmp_path / "r.png").exists() and not (tmp_path / "run").exists()  # no work, no output
+    # Folders an output check created are removed again when the command then fails.
+    assert not (tmp_path / "new").exists() and not (tmp_path / "e_new").exists() and not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("command", ["rollout", "simulate", "reproduce", "evaluate", "soak"])
+@pytest.mark.parametrize("value", ["-3", "x", "1.5"])
+def test_a_bad_seed_flag_is_named(command, value, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main([command, "--seed", value])
+    assert exit_.value.code == 2
+    assert f"argument --seed: must be a non-negative integer, got {value!r}" in capsys.readouterr().err.replace(
+        "got -3", "got '-3'")
+
+
+def test_a_numerical_failure_keeps_its_traceback(monkeypatch):
+    """numpy's LinAlgError is a ValueError, but a bug or a numerical failure, not a user mistake."""
+    import numpy as np
+
+    import formation_cli.simulate as sim
+
+    def broken(args):
+        np.linalg.inv(np.zeros((2, 2)))
+
+    monkeypatch.setattr(sim, "run", broken)
+    with pytest.raises(np.linalg.LinAlgError):
+        main(["simulate"])
 
 
 def test_an_oserror_about_a_file_the_user_did_not_name_keeps_its_traceback(monkeypatch, tmp_path):

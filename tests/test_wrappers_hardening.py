@@ -286,3 +286,19 @@ def test_good_seeds_are_accepted():
     for seed in (0, np.int64(3), 2**40):
         parallel_env(**KW).reset(seed=seed)
     FormationVecEnv(2, **KW).reset(seed=[np.int32(1), None])
+
+
+@pytest.mark.parametrize("make", [lambda: FormationGymEnv(**KW, max_cycles=3),
+                                  lambda: gymnasium.make("formation_env/Formation-v0", **KW, max_cycles=3)],
+                         ids=["FormationGymEnv", "gymnasium.make"])
+def test_gym_step_after_the_episode_ended_raises(make):
+    """Like the parallel env: a finished episode is not integrated on (it went on with truncated=True)."""
+    env = make()
+    env.reset(seed=0)
+    for _ in range(3):
+        *_, terminated, truncated, _ = env.step(np.ones(env.action_space.shape, dtype=np.int8))
+    assert terminated or truncated
+    with pytest.raises(RuntimeError, match="finished episode"):
+        env.step(np.ones(env.action_space.shape, dtype=np.int8))
+    env.reset(seed=0)
+    env.step(np.ones(env.action_space.shape, dtype=np.int8))  # a reset makes it usable again
