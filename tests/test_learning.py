@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from baselines import (
@@ -92,7 +92,13 @@ def test_new_local_policies_read_only_their_own_row(seed, agent, which, random_p
               "learned": LearnedPolicy(random_policy_dir)}[which]
     env = parallel_env(local_frames=True, init="perturbed")
     policy.bind(env)
-    obs = _obs_after(env, 7, seed)
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    for _ in range(7):
+        obs, *_ = env.step({a: int(rng.random() < 0.5) for a in env.agents})
+        # Some starts (e.g. seed 5890: max|e|/d^2 = 4.9) diverge within 7 random steps: nothing to observe.
+        assume(env.agents)
+    obs = np.stack([obs[a] for a in env.possible_agents])
     base = policy.act(obs)
     rng = np.random.default_rng(seed)
     scrambled = rng.standard_normal(obs.shape).astype(np.float32) * 5
