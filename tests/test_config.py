@@ -89,6 +89,12 @@ def test_any_accepted_config_gives_finite_rewards_and_observations(dt, bound, tr
         assert np.all(np.isfinite(o)) and np.all(np.isfinite(r)), kwargs
         assert np.all(np.abs(r) <= MAX_STEP_REWARD)
         assert np.all(np.isfinite(info.get("final_observation", 0.0)))
+        # Observations are sanitised by construction (NaN -> 0, inf -> float32 max), so check the physics too:
+        # the engine's own positions and held inputs, and the ended episodes' metrics.
+        assert np.all(np.isfinite(env._engine.positions)) and np.all(np.isfinite(env._engine.held)), kwargs
+        for m in info["episode_metrics"]:
+            if m is not None:
+                assert all(np.isfinite(v) for v in (m["control_effort"], m["centroid_drift"], m["time"])), m
 
 
 @pytest.mark.parametrize("observation", ["raw", "invariant"])
