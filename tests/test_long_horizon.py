@@ -7,10 +7,13 @@ t = 60 s). A start that the positions cannot tell from the target is at rest.
 """
 
 import functools
+import warnings
 import hashlib
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from formation_env.core import make_formation, random_rotations, simulate
 from formation_env.core.simulator import RESCALE_EXPONENT
@@ -20,13 +23,17 @@ PAPER = ("centralized", "distributed", "modified", "threshold")
 #: and past where |g|^2 used to underflow (t = 60-67 s).
 LONG = 100.0
 #: sha256 (first 16 hex digits) of times and fired up to t = 30 s of the 100 s
-#: paper runs, from the simulator before rescaling existed (commit 9c662f4,
-#: this machine's numpy/LAPACK): the fix must leave them bit for bit alone.
+#: paper runs (this machine's numpy/LAPACK). First pinned before rescaling
+#: existed (commit 9c662f4); re-pinned when the event search stopped depending
+#: on the horizon (its grid was (horizon - t) times a fixed geometric grid, so
+#: these runs' events were those of horizon=100 only: 2013 / 1287 events for
+#: distributed / modified then). That rescaling leaves them alone is checked
+#: without a pin by test_rescaling_changes_nothing_before_it.
 BEFORE = {
-    "centralized": (589, "e96e90df1dafbc25"),
-    "distributed": (2013, "5c975571a3e2a2fc"),
-    "modified": (1287, "5cbe6d8dbb37207d"),
-    "threshold": (2178, "8dd3a9fbfcd11567"),
+    "centralized": (589, "f02200117ced9d50"),
+    "distributed": (1993, "a3e0f80a6019c11e"),
+    "modified": (1297, "39877489f9696cd4"),
+    "threshold": (2178, "e5528a0e5f4dbd35"),
 }
 
 
@@ -58,6 +65,17 @@ def test_results_before_the_underflow_are_unchanged_bit_for_bit(trigger):
     k = int(np.searchsorted(r.times, 30.0, side="right"))
     digest = hashlib.sha256(r.times[:k].tobytes() + r.fired[:k].tobytes()).hexdigest()[:16]
     assert (k, digest) == BEFORE[trigger]
+
+
+@pytest.mark.parametrize("trigger", PAPER)
+def test_rescaling_changes_nothing_before_it(trigger):
+    """A 30 s run never rescales (the first rescale is after ~45 s); the 100 s run's events up to
+    30 s are the same bits (the event search does not depend on the horizon)."""
+    short, long = simulate("double_tetrahedron", trigger, 30.0), _paper_run(trigger)
+    k = len(short.times)
+    np.testing.assert_array_equal(long.times[:k], short.times)
+    np.testing.assert_array_equal(long.fired[:k], short.fired)
+    assert long.times[k] > 30.0
 
 
 @pytest.mark.parametrize("trigger", ["centralized", "distributed"])
@@ -130,3 +148,82 @@ def test_an_agent_at_its_own_equilibrium_beside_moving_neighbours_is_true_zeno(t
     assert r.status == status
     if status == "zeno":
         assert r.message.startswith("agent 3 fired twice") and "gradient was exactly zero" in r.message
+
+
+# ------------------------------------------- any horizon, any size (review of issue 8, section 2)
+ALL = PAPER + ("periodic",)
+
+
+@pytest.mark.parametrize("horizon", [1e30, 1e100, 1e300])
+@pytest.mark.parametrize("trigger", ALL)
+def test_a_huge_horizon_is_an_event_budget_never_a_false_divergence(trigger, horizon):
+    """The search grid was (horizon - t) * a geometric grid, raised to powers up to 6: past ~1e50 it
+    overflowed, no event was found, and the segment was integrated to the horizon ("diverged" at
+    t = 0 with an infinite error for 1e100; after 280 events for 1e30)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no overflow on the way
+        r = simulate("double_tetrahedron", trigger, horizon, max_events=2_000)
+    assert r.status == "event_budget", r.message
+    assert sum(r.metrics["events_per_agent"]) > 2_000 - r.formation.n
+    assert np.isfinite(r.metrics["final_error_norm"]) and r.metrics["final_error_norm"] < 1e-3
+    assert f"of horizon {horizon:g}" in r.message
+
+
+@functools.lru_cache(maxsize=None)
+def _run(trigger, horizon):
+    return simulate("double_tetrahedron", trigger, horizon)
+
+
+@settings(max_examples=6, deadline=None)
+@given(trigger=st.sampled_from(ALL), horizon=st.floats(0.2, 1.5))
+def test_events_up_to_t_do_not_depend_on_the_horizon(trigger, horizon):
+    """Bit for bit: the search windows are the formation's time scale, not the time left (modified,
+    horizon 10 vs 100: 465 vs 448 events in [0, 10], first apart by 1e-9 s at t = 2.32)."""
+    short, long = _run(trigger, horizon), _run(trigger, 10 * horizon)
+    k = len(short.times)
+    np.testing.assert_array_equal(long.times[:k], short.times)
+    np.testing.assert_array_equal(long.fired[:k], short.fired)
+    assert k == len(long.times) or long.times[k] > horizon
+    np.testing.assert_array_equal(long.positions_at(short.end_time), short.final_positions)
+
+
+@pytest.mark.parametrize("trigger", ["modified", "distributed"])
+def test_the_reviewers_example_horizon_10_against_100(trigger):
+    short, long = _run(trigger, 10.0), _run(trigger, 100.0)
+    assert len(short.times) == int(np.sum(long.times <= 10.0))
+    np.testing.assert_array_equal(long.times[: len(short.times)], short.times)
+
+
+def _resized(f, s):
+    from formation_env.core import Formation
+
+    return Formation(dim=f.dim, name=f"{f.name}_x{s:g}", edges=f.edges, distances=f.distances * s,
+                     target_positions=f.target_positions * s, initial_positions=f.initial_positions * s)
+
+
+#: How the paper's triggers' parameters scale with lengths x s (time runs 1 / s^2 faster):
+#: |g|^2 ~ length^6, so the decay term's v ~ s^6 and theta ~ s^2; a period ~ 1 / s^2.
+def _scaled_params(trigger, s):
+    return {"modified": {"v": s**6, "theta": 10.0 * s**2}, "periodic": {"period": 0.01 / s**2}}.get(trigger, {})
+
+
+@settings(max_examples=12, deadline=None)
+@given(trigger=st.sampled_from(ALL), exponent=st.floats(-6, 6))
+def test_a_formation_of_any_size_runs_the_same_events_faster(trigger, exponent):
+    """Lengths x s: the same events at times / s^2 (the Zeno floor was 1e-9 s absolute, so the
+    paper's formation x 1e4 stopped with a false "zeno" at t = 3e-11 s)."""
+    s = 10.0**exponent
+    base = simulate("double_tetrahedron", trigger, 1.0, **_scaled_params(trigger, 1.0))
+    big = simulate(_resized(base.formation, s), trigger, 1.0 / s**2, **_scaled_params(trigger, s))
+    assert big.status == base.status == "ok", big.message
+    assert big.metrics["events_per_agent"] == base.metrics["events_per_agent"]
+    np.testing.assert_allclose(big.times * s**2, base.times, rtol=1e-6, atol=1e-12)
+
+
+@pytest.mark.parametrize("scale", [1e4, 1e6, 1e-6])
+def test_the_zeno_floor_is_relative_to_the_formations_time_scale(scale):
+    r = simulate(_resized(make_formation("double_tetrahedron"), scale), "distributed", 3.0 / scale**2)
+    assert r.status == "ok", r.message
+    r = simulate(_resized(make_formation("double_tetrahedron"), scale), "distributed", 3.0 / scale**2,
+                 min_inter_event_time=1.0 / scale**2)  # an explicit floor stays in seconds
+    assert r.status == "zeno" and f"floor {1.0 / scale**2:g} s" in r.message

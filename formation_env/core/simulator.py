@@ -56,9 +56,26 @@ for _i in range(4):
         _CONV44[_i * 4 + _j, _i + _j] = 1.0
 
 
-#: Extra break points, geometric in (0, 1] times the time left: they only
+#: Extra break points, geometric in (0, 1] times the search window: they only
 #: narrow the monotone pieces, so Newton starts within a factor ~1.8 of the root.
 _GRID = np.geomspace(1e-12, 1.0, 48)
+#: The next event is searched for in windows of the formation's own time scale,
+#: never of the time left to the horizon, so the events up to any T are the same
+#: for every horizon >= T (and no polynomial is evaluated at a huge s). The first
+#: window is this many time units (1 / Formation.time_unit, 0.25 s on the paper's
+#: scenario: its events come every few hundredths of a second and start far
+#: slower only from far-off starts); each next one is WINDOW_GROWTH times longer.
+WINDOW_UNITS = 4.0
+WINDOW_GROWTH = 16.0
+#: The longest window, in time units (2^64, ~5e18 s on the paper's scenario):
+#: f's coefficients scale as d^6 time_unit^j, so on it |F(s)| stays below
+#: d^6 2^384, far from overflow. A stretch this long without any event is split
+#: there (no event recorded) and counts one against ``max_events``.
+MAX_WINDOW_UNITS = 2.0**64
+#: Default Zeno floor, in time units (t * time_unit): 1e-9 s on the paper's
+#: scenario (time_unit = 4 / s) as before, and the same floor relative to the
+#: dynamics for a formation of any size.
+ZENO_FLOOR_UNITS = 4e-9
 #: The event polynomial of a row that cannot fire: negative everywhere.
 _NEVER = np.array([-1.0, 0, 0, 0, 0, 0, 0])
 
@@ -256,8 +273,32 @@ class _EventSearch:
         comp[:, :, -1] = -c[:, :-1] / lead
         return np.linalg.eigvals(comp).real * upper
 
-    def next_event(self, F: np.ndarray, t0: float, upper: float, log_gain: float = 0.0, idle=None):
-        """``(s, rows that fire)`` of the next event, or ``(upper, None)`` if none by the horizon.
+    def next_event(self, F: np.ndarray, t0: float, upper: float, first_window: float, max_window: float,
+                   log_gain: float = 0.0, idle=None):
+        """``(s, rows that fire)`` of the next event, ``(upper, None)`` if none by ``upper`` (the
+        horizon), or ``(max_window, None)`` if none within ``max_window < upper``.
+
+        The windows searched are ``first_window * WINDOW_GROWTH**j`` (capped at
+        ``max_window``), whatever ``upper`` is: a window is extended only while
+        it held no event and ends before ``upper``, and an event found past
+        ``upper`` is reported as none. So the events before a horizon do not
+        depend on how far off it is, and ``s`` stays of the dynamics' size.
+        """
+        if idle is not None and idle.all():
+            return upper, None  # nobody can fire while nobody fires: no event ever
+        window = min(first_window, max_window)
+        while True:
+            s, fire = self._in_window(F, t0, window, log_gain, idle)
+            if fire is not None:
+                return (s, fire) if s <= upper else (upper, None)
+            if window >= upper:
+                return upper, None
+            if window >= max_window:
+                return max_window, None
+            window = min(window * WINDOW_GROWTH, max_window)
+
+    def _in_window(self, F: np.ndarray, t0: float, upper: float, log_gain: float = 0.0, idle=None):
+        """``(s, rows that fire)`` of the first event in ``(0, upper]``, or ``(upper, None)``.
 
         ``log_gain`` multiplies the decay term by ``exp(log_gain)`` (``F``
         given times ``4^k`` in :func:`simulate`'s scaled units: ``2 k ln 2``).
@@ -266,7 +307,7 @@ class _EventSearch:
 
         1. The geometric grid alone, all rows in one product, gives ``T``: the
            first grid point where any row has ``f >= 0`` (the next event is at
-           or before it), or the horizon.
+           or before it), or the window's end.
         2. A row is certainly negative on ``[0, T]`` when
            ``F_0 + sum_k max(F_k, 0) T^k < 0`` (the decay term only lowers f):
            it cannot fire next and needs no roots.
@@ -389,7 +430,7 @@ def simulate(
     p0=None,
     *,
     convergence_tol: float = 1e-3,
-    min_inter_event_time: float = 1e-9,
+    min_inter_event_time: float | None = None,
     max_events: int = DEFAULT_MAX_EVENTS,
     on_zeno: str = "flag",
     divergence_bound: float = 1e3,
@@ -407,7 +448,10 @@ def simulate(
             ``initial_positions``.
         convergence_tol: converged when ``max_k |e_k| / d_k^2 <= tol``.
         min_inter_event_time: Zeno floor (s): two events of one agent closer
-            than this stop the run.
+            than this stop the run. Default ``ZENO_FLOOR_UNITS / time_unit``
+            (``time_unit = mean d_k^2``, :attr:`Formation.time_unit`): 1e-9 s on
+            the paper's scenario, and relative to the dynamics' speed for any
+            size (a formation 1e4 times larger runs 1e8 times faster).
         max_events: budget on the total number of agent events (an int, at
             least ``n``: the update at t = 0 is n events). It bounds time and
             memory: every event instant stores about ``(2 n d + n + m) * 8``
@@ -464,6 +508,8 @@ def simulate(
     if not finite or horizon <= 0:
         raise ValueError(f"horizon must be positive and finite, got {shown}")
     convergence_tol = check_real("convergence_tol", convergence_tol, low=0.0)
+    if min_inter_event_time is None:
+        min_inter_event_time = ZENO_FLOOR_UNITS / f.time_unit
     min_inter_event_time = check_real("min_inter_event_time", min_inter_event_time, low=0.0, inclusive=True)
     divergence_bound = check_real("divergence_bound", divergence_bound, low=0.0, allow_inf=True)
     if not divergence_bound > convergence_tol:
@@ -498,6 +544,9 @@ def simulate(
 
     periods_done = 0
     search = _EventSearch(rule, n) if isinstance(rule, EventRule) else None
+    # The event search's windows, in the formation's time scale (not the horizon's).
+    first_window, max_window = WINDOW_UNITS / f.time_unit, MAX_WINDOW_UNITS / f.time_unit
+    quiet = False  # the last segment ended without an event: a split after max_window
     while t < horizon:
         worst_now = float(np.max(np.abs(e) / d_sq)) if len(e) else 0.0
         if 0.0 < worst_now < _RESCALE_BELOW:
@@ -521,10 +570,12 @@ def simulate(
             idle = ~dd.any(axis=1)  # staleness identically zero: an update would change nothing
             if rule.team:
                 idle = np.array([idle.all()])
-            s_star, fire = search.next_event(rule.combine(dd, gg, axis=-2), t, upper, log_gain, idle)
+            s_star, fire = search.next_event(rule.combine(dd, gg, axis=-2), t, upper, first_window,
+                                             max_window, log_gain, idle)
             if fire is not None and rule.team:
                 fire = np.ones(n, bool)
-        if fire is None:
+        quiet = fire is None and s_star < upper  # no event for max_window: split the segment there
+        if fire is None and not quiet:
             s_star = upper
         # convergence inside this segment (exact: e is quadratic in s)
         if conv_time is None:
@@ -537,10 +588,22 @@ def simulate(
             status, message = "diverged", (f"max |e_k|/d_k^2 = {worst:.3g} passed divergence_bound="
                                            f"{divergence_bound:g} by t = {t:.6g}")
             break
-        if fire is None:
+        if fire is None and not quiet:
             t = horizon
             break
         t = t + s_star
+        if quiet:
+            # Nobody fires for max_window: carry the state on from here (not an event
+            # instant, nothing recorded) at the cost of one event of the budget.
+            if n_events + 1 > max_events:
+                status, message = "event_budget", (
+                    f"event budget of max_events={max_events} spent: no agent fires within "
+                    f"{MAX_WINDOW_UNITS:g} time units (t = {t:.12g} of horizon {horizon:g}); raise "
+                    f"max_events to go on")
+                break
+            n_events += 1
+            fresh = np.zeros(n, bool)
+            continue
         g_now = gradient_from_edge_errors(edge_vectors(p, graph), e, graph)
         if isinstance(rule, EventRule) and not rule.team:
             # Agents at their threshold at this instant fire too (a relative test),
