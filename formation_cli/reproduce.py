@@ -5,6 +5,10 @@ from __future__ import annotations
 import json
 
 HELP = "write PNG counterparts of the paper's Figs. 2-7 and claims.md / claims.json on its scenario"
+#: The longest --horizon (s) whose exact runs all reach it within simulate()'s default event budget
+#: (measured: the centralized run, the first to run out, stops at t = 1028 s; the others at
+#: 1414-2340 s). Past it the figures and claims would describe runs that stopped short.
+MAX_HORIZON = 1000.0
 
 
 def add_arguments(p) -> None:
@@ -22,8 +26,16 @@ def run(args) -> int:
     from .common import check_output_dir, check_positive
 
     check_positive(horizon=args.horizon)
+    if args.horizon > MAX_HORIZON:
+        raise ValueError(f"--horizon must be at most {MAX_HORIZON:g} s (the paper's runs fire for ever after "
+                         f"convergence and stop at the event budget past it), got {args.horizon:g}")
     out = check_output_dir(args.out, "--out")  # (before the runs, not after)
-    results = {name: simulate("double_tetrahedron", name, args.horizon) for name in PAPER_TRIGGERS}
+    results = {}
+    for name in PAPER_TRIGGERS:
+        results[name] = r = simulate("double_tetrahedron", name, args.horizon)
+        if r.status != "ok":  # figures and claims of a run that stopped short would mislead
+            raise ValueError(f"--horizon {args.horizon:g}: the exact {name} run stopped at t = {r.end_time:.6g} "
+                             f"({r.status}: {r.message}); choose a shorter --horizon")
     written = [
         plots.plot_trajectories(results["centralized"], out / "fig2_trajectories_centralized.png"),
         plots.plot_errors(results["centralized"], out / "fig3_errors_centralized.png"),

@@ -227,3 +227,50 @@ def test_the_zeno_floor_is_relative_to_the_formations_time_scale(scale):
     r = simulate(_resized(make_formation("double_tetrahedron"), scale), "distributed", 3.0 / scale**2,
                  min_inter_event_time=1.0 / scale**2)  # an explicit floor stays in seconds
     assert r.status == "zeno" and f"floor {1.0 / scale**2:g} s" in r.message
+
+
+@pytest.mark.parametrize("trigger", ["distributed", "modified"])
+def test_a_stretch_without_events_longer_than_the_longest_window_is_split_not_lost(trigger, monkeypatch):
+    """Past MAX_WINDOW_UNITS without an event the segment is carried on from there (no event
+    recorded, one event of the budget): the same events as without the cap, up to roundoff of
+    re-expanding the polynomials at the split."""
+    from formation_env.core import simulator
+
+    plain = simulate("double_tetrahedron", trigger, 1.0)
+    # 0.02 time units (5 ms on the paper's scenario): most gaps between events are longer
+    monkeypatch.setattr(simulator, "MAX_WINDOW_UNITS", 0.02)
+    split = simulate("double_tetrahedron", trigger, 1.0)
+    assert split.status == "ok", split.message
+    assert split.metrics["events_per_agent"] == plain.metrics["events_per_agent"]
+    np.testing.assert_allclose(split.times, plain.times, rtol=1e-9)
+    # the splits spend the budget that the plain run's events just fit in
+    tight = simulate("double_tetrahedron", trigger, 1.0, max_events=sum(plain.metrics["events_per_agent"]))
+    assert tight.status == "event_budget" and "max_events=" in tight.message
+
+
+def test_a_start_at_the_target_reaches_any_horizon_at_rest():
+    f = make_formation("double_tetrahedron")
+    r = simulate(f, "modified", 1e300, f.target_positions)
+    assert r.status == "ok" and r.end_time == 1e300 and len(r.times) == 1
+    np.testing.assert_array_equal(r.final_positions, f.target_positions)
+
+
+@pytest.mark.parametrize("horizon", ["1e300", "1001"])
+def test_reproduce_refuses_a_horizon_its_runs_cannot_reach(horizon, tmp_path, capsys):
+    """It printed ~20 overflow warnings and then "error: Singular matrix" for --horizon 1e300."""
+    from formation_cli import main
+    from formation_cli.reproduce import MAX_HORIZON
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert main(["reproduce", "--out", str(tmp_path / "o"), "--horizon", horizon]) == 2
+    err = capsys.readouterr().err
+    assert f"--horizon must be at most {MAX_HORIZON:g} s" in err and f"got {float(horizon):g}" in err
+    assert not (tmp_path / "o").exists()  # refused before any work
+
+
+def test_the_default_event_budget_reaches_reproduces_longest_horizon():
+    from formation_cli.reproduce import MAX_HORIZON
+
+    r = simulate("double_tetrahedron", "centralized", MAX_HORIZON)  # the first to run out of budget
+    assert r.status == "ok", r.message
