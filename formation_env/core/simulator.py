@@ -11,8 +11,12 @@ The next event is the first upward zero crossing of any ``f_i``, found exactly:
    ``F_i`` the polynomial part; so ``f_i`` changes sign at most once between
    consecutive real roots of the polynomial ``F_i' + theta F_i``
    (``F_i'`` when there is no decay term). Those roots (all eigenvalues'
-   real parts, which can only add break points) cut ``(0, horizon]`` into
-   pieces on which the sign changes at most once.
+   real parts, which can only add break points) cut the search window into
+   pieces on which the sign changes at most once. The windows are the
+   formation's time scale (``WINDOW_UNITS / time_unit``, growing by
+   ``WINDOW_GROWTH`` while empty), never the time left to the horizon: the
+   events up to any ``T`` are the same bits for every horizon ``>= T``, and no
+   polynomial is evaluated at a huge ``s``.
 2. The first piece whose right end has ``f_i >= 0`` brackets the crossing;
    safeguarded Newton (bisection whenever Newton leaves the bracket) refines
    it to a few ulps.
@@ -62,9 +66,10 @@ _GRID = np.geomspace(1e-12, 1.0, 48)
 #: The next event is searched for in windows of the formation's own time scale,
 #: never of the time left to the horizon, so the events up to any T are the same
 #: for every horizon >= T (and no polynomial is evaluated at a huge s). The first
-#: window is this many time units (1 / Formation.time_unit, 0.25 s on the paper's
-#: scenario: its events come every few hundredths of a second and start far
-#: slower only from far-off starts); each next one is WINDOW_GROWTH times longer.
+#: window is this many time units (a time unit is 1 / Formation.time_unit, 0.25 s
+#: on the paper's scenario, whose events come every few hundredths of a second);
+#: each next one, searched only while the last held no event, is WINDOW_GROWTH
+#: times longer.
 WINDOW_UNITS = 4.0
 WINDOW_GROWTH = 16.0
 #: The longest window, in time units (2^64, ~5e18 s on the paper's scenario):
