@@ -118,3 +118,10 @@ def test_no_event_where_the_update_would_change_nothing(name):
     delta[1, 0] = 1e-100  # any staleness at all, with g = 0, is an event
     expect = [True] * 4 if rule.team else [False, True, False, False]
     np.testing.assert_array_equal(rule.fires(delta, zero, 100.0), expect)
+
+
+def test_periodic_has_one_default_period():
+    """``periodic()`` and ``make_trigger("periodic")`` agree (0.05 s diverged on the paper's scenario)."""
+    from formation_env.core.events import make_trigger, periodic
+
+    assert periodic().period == make_trigger("periodic").period == 0.01

@@ -226,8 +226,8 @@ def threshold(c: float = 0.6) -> EventRule:
     return EventRule("threshold", False, c_**2, np.zeros(()), np.zeros(()), {"c": c_.tolist()})
 
 
-def periodic(period: float = 0.05) -> PeriodicRule:
-    """Every agent updates every ``period`` seconds."""
+def periodic(period: float = PAPER_PARAMETERS["periodic"]["period"]) -> PeriodicRule:
+    """Every agent updates every ``period`` seconds (default: the one ``make_trigger("periodic")`` uses)."""
     p = _param("period", period, 0.0, None)
     if p.ndim:
         raise ValueError(f"period must be a scalar, got shape {p.shape}")
@@ -239,7 +239,8 @@ _BUILDERS = {"centralized": centralized, "distributed": distributed, "modified":
 
 
 def make_trigger(name: str, **params) -> EventRule | PeriodicRule:
-    """A trigger by name, the paper's parameters filling whatever is not given."""
+    """A trigger by name, the paper's parameters filling whatever is not given (a parameter given as None
+    counts as not given: that is how the command line passes a flag left out)."""
     if isinstance(name, (EventRule, PeriodicRule)):
         return name
     if name not in _BUILDERS:
