@@ -420,14 +420,39 @@ def _triangle_strip(n: int = 10) -> Formation:
     return Formation.from_positions(pts, edges, name="triangle_strip")
 
 
-#: Smallest desired distance of a random formation, relative to the unit spacing.
+#: Smallest and largest desired distance of a random formation, relative to the
+#: unit spacing of its seed simplex: a new vertex's edges are redrawn outside
+#: this band, so no edge is negligible or dominant (the rate of the paper's
+#: local convergence scales with the shortest edges, the step size with the longest).
 _MIN_RANDOM_DISTANCE = 0.3
+_MAX_RANDOM_DISTANCE = 3.0
+#: Floor on a new vertex's local conditioning, :func:`_vertex_conditioning`: the
+#: smallest singular value of the unit directions of its edges (1 for orthogonal
+#: edges, 0 when the vertex sits on the line / plane of its anchors, where the
+#: framework loses infinitesimal rigidity), by dimension. 0.75 in 2-D is two
+#: edges 64 to 116 degrees apart. Below it the vertex is redrawn. (Measured on
+#: n = 30..300: raising the floor from 0.35 to 0.75 doubles the rigidity margin;
+#: in 3-D a floor of 0.75 leaves some vertices no place among 1,000 choices of anchors.)
+_MIN_VERTEX_CONDITIONING = {2: 0.75, 3: 0.6}
 #: Fraction of Henneberg steps that are edge splits (type II) rather than type I.
 _EDGE_SPLIT_FRACTION = 0.3
+#: Where on the split edge (a, b) a type II vertex is drawn: a + t (b - a) with t
+#: uniform in this range, plus a normal offset of this std relative to |ab|. On
+#: the line ab the split framework is infinitesimally rigid exactly when the
+#: old one is (Whiteley's proof of Henneberg II); near it, it stays as well
+#: conditioned.
+_SPLIT_POSITION = (0.3, 0.7)
+_SPLIT_OFFSET = 0.02
 #: Redraws of one new vertex (same anchors) before new anchors are picked.
 _VERTEX_REDRAWS = 20
+#: Choices of anchors for one new vertex before the growth gives up (never
+#: reached in practice: a choice succeeds with probability well above 1%).
+_ANCHOR_ATTEMPTS = 1000
 #: Whole-graph redraws if the grown realization is still not infinitesimally rigid.
 _GRAPH_ATTEMPTS = 10
+#: Largest n of a random formation: growth and validation are about linear in
+#: n up to here (n = 1,000 takes seconds), beyond it memory and time run away.
+MAX_RANDOM_AGENTS = 10_000
 
 
 def _check_seed(seed, what: str = "seed") -> int:
@@ -436,55 +461,81 @@ def _check_seed(seed, what: str = "seed") -> int:
     return int(seed)
 
 
+def _vertex_conditioning(directions: np.ndarray) -> np.ndarray:
+    """Smallest singular value of each ``(dim, dim)`` matrix of unit ``directions`` (``(..., dim, dim)``): 0 when dependent."""
+    unit = directions / np.linalg.norm(directions, axis=-1, keepdims=True)
+    return np.linalg.svd(unit, compute_uv=False)[..., -1]
+
+
 def _random_henneberg(dim: int, n: int, seed: int, name: str) -> Formation:
     """A random minimally rigid formation grown by Henneberg extensions.
 
     Starts from a simplex (triangle / tetrahedron) and repeatedly adds a vertex:
     type I joins it to ``dim`` existing vertices; type II (edge split) removes
     an edge (a, b) and joins the new vertex to a, b and ``dim - 1`` others.
-    Both keep the graph minimally rigid. Each new point is drawn near its
-    anchors, and only that point is redrawn while one of its new edges is
-    shorter than ``_MIN_RANDOM_DISTANCE`` (new anchors after
-    ``_VERTEX_REDRAWS`` tries), so the growth succeeds at any n. When no point
-    is redrawn the random draws are exactly those of the former whole-graph
-    rejection sampler, whose first attempt therefore gives the same shape.
+    Both keep the graph minimally rigid. Each new vertex is placed
+    well-conditioned: a type I vertex is drawn near its anchors, a type II
+    vertex near the segment ab (see :data:`_SPLIT_POSITION`), and it is redrawn
+    (new anchors after ``_VERTEX_REDRAWS`` tries) while one of its new edges
+    is outside ``[_MIN_RANDOM_DISTANCE, _MAX_RANDOM_DISTANCE]`` or its local
+    conditioning (:func:`_vertex_conditioning` of its edge directions; for
+    type II, of ab's direction and its edges to the others) is below
+    :data:`_MIN_VERTEX_CONDITIONING`. So the target never sits near a
+    degenerate shape, and the growth succeeds at any n up to
+    :data:`MAX_RANDOM_AGENTS`.
     """
     if not _is_int(n) or n < dim + 1:
         raise ValueError(f"{name} needs an integer n >= {dim + 1}, got n={n!r}")
+    if n > MAX_RANDOM_AGENTS:
+        raise ValueError(f"{name} needs n <= MAX_RANDOM_AGENTS = {MAX_RANDOM_AGENTS}, got n={n}")
     seed = _check_seed(seed)
     n = int(n)
     rng = np.random.default_rng(seed)
     last_error = None
     for _attempt in range(_GRAPH_ATTEMPTS):
-        if dim == 2:
-            pts = list(_regular_polygon(3))
-        else:
-            pts = list(_tetrahedron().target_positions)
+        pts = np.zeros((n, dim))
+        pts[: dim + 1] = _regular_polygon(3) if dim == 2 else _tetrahedron().target_positions
         edges = [(i, j) for i in range(dim + 1) for j in range(i + 1, dim + 1)]
-        while len(pts) < n:
-            v = len(pts)
-            split = rng.random() < _EDGE_SPLIT_FRACTION and len(pts) > dim + 1
+        v, tries = dim + 1, 0
+        while v < n:
+            tries += 1
+            if tries > _ANCHOR_ATTEMPTS:
+                raise RuntimeError(f"{name}: no well-conditioned place for vertex {v} after {_ANCHOR_ATTEMPTS} "
+                                   f"choices of anchors (n={n}, seed={seed})")
+            split = rng.random() < _EDGE_SPLIT_FRACTION
             if split:
                 k_split = int(rng.integers(len(edges)))
                 a, b = edges[k_split]
                 others = np.setdiff1d(np.arange(v), (a, b))
-                anchors = [a, b, *rng.choice(others, size=dim - 1, replace=False).tolist()]
+                extra = rng.choice(others, size=dim - 1, replace=False).tolist()
+                anchors = [a, b, *extra]
+                ab = pts[b] - pts[a]
             else:
                 anchors = rng.choice(v, size=dim, replace=False).tolist()
-            anchor_pts = np.array([pts[k] for k in anchors])
+            anchor_pts = pts[anchors]
             centre = anchor_pts.mean(axis=0)
-            for _redraw in range(_VERTEX_REDRAWS):
-                point = centre + rng.normal(scale=1.0, size=dim)
-                if np.linalg.norm(anchor_pts - point, axis=1).min() >= _MIN_RANDOM_DISTANCE:
-                    break
+            # All _VERTEX_REDRAWS candidate places at once; the first acceptable one is taken.
+            if split:
+                t = rng.uniform(*_SPLIT_POSITION, size=(_VERTEX_REDRAWS, 1))
+                points = pts[a] + t * ab + rng.normal(scale=_SPLIT_OFFSET * np.linalg.norm(ab), size=(_VERTEX_REDRAWS, dim))
+                directions = np.concatenate([np.broadcast_to(ab, (_VERTEX_REDRAWS, 1, dim)),
+                                             points[:, None] - pts[extra][None]], axis=1)
             else:
-                continue  # this vertex's anchors leave no room: pick new ones
+                points = centre + rng.normal(scale=1.0, size=(_VERTEX_REDRAWS, dim))
+                directions = points[:, None] - anchor_pts[None]
+            lengths = np.linalg.norm(points[:, None] - anchor_pts[None], axis=-1)
+            good = ((lengths.min(axis=1) >= _MIN_RANDOM_DISTANCE) & (lengths.max(axis=1) <= _MAX_RANDOM_DISTANCE)
+                    & (_vertex_conditioning(directions) >= _MIN_VERTEX_CONDITIONING[dim]))
+            if not good.any():
+                continue  # this vertex's anchors leave no well-conditioned place: pick new ones
+            point = points[int(np.argmax(good))]
             if split:
                 edges.pop(k_split)
-            pts.append(point)
+            pts[v] = point
             edges += [(int(k), v) for k in anchors]
+            v, tries = v + 1, 0
         try:
-            return Formation.from_positions(np.asarray(pts), edges, name=name)
+            return Formation.from_positions(pts, edges, name=name)
         except ValueError as exc:  # a realization that is not infinitesimally rigid (measure zero)
             last_error = exc
     raise RuntimeError(f"could not draw an infinitesimally rigid {name} with n={n}, seed={seed}: {last_error}")
