@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
-from formation_env import make_formation
+from formation_cli import main
+from formation_env import Formation, make_formation, parallel_env, simulate
+from formation_env.core.formation import MAX_RANDOM_AGENTS, UnrealisedDistancesWarning
 from formation_env.core.rigidity import rigidity_margin
 from formation_env.vector import FormationVecEnv
 
@@ -60,3 +62,86 @@ def test_random_formations_are_far_from_degenerate(dim, n):
         f = make_formation(f"random_{dim}d", n=n, seed=seed)
         assert rigidity_margin(f.target_positions, f.edges) * n >= MARGIN_TIMES_N, (dim, n, seed)
         assert f.distances.min() >= 0.3 and f.distances.max() <= 3.0
+
+
+# ------------------------------------------------------------------ a found realization is the target
+def _distances_only(kind="random_2d", n=7, seed=3):
+    g = make_formation(kind, n=n, seed=seed)
+    return g, Formation(g.dim, g.edges, g.distances, name="from-distances")
+
+
+def test_a_found_realization_serves_as_the_target():
+    # Today: .realization is set but target_positions stays None, and the env/simulator refuse the formation.
+    g, f = _distances_only()
+    assert f.target_positions is not None and f.target_positions is f.realization
+    lengths = np.linalg.norm(f.target_positions[f.edges[:, 0]] - f.target_positions[f.edges[:, 1]], axis=1)
+    np.testing.assert_allclose(lengths, g.distances, rtol=1e-8)
+    env = parallel_env(formation=f, init="perturbed", init_noise=0.05)
+    obs, _ = env.reset(seed=0)
+    assert len(obs) == f.n
+    p0 = f.perturbed_positions(np.random.default_rng(0), 0.05)
+    result = simulate(f, "distributed", 1.0, p0=p0)
+    assert np.isfinite(result.positions).all()
+
+
+def test_an_unfound_realization_leaves_no_target(monkeypatch):
+    import formation_env.core.formation as core
+    monkeypatch.setattr(core, "find_realization", lambda n, dim, *a, **k: (np.zeros((n, dim)), 1.0, False))
+    g = make_formation("random_2d", n=7, seed=3)
+    with pytest.warns(UnrealisedDistancesWarning):
+        f = Formation(g.dim, g.edges, g.distances)
+    assert f.target_positions is None and f.realization is None
+
+
+# ------------------------------------------------------------------ allow_redundant through JSON
+def _redundant():
+    sq = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    return Formation.from_positions(sq, [(0, 1), (1, 2), (2, 3), (3, 0), (0, 2), (1, 3)], name="braced",
+                                    allow_redundant=True)
+
+
+def test_redundant_formation_round_trips_through_json(tmp_path):
+    # Today: to_dict drops allow_redundant and from_dict refuses the key.
+    f = _redundant()
+    assert f.to_dict()["allow_redundant"] is True
+    path = tmp_path / "braced.json"
+    f.to_json(path)
+    g = Formation.from_json(path)
+    assert g.allow_redundant and g.m == 6
+    np.testing.assert_array_equal(g.target_positions, f.target_positions)
+    with pytest.raises(ValueError, match="allow_redundant=False contradicts"):
+        Formation.from_json(path, allow_redundant=False)
+    data = f.to_dict()
+    data["allow_redundant"] = "yes"
+    with pytest.raises(TypeError, match="allow_redundant must be True or False"):
+        Formation.from_dict(data)
+    assert "allow_redundant" not in make_formation("hexagon").to_dict()
+
+
+def test_cli_simulates_a_redundant_formation_from_json(tmp_path, capsys):
+    path = tmp_path / "braced.json"
+    _redundant().to_json(path)
+    assert main(["simulate", "--formation", str(path), "--horizon", "0.5", "--json"]) == 0
+    assert "events_per_agent" in capsys.readouterr().out
+
+
+# ------------------------------------------------------------------ messages
+def test_a_negative_seed_is_a_value_error():
+    with pytest.raises(ValueError, match="seed must be a non-negative integer, got -1"):
+        make_formation("random_2d", n=6, seed=-1)
+    with pytest.raises(TypeError, match="seed must be a non-negative integer"):
+        make_formation("random_2d", n=6, seed=1.5)
+
+
+def test_a_huge_n_is_refused_before_allocating():
+    # Today: MemoryError from allocating n entries.
+    with pytest.raises(ValueError, match=r"agent 3 has no edge \(n=1000000000000, but the edges touch only 3"):
+        Formation(2, [(0, 1), (1, 2), (0, 2)], [1.0, 1.0, 1.0], n=10**12)
+    with pytest.raises(ValueError, match="agent 1 has no edge"):
+        Formation(2, [(0, 2), (2, 3), (0, 3)], [1.0, 1.0, 1.0])
+
+
+@pytest.mark.parametrize("kind", ["random_2d", "random_3d"])
+def test_an_absurd_random_n_is_refused_up_front(kind):
+    with pytest.raises(ValueError, match=f"n <= MAX_RANDOM_AGENTS = {MAX_RANDOM_AGENTS}, got n=100000000"):
+        make_formation(kind, n=10**8)

@@ -103,10 +103,14 @@ class Formation:
 
     ``realization`` (not an argument) is a realization of the distances:
     ``target_positions`` when given, else one found at construction
-    (:func:`~formation_env.core.realization.find_realization`). Distances that
-    fail an exact Cayley-Menger check (a triangle or tetrahedron with no
-    proper shape) are refused; when the search finds no realization,
-    ``realization`` is None and an :class:`UnrealisedDistancesWarning` says so.
+    (:func:`~formation_env.core.realization.find_realization`), which then
+    also becomes ``target_positions`` (the shape that perturbed starts,
+    ``simulate`` and the metrics refer to; any realization serves, as the
+    control law depends on the distances only). Distances that fail an exact
+    Cayley-Menger check (a triangle or tetrahedron with no proper shape) are
+    refused; when the search finds no realization, ``realization`` and
+    ``target_positions`` are None and an :class:`UnrealisedDistancesWarning`
+    says so.
     """
 
     dim: int
@@ -165,9 +169,14 @@ class Formation:
             if key in seen:
                 raise ValueError(f"edge {k} = {(i, j)} duplicates edge {seen[key]}")
             seen[key] = k
-        lonely = np.setdiff1d(np.arange(n), edges.ravel())
-        if lonely.size:
-            raise ValueError(f"agent {int(lonely[0])} has no edge (n={n}; every agent needs a neighbour)")
+        # Every agent needs an edge, so n <= the number of distinct endpoints: checked
+        # on the edges alone (never allocating n entries, which n = 10**12 would exhaust).
+        used = np.unique(edges)
+        if len(used) < n:
+            gaps = np.flatnonzero(used != np.arange(len(used)))
+            lonely = int(gaps[0]) if gaps.size else len(used)
+            raise ValueError(f"agent {lonely} has no edge (n={n}, but the edges touch only {len(used)} agents; "
+                             "every agent needs a neighbour)")
         m = len(edges)
         _reject_non_numbers(self.distances, "distances")
         try:
@@ -248,8 +257,9 @@ class Formation:
         if found is not None:
             found.setflags(write=False)
         set_(self, "realization", found)
-        if target is not None:
-            set_(self, "target_positions", target)
+        # A found realization serves as the target, so the env, the simulator and
+        # perturbed starts work for a formation given by its distances only.
+        set_(self, "target_positions", found)
         if self.initial_positions is not None:
             init = check_positions(self.initial_positions, n, self.dim, "initial_positions", graph)
             init.setflags(write=False)
@@ -316,19 +326,26 @@ class Formation:
             out["target_positions"] = self.target_positions.tolist()
         if self.initial_positions is not None:
             out["initial_positions"] = self.initial_positions.tolist()
+        if self.allow_redundant:
+            out["allow_redundant"] = True
         return out
 
     @classmethod
     def from_dict(cls, data: dict, **kwargs) -> "Formation":
         if not isinstance(data, dict):
             raise TypeError(f"a formation dict must be a dict, got {type(data).__name__}")
-        known = {"name", "dim", "edges", "distances", "target_positions", "initial_positions"}
+        known = {"name", "dim", "edges", "distances", "target_positions", "initial_positions", "allow_redundant"}
         unknown = set(data) - known
         if unknown:
             raise ValueError(f"unknown formation keys {sorted(unknown)}; expected some of {sorted(known)}")
         missing = {"dim", "edges", "distances"} - set(data)
         if missing:
             raise ValueError(f"formation is missing required keys {sorted(missing)}")
+        if "allow_redundant" in data and "allow_redundant" in kwargs and kwargs["allow_redundant"] != data["allow_redundant"]:
+            raise ValueError(f"allow_redundant={kwargs['allow_redundant']!r} contradicts the formation's "
+                             f"allow_redundant={data['allow_redundant']!r}")
+        if "allow_redundant" in data:
+            kwargs["allow_redundant"] = data["allow_redundant"]
         return cls(
             data["dim"],
             data["edges"],
@@ -450,14 +467,17 @@ _VERTEX_REDRAWS = 20
 _ANCHOR_ATTEMPTS = 1000
 #: Whole-graph redraws if the grown realization is still not infinitesimally rigid.
 _GRAPH_ATTEMPTS = 10
-#: Largest n of a random formation: growth and validation are about linear in
-#: n up to here (n = 1,000 takes seconds), beyond it memory and time run away.
-MAX_RANDOM_AGENTS = 10_000
+#: Largest n of a random formation. Validation runs a dense SVD of the rigidity
+#: matrix's core (O(n^3)): n = 1,000 in 3-D takes ~8 s on a loaded 2-core
+#: machine, so this cap is about a minute; far beyond it a build would run for hours.
+MAX_RANDOM_AGENTS = 2_000
 
 
 def _check_seed(seed, what: str = "seed") -> int:
-    if not _is_int(seed) or seed < 0:
-        raise TypeError(f"{what} must be a non-negative integer, got {seed!r}")
+    if not _is_int(seed):
+        raise TypeError(f"{what} must be a non-negative integer, got {seed!r} ({type(seed).__name__})")
+    if seed < 0:
+        raise ValueError(f"{what} must be a non-negative integer, got {seed!r}")
     return int(seed)
 
 
