@@ -72,7 +72,7 @@ def test_json_minimal_and_bad_keys(tmp_path):
     path = tmp_path / "tri.json"
     path.write_text(json.dumps({"dim": 2, "edges": TRI, "distances": [1, 1, 1]}))
     f = Formation.from_json(path)
-    assert f.name == "tri" and f.target_positions is None
+    assert f.name == "tri" and f.target_positions is f.realization  # found from the distances
     path.write_text(json.dumps({"dim": 2, "edges": TRI, "distance": [1, 1, 1]}))
     with pytest.raises(ValueError, match=r"unknown formation keys \['distance'\]"):
         Formation.from_json(path)

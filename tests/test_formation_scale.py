@@ -142,7 +142,7 @@ def test_unrealisable_distances_are_refused(dim, edges, d, match):
 def test_realisable_distances_without_positions_get_a_realization(name):
     f0 = make_formation(name)
     f = Formation(f0.dim, f0.edges, f0.distances, allow_redundant=True)
-    assert f.target_positions is None
+    assert f.target_positions is f.realization  # the found realization serves as the target
     lengths = np.linalg.norm(f.realization[f.edges[:, 0]] - f.realization[f.edges[:, 1]], axis=-1)
     np.testing.assert_allclose(lengths, f.distances, rtol=1e-8)
     assert rigidity_rank(f.realization, f.edges) == rigid_rank(f.n, f.dim)
@@ -195,7 +195,7 @@ def test_lenient_values_are_refused_with_their_name(kwargs, error, match):
     (lambda: make_formation("random_2d", n=3.7), ValueError, r"needs an integer n >= 3, got n=3.7"),
     (lambda: make_formation("random_2d", n=True), ValueError, r"got n=True"),
     (lambda: make_formation("random_3d", n=8, seed="1"), TypeError, r"seed must be a non-negative integer, got '1'"),
-    (lambda: make_formation("random_3d", n=8, seed=-1), TypeError, r"seed must be a non-negative integer, got -1"),
+    (lambda: make_formation("random_3d", n=8, seed=-1), ValueError, r"seed must be a non-negative integer, got -1"),
     (lambda: make_formation(["hexagon"]), TypeError, "formation name must be a string"),
     (lambda: Formation.from_positions([["a", "b"]] * 3, TRI), TypeError, "positions must hold numbers"),
     (lambda: Formation.from_positions([[0, 0], [1, 0], [np.nan, 1]], TRI), ValueError, "positions must be finite"),
