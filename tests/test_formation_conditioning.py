@@ -1,11 +1,16 @@
 """Random formations are well-conditioned; found realizations serve as targets; scale; messages."""
 
+import warnings
+
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from formation_cli import main
 from formation_env import Formation, make_formation, parallel_env, simulate
 from formation_env.core.formation import MAX_RANDOM_AGENTS, UnrealisedDistancesWarning
+from formation_env.core.realization import SEARCH_WORK, cayley_menger_violations, search_solves
 from formation_env.core.rigidity import rigidity_margin
 from formation_env.vector import FormationVecEnv
 
@@ -145,3 +150,83 @@ def test_a_huge_n_is_refused_before_allocating():
 def test_an_absurd_random_n_is_refused_up_front(kind):
     with pytest.raises(ValueError, match=f"n <= MAX_RANDOM_AGENTS = {MAX_RANDOM_AGENTS}, got n=100000000"):
         make_formation(kind, n=10**8)
+
+
+# ------------------------------------------------------------------ the realization search is bounded by work
+def _count_solves(monkeypatch):
+    import formation_env.core.realization as real
+    calls = []
+    solve = np.linalg.solve
+
+    def counting(a, b):
+        calls.append(len(a))
+        return solve(a, b)
+
+    monkeypatch.setattr(real.np.linalg, "solve", counting)
+    return calls
+
+
+@pytest.mark.parametrize("kind,n", [("random_3d", 100), ("random_2d", 150), ("random_3d", 50)])
+def test_the_realization_search_is_bounded_by_a_work_budget(monkeypatch, kind, n):
+    # Today (counting accepted steps only): 67 s, 31 s and 3.9 s, thousands of solves.
+    g = make_formation(kind, n=n, seed=0)
+    calls = _count_solves(monkeypatch)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UnrealisedDistancesWarning)
+        Formation(g.dim, g.edges, g.distances)
+    unknowns = g.n * g.dim
+    assert calls and set(calls) == {unknowns}
+    assert len(calls) <= search_solves(unknowns) and len(calls) * unknowns**3 <= SEARCH_WORK
+
+
+def test_small_formations_are_still_realised_from_their_distances():
+    shapes = [make_formation(name) for name in ("square", "hexagon", "double_tetrahedron", "octahedron",
+                                                 "icosahedron", "triangle_strip")]
+    shapes += [make_formation(k, n=n, seed=s) for k in ("random_2d", "random_3d") for n in (6, 9, 12) for s in (0, 1)]
+    for g in shapes:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", UnrealisedDistancesWarning)
+            f = Formation(g.dim, g.edges, g.distances)
+        assert f.realization is not None, g.name
+
+
+# ------------------------------------------------------------------ scale
+TRI = [(0, 1), (1, 2), (0, 2)]
+EQUILATERAL = np.array([[0.0, 0.0], [1.0, 0.0], [0.5, np.sqrt(3) / 2]])
+TETRA = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.5, np.sqrt(3) / 2, 0.0], [0.5, np.sqrt(3) / 6, np.sqrt(2 / 3)]])
+K4 = [(i, j) for i in range(4) for j in range(i + 1, 4)]
+
+
+def test_cayley_menger_checks_hold_at_extreme_scales():
+    # Today: OverflowError from the raw fourth powers at 1e78, and a refusal of a sound triangle at 1e-150.
+    for s in (1e-150, 1e78, 1e150):
+        assert cayley_menger_violations(3, TRI, [s, s, s], 2) == []
+        assert cayley_menger_violations(4, K4, [s] * 6, 3) == []
+        assert cayley_menger_violations(3, TRI, [s, s, 3 * s], 2)
+        assert cayley_menger_violations(4, K4, [s] * 5 + [3 * s], 3)
+
+
+def test_a_tiny_formation_is_not_refused_as_coincident():
+    # Today: "neighbours 0 and 1 coincide" (an absolute 1e-12 floor).
+    f = Formation.from_positions(EQUILATERAL * 1e-13, TRI)
+    assert f.distances.max() < 2e-13
+    coincident = np.array([[1e-13, 0.0], [1e-13, 0.0], [0.5e-13, 1e-13]])
+    with pytest.raises(ValueError, match="target_positions: neighbours 0 and 1 coincide"):
+        Formation(2, TRI, f.distances, target_positions=coincident)
+    with pytest.raises(ValueError, match="initial_positions: neighbours 0 and 1 coincide"):
+        Formation(2, TRI, f.distances, initial_positions=coincident + 1e6)
+    with pytest.raises(ValueError, match="initial_positions: neighbours 0 and 1 coincide"):
+        Formation(2, TRI, f.distances, initial_positions=np.zeros((3, 2)))
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(-150, 150), st.booleans())
+def test_formations_build_at_every_scale(log_scale, in_3d):
+    s = 10.0**log_scale
+    shape, edges = (TETRA, K4) if in_3d else (EQUILATERAL, TRI)
+    f = Formation.from_positions(shape * s, edges)
+    np.testing.assert_allclose(f.distances, s, rtol=1e-12)
+    g = Formation(f.dim, edges, f.distances)  # from distances only: checks and search at this scale
+    assert g.target_positions is not None
+    lengths = np.linalg.norm(g.target_positions[g.edges[:, 0]] - g.target_positions[g.edges[:, 1]], axis=1)
+    np.testing.assert_allclose(lengths, s, rtol=1e-8)

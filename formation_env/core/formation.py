@@ -32,6 +32,9 @@ __all__ = ["UnrealisedDistancesWarning", "Formation", "make_formation", "resolve
 
 #: Relative tolerance when checking that target positions realize the distances.
 DISTANCE_RTOL = 1e-6
+#: Neighbours closer than this times the largest coordinate magnitude coincide
+#: (p_i - p_j is then mostly roundoff: ~1e4 ulps of the coordinates).
+COINCIDENT_RTOL = 1e-12
 class UnrealisedDistancesWarning(UserWarning):
     """No realization of a formation's distances was found (they may admit no shape)."""
 
@@ -78,8 +81,10 @@ def check_positions(positions, n: int, dim: int, what: str, graph: Graph | None 
         raise ValueError(f"{what} must be finite, got {p[tuple(bad)]} at index {tuple(int(b) for b in bad)}")
     if graph is not None and graph.m:
         lengths = np.linalg.norm(edge_vectors(p, graph), axis=-1)
-        scale = max(float(np.abs(p).max()), 1.0)
-        if np.any(lengths <= 1e-12 * scale):
+        # Relative to the coordinates' own magnitude (the roundoff of p_i - p_j), never
+        # to an absolute 1: a formation 1e-13 across is as good as one 1 across.
+        scale = float(np.abs(p).max())
+        if np.any(lengths <= COINCIDENT_RTOL * scale):
             k = int(np.argmin(lengths))
             i, j = graph.edges[k]
             raise ValueError(f"{what}: neighbours {i} and {j} coincide (edge {k} has length {lengths[k]:.3g})")

@@ -26,7 +26,7 @@ import numpy as np
 from .geometry import Graph, distance_errors, normalized_errors, rigidity_matrix
 
 __all__ = ["cayley_menger_violations", "find_realization", "REALIZATION_RTOL", "REALIZATION_STARTS",
-           "SEARCH_MAX_UNKNOWNS"]
+           "SEARCH_MAX_UNKNOWNS", "SEARCH_WORK", "search_solves"]
 
 #: A realization is accepted when ``max_k |e_k| / d_k^2`` is at most this
 #: (dimensionless: invariant under scaling every distance).
@@ -37,10 +37,18 @@ REALIZATION_STARTS = 32
 #: that size, so beyond it the search would take minutes (n = 300 in 2-D took
 #: 66 s) and is skipped, with a warning (pass ``target_positions``).
 SEARCH_MAX_UNKNOWNS = 300
-#: Levenberg-Marquardt iterations of one start, and of the whole search (so a
-#: miss costs a bounded time: ~1 s at 50 agents).
+#: Linear solves (Levenberg-Marquardt steps, rejected ones included) of one
+#: start, and at most of the whole search.
 _LM_ITERATIONS = 200
 _SEARCH_ITERATIONS = 1500
+#: The search's work budget, in arithmetic rather than seconds (the same on
+#: every machine): solves x unknowns^3 (the order of one dense solve and of
+#: forming R^T R) at most this. Formations up to 60 unknowns (20 agents in
+#: 3-D, 30 in 2-D) keep all _SEARCH_ITERATIONS solves, and every library shape
+#: and random one of n <= 12 is found well within them; 150 unknowns get 96
+#: solves, SEARCH_MAX_UNKNOWNS = 300 get 12 (a 3-D n = 100 search: 0.4 s,
+#: where counting only accepted steps took 67 s).
+SEARCH_WORK = 1_500 * 60**3
 #: A step that lowers |e|^2 by less than this fraction counts as stalled ...
 _LM_STALL = 1e-3
 #: ... and a stalled run still this far from a realization (max_k |e_k| / d_k^2)
@@ -104,7 +112,9 @@ def cayley_menger_violations(n: int, edges, distances, dim: int) -> list[str]:
     for i, j, k in triangles:
         a, b, c = dist(i, j), dist(j, k), dist(i, k)
         big = max(a, b, c)
-        if _triangle_area_term(a, b, c) <= CM_RTOL * big**4:
+        # Sides normalised by the longest: the term is then in [0, 3] at any scale
+        # (raw fourth powers overflow above ~1e77 and underflow below ~1e-77).
+        if _triangle_area_term(a / big, b / big, c / big) <= CM_RTOL:
             out.append(f"triangle ({i}, {j}, {k}) with sides {a:.6g}, {b:.6g}, {c:.6g} violates the strict "
                        f"triangle inequality (longest {big:.6g} >= sum of the others {a + b + c - big:.6g})")
     if dim == 3:
@@ -112,22 +122,27 @@ def cayley_menger_violations(n: int, edges, distances, dim: int) -> list[str]:
             for h in sorted(adj[i] & adj[j] & adj[k]):
                 if h > k:
                     q = (i, j, k, h)
-                    d2 = np.array([[0.0 if x == y else dist(x, y) ** 2 for y in q] for x in q])
-                    big = float(np.sqrt(d2.max()))
-                    if _tetra_volume_term(d2) <= CM_RTOL * big**6:
+                    side = np.array([[0.0 if x == y else dist(x, y) for y in q] for x in q])
+                    big = float(side.max())
+                    term = _tetra_volume_term((side / big) ** 2)  # normalised by the longest edge, as triangles
+                    if term <= CM_RTOL:
                         out.append(f"tetrahedron {q} has no proper shape: its Cayley-Menger determinant "
-                                   f"(288 V^2) is {_tetra_volume_term(d2):.6g} <= 0")
+                                   f"(288 V^2 / d_max^6) is {term:.6g} <= 0")
     return out
 
 
-def _levenberg_marquardt(p: np.ndarray, graph: Graph, distances: np.ndarray, iterations: int) -> tuple[np.ndarray, int]:
-    """Minimise ``|e(p)|^2`` from ``p`` (Jacobian ``2 R(p)``); returns the best positions found and the iterations used."""
+def _levenberg_marquardt(p: np.ndarray, graph: Graph, distances: np.ndarray, solves: int) -> tuple[np.ndarray, int]:
+    """Minimise ``|e(p)|^2`` from ``p`` (Jacobian ``2 R(p)``) with at most ``solves`` linear solves.
+
+    Returns the best positions found and the solves used (every damped solve
+    counts, accepted or not: each costs ``O((n d)^3)``).
+    """
     d2 = distances**2
     e = distance_errors(p, graph, distances)
     cost = float(e @ e)
     lam = None
     used = 0
-    for used in range(1, iterations + 1):
+    while used < solves:
         if np.max(np.abs(e) / d2) <= REALIZATION_RTOL:
             break
         j = 2.0 * rigidity_matrix(p, graph)
@@ -136,6 +151,9 @@ def _levenberg_marquardt(p: np.ndarray, graph: Graph, distances: np.ndarray, ite
             lam = _LM_DAMPING * float(np.max(np.diag(jtj)))
         grad = j.T @ e
         while True:
+            if used >= solves:
+                return p, used
+            used += 1
             step = np.linalg.solve(jtj + lam * np.eye(len(jtj)), -grad)
             trial = p + step.reshape(p.shape)
             e_trial = distance_errors(trial, graph, distances)
@@ -153,6 +171,12 @@ def _levenberg_marquardt(p: np.ndarray, graph: Graph, distances: np.ndarray, ite
     return p, used
 
 
+def search_solves(unknowns: int) -> int:
+    """Linear solves the whole search may use for ``unknowns = n * dim``: ``SEARCH_WORK / unknowns^3``, at most
+    ``_SEARCH_ITERATIONS`` (a budget in arithmetic, not seconds, so the same on every machine)."""
+    return int(min(_SEARCH_ITERATIONS, SEARCH_WORK // max(int(unknowns), 1) ** 3))
+
+
 def find_realization(n: int, dim: int, edges, distances, rng: np.random.Generator,
                      starts: int = REALIZATION_STARTS, accept=None) -> tuple[np.ndarray, float, bool]:
     """Search for positions ``(n, dim)`` realising the distances.
@@ -162,23 +186,27 @@ def find_realization(n: int, dim: int, edges, distances, rng: np.random.Generato
     (residual at most :data:`REALIZATION_RTOL`) and pass ``accept(positions)``
     (e.g. infinitesimal rigidity; a degenerate solution sends the search on to
     the next start). Starts are drawn from ``rng`` at the formation's own scale.
+    The work is bounded by :func:`search_solves` (see :data:`SEARCH_WORK`).
     """
     edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
     graph = Graph.from_edges(n, edges)
     distances = np.asarray(distances, dtype=np.float64)
-    spread = float(distances.mean())
+    # Solved at unit scale (|e|^2 ~ d^4 would overflow above d ~ 1e77 and
+    # underflow below 1e-77), the positions scaled back at the end.
+    top = float(distances.max())
+    spread = top * float(np.mean(distances / top))  # the mean distance, without overflowing the sum
+    unit = distances / spread
+    budget = search_solves(n * dim)
     best, best_res = None, np.inf
-    budget = _SEARCH_ITERATIONS
     for _ in range(max(int(starts), 1)):
         if budget <= 0:
             break
-        p0 = rng.normal(scale=spread, size=(n, dim))
-        p, used = _levenberg_marquardt(p0, graph, distances, min(_LM_ITERATIONS, budget))
+        p0 = rng.normal(scale=1.0, size=(n, dim))
+        p, used = _levenberg_marquardt(p0, graph, unit, min(_LM_ITERATIONS, budget))
         budget -= used
-        res = float(np.max(np.abs(normalized_errors(distance_errors(p, graph, distances), distances))))
-        ok = res <= REALIZATION_RTOL and (accept is None or accept(p))
-        if ok:
-            return p, res, True
+        res = float(np.max(np.abs(normalized_errors(distance_errors(p, graph, unit), unit))))
+        if res <= REALIZATION_RTOL and (accept is None or accept(p * spread)):
+            return p * spread, res, True
         if res < best_res:
             best, best_res = p, res
-    return best, best_res, False
+    return (None if best is None else best * spread), best_res, False
