@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 from formation_cli import main
 from formation_env import Formation, make_formation, parallel_env, simulate
+import formation_env.core.formation as core
 from formation_env.core.formation import MAX_RANDOM_AGENTS, UnrealisedDistancesWarning
 from formation_env.core.realization import SEARCH_WORK, cayley_menger_violations, search_solves
 from formation_env.core.rigidity import rigidity_margin
@@ -54,8 +55,8 @@ def test_random_formations_converge_under_the_always_trigger_policy(kind, n, see
     assert converged_fraction(f) >= (EPISODES - ALLOWED_MISSES) / EPISODES
 
 
-#: The margin of a random formation decays slowly with n (measured ~0.1 at n = 10, ~0.012 at
-#: n = 100, ~0.002 at n = 1,000), but never collapses: margin * n stays above this.
+#: The margin of a random formation decays slowly with n (measured 0.08-0.15 at n = 10,
+#: 0.010-0.023 at n = 100, 0.002-0.004 at n = 1,000), but never collapses: margin * n stays above this.
 MARGIN_TIMES_N = 0.5
 
 
@@ -66,7 +67,7 @@ def test_random_formations_are_far_from_degenerate(dim, n):
     for seed in range(3):
         f = make_formation(f"random_{dim}d", n=n, seed=seed)
         assert rigidity_margin(f.target_positions, f.edges) * n >= MARGIN_TIMES_N, (dim, n, seed)
-        assert f.distances.min() >= 0.3 and f.distances.max() <= 3.0
+        assert core._MIN_RANDOM_DISTANCE <= f.distances.min() and f.distances.max() <= core._MAX_RANDOM_DISTANCE
 
 
 # ------------------------------------------------------------------ a found realization is the target
@@ -90,7 +91,6 @@ def test_a_found_realization_serves_as_the_target():
 
 
 def test_an_unfound_realization_leaves_no_target(monkeypatch):
-    import formation_env.core.formation as core
     monkeypatch.setattr(core, "find_realization", lambda n, dim, *a, **k: (np.zeros((n, dim)), 1.0, False))
     g = make_formation("random_2d", n=7, seed=3)
     with pytest.warns(UnrealisedDistancesWarning):

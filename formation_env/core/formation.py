@@ -444,10 +444,11 @@ def _triangle_strip(n: int = 10) -> Formation:
 
 #: Smallest and largest desired distance of a random formation, relative to the
 #: unit spacing of its seed simplex: a new vertex's edges are redrawn outside
-#: this band, so no edge is negligible or dominant (the rate of the paper's
-#: local convergence scales with the shortest edges, the step size with the longest).
-_MIN_RANDOM_DISTANCE = 0.3
-_MAX_RANDOM_DISTANCE = 3.0
+#: this band, so no edge is negligible or dominant (convergence is judged per
+#: edge, |e_k| / d_k^2, while the rate is set by mean d^2: measured on n = 8..20,
+#: narrowing the band from [0.3, 3] to [0.6, 2] doubles sigma_r(R)^2 / mean d^2).
+_MIN_RANDOM_DISTANCE = 0.6
+_MAX_RANDOM_DISTANCE = 2.0
 #: Floor on a new vertex's local conditioning, :func:`_vertex_conditioning`: the
 #: smallest singular value of the unit directions of its edges (1 for orthogonal
 #: edges, 0 when the vertex sits on the line / plane of its anchors, where the
