@@ -32,6 +32,9 @@ __all__ = ["UnrealisedDistancesWarning", "Formation", "make_formation", "resolve
 
 #: Relative tolerance when checking that target positions realize the distances.
 DISTANCE_RTOL = 1e-6
+#: Neighbours closer than this times the largest coordinate magnitude coincide
+#: (p_i - p_j is then mostly roundoff: ~1e4 ulps of the coordinates).
+COINCIDENT_RTOL = 1e-12
 class UnrealisedDistancesWarning(UserWarning):
     """No realization of a formation's distances was found (they may admit no shape)."""
 
@@ -78,8 +81,10 @@ def check_positions(positions, n: int, dim: int, what: str, graph: Graph | None 
         raise ValueError(f"{what} must be finite, got {p[tuple(bad)]} at index {tuple(int(b) for b in bad)}")
     if graph is not None and graph.m:
         lengths = np.linalg.norm(edge_vectors(p, graph), axis=-1)
-        scale = max(float(np.abs(p).max()), 1.0)
-        if np.any(lengths <= 1e-12 * scale):
+        # Relative to the coordinates' own magnitude (the roundoff of p_i - p_j), never
+        # to an absolute 1: a formation 1e-13 across is as good as one 1 across.
+        scale = float(np.abs(p).max())
+        if np.any(lengths <= COINCIDENT_RTOL * scale):
             k = int(np.argmin(lengths))
             i, j = graph.edges[k]
             raise ValueError(f"{what}: neighbours {i} and {j} coincide (edge {k} has length {lengths[k]:.3g})")
@@ -103,10 +108,14 @@ class Formation:
 
     ``realization`` (not an argument) is a realization of the distances:
     ``target_positions`` when given, else one found at construction
-    (:func:`~formation_env.core.realization.find_realization`). Distances that
-    fail an exact Cayley-Menger check (a triangle or tetrahedron with no
-    proper shape) are refused; when the search finds no realization,
-    ``realization`` is None and an :class:`UnrealisedDistancesWarning` says so.
+    (:func:`~formation_env.core.realization.find_realization`), which then
+    also becomes ``target_positions`` (the shape that perturbed starts,
+    ``simulate`` and the metrics refer to; any realization serves, as the
+    control law depends on the distances only). Distances that fail an exact
+    Cayley-Menger check (a triangle or tetrahedron with no proper shape) are
+    refused; when the search finds no realization, ``realization`` and
+    ``target_positions`` are None and an :class:`UnrealisedDistancesWarning`
+    says so.
     """
 
     dim: int
@@ -165,9 +174,14 @@ class Formation:
             if key in seen:
                 raise ValueError(f"edge {k} = {(i, j)} duplicates edge {seen[key]}")
             seen[key] = k
-        lonely = np.setdiff1d(np.arange(n), edges.ravel())
-        if lonely.size:
-            raise ValueError(f"agent {int(lonely[0])} has no edge (n={n}; every agent needs a neighbour)")
+        # Every agent needs an edge, so n <= the number of distinct endpoints: checked
+        # on the edges alone (never allocating n entries, which n = 10**12 would exhaust).
+        used = np.unique(edges)
+        if len(used) < n:
+            gaps = np.flatnonzero(used != np.arange(len(used)))
+            lonely = int(gaps[0]) if gaps.size else len(used)
+            raise ValueError(f"agent {lonely} has no edge (n={n}, but the edges touch only {len(used)} agents; "
+                             "every agent needs a neighbour)")
         m = len(edges)
         _reject_non_numbers(self.distances, "distances")
         try:
@@ -248,8 +262,9 @@ class Formation:
         if found is not None:
             found.setflags(write=False)
         set_(self, "realization", found)
-        if target is not None:
-            set_(self, "target_positions", target)
+        # A found realization serves as the target, so the env, the simulator and
+        # perturbed starts work for a formation given by its distances only.
+        set_(self, "target_positions", found)
         if self.initial_positions is not None:
             init = check_positions(self.initial_positions, n, self.dim, "initial_positions", graph)
             init.setflags(write=False)
@@ -316,19 +331,26 @@ class Formation:
             out["target_positions"] = self.target_positions.tolist()
         if self.initial_positions is not None:
             out["initial_positions"] = self.initial_positions.tolist()
+        if self.allow_redundant:
+            out["allow_redundant"] = True
         return out
 
     @classmethod
     def from_dict(cls, data: dict, **kwargs) -> "Formation":
         if not isinstance(data, dict):
             raise TypeError(f"a formation dict must be a dict, got {type(data).__name__}")
-        known = {"name", "dim", "edges", "distances", "target_positions", "initial_positions"}
+        known = {"name", "dim", "edges", "distances", "target_positions", "initial_positions", "allow_redundant"}
         unknown = set(data) - known
         if unknown:
             raise ValueError(f"unknown formation keys {sorted(unknown)}; expected some of {sorted(known)}")
         missing = {"dim", "edges", "distances"} - set(data)
         if missing:
             raise ValueError(f"formation is missing required keys {sorted(missing)}")
+        if "allow_redundant" in data and "allow_redundant" in kwargs and kwargs["allow_redundant"] != data["allow_redundant"]:
+            raise ValueError(f"allow_redundant={kwargs['allow_redundant']!r} contradicts the formation's "
+                             f"allow_redundant={data['allow_redundant']!r}")
+        if "allow_redundant" in data:
+            kwargs["allow_redundant"] = data["allow_redundant"]
         return cls(
             data["dim"],
             data["edges"],
@@ -420,20 +442,55 @@ def _triangle_strip(n: int = 10) -> Formation:
     return Formation.from_positions(pts, edges, name="triangle_strip")
 
 
-#: Smallest desired distance of a random formation, relative to the unit spacing.
-_MIN_RANDOM_DISTANCE = 0.3
+#: Smallest and largest desired distance of a random formation, relative to the
+#: unit spacing of its seed simplex: a new vertex's edges are redrawn outside
+#: this band, so no edge is negligible or dominant (convergence is judged per
+#: edge, |e_k| / d_k^2, while the rate is set by mean d^2: measured on n = 8..20,
+#: narrowing the band from [0.3, 3] to [0.6, 2] doubles sigma_r(R)^2 / mean d^2).
+_MIN_RANDOM_DISTANCE = 0.6
+_MAX_RANDOM_DISTANCE = 2.0
+#: Floor on a new vertex's local conditioning, :func:`_vertex_conditioning`: the
+#: smallest singular value of the unit directions of its edges (1 for orthogonal
+#: edges, 0 when the vertex sits on the line / plane of its anchors, where the
+#: framework loses infinitesimal rigidity), by dimension. 0.75 in 2-D is two
+#: edges 64 to 116 degrees apart. Below it the vertex is redrawn. (Measured on
+#: n = 30..300: raising the floor from 0.35 to 0.75 doubles the rigidity margin;
+#: in 3-D a floor of 0.75 leaves some vertices no place among 1,000 choices of anchors.)
+_MIN_VERTEX_CONDITIONING = {2: 0.75, 3: 0.6}
 #: Fraction of Henneberg steps that are edge splits (type II) rather than type I.
 _EDGE_SPLIT_FRACTION = 0.3
+#: Where on the split edge (a, b) a type II vertex is drawn: a + t (b - a) with t
+#: uniform in this range, plus a normal offset of this std relative to |ab|. On
+#: the line ab the split framework is infinitesimally rigid exactly when the
+#: old one is (Whiteley's proof of Henneberg II); near it, it stays as well
+#: conditioned.
+_SPLIT_POSITION = (0.3, 0.7)
+_SPLIT_OFFSET = 0.02
 #: Redraws of one new vertex (same anchors) before new anchors are picked.
 _VERTEX_REDRAWS = 20
+#: Choices of anchors for one new vertex before the growth gives up (never
+#: reached in practice: a choice succeeds with probability well above 1%).
+_ANCHOR_ATTEMPTS = 1000
 #: Whole-graph redraws if the grown realization is still not infinitesimally rigid.
 _GRAPH_ATTEMPTS = 10
+#: Largest n of a random formation. Validation runs a dense SVD of the rigidity
+#: matrix's core (O(n^3)): n = 1,000 in 3-D takes ~8 s on a loaded 2-core
+#: machine, so this cap is about a minute; far beyond it a build would run for hours.
+MAX_RANDOM_AGENTS = 2_000
 
 
 def _check_seed(seed, what: str = "seed") -> int:
-    if not _is_int(seed) or seed < 0:
-        raise TypeError(f"{what} must be a non-negative integer, got {seed!r}")
+    if not _is_int(seed):
+        raise TypeError(f"{what} must be a non-negative integer, got {seed!r} ({type(seed).__name__})")
+    if seed < 0:
+        raise ValueError(f"{what} must be a non-negative integer, got {seed!r}")
     return int(seed)
+
+
+def _vertex_conditioning(directions: np.ndarray) -> np.ndarray:
+    """Smallest singular value of each ``(dim, dim)`` matrix of unit ``directions`` (``(..., dim, dim)``): 0 when dependent."""
+    unit = directions / np.linalg.norm(directions, axis=-1, keepdims=True)
+    return np.linalg.svd(unit, compute_uv=False)[..., -1]
 
 
 def _random_henneberg(dim: int, n: int, seed: int, name: str) -> Formation:
@@ -442,49 +499,69 @@ def _random_henneberg(dim: int, n: int, seed: int, name: str) -> Formation:
     Starts from a simplex (triangle / tetrahedron) and repeatedly adds a vertex:
     type I joins it to ``dim`` existing vertices; type II (edge split) removes
     an edge (a, b) and joins the new vertex to a, b and ``dim - 1`` others.
-    Both keep the graph minimally rigid. Each new point is drawn near its
-    anchors, and only that point is redrawn while one of its new edges is
-    shorter than ``_MIN_RANDOM_DISTANCE`` (new anchors after
-    ``_VERTEX_REDRAWS`` tries), so the growth succeeds at any n. When no point
-    is redrawn the random draws are exactly those of the former whole-graph
-    rejection sampler, whose first attempt therefore gives the same shape.
+    Both keep the graph minimally rigid. Each new vertex is placed
+    well-conditioned: a type I vertex is drawn near its anchors, a type II
+    vertex near the segment ab (see :data:`_SPLIT_POSITION`), and it is redrawn
+    (new anchors after ``_VERTEX_REDRAWS`` tries) while one of its new edges
+    is outside ``[_MIN_RANDOM_DISTANCE, _MAX_RANDOM_DISTANCE]`` or its local
+    conditioning (:func:`_vertex_conditioning` of its edge directions; for
+    type II, of ab's direction and its edges to the others) is below
+    :data:`_MIN_VERTEX_CONDITIONING`. So the target never sits near a
+    degenerate shape, and the growth succeeds at any n up to
+    :data:`MAX_RANDOM_AGENTS`.
     """
     if not _is_int(n) or n < dim + 1:
         raise ValueError(f"{name} needs an integer n >= {dim + 1}, got n={n!r}")
+    if n > MAX_RANDOM_AGENTS:
+        raise ValueError(f"{name} needs n <= MAX_RANDOM_AGENTS = {MAX_RANDOM_AGENTS}, got n={n}")
     seed = _check_seed(seed)
     n = int(n)
     rng = np.random.default_rng(seed)
     last_error = None
     for _attempt in range(_GRAPH_ATTEMPTS):
-        if dim == 2:
-            pts = list(_regular_polygon(3))
-        else:
-            pts = list(_tetrahedron().target_positions)
+        pts = np.zeros((n, dim))
+        pts[: dim + 1] = _regular_polygon(3) if dim == 2 else _tetrahedron().target_positions
         edges = [(i, j) for i in range(dim + 1) for j in range(i + 1, dim + 1)]
-        while len(pts) < n:
-            v = len(pts)
-            split = rng.random() < _EDGE_SPLIT_FRACTION and len(pts) > dim + 1
+        v, tries = dim + 1, 0
+        while v < n:
+            tries += 1
+            if tries > _ANCHOR_ATTEMPTS:
+                raise RuntimeError(f"{name}: no well-conditioned place for vertex {v} after {_ANCHOR_ATTEMPTS} "
+                                   f"choices of anchors (n={n}, seed={seed})")
+            split = rng.random() < _EDGE_SPLIT_FRACTION
             if split:
                 k_split = int(rng.integers(len(edges)))
                 a, b = edges[k_split]
                 others = np.setdiff1d(np.arange(v), (a, b))
-                anchors = [a, b, *rng.choice(others, size=dim - 1, replace=False).tolist()]
+                extra = rng.choice(others, size=dim - 1, replace=False).tolist()
+                anchors = [a, b, *extra]
+                ab = pts[b] - pts[a]
             else:
                 anchors = rng.choice(v, size=dim, replace=False).tolist()
-            anchor_pts = np.array([pts[k] for k in anchors])
+            anchor_pts = pts[anchors]
             centre = anchor_pts.mean(axis=0)
-            for _redraw in range(_VERTEX_REDRAWS):
-                point = centre + rng.normal(scale=1.0, size=dim)
-                if np.linalg.norm(anchor_pts - point, axis=1).min() >= _MIN_RANDOM_DISTANCE:
-                    break
+            # All _VERTEX_REDRAWS candidate places at once; the first acceptable one is taken.
+            if split:
+                t = rng.uniform(*_SPLIT_POSITION, size=(_VERTEX_REDRAWS, 1))
+                points = pts[a] + t * ab + rng.normal(scale=_SPLIT_OFFSET * np.linalg.norm(ab), size=(_VERTEX_REDRAWS, dim))
+                directions = np.concatenate([np.broadcast_to(ab, (_VERTEX_REDRAWS, 1, dim)),
+                                             points[:, None] - pts[extra][None]], axis=1)
             else:
-                continue  # this vertex's anchors leave no room: pick new ones
+                points = centre + rng.normal(scale=1.0, size=(_VERTEX_REDRAWS, dim))
+                directions = points[:, None] - anchor_pts[None]
+            lengths = np.linalg.norm(points[:, None] - anchor_pts[None], axis=-1)
+            good = ((lengths.min(axis=1) >= _MIN_RANDOM_DISTANCE) & (lengths.max(axis=1) <= _MAX_RANDOM_DISTANCE)
+                    & (_vertex_conditioning(directions) >= _MIN_VERTEX_CONDITIONING[dim]))
+            if not good.any():
+                continue  # this vertex's anchors leave no well-conditioned place: pick new ones
+            point = points[int(np.argmax(good))]
             if split:
                 edges.pop(k_split)
-            pts.append(point)
+            pts[v] = point
             edges += [(int(k), v) for k in anchors]
+            v, tries = v + 1, 0
         try:
-            return Formation.from_positions(np.asarray(pts), edges, name=name)
+            return Formation.from_positions(pts, edges, name=name)
         except ValueError as exc:  # a realization that is not infinitesimally rigid (measure zero)
             last_error = exc
     raise RuntimeError(f"could not draw an infinitesimally rigid {name} with n={n}, seed={seed}: {last_error}")
