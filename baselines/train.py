@@ -229,13 +229,22 @@ def export_actor(model) -> dict[str, np.ndarray]:
     extractors = [pol.features_extractor] if pol.share_features_extractor else [pol.pi_features_extractor]
     if not all(isinstance(e, FlattenExtractor) for e in extractors):
         raise TypeError(f"only SB3's FlattenExtractor can be exported, got {type(extractors[0]).__name__}")
-    modules = list(pol.mlp_extractor.policy_net)
+    return tanh_mlp_weights(pol.mlp_extractor.policy_net, pol.action_net, "use activation_fn=torch.nn.Tanh, SB3's default")
+
+
+def tanh_mlp_weights(hidden, head, hint: str) -> dict[str, np.ndarray]:
+    """``W0, b0, ..., W_out, b_out`` of ``hidden`` (torch Linear layers with tanh between them) then the
+    Linear ``head`` with two logits: what :class:`baselines.LearnedPolicy` computes (both backends export
+    through this). ``hint`` says how to get that network from the backend, for the ``TypeError``."""
+    import torch
+
+    modules = list(hidden)
     for k, m in enumerate(modules):
         want = torch.nn.Linear if k % 2 == 0 else torch.nn.Tanh
         if not isinstance(m, want):
             raise TypeError(f"only Linear layers with tanh between them can be exported; layer {k} is "
-                            f"{type(m).__name__} (use activation_fn=torch.nn.Tanh, SB3's default)")
-    layers = [m for m in modules if isinstance(m, torch.nn.Linear)] + [pol.action_net]
+                            f"{type(m).__name__} ({hint})")
+    layers = [m for m in modules if isinstance(m, torch.nn.Linear)] + [head]
     out = {}
     for k, layer in enumerate(layers):
         out[f"W{k}"] = layer.weight.detach().cpu().numpy().astype(np.float64)

@@ -34,7 +34,7 @@ import numpy as np
 
 from formation_env.core import INVARIANT_FEATURES
 
-from .train import EPISODE_METRICS, TrainArgs, env_kwargs_of, write_run
+from .train import EPISODE_METRICS, TrainArgs, env_kwargs_of, tanh_mlp_weights, write_run
 
 __all__ = ["train_rllib", "build_config", "export_rl_module", "episode_callback_class", "CSV_FIELDS",
            "training_seed_range"]
@@ -177,21 +177,9 @@ def export_rl_module(module) -> dict[str, np.ndarray]:
         head = list(module.pi.net.mlp)
     except AttributeError as exc:
         raise TypeError(f"only RLlib's default PPO MLP module can be exported ({exc})") from None
-    for k, m in enumerate(encoder):
-        want = torch.nn.Linear if k % 2 == 0 else torch.nn.Tanh
-        if not isinstance(m, want):
-            raise TypeError(f"only Linear layers with tanh between them can be exported; encoder layer {k} is "
-                            f"{type(m).__name__} (use fcnet_activation='tanh')")
     if len(head) != 1 or not isinstance(head[0], torch.nn.Linear):
         raise TypeError(f"the pi head must be one Linear layer (head_fcnet_hiddens=[]), got {head}")
-    layers = [m for m in encoder if isinstance(m, torch.nn.Linear)] + head
-    out = {}
-    for k, layer in enumerate(layers):
-        out[f"W{k}"] = layer.weight.detach().cpu().numpy().astype(np.float64)
-        out[f"b{k}"] = layer.bias.detach().cpu().numpy().astype(np.float64)
-    if out[f"W{len(layers) - 1}"].shape[0] != 2:
-        raise TypeError("the action head must have two logits (hold, trigger)")
-    return out
+    return tanh_mlp_weights(encoder, head[0], "the encoder: use fcnet_activation='tanh'")
 
 
 def _count(er: dict, key: str) -> float:
