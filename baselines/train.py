@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from formation_env.core import INVARIANT_FEATURES
+from formation_env.core.features import feature_columns
 
 __all__ = ["TrainArgs", "train", "save_run", "write_run", "export_actor", "env_kwargs_of", "args_from_config",
            "EPISODE_METRICS", "BACKENDS"]
@@ -100,10 +101,7 @@ class TrainArgs:
         if not self.formations:
             raise ValueError("formations must name at least one formation")
         self.features = (self.features,) if isinstance(self.features, str) else tuple(self.features)
-        bad = [f for f in self.features if f not in INVARIANT_FEATURES]
-        if bad or not self.features or len(set(self.features)) != len(self.features):
-            raise ValueError(f"features must be distinct names from {list(INVARIANT_FEATURES)}, got "
-                             f"{list(self.features)}")
+        feature_columns(self.features)  # checks the names
         if isinstance(self.net_arch, (int, np.integer)):
             self.net_arch = (self.net_arch,)
         arch = tuple(self.net_arch)
@@ -279,7 +277,7 @@ def _train_sb3(args: TrainArgs) -> Path:
     parts = [SB3FormationVecEnv(args.copies, **kw) for kw in kwargs]
     venv = parts[0] if len(parts) == 1 else SB3ConcatVecEnv(parts)
     if args.features != INVARIANT_FEATURES:
-        venv = _select_features(venv, [INVARIANT_FEATURES.index(f) for f in args.features])
+        venv = _select_features(venv, feature_columns(args.features))
     # (SB3's rollout is n_steps per slot: say so, since slots = copies x agents)
     rollout = args.n_steps * venv.num_envs
     if args.verbose:

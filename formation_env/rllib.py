@@ -72,7 +72,7 @@ def _make_slot_class():
     from gymnasium import spaces
     from gymnasium.vector import AutoresetMode
 
-    from .core import INVARIANT_FEATURES
+    from .core.features import feature_columns
     from .vector import FormationVecEnv
 
     class FormationSlotVectorEnv(gym.vector.VectorEnv):
@@ -110,11 +110,7 @@ def _make_slot_class():
                 features = (features,) if isinstance(features, str) else tuple(features)
                 if first.config.observation != "invariant":
                     raise ValueError("features selects invariant features: it needs observation='invariant'")
-                bad = [f for f in features if f not in INVARIANT_FEATURES]
-                if bad or not features or len(set(features)) != len(features):
-                    raise ValueError(f"features must be distinct names from {list(INVARIANT_FEATURES)}, got "
-                                     f"{list(features)}")
-                self._columns = [INVARIANT_FEATURES.index(f) for f in features]
+                self._columns = feature_columns(features)
                 box = spaces.Box(box.low[self._columns], box.high[self._columns], dtype=box.dtype)
             else:
                 self._columns = None

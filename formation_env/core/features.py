@@ -34,7 +34,8 @@ import numpy as np
 
 from .geometry import gradient_from_errors
 
-__all__ = ["INVARIANT_FEATURES", "FEATURE_RANGES", "FEATURE_LOW", "FEATURE_HIGH", "invariant_features"]
+__all__ = ["INVARIANT_FEATURES", "FEATURE_RANGES", "FEATURE_LOW", "FEATURE_HIGH", "invariant_features",
+           "feature_columns"]
 
 #: Name and clip range of each feature, in order.
 FEATURE_RANGES = {
@@ -115,3 +116,12 @@ def invariant_features(offsets, errors, mask, desired, held, time_since_event) -
         )
     out = np.nan_to_num(out, nan=0.0)  # (only cosines and time can still be NaN: no direction, no time)
     return np.clip(out, FEATURE_LOW, FEATURE_HIGH)
+
+
+def feature_columns(features) -> list[int]:
+    """Columns of the invariant observation for ``features`` (one name, or distinct names of
+    :data:`INVARIANT_FEATURES`, in the order given); a ``ValueError`` naming them otherwise."""
+    names = (features,) if isinstance(features, str) else tuple(features)
+    if not names or len(set(names)) != len(names) or any(f not in INVARIANT_FEATURES for f in names):
+        raise ValueError(f"features must be distinct names from {list(INVARIANT_FEATURES)}, got {list(names)}")
+    return [INVARIANT_FEATURES.index(f) for f in names]
