@@ -207,14 +207,20 @@ def _scaled_params(trigger, s):
     return {"modified": {"v": s**6, "theta": 10.0 * s**2}, "periodic": {"period": 0.01 / s**2}}.get(trigger, {})
 
 
+#: A horizon (s) half a period off the periodic trigger's grid of 0.01 s.
+HORIZON_OFF_GRID = 1.005
+
+
 @settings(max_examples=12, deadline=None)
 @given(trigger=st.sampled_from(ALL), exponent=st.floats(-6, 6))
 def test_a_formation_of_any_size_runs_the_same_events_faster(trigger, exponent):
     """Lengths x s: the same events at times / s^2 (the Zeno floor was 1e-9 s absolute, so the
     paper's formation x 1e4 stopped with a false "zeno" at t = 3e-11 s)."""
     s = 10.0**exponent
-    base = simulate("double_tetrahedron", trigger, 1.0, **_scaled_params(trigger, 1.0))
-    big = simulate(_resized(base.formation, s), trigger, 1.0 / s**2, **_scaled_params(trigger, s))
+    # The horizon is not a multiple of the periodic trigger's period: an event at exactly the horizon
+    # would be in or out by roundoff (100 or 101 events at s = 10**2.75).
+    base = simulate("double_tetrahedron", trigger, HORIZON_OFF_GRID, **_scaled_params(trigger, 1.0))
+    big = simulate(_resized(base.formation, s), trigger, HORIZON_OFF_GRID / s**2, **_scaled_params(trigger, s))
     assert big.status == base.status == "ok", big.message
     assert big.metrics["events_per_agent"] == base.metrics["events_per_agent"]
     np.testing.assert_allclose(big.times * s**2, base.times, rtol=1e-6, atol=1e-12)
