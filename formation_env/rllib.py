@@ -139,10 +139,14 @@ def _make_slot_class():
             out = {"copy": self._copy.copy(), "agent": self._agent.copy(), "events": per_slot("events"),
                    "error_norm": per_slot("error_norm"), "converged": per_slot("converged")}
             out["autoreset"] = per_slot("autoreset")
-            metrics = np.empty(self.num_envs, dtype=object)
-            metrics[:] = [m for i, p in zip(infos, self.parts) for m in i["episode_metrics"] for _ in range(p.n_agents)]
+            per_copy = []
+            for i, p in zip(infos, self.parts):  # one entry per copy, repeated over its agents as arrays
+                ms = np.empty(p.num_envs, dtype=object)
+                ms[:] = i["episode_metrics"]
+                per_copy.append(np.repeat(ms, p.n_agents))
+            metrics = np.concatenate(per_copy)
             out["episode_metrics"] = metrics
-            out["_episode_metrics"] = np.array([m is not None for m in metrics])
+            out["_episode_metrics"] = metrics != None  # noqa: E711 (elementwise on an object array)
             return out
 
         def reset(self, *, seed: int | None = None, options: dict | None = None):

@@ -145,13 +145,14 @@ class EventRule:
         t = np.asarray(t, dtype=np.float64)
         return self.b * np.exp(-self.theta * (t if per_agent else t[..., None]))
 
-    def decay_rows(self, t: np.ndarray, n: int) -> np.ndarray:
-        """``b_i exp(-theta_i t_ik)`` for times ``t`` of shape ``(n, K)`` (one row per agent)."""
+    def decay_rows(self, t: np.ndarray, n: int, log_gain: float = 0.0) -> np.ndarray:
+        """``b_i exp(log_gain - theta_i t_ik)`` for times ``t`` of shape ``(n, K)`` (one row per agent;
+        ``log_gain`` is the simulator's power-of-two rescaling, 0 in true units)."""
         if not self.has_decay:
             return np.zeros_like(t)
         b = np.broadcast_to(self.b, (n,))[:, None]
         theta = np.broadcast_to(self.theta, (n,))[:, None]
-        return b * np.exp(-theta * t)
+        return b * np.exp(-theta * t + log_gain)
 
     def value(self, delta_sq: np.ndarray, grad_sq: np.ndarray, t, per_agent: bool = False) -> np.ndarray:
         """``f`` for ``(..., n)`` squared norms at times ``t``; ``(..., n)``, or ``(..., 1)`` for team rules.

@@ -8,6 +8,7 @@ rigid with the stated distances.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import warnings
@@ -605,8 +606,12 @@ def make_formation(name: str, *, n: int | None = None, seed: int = 0) -> Formati
     return _LIBRARY[name]()
 
 
+@functools.lru_cache(maxsize=32)
 def _random_spec(text: str) -> Formation:
-    """``"random_3d:12"`` or ``"random_3d:12:7"`` (n, then the seed, default 0), named by the spec."""
+    """``"random_3d:12"`` or ``"random_3d:12:7"`` (n, then the seed, default 0), named by the spec.
+
+    Cached: a spec names one immutable formation, and building and validating a large one takes
+    seconds (training resolves the same spec in every config copy and env runner)."""
     kind, *rest = text.split(":")
     if len(rest) > 2 or not all(r.strip().isdigit() for r in rest):
         raise ValueError(f"bad formation spec {text!r}; expected {kind}:N or {kind}:N:SEED with integers")

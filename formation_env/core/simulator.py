@@ -616,7 +616,7 @@ def simulate(
             delta = -held - g_now
             dsq = np.einsum("nd,nd->n", delta, delta)
             gsq = np.einsum("nd,nd->n", g_now, g_now)
-            decay = _decay_now(rule, t, n, log_gain)
+            decay = rule.decay_rows(np.full((n, 1), t), n, log_gain)[:, 0]
             fval = rule.combine(dsq, gsq) - decay
             size = dsq + np.broadcast_to(rule.c, (n,)) * gsq + decay
             fire = fire | ((fval >= -THRESHOLD_RTOL * size) & (dsq > 0))
@@ -660,15 +660,6 @@ def simulate(
         final_errors=np.ldexp(e, -k) if k else e, end_time=t, convergence_time=conv_time,
         convergence_tol=convergence_tol, status=status, message=message, at_rest_from=0.0 if at_rest else None,
     )
-
-
-def _decay_now(rule: EventRule, t: float, n: int, log_gain: float) -> np.ndarray:
-    """``b_i exp(log_gain - theta_i t)`` per agent (zeros without a decay term)."""
-    if not rule.has_decay:
-        return np.zeros(n)
-    b = np.broadcast_to(rule.b, (n,))
-    theta = np.broadcast_to(rule.theta, (n,))
-    return b * np.exp(-theta * np.full(n, t) + log_gain)
 
 
 def _roundoff_floor(p: np.ndarray, graph, distances: np.ndarray) -> np.ndarray:
