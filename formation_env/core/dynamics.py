@@ -1,0 +1,122 @@
+"""Agent dynamics: the single integrator of the paper and a double integrator, batched.
+
+Single integrator (the paper): ``p_i' = u_i``; an event of agent i sets its
+held input to ``u_i := -g_i(p(t_h))`` (:mod:`formation_env.core.geometry`).
+
+Double integrator (the paper's future work, "rigid flocking"):
+``p_i' = v_i``, ``v_i' = u_i``, with the damped-gradient law
+
+    u_i = -G_i,   G_i = g_i + k_v nu_i,
+
+held between events like the paper's input, where ``nu_i`` is the agent's own
+velocity (``damping="absolute"``: every agent comes to rest) or the sum of its
+relative velocities ``sum_{j in N_i} (v_i - v_j)`` (``damping="relative"``:
+velocity consensus, the formation moves on rigidly at the initial mean
+velocity under continuous updates). The gain is scale-free:
+``k_v = damping * sqrt(time_unit)`` with ``time_unit = mean_k d_k^2``
+(:attr:`Formation.time_unit`), because scaling every length by ``s`` and
+time by ``1/s`` maps the double-integrator law to itself only if ``k_v``
+scales like ``s``. See ``docs/double_integrator.md`` for where the law comes
+from and what it converges to.
+
+``G_i`` plays the role that ``g_i`` plays for the single integrator: an event
+sets ``u_i := -G_i`` (for the single integrator ``G_i = g_i``), the staleness
+is ``delta_i = -u_i - G_i`` and the paper's distributed rule, transferred,
+fires when ``|delta_i|^2 >= c |G_i|^2``. No proof of the paper covers that
+transfer.
+
+Between events ``u`` is constant, so one step of length ``dt`` is exact:
+``p += v dt + u dt^2 / 2``, ``v += u dt`` (:func:`integrate`).
+
+Every function is elementwise over leading (or, with ``batch_last``,
+trailing) batch axes: positions and velocities ``(..., n, d)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["DYNAMICS_MODES", "DAMPING_MODES", "DEFAULT_DAMPING", "damping_gain", "damping_velocity",
+           "damping_velocity_edges", "law_gradient", "integrate"]
+
+#: ``dynamics=`` values: the paper's single integrator, or a double integrator.
+DYNAMICS_MODES = ("single", "double")
+#: ``damping_mode=`` values of the double-integrator law (see the module docstring).
+DAMPING_MODES = ("absolute", "relative")
+#: Default dimensionless damping: ``k_v = 2 sqrt(time_unit)`` (4 / s on the paper's
+#: scenario, d = 2). Under continuous updates from the paper's start this reaches
+#: max |e_k| / d_k^2 <= 1e-3 fastest among 0.25..4 (4.7 s; 7.1 s at 1, 7.5 s at 4),
+#: measured with ``solve_ivp`` (tests/test_dynamics.py keeps the check).
+DEFAULT_DAMPING = 2.0
+
+
+def damping_gain(time_unit: float, damping: float) -> float:
+    """``k_v = damping * sqrt(time_unit)`` (1/s): the law's velocity gain for a formation of this time unit."""
+    return float(damping) * math.sqrt(float(time_unit))
+
+
+def damping_velocity(velocities: np.ndarray, velocity_offsets: np.ndarray | None, mask, mode: str,
+                     batch_last: bool = False) -> np.ndarray:
+    """``nu_i`` of the law from what agent i measures: ``(..., n, d)`` (``(n, d, ...)`` with ``batch_last``).
+
+    Args:
+        velocities: ``(..., n, d)`` each agent's own velocity (any frame).
+        velocity_offsets: ``(..., n, D, d)`` relative velocities ``v_j - v_i`` of
+            its neighbour slots, in the same frame (``(n, D, d, ...)`` with
+            ``batch_last``); read only by ``mode="relative"``.
+        mask: ``(n, D)`` (or broadcastable) 1 for a real neighbour slot.
+        mode: ``"absolute"`` (``nu_i = v_i``) or ``"relative"``
+            (``nu_i = sum_j (v_i - v_j) = -sum_slots (v_j - v_i)``).
+    """
+    if mode == "absolute":
+        return velocities
+    if mode != "relative":
+        raise ValueError(f"unknown damping mode {mode!r}; expected one of {DAMPING_MODES}")
+    m = np.asarray(mask, dtype=np.float64)
+    if batch_last:  # (n, D, d, ...): slots on axis 1, the mask broadcast over d and the batch
+        return -(velocity_offsets * m.reshape(m.shape[:2] + (1,) * (velocity_offsets.ndim - 2))).sum(axis=1)
+    return -np.einsum("...k,...kd->...d", m, velocity_offsets)
+
+
+def damping_velocity_edges(velocities: np.ndarray, graph, mode: str) -> np.ndarray:
+    """``nu`` from world velocities ``(..., n, d)`` through the edges (the exact simulator's form).
+
+    The same values as :func:`damping_velocity`: ``v`` itself, or
+    ``sum_k H_ki (v_i - v_j)`` over the edges k = (i, j) of the graph.
+    """
+    if mode == "absolute":
+        return velocities
+    if mode != "relative":
+        raise ValueError(f"unknown damping mode {mode!r}; expected one of {DAMPING_MODES}")
+    v = np.asarray(velocities, dtype=np.float64)
+    w = v[..., graph.edges[:, 0], :] - v[..., graph.edges[:, 1], :]
+    return np.einsum("kn,...kd->...nd", graph.incidence, w)
+
+
+def law_gradient(g: np.ndarray, nu: np.ndarray | None, k_v: float) -> np.ndarray:
+    """``G = g + k_v nu`` (an event sets ``u := -G``); ``G = g`` for the single integrator (``nu`` None)."""
+    if nu is None:
+        return g
+    return g + k_v * nu
+
+
+def integrate(p: np.ndarray, v: np.ndarray | None, u: np.ndarray, dt: float, out_p=None, out_v=None):
+    """One exact step of constant input ``u``: ``(p, v)`` at ``t + dt``.
+
+    Single integrator (``v`` None): ``p + u dt``. Double: ``p + v dt + u dt^2 / 2``
+    and ``v + u dt``. Elementwise, so any layout works; ``out_p`` / ``out_v``
+    update in place (``p += ...``), which is what the engine does.
+    """
+    if v is None:
+        if out_p is not None:
+            out_p += u * dt
+            return out_p, None
+        return p + u * dt, None
+    dp = (v + (0.5 * dt) * u) * dt
+    if out_p is not None:
+        out_p += dp
+        out_v += u * dt
+        return out_p, out_v
+    return p + dp, v + u * dt
