@@ -19,6 +19,7 @@ import abc
 import numpy as np
 
 from formation_env.core import EventRule, Formation, local_gradients, make_trigger
+from formation_env.core.dynamics import damping_velocity_edges, law_gradient
 
 __all__ = [
     "Policy",
@@ -140,7 +141,8 @@ class DescentTrigger(Policy):
 class CentralizedEventTrigger(Policy):
     """The paper's centralized trigger: everyone fires when ``||delta|| >= gamma ||R^T e||``.
 
-    Reads the environment's global state (world positions, held inputs, time).
+    Reads the environment's global state (world positions, held inputs, [velocities,] time). Under
+    ``sensing_noise`` it still reads the true state (it is the centralized reference, not a sensor model).
     """
 
     needs_state = True
@@ -156,11 +158,16 @@ class CentralizedEventTrigger(Policy):
         f = self.formation
         s = np.asarray(state, dtype=np.float64)
         nd = f.n * f.dim
-        if s.shape[-1] != 2 * nd + 1:
-            raise ValueError(f"state must have last axis {2 * nd + 1}, got {s.shape}")
+        double = self.layout.dynamics == "double"
+        size = (3 if double else 2) * nd + 1
+        if s.shape[-1] != size:
+            raise ValueError(f"state must have last axis {size}, got {s.shape}")
         p = s[..., :nd].reshape(*s.shape[:-1], f.n, f.dim)
         held = s[..., nd : 2 * nd].reshape(*s.shape[:-1], f.n, f.dim)
         g = local_gradients(p, f.graph, f.distances)
+        if double:  # the law's G = g + k_v nu (formation_env.core.dynamics), from the world velocities
+            v = s[..., 2 * nd : 3 * nd].reshape(*s.shape[:-1], f.n, f.dim)
+            g = law_gradient(g, damping_velocity_edges(v, f.graph, self.layout.damping_mode), self.layout.k_v)
         fires = self.rule.fires(-held - g, g, s[..., -1])
         return np.broadcast_to(fires, obs.shape[:-1]).astype(np.int64)
 

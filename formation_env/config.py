@@ -28,9 +28,11 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from .core import Formation, check_positions, distance_errors, normalized_errors, resolve_formation
+from .core.dynamics import DAMPING_MODES, DYNAMICS_MODES, default_damping
 
 __all__ = ["EnvConfig", "INIT_MODES", "REWARD_MODES", "OBSERVATION_MODES", "RENDER_MODES", "MAX_STEP_REWARD",
-           "MAX_CYCLES", "MAX_DIVERGENCE_BOUND", "MAX_INIT_NOISE", "perturbed_start"]
+           "MAX_CYCLES", "MAX_DIVERGENCE_BOUND", "MAX_INIT_NOISE", "MAX_DAMPING", "MAX_SENSING_NOISE",
+           "MAX_ACTUATION_DELAY", "perturbed_start"]
 
 #: Initial-condition names accepted by ``init``.
 INIT_MODES = ("formation", "paper", "perturbed")
@@ -66,6 +68,14 @@ MAX_DIVERGENCE_BOUND = 1e12
 #: says nothing about the shape, and its squared distances approach float64's
 #: precision limits relative to d_k^2.
 MAX_INIT_NOISE = 1e6
+#: Largest accepted dimensionless ``damping`` (``k_v = damping * sqrt(time_unit)``): far past critical
+#: damping (about 2 on the library's shapes), where the formation only crawls.
+MAX_DAMPING = 1e6
+#: Largest accepted ``sensing_noise``, in mean desired distances (the argument itself is in length units):
+#: a measurement error this large against the shape says nothing about it (as for :data:`MAX_INIT_NOISE`).
+MAX_SENSING_NOISE = MAX_INIT_NOISE
+#: Largest accepted ``actuation_delay`` (steps): the delay line holds ``delay * n * d`` inputs per copy.
+MAX_ACTUATION_DELAY = 100_000
 #: A perturbed start is redrawn when two neighbours are closer than this
 #: fraction of their desired distance (the gradient's direction is then
 #: roundoff; the target itself, at d_k, always passes).
@@ -179,6 +189,16 @@ class EnvConfig:
     terminate_on_convergence: bool = False
     divergence_bound: float = 10.0
     render_mode: str | None = None
+    # Dynamics (formation_env.core.dynamics): the paper's single integrator, or a double integrator.
+    dynamics: str = "single"
+    damping: float | None = None  # dimensionless; k_v = damping * sqrt(time_unit) (double; default 2, relative 0.4)
+    damping_mode: str | None = None  # "absolute" | "relative" (double only; default "absolute")
+    init_velocity_noise: float = 0.0  # std of initial velocities, in mean distances * sqrt(time_unit) (double)
+    # Sensing and actuation effects (formation_env.core.effects), all off by default (the paper's setting).
+    sensing_noise: float = 0.0  # std of each measured relative-position component (length units)
+    actuation_delay: int = 0  # steps from an event to its input acting on the agent
+    event_dropout: float = 0.0  # probability that a trigger fails (the input stays as it was)
+    input_bound: float | None = None  # largest applied input norm (length/s; length/s^2 for "double")
 
     def __post_init__(self) -> None:
         self.validate()
@@ -226,6 +246,7 @@ class EnvConfig:
         _choice("observation", self.observation, OBSERVATION_MODES)
         _choice("reward_mode", self.reward_mode, REWARD_MODES)
         _choice("render_mode", self.render_mode, RENDER_MODES)
+        self._validate_dynamics_and_effects()
         if isinstance(self.init, (bool, np.bool_, numbers.Number)):
             raise TypeError(f"init must be one of {INIT_MODES}, None or an (n, d) array, got {self.init!r}")
         if self.init is None:
@@ -249,6 +270,39 @@ class EnvConfig:
                     f"the initial condition is already diverged: max |e_k|/d_k^2 = {worst:.3g} exceeds "
                     f"divergence_bound={self.divergence_bound}"
                 )
+
+    @property
+    def double(self) -> bool:
+        """Whether the agents are double integrators."""
+        return self.dynamics == "double"
+
+    def _validate_dynamics_and_effects(self) -> None:
+        f = self.formation
+        _choice("dynamics", self.dynamics, DYNAMICS_MODES)
+        self.init_velocity_noise = _positive("init_velocity_noise", self.init_velocity_noise, allow_zero=True,
+                                             maximum=MAX_INIT_NOISE)
+        double_only = {"damping": self.damping, "damping_mode": self.damping_mode,
+                       "init_velocity_noise": self.init_velocity_noise or None}
+        if not self.double:
+            given = [k for k, v in double_only.items() if v is not None]
+            if given:
+                raise ValueError(f"{', '.join(given)} apply only to dynamics='double' (got dynamics="
+                                 f"{self.dynamics!r})")
+        else:
+            self.damping_mode = "absolute" if self.damping_mode is None else self.damping_mode
+            _choice("damping_mode", self.damping_mode, DAMPING_MODES)
+            self.damping = _positive("damping", default_damping(self.damping_mode) if self.damping is None
+                                     else self.damping, maximum=MAX_DAMPING)
+        self.sensing_noise = _positive("sensing_noise", self.sensing_noise, allow_zero=True,
+                                       maximum=MAX_SENSING_NOISE * f.scale)
+        self.actuation_delay = _positive("actuation_delay", self.actuation_delay, integer=True, allow_zero=True,
+                                         maximum=MAX_ACTUATION_DELAY)
+        self.event_dropout = _positive("event_dropout", self.event_dropout, allow_zero=True)
+        if not self.event_dropout < 1.0:
+            raise ValueError(f"event_dropout must be a probability below 1 (at 1 no trigger ever goes through), "
+                             f"got {self.event_dropout!r}")
+        if self.input_bound is not None:
+            self.input_bound = _positive("input_bound", self.input_bound)
 
     def _check_reward_range(self) -> None:
         """Refuse reward coefficients whose worst one-step reward exceeds :data:`MAX_STEP_REWARD`."""

@@ -34,6 +34,8 @@ from .core import (
     random_rotations,
     resolve_formation,
 )
+from .core.dynamics import damping_gain, damping_velocity, integrate, law_gradient
+from .core.effects import DelayLine, saturate, sensing_noise, trigger_outcomes
 from .config import (  # noqa: F401  (re-exported: ``from formation_env.engine import EnvConfig`` keeps working)
     _MAX_REDRAWS,
     INIT_MODES,
@@ -61,21 +63,38 @@ class ObservationLayout:
     float32 offsets would give only roundoff); ``mask`` 1 for a real
     neighbour (padding slots are zero throughout); ``held_input`` the agent's
     current ``u_i`` in its frame.
+
+    With ``dynamics="double"`` two parts follow: ``velocity (d)``, the agent's
+    own velocity, and ``velocity_offsets (D*d)``, ``v_j - v_i`` per slot (both
+    in its frame); with event dropout one more, ``trigger_ok (1)``: 1 if the
+    agent's last trigger went through. The paper's row is unchanged.
+    ``k_v`` and ``damping_mode`` are the double-integrator law's
+    (:mod:`formation_env.core.dynamics`), so that :meth:`gradient` gives the
+    law's ``G_i`` (``g_i`` for the single integrator).
     """
 
     dim: int
     max_degree: int
+    dynamics: str = "single"
+    damping_mode: str = "absolute"
+    k_v: float = 0.0
+    dropout: bool = False
 
     @property
     def size(self) -> int:
-        return self.max_degree * (self.dim + 3) + self.dim + 2
+        D, d = self.max_degree, self.dim
+        return D * (d + 3) + d + 2 + (d + D * d if self.dynamics == "double" else 0) + int(self.dropout)
 
     def slices(self) -> dict[str, slice]:
-        return _layout_slices(self.max_degree, self.dim)
+        return _layout_slices(self.max_degree, self.dim, self.dynamics == "double", self.dropout)
 
     @staticmethod
-    def _compute_slices(D: int, d: int) -> dict[str, slice]:
+    def _compute_slices(D: int, d: int, double: bool = False, dropout: bool = False) -> dict[str, slice]:
         bounds = {"offsets": D * d, "desired": D, "errors": D, "mask": D, "held_input": d, "time_since_event": 1, "time": 1}
+        if double:
+            bounds.update(velocity=d, velocity_offsets=D * d)
+        if dropout:
+            bounds["trigger_ok"] = 1
         out, start = {}, 0
         for name, width in bounds.items():
             out[name] = slice(start, start + width)
@@ -93,7 +112,7 @@ class ObservationLayout:
             raise ValueError(f"observation has last axis {obs.shape[-1]}, expected {self.size}")
         s = self.slices()
         lead = obs.shape[:-1]
-        return {
+        out = {
             "offsets": obs[..., s["offsets"]].reshape(*lead, self.max_degree, self.dim),
             "desired": obs[..., s["desired"]],
             "errors": obs[..., s["errors"]],
@@ -102,14 +121,28 @@ class ObservationLayout:
             "time_since_event": obs[..., s["time_since_event"]][..., 0],
             "time": obs[..., s["time"]][..., 0],
         }
+        if "velocity" in s:  # velocity (..., d), velocity_offsets (..., D, d)
+            out["velocity"] = obs[..., s["velocity"]]
+            out["velocity_offsets"] = obs[..., s["velocity_offsets"]].reshape(*lead, self.max_degree, self.dim)
+        if "trigger_ok" in s:  # (...)
+            out["trigger_ok"] = obs[..., s["trigger_ok"]][..., 0]
+        return out
 
     def gradient(self, obs: np.ndarray) -> np.ndarray:
-        """Agent's local gradient ``g_i`` in its own frame, from its observation: ``(..., d)``."""
+        """The law's ``G_i`` in the agent's own frame, from its observation: ``(..., d)``.
+
+        The local gradient ``g_i`` for the single integrator; ``g_i + k_v nu_i``
+        for the double integrator (an event sets ``u_i := -G_i``).
+        """
         parts = self.split(np.asarray(obs, dtype=np.float64))
-        return gradient_from_errors(parts["offsets"], parts["errors"], parts["mask"])
+        g = gradient_from_errors(parts["offsets"], parts["errors"], parts["mask"])
+        if self.dynamics != "double":
+            return g
+        nu = damping_velocity(parts["velocity"], parts["velocity_offsets"], parts["mask"], self.damping_mode)
+        return law_gradient(g, nu, self.k_v)
 
     def staleness(self, obs: np.ndarray) -> np.ndarray:
-        """``delta_i = g_i(t_h) - g_i(t) = -u_i - g_i(t)``, in the agent's frame: ``(..., d)``."""
+        """``delta_i = -u_i - G_i(t)`` (``= g_i(t_h) - g_i(t)`` for the paper's law), agent's frame: ``(..., d)``."""
         held = self.split(np.asarray(obs, dtype=np.float64))["held_input"]
         return -held - self.gradient(obs)
 
@@ -121,19 +154,20 @@ class ObservationLayout:
         observations acts identically from raw ones.
         """
         p = self.split(np.asarray(obs, dtype=np.float64))
+        G = self.gradient(obs) if self.dynamics == "double" else None
         return invariant_features(p["offsets"], p["errors"], p["mask"], p["desired"], p["held_input"],
-                                  p["time_since_event"])
+                                  p["time_since_event"], law_gradient=G)
 
 
 @functools.lru_cache(maxsize=None)
-def _layout_slices(D: int, d: int) -> dict[str, slice]:
-    return ObservationLayout._compute_slices(D, d)
+def _layout_slices(D: int, d: int, double: bool = False, dropout: bool = False) -> dict[str, slice]:
+    return ObservationLayout._compute_slices(D, d, double, dropout)
 
 
 def split_observation(obs: np.ndarray, formation: Formation | str = "double_tetrahedron") -> dict[str, np.ndarray]:
     """Split observations of an environment on ``formation`` into named parts."""
     f = resolve_formation(formation)
-    return ObservationLayout(f.dim, f.graph.max_degree).split(obs)
+    return ObservationLayout(f.dim, f.graph.max_degree).split(obs)  # (the paper's row; env.layout.split for others)
 
 
 class FormationEngine:
@@ -161,7 +195,10 @@ class FormationEngine:
         self.formation = f
         self.graph = f.graph
         self.n, self.dim = f.n, f.dim
-        self.layout = ObservationLayout(f.dim, f.graph.max_degree)
+        self.double = config.double
+        self.k_v = damping_gain(f.time_unit, config.damping) if self.double else 0.0
+        self.layout = ObservationLayout(f.dim, f.graph.max_degree, config.dynamics, config.damping_mode or "absolute",
+                                        self.k_v, config.event_dropout > 0)
         B, n, d = self.num_envs, self.n, self.dim
         self._desired_slots = np.where(self.graph.mask, f.distances[self.graph.neighbour_edges], 0.0)
         self._degree = self.graph.degrees().astype(np.float64)
@@ -169,7 +206,12 @@ class FormationEngine:
         # offsets are one dense product and every later operation runs on long
         # contiguous rows; ``positions`` / ``held`` are (B, n, d) views of it.
         self._pT = np.zeros((n, d, B))
-        self._hT = np.zeros((n, d, B))
+        self._hT = np.zeros((n, d, B))  # the commanded (held) inputs
+        self._vT = np.zeros((n, d, B)) if self.double else None
+        # Actuation: the plant applies the commanded input, saturated, `actuation_delay` steps late.
+        self._delay = DelayLine(config.actuation_delay, (n, d, B))
+        self.dropped = np.zeros((B, n), dtype=np.int64)  # triggers that did not go through (event dropout)
+        self.last_ok = np.ones((B, n), dtype=bool)  # whether each agent's last trigger went through
         self.frames = np.broadcast_to(np.eye(d), (B, n, d, d)).copy()
         self.initial_centroid = np.zeros((B, d))
         self.steps = np.zeros(B, dtype=np.int64)
@@ -188,6 +230,8 @@ class FormationEngine:
         D = self.graph.neighbours.shape[1]
         self._offT = np.zeros((n, D, d, B))
         self._seT = np.zeros((n, D, B))
+        # What the agents measure: the true offsets and errors, or noisy ones (sensing noise).
+        self._moffT, self._mseT = self._offT, self._seT
         self._desired_sqT = self._desired_sq[:, :, None]
         self._maskT = self.graph.mask[:, :, None]
         self.rngs = [np.random.default_rng() for _ in range(B)]
@@ -211,6 +255,11 @@ class FormationEngine:
     def held(self) -> np.ndarray:
         """``(B, n, d)`` held inputs, world frame (a view)."""
         return self._hT.transpose(2, 0, 1)
+
+    @property
+    def velocities(self) -> np.ndarray | None:
+        """``(B, n, d)`` world velocities (a view), or None for the single integrator."""
+        return None if self._vT is None else self._vT.transpose(2, 0, 1)
 
     @property
     def errors(self) -> np.ndarray:
@@ -240,6 +289,14 @@ class FormationEngine:
             return np.array(f.initial_positions)
         return perturbed_start(f, rng, cfg.init_noise, cfg.divergence_bound)  # (never fails: see its doc)
 
+    def _initial_velocities(self, rng: np.random.Generator) -> np.ndarray:
+        """``(n, d)``: at rest, or Gaussian of std ``init_velocity_noise * scale * sqrt(time_unit)`` (the
+        double integrator's speed scale: lengths per its time unit ``1 / sqrt(time_unit)``)."""
+        noise = self.config.init_velocity_noise
+        if not noise:
+            return np.zeros((self.n, self.dim))
+        return rng.normal(scale=noise * self.formation.scale * math.sqrt(self.time_unit), size=(self.n, self.dim))
+
     def reset(self, indices) -> None:
         """Start new episodes in the copies ``indices`` (each draws from its own generator)."""
         for b in np.atleast_1d(indices):
@@ -247,6 +304,8 @@ class FormationEngine:
             self.positions[b] = self._initial_positions(rng)
             if self.config.local_frames:
                 self.frames[b] = random_rotations(rng, (self.n,), self.dim)
+            if self.double:
+                self.velocities[b] = self._initial_velocities(rng)
         idx = np.atleast_1d(indices)
         if not self._ready:
             self._started[idx] = True
@@ -258,9 +317,13 @@ class FormationEngine:
         self.min_gap_steps[idx] = np.iinfo(np.int64).max
         self.convergence_step[idx] = -1
         self.control_effort[idx] = 0.0
+        self.dropped[idx] = 0
+        self.last_ok[idx] = True
+        self._delay.reset(idx)
         self._refresh(idx)
-        # The t = 0 update is every agent's first event (for these copies only).
-        self._hT[..., idx] = -gradient_from_errors(self._offT[..., idx], self._seT[..., idx], batch_last=True)
+        self._measure(idx)
+        # The t = 0 update is every agent's first event (for these copies only; it never drops).
+        self._hT[..., idx] = -self._law_gradientT(idx)
         self.last_event_step[idx] = 0
         self.events[idx] = 1
         self._note_convergence(idx)
@@ -291,6 +354,36 @@ class FormationEngine:
             self._seT[..., idx] = seT
             self._errT[:, idx] = errT
 
+    def _measure(self, idx=None) -> None:
+        """What the agents sense at the current positions: the true offsets, or with ``sensing_noise`` fresh
+        noisy ones (and their errors, in float64) for all copies, or those in ``idx``, each from its own
+        generator."""
+        std = self.config.sensing_noise
+        if not std:
+            self._moffT, self._mseT = self._offT, self._seT  # (the refresh may have replaced the caches)
+            return
+        sel = slice(None) if idx is None else np.atleast_1d(idx)
+        rngs = self.rngs if idx is None else [self.rngs[b] for b in sel]
+        offT = self._offT[..., sel] + sensing_noise(rngs, self._offT.shape[:3], std, self.graph.mask)
+        sq = np.einsum("nkd...,nkd...->nk...", offT, offT)
+        seT = (sq - self._desired_sqT) * self._maskT
+        if self._moffT is self._offT or self._moffT.shape != self._offT.shape:
+            self._moffT, self._mseT = np.zeros_like(self._offT), np.zeros_like(self._seT)
+        self._moffT[..., sel] = offT
+        self._mseT[..., sel] = seT
+
+    def _law_gradientT(self, idx=None) -> np.ndarray:
+        """``(n, d, b)`` the law's ``G`` (world frame) from what the agents measure, for all copies or ``idx``:
+        the local gradient ``g`` (single integrator) or ``g + k_v nu`` (double; velocities are sensed exactly)."""
+        sel = slice(None) if idx is None else np.atleast_1d(idx)
+        g = gradient_from_errors(self._moffT[..., sel], self._mseT[..., sel], batch_last=True)
+        if not self.double:
+            return g
+        vT = self._vT[..., sel]
+        voffT = neighbour_offsets(vT, self.graph, batch_last=True) if self.config.damping_mode == "relative" else None
+        return law_gradient(g, damping_velocity(vT, voffT, self._maskT[..., 0], self.config.damping_mode,
+                                                batch_last=True), self.k_v)
+
     def _gradientsT(self) -> np.ndarray:
         """``(n, d, B)`` local gradients at the current positions (world frame)."""
         return gradient_from_errors(self._offT, self._seT, batch_last=True)
@@ -299,14 +392,19 @@ class FormationEngine:
         """``(B, n, d)`` local gradients at the current positions (world frame)."""
         return self._gradientsT().transpose(2, 0, 1)
 
-    def _fire(self, fire: np.ndarray) -> None:
-        """Events for the agents in ``fire`` ``(B, n)``: ``u_i := -g_i`` (masked writes, no fancy indexing)."""
+    def _fire(self, fire: np.ndarray, went: np.ndarray) -> None:
+        """Events for the agents in ``fire`` ``(B, n)``; those in ``went`` (all of them, without dropout) set
+        ``u_i := -G_i`` from what they measure (masked writes, no fancy indexing)."""
+        if self.config.event_dropout:
+            self.dropped += fire & ~went
+            self.last_ok[...] = np.where(fire, went, self.last_ok)
         if not fire.any():
             return
-        g = self._gradientsT()
-        np.negative(g, out=g)
-        # (np.where then one plain copy is several times faster than copyto(where=))
-        self._hT[...] = np.where(np.ascontiguousarray(fire.T)[:, None, :], g, self._hT)
+        if went.any():
+            g = self._law_gradientT()
+            np.negative(g, out=g)
+            # (np.where then one plain copy is several times faster than copyto(where=))
+            self._hT[...] = np.where(np.ascontiguousarray(went.T)[:, None, :], g, self._hT)
         now = self.steps[:, None]
         gap = now - self.last_event_step
         np.minimum(self.min_gap_steps, gap, out=self.min_gap_steps, where=fire & (self.events > 0))
@@ -338,16 +436,20 @@ class FormationEngine:
         # An agent that already fired at this instant (every agent at t = 0,
         # by reset) has u = -g(p(t)) already: a trigger adds no event.
         fire = actions.astype(bool) & (self.last_event_step != self.steps[:, None])
-        self._fire(fire)
+        went = trigger_outcomes(self.rngs, fire, cfg.event_dropout) if cfg.event_dropout else fire
+        self._fire(fire, went)
         dt = cfg.dt
-        self._pT += self._hT * dt
+        # The plant: the commanded inputs, saturated, then delayed; exact motion under them for dt.
+        applied = self._delay.push(saturate(self._hT, cfg.input_bound, axis=1))
+        integrate(self._pT, self._vT, applied, dt, out_p=self._pT, out_v=self._vT)
         # Reductions over a copy's own entries run on (B, k) rows, so every
         # copy is summed in the same order whatever B is (bitwise equal to a
         # batch of one).
-        held = np.ascontiguousarray(self.held).reshape(self.num_envs, -1)
+        held = np.ascontiguousarray(applied.transpose(2, 0, 1)).reshape(self.num_envs, -1)
         self.control_effort += (held * held).sum(axis=-1) * dt
         self.steps += 1
         self._refresh()
+        self._measure()
         normT = self._errT * self._inv_d2[:, None]  # (m, B)
         with np.errstate(invalid="ignore", over="ignore"):
             worst = np.abs(normT).max(axis=0)  # a max is exact in any order: use the fast layout
@@ -406,18 +508,29 @@ class FormationEngine:
     def _observe_raw(self, idx=None) -> np.ndarray:
         s = self.layout.slices()
         sel = slice(None) if idx is None else np.atleast_1d(idx)
-        offsets = self._offT[..., sel].transpose(3, 0, 1, 2)  # (b, n, D, d) views
+        offsets = self._moffT[..., sel].transpose(3, 0, 1, 2)  # (b, n, D, d) views
         held = self._hT[..., sel].transpose(2, 0, 1)
+        if self.double:
+            vel = self._vT[..., sel].transpose(2, 0, 1)
+            voff = neighbour_offsets(self._vT[..., sel], self.graph, batch_last=True).transpose(3, 0, 1, 2)
         if self.config.local_frames:
             frames = self.frames[sel]
             offsets = np.einsum("bnij,bnkj->bnki", frames, offsets)
             held = np.einsum("bnij,bnj->bni", frames, held)
+            if self.double:
+                vel = np.einsum("bnij,bnj->bni", frames, vel)
+                voff = np.einsum("bnij,bnkj->bnki", frames, voff)
         obs = self._obs[sel]
         # Straight from the (n, ..., B) caches into the (B, n, ...) buffer:
         # one strided cast-copy per part, no intermediate arrays.
-        np.copyto(obs[..., s["errors"]], self._seT[..., sel].transpose(2, 0, 1), casting="same_kind")
+        np.copyto(obs[..., s["errors"]], self._mseT[..., sel].transpose(2, 0, 1), casting="same_kind")
         np.copyto(obs[..., s["offsets"]].reshape(offsets.shape), offsets, casting="same_kind")
         np.copyto(obs[..., s["held_input"]], held, casting="same_kind")
+        if self.double:
+            np.copyto(obs[..., s["velocity"]], vel, casting="same_kind")
+            np.copyto(obs[..., s["velocity_offsets"]].reshape(voff.shape), voff, casting="same_kind")
+        if self.config.event_dropout:
+            obs[..., s["trigger_ok"]] = self.last_ok[sel][..., None]
         dt = self.config.dt
         steps = self.steps[sel]
         obs[..., s["time_since_event"]] = ((steps[:, None] - self.last_event_step[sel]) * dt)[..., None]
@@ -430,18 +543,20 @@ class FormationEngine:
 
     @property
     def state_size(self) -> int:
-        return 2 * self.n * self.dim + 1
+        return (3 if self.double else 2) * self.n * self.dim + 1
 
     def state(self) -> np.ndarray:
-        """``(B, 2 n d + 1)`` float64 global state: positions, held inputs (world frame), time.
+        """``(B, 2 n d + 1)`` float64 global state: positions, held inputs (world frame), time; with
+        ``dynamics="double"`` ``(B, 3 n d + 1)``, the velocities before the time.
 
         float64 (unlike the observations) so that a centralized rule can
         evaluate ``e`` from positions near convergence without roundoff noise.
         """
         B = self.num_envs
-        out = np.concatenate(
-            [self.positions.reshape(B, -1), self.held.reshape(B, -1), (self.steps * self.config.dt)[:, None]], axis=1
-        )
+        parts = [self.positions.reshape(B, -1), self.held.reshape(B, -1)]
+        if self.double:
+            parts.append(self.velocities.reshape(B, -1))
+        out = np.concatenate([*parts, (self.steps * self.config.dt)[:, None]], axis=1)
         return np.nan_to_num(out, nan=0.0, posinf=np.finfo(np.float64).max, neginf=np.finfo(np.float64).min)
 
     # --------------------------------------------------------------- metrics
@@ -484,6 +599,7 @@ class FormationEngine:
             "time": float(self.steps[b] * dt),
             "converged_at_end": bool(self.worst[b] <= self.config.convergence_tol),
             "diverged": bool(not np.isfinite(self.worst[b]) or self.worst[b] > self.config.divergence_bound),
+            **({"dropped_events": self.dropped[b].tolist()} if self.config.event_dropout else {}),
         }
 
 

@@ -43,6 +43,42 @@ class FormationParallelEnv(EngineView, ParallelEnv):
     is wasted. Between decisions (every ``dt`` seconds) the motion is exact:
     positions are linear in time.
 
+    ``dynamics="double"`` (the paper's future work): ``p_i'' = u_i``, and an
+    event sets ``u_i := -G_i = -(g_i + k_v nu_i)``, a damped gradient law with
+    ``nu_i = v_i`` (``damping_mode="absolute"``: the agents come to rest on the
+    shape) or ``nu_i = sum_j (v_i - v_j)`` (``"relative"``: velocity consensus,
+    the shape moves on rigidly) and ``k_v = damping * sqrt(mean_k d_k^2)``
+    (1/s). Positions are then quadratic in time between decisions, still
+    exact. No proof of the paper covers events on this law; see
+    ``docs/double_integrator.md`` and :mod:`formation_env.core.dynamics`.
+
+    ## Sensing and actuation
+
+    The paper's setting is perfect: exact measurements, inputs that act at
+    once and without bound. Four arguments make it realistic, each off by
+    default (then the environment is bit for bit the paper's) and each drawn
+    from the environment's own generator (reproducible by seed):
+
+    - ``sensing_noise`` (length units): every relative position ``p_j - p_i``
+      an agent measures carries independent Gaussian noise of this std per
+      component, fresh each step. The observation's offsets and errors and the
+      input set at an event come from the noisy measurement; rewards,
+      convergence and divergence from the true positions. Velocities are
+      measured exactly.
+    - ``actuation_delay`` (steps): an event's new input acts on the agent that
+      many steps later (the agent moves under no input before its first one
+      arrives). ``held_input`` in the observation is the input the agent
+      commanded last, not the one acting yet.
+    - ``event_dropout`` (probability in [0, 1)): each trigger fails with this
+      probability; its input stays as it was. The attempt still counts as an
+      event (the communication was spent); the observation gains a last entry,
+      ``trigger_ok``: 1 if the agent's last trigger went through. The update at
+      t = 0 never fails. ``episode_metrics`` gain ``dropped_events``.
+    - ``input_bound`` (length/s; length/s^2 for ``"double"``): the input that
+      acts on each agent has its norm clipped to this (direction kept); the
+      commanded ``held_input`` is not clipped. ``control_effort`` is that of
+      the applied input.
+
     ## Action Space
 
     ``Discrete(2)`` per agent: ``1`` = trigger now (``u_i := -g_i(p(t))``),
@@ -64,9 +100,15 @@ class FormationParallelEnv(EngineView, ParallelEnv):
     | ``d`` | held_input | the input ``u_i`` held since the last event (length/s) |
     | 1 | time_since_event | seconds since agent i's last event |
     | 1 | time | seconds since the episode began |
+    | ``d`` | velocity | ``dynamics="double"`` only: agent i's own velocity ``v_i`` (length/s) |
+    | ``D*d`` | velocity_offsets | ``dynamics="double"`` only: ``v_j - v_i`` per slot; 0 for padding |
+    | 1 | trigger_ok | ``event_dropout > 0`` only: 1 if agent i's last trigger went through |
 
-    From this alone the agent can compute ``g_i`` and the staleness
-    ``delta_i = -u_i - g_i``, so the paper's distributed event functions can be
+    (``obs_dim`` grows by ``d + D d`` for the double integrator, by 1 with dropout.)
+
+    From this alone the agent can compute ``g_i`` (the law's ``G_i`` for the
+    double integrator) and the staleness ``delta_i = -u_i - G_i``, so the paper's
+    distributed event functions can be
     evaluated (see ``env.layout.gradient`` / ``env.layout.staleness`` and
     ``env.layout.split`` or :func:`formation_env.split_observation`). With
     ``local_frames=True`` each agent's frame is a random rotation, redrawn each
@@ -91,7 +133,8 @@ class FormationParallelEnv(EngineView, ParallelEnv):
     scale-free ratios and behaves the same at every error level.
 
     ``state()``: ``Box(-inf, inf, (2 n d + 1,), float64)``: all positions and
-    held inputs in the world frame, then the time (float64 so a centralized
+    held inputs in the world frame (then the velocities, ``(3 n d + 1,)``, for
+    the double integrator), then the time (float64 so a centralized
     rule can evaluate errors from it near convergence).
 
     ## Rewards
@@ -134,7 +177,9 @@ class FormationParallelEnv(EngineView, ParallelEnv):
     deviation ``init_noise * mean(d_k)`` per coordinate (redrawn in the rare case
     that it starts past the divergence bound). An ``(n, d)`` array: exactly
     that. Default: the formation's initial positions if it has them, else
-    perturbed.
+    perturbed. Double integrator: at rest, or with ``init_velocity_noise``
+    Gaussian velocities of std ``init_velocity_noise * mean(d_k) * sqrt(mean_k
+    d_k^2)`` per coordinate.
 
     ## Episode End
 
@@ -169,6 +214,14 @@ class FormationParallelEnv(EngineView, ParallelEnv):
     | terminate_on_convergence | False | end the episode once converged |
     | divergence_bound | 10.0 | diverged when ``max_k |e_k|/d_k^2`` exceeds this |
     | render_mode | None | ``"rgb_array"`` or ``"human"`` |
+    | dynamics | ``"single"`` | ``"single"`` (the paper: ``p' = u``) or ``"double"`` (``p'' = u``) |
+    | damping | 2.0 (0.4 relative) | double only: dimensionless damping, ``k_v = damping * sqrt(mean_k d_k^2)`` |
+    | damping_mode | ``"absolute"`` | double only: ``"absolute"`` (``nu_i = v_i``) or ``"relative"`` |
+    | init_velocity_noise | 0.0 | double only: initial velocity std, in ``mean(d_k) sqrt(mean_k d_k^2)`` |
+    | sensing_noise | 0.0 | std of the noise on each measured relative-position component (length) |
+    | actuation_delay | 0 | steps from an event to its input acting |
+    | event_dropout | 0.0 | probability that a trigger fails |
+    | input_bound | None | largest norm of the input acting on an agent |
 
     Unknown arguments raise ``TypeError``; bad values raise ``ValueError``.
     ``step`` before the first ``reset`` raises ``RuntimeError``. The env can

@@ -38,7 +38,8 @@ import math
 
 import numpy as np
 
-__all__ = ["DYNAMICS_MODES", "DAMPING_MODES", "DEFAULT_DAMPING", "damping_gain", "damping_velocity",
+__all__ = ["DYNAMICS_MODES", "DAMPING_MODES", "DEFAULT_DAMPING", "DEFAULT_RELATIVE_DAMPING", "default_damping",
+           "damping_gain", "damping_velocity",
            "damping_velocity_edges", "law_gradient", "integrate"]
 
 #: ``dynamics=`` values: the paper's single integrator, or a double integrator.
@@ -50,6 +51,18 @@ DAMPING_MODES = ("absolute", "relative")
 #: max |e_k| / d_k^2 <= 1e-3 fastest among 0.25..4 (4.7 s; 7.1 s at 1, 7.5 s at 4),
 #: measured with ``solve_ivp`` (tests/test_dynamics.py keeps the check).
 DEFAULT_DAMPING = 2.0
+#: Default damping of ``damping_mode="relative"``: the graph Laplacian's eigenvalues (up to about twice
+#: the degree) multiply it, so its best value is lower; from perturbed starts of the paper's shape (16
+#: starts, init_noise 0.3, updates every 0.01 s) it converges fastest near 0.375 (4.1-5.6 s; 0.25: 5.9-8.4 s,
+#: 0.5: 4.4-8.3 s), and 2.0 takes far longer than 20 s.
+DEFAULT_RELATIVE_DAMPING = 0.4
+
+
+def default_damping(mode: str) -> float:
+    """The default dimensionless damping of a damping mode."""
+    if mode not in DAMPING_MODES:
+        raise ValueError(f"unknown damping mode {mode!r}; expected one of {DAMPING_MODES}")
+    return DEFAULT_RELATIVE_DAMPING if mode == "relative" else DEFAULT_DAMPING
 
 
 def damping_gain(time_unit: float, damping: float) -> float:

@@ -68,7 +68,7 @@ def _log_ratio(num: np.ndarray, den: np.ndarray, low: float, high: float) -> np.
     return np.where(np.isnan(num) | np.isnan(den), high, r)  # a NaN is never "small"
 
 
-def invariant_features(offsets, errors, mask, desired, held, time_since_event) -> np.ndarray:
+def invariant_features(offsets, errors, mask, desired, held, time_since_event, law_gradient=None) -> np.ndarray:
     """The features above, batched over leading axes.
 
     Args:
@@ -78,6 +78,9 @@ def invariant_features(offsets, errors, mask, desired, held, time_since_event) -
         desired: ``(..., D)`` desired distances ``d_ij`` (length; anything on padding).
         held: ``(..., d)`` held input ``u_i`` in the same frame (length/s).
         time_since_event: ``(...)`` seconds since the agent's last event.
+        law_gradient: ``(..., d)`` the law's ``G_i`` to use in place of ``g_i`` (the
+            double integrator's ``g_i + k_v nu_i``, :mod:`formation_env.core.dynamics`);
+            None: ``g_i`` from the offsets and errors.
 
     Returns:
         ``(..., 6)`` float64, every entry finite and within its clip range.
@@ -90,7 +93,8 @@ def invariant_features(offsets, errors, mask, desired, held, time_since_event) -
     since = np.asarray(time_since_event, dtype=np.float64)
 
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):  # non-finite input: clipped below
-        g = gradient_from_errors(offsets, errors, mask)
+        g = gradient_from_errors(offsets, errors, mask) if law_gradient is None else np.asarray(law_gradient,
+                                                                                                 dtype=np.float64)
         delta = -held - g
         gn = np.sqrt(np.einsum("...d,...d->...", g, g))
         un = np.sqrt(np.einsum("...d,...d->...", held, held))

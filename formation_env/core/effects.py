@@ -1,0 +1,97 @@
+"""Sensing and actuation effects of the sampled environment, one function per concern.
+
+The paper assumes perfect sensing, instant actuation and unbounded inputs.
+These are what a robot has instead; each is off by default (the paper's
+setting), and each is a batched numpy function the engine composes between
+the controller (the held input ``u_i`` an agent commands at its events) and
+the plant (the input that moves it):
+
+- :func:`sensing_noise`: Gaussian noise on every relative position an agent
+  measures, fresh each step (std in length units);
+- :func:`trigger_outcomes`: event dropout, a trigger fails with a probability
+  and the commanded input stays as it was;
+- :func:`saturate`: each agent's applied input norm is clipped to a bound;
+- :class:`DelayLine`: the applied input is the one commanded ``k`` steps ago.
+
+Randomness comes from one ``numpy.random.Generator`` per batch copy, drawn in
+copy order, so copy ``b`` of a batch is exactly a single environment seeded
+like it. Shapes use the engine's batch-last layout: ``(..., B)`` with the
+batch axis last.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["sensing_noise", "trigger_outcomes", "saturate", "DelayLine"]
+
+
+def sensing_noise(rngs, shape: tuple[int, ...], std: float, mask: np.ndarray) -> np.ndarray:
+    """Measurement noise ``(*shape, B)`` for ``B = len(rngs)`` copies: N(0, std^2) per component.
+
+    ``shape`` is one copy's ``(n, D, d)``: agent i's error on its measurement
+    of neighbour slot j (``p_j - p_i`` as i senses it; i's and j's
+    measurements of their common edge are independent). ``mask`` ``(n, D)``
+    zeroes the padding slots (nothing is measured there). Each copy draws
+    ``prod(shape)`` normals from its own generator, in order.
+    """
+    out = np.empty((*shape, len(rngs)))
+    for b, rng in enumerate(rngs):
+        out[..., b] = rng.standard_normal(shape)
+    out *= std
+    out *= np.asarray(mask, dtype=np.float64).reshape(mask.shape + (1,) * (len(shape) - mask.ndim + 1))
+    return out
+
+
+def trigger_outcomes(rngs, fire: np.ndarray, dropout: float) -> np.ndarray:
+    """Which of the triggers ``fire`` ``(B, n)`` go through: ``(B, n)`` bool.
+
+    Each trigger fails independently with probability ``dropout``. Every
+    copy draws ``n`` uniforms from its own generator at every step (whether
+    or not its agents fire), so its random stream does not depend on what
+    the policy did before.
+    """
+    ok = np.empty(fire.shape, dtype=bool)
+    for b, rng in enumerate(rngs):
+        ok[b] = rng.random(fire.shape[1]) >= dropout
+    return fire & ok
+
+
+def saturate(u: np.ndarray, bound: float | None, axis: int = -1) -> np.ndarray:
+    """``u`` with each vector's norm along ``axis`` clipped to ``bound`` (direction kept); ``u`` itself if None.
+
+    ``u * min(1, bound / |u|)``: unchanged inside the bound, bit for bit.
+    """
+    if bound is None:
+        return u
+    norm = np.sqrt(np.sum(u * u, axis=axis, keepdims=True))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = np.where(norm > bound, bound / norm, 1.0)
+    return u * scale
+
+
+class DelayLine:
+    """A fixed delay of ``steps`` samples on an array of a given shape (a ring buffer).
+
+    ``push(x)`` stores this step's value and returns the one pushed
+    ``steps`` calls earlier (zeros until then): the plant's input under an
+    actuation delay of ``steps * dt``. ``steps = 0`` returns ``x`` itself.
+    ``reset(index)`` clears the copies ``index`` along the last (batch) axis.
+    """
+
+    def __init__(self, steps: int, shape: tuple[int, ...]):
+        self.steps = int(steps)
+        self._buf = np.zeros((self.steps, *shape)) if self.steps else None
+        self._head = 0
+
+    def push(self, x: np.ndarray) -> np.ndarray:
+        if not self.steps:
+            return x
+        out = self._buf[self._head].copy()
+        self._buf[self._head] = x
+        self._head = (self._head + 1) % self.steps
+        return out
+
+    def reset(self, index) -> None:
+        if self.steps:
+            self._buf[..., index] = 0.0
