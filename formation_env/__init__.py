@@ -16,7 +16,7 @@ import gymnasium
 
 from .aec import FormationAECEnv, FormationOrderEnforcingWrapper
 from .core import FORMATION_NAMES, Formation, SimulationResult, ZenoError, make_formation, make_trigger, simulate
-from .engine import ObservationLayout, split_observation
+from .observation import ObservationLayout, split_observation
 from .gym_env import FormationGymEnv
 from .parallel import FormationParallelEnv, parallel_env
 

@@ -1,0 +1,142 @@
+"""The observation row: where each part of an agent's observation lives, and what a policy reads from it.
+
+:class:`ObservationLayout` is the contract between the engine, which writes
+the rows, and every policy, which parses them (the paper's rules through
+:meth:`ObservationLayout.gradient` / :meth:`ObservationLayout.staleness`, the
+invariant features through :meth:`ObservationLayout.invariant`). It knows the
+formation's dimension and largest degree, the dynamics, and whether event
+dropout adds its flag; nothing of the env API.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import numpy as np
+
+from .core import Formation, gradient_from_errors, invariant_features, resolve_formation
+from .core.dynamics import damping_velocity, law_gradient
+
+__all__ = ["ObservationLayout", "split_observation"]
+
+
+@dataclass(frozen=True)
+class ObservationLayout:
+    """Where each part of an agent's observation lives (all float32).
+
+    ``obs = [offsets (D*d) | desired (D) | errors (D) | mask (D) | held_input (d)
+    | time_since_event (1) | time (1)]`` with ``D`` the formation's largest
+    degree and ``d`` the dimension. ``offsets`` are ``p_j - p_i`` for each
+    neighbour slot, in the agent's own frame (zero for padding); ``desired``
+    the desired distances ``d_ij``; ``errors`` the squared-distance errors
+    ``|p_j - p_i|^2 - d_ij^2`` (redundant with the two before, but computed in
+    float64 so they stay accurate near convergence, where recomputing them from
+    float32 offsets would give only roundoff); ``mask`` 1 for a real
+    neighbour (padding slots are zero throughout); ``held_input`` the agent's
+    current ``u_i`` in its frame.
+
+    With ``dynamics="double"`` two parts follow: ``velocity (d)``, the agent's
+    own velocity, and ``velocity_offsets (D*d)``, ``v_j - v_i`` per slot (both
+    in its frame); with event dropout one more, ``trigger_ok (1)``: 1 if the
+    agent's last trigger went through. The paper's row is unchanged.
+    ``k_v`` and ``damping_mode`` are the double-integrator law's
+    (:mod:`formation_env.core.dynamics`), so that :meth:`gradient` gives the
+    law's ``G_i`` (``g_i`` for the single integrator).
+    """
+
+    dim: int
+    max_degree: int
+    dynamics: str = "single"
+    damping_mode: str = "absolute"
+    k_v: float = 0.0
+    dropout: bool = False
+
+    @property
+    def size(self) -> int:
+        D, d = self.max_degree, self.dim
+        return D * (d + 3) + d + 2 + (d + D * d if self.dynamics == "double" else 0) + int(self.dropout)
+
+    def slices(self) -> dict[str, slice]:
+        return _layout_slices(self.max_degree, self.dim, self.dynamics == "double", self.dropout)
+
+    @staticmethod
+    def _compute_slices(D: int, d: int, double: bool = False, dropout: bool = False) -> dict[str, slice]:
+        bounds = {"offsets": D * d, "desired": D, "errors": D, "mask": D, "held_input": d, "time_since_event": 1, "time": 1}
+        if double:
+            bounds.update(velocity=d, velocity_offsets=D * d)
+        if dropout:
+            bounds["trigger_ok"] = 1
+        out, start = {}, 0
+        for name, width in bounds.items():
+            out[name] = slice(start, start + width)
+            start += width
+        return out
+
+    def split(self, obs: np.ndarray) -> dict[str, np.ndarray]:
+        """Named views of ``(..., obs_dim)`` observations.
+
+        ``offsets (..., D, d)``, ``desired (..., D)``, ``errors (..., D)``, ``mask (..., D)``,
+        ``held_input (..., d)``, ``time_since_event (...)``, ``time (...)``.
+        """
+        obs = np.asarray(obs)
+        if obs.shape[-1] != self.size:
+            raise ValueError(f"observation has last axis {obs.shape[-1]}, expected {self.size}")
+        s = self.slices()
+        lead = obs.shape[:-1]
+        out = {
+            "offsets": obs[..., s["offsets"]].reshape(*lead, self.max_degree, self.dim),
+            "desired": obs[..., s["desired"]],
+            "errors": obs[..., s["errors"]],
+            "mask": obs[..., s["mask"]],
+            "held_input": obs[..., s["held_input"]],
+            "time_since_event": obs[..., s["time_since_event"]][..., 0],
+            "time": obs[..., s["time"]][..., 0],
+        }
+        if "velocity" in s:  # velocity (..., d), velocity_offsets (..., D, d)
+            out["velocity"] = obs[..., s["velocity"]]
+            out["velocity_offsets"] = obs[..., s["velocity_offsets"]].reshape(*lead, self.max_degree, self.dim)
+        if "trigger_ok" in s:  # (...)
+            out["trigger_ok"] = obs[..., s["trigger_ok"]][..., 0]
+        return out
+
+    def gradient(self, obs: np.ndarray) -> np.ndarray:
+        """The law's ``G_i`` in the agent's own frame, from its observation: ``(..., d)``.
+
+        The local gradient ``g_i`` for the single integrator; ``g_i + k_v nu_i``
+        for the double integrator (an event sets ``u_i := -G_i``).
+        """
+        parts = self.split(np.asarray(obs, dtype=np.float64))
+        g = gradient_from_errors(parts["offsets"], parts["errors"], parts["mask"])
+        if self.dynamics != "double":
+            return g
+        nu = damping_velocity(parts["velocity"], parts["velocity_offsets"], parts["mask"], self.damping_mode)
+        return law_gradient(g, nu, self.k_v)
+
+    def staleness(self, obs: np.ndarray) -> np.ndarray:
+        """``delta_i = -u_i - G_i(t)`` (``= g_i(t_h) - g_i(t)`` for the paper's law), agent's frame: ``(..., d)``."""
+        held = self.split(np.asarray(obs, dtype=np.float64))["held_input"]
+        return -held - self.gradient(obs)
+
+    def invariant(self, obs: np.ndarray) -> np.ndarray:
+        """The frame-invariant, scale-free features of raw observations: ``(..., obs_dim) -> (..., 6)``.
+
+        Exactly what ``observation="invariant"`` gives (it is computed from the
+        float32 raw row by this same call), so a policy trained on invariant
+        observations acts identically from raw ones.
+        """
+        p = self.split(np.asarray(obs, dtype=np.float64))
+        G = self.gradient(obs) if self.dynamics == "double" else None
+        return invariant_features(p["offsets"], p["errors"], p["mask"], p["desired"], p["held_input"],
+                                  p["time_since_event"], law_gradient=G)
+
+
+@functools.lru_cache(maxsize=None)
+def _layout_slices(D: int, d: int, double: bool = False, dropout: bool = False) -> dict[str, slice]:
+    return ObservationLayout._compute_slices(D, d, double, dropout)
+
+
+def split_observation(obs: np.ndarray, formation: Formation | str = "double_tetrahedron") -> dict[str, np.ndarray]:
+    """Split observations of an environment on ``formation`` into named parts."""
+    f = resolve_formation(formation)
+    return ObservationLayout(f.dim, f.graph.max_degree).split(obs)  # (the paper's row; env.layout.split for others)
