@@ -9,14 +9,16 @@ HELP = ("benchmark the environments and the simulator against mpe2, VMAS and sol
         "--section rllib: training throughput, SB3 vs RLlib's stock wrapper vs the batched adapter")
 
 #: The sections ``--section`` can pick.
-SECTIONS = ("main", "scale", "rllib")
+SECTIONS = ("main", "scale", "rllib", "options")
 
 
 def add_arguments(p) -> None:
     p.add_argument("--section", choices=SECTIONS, default="main",
                    help="main: environment steps and the simulator against the peers (default); scale: formations "
-                        "at n = 10, 100, 1000; rllib: PPO training throughput (needs the rllib extra)")
-    p.add_argument("--seconds", type=float, default=1.0, help="main: minimum time per measurement (each repeated 3x)")
+                        "at n = 10, 100, 1000; rllib: PPO training throughput (needs the rllib extra); options: the "
+                        "cost of each dynamics/sensing/actuation option against the paper's setting")
+    p.add_argument("--seconds", type=float, default=1.0,
+                   help="main, options: minimum time per measurement (each repeated 3x)")
     p.add_argument("--sizes", default=None,
                    help="scale: comma-separated formation sizes (default 10,100,1000)")
     p.add_argument("--timesteps", type=int, default=None,
@@ -48,7 +50,7 @@ def run(args) -> int:
         raise ValueError(f"{stray[0]} does not apply to --section {args.section}")
     if args.section == "rllib":
         return _run_rllib(args)
-    from formation_env.bench import format_report, format_scale, run_benchmarks, run_scale
+    from formation_env.bench import format_options, format_report, format_scale, run_benchmarks, run_options, run_scale
 
     if not args.seconds > 0:
         raise ValueError(f"--seconds must be positive, got {args.seconds}")
@@ -56,6 +58,10 @@ def run(args) -> int:
     if args.section == "scale":
         res = run_scale(_sizes(args.sizes), progress=say)
         print(json.dumps(res, indent=2) if args.json else format_scale(res))
+        return 0
+    if args.section == "options":
+        res = run_options(seconds=args.seconds, progress=say)
+        print(json.dumps(res, indent=2) if args.json else format_options(res))
         return 0
     res = run_benchmarks(args.seconds, progress=say)
     print(json.dumps(res, indent=2) if args.json else format_report(res))

@@ -20,7 +20,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-__all__ = ["run_benchmarks", "format_report", "find_versioned_module", "run_scale", "format_scale"]
+__all__ = ["run_benchmarks", "format_report", "find_versioned_module", "run_scale", "format_scale", "run_options",
+           "format_options", "OPTION_CONFIGS"]
 
 #: Random-action blocks are drawn once and cycled, so no benchmark times its RNG.
 _ACTION_BLOCK = 256
@@ -68,10 +69,10 @@ def bench_parallel_env(formation="double_tetrahedron", seconds=1.0, **kwargs) ->
     return _rate(_dict_env_stepper(env, env.possible_agents), env.formation.n, seconds)
 
 
-def bench_vector_env(num_envs: int, formation="double_tetrahedron", seconds=1.0) -> float:
+def bench_vector_env(num_envs: int, formation="double_tetrahedron", seconds=1.0, **kwargs) -> float:
     from .vector import FormationVecEnv
 
-    venv = FormationVecEnv(num_envs, formation=formation)
+    venv = FormationVecEnv(num_envs, formation=formation, **kwargs)
     venv.reset(seed=0)
     n = venv.n_agents
     block = np.random.default_rng(0).integers(0, 2, (_ACTION_BLOCK, num_envs, n))
@@ -398,4 +399,43 @@ def format_scale(res: dict) -> str:
         else:
             ratio = _ratio(t, ours.get(n))
             lines.append(f"| {res['peer']} | {n} | {t * 1e3:,.2f} ms | {'n/a' if ratio is None else f'{ratio:.2f}x'} |")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------- dynamics and effects, their cost
+#: The ``--section options`` rows: each argument of issue 10 alone, then all at once (values arbitrary
+#: but active: the cost of an effect does not depend on its size).
+OPTION_CONFIGS = {
+    "paper (all off)": {},
+    "sensing_noise=0.01": {"sensing_noise": 0.01},
+    "actuation_delay=3": {"actuation_delay": 3},
+    "event_dropout=0.2": {"event_dropout": 0.2},
+    "input_bound=1": {"input_bound": 1.0},
+    "dynamics=double": {"dynamics": "double"},
+    "dynamics=double, relative damping": {"dynamics": "double", "damping_mode": "relative"},
+    "all of the above (double, relative)": {"dynamics": "double", "damping_mode": "relative", "sensing_noise": 0.01,
+                                            "actuation_delay": 3, "event_dropout": 0.2, "input_bound": 1.0},
+}
+
+
+def run_options(num_envs: int = 256, seconds: float = 1.0, progress: Callable[[str], None] | None = None) -> dict:
+    """Agent-steps/s of ``FormationVecEnv(num_envs)`` under random triggers with each option, and its ratio to the
+    paper's configuration measured in the same run."""
+    say = progress or (lambda msg: None)
+    rates = {}
+    for name, kw in OPTION_CONFIGS.items():
+        say(f"measuring FormationVecEnv B={num_envs} with {name} ...")
+        rates[name] = bench_vector_env(num_envs, seconds=seconds, **kw)
+    base = rates["paper (all off)"]
+    return {"machine": _machine(), "num_envs": num_envs, "agent_steps_per_s": rates,
+            "relative_to_paper": {k: _ratio(v, base) for k, v in rates.items()}}
+
+
+def format_options(res: dict) -> str:
+    m = res["machine"]
+    lines = [f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, numpy {m['numpy']}", "",
+             f"| FormationVecEnv B={res['num_envs']} n=5, random triggers | agent-steps/s | relative to the paper's |",
+             "|---|---|---|"]
+    for name, rate in res["agent_steps_per_s"].items():
+        lines.append(f"| {name} | {rate:,.0f} | {res['relative_to_paper'][name]:.2f}x |")
     return "\n".join(lines)

@@ -82,3 +82,13 @@ def test_bench_cli_scale_refuses_bad_sizes(capsys):
     assert "--sizes does not apply to --section main" in capsys.readouterr().err
     assert main(["bench", "--section", "scale", "--runners", "2"]) != 0
     assert "--runners does not apply to --section scale" in capsys.readouterr().err
+
+
+def test_options_section_measures_every_option_against_the_paper(capsys):
+    from formation_env.bench import OPTION_CONFIGS
+
+    assert main(["bench", "--section", "options", "--seconds", "0.01", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert list(res["agent_steps_per_s"]) == list(OPTION_CONFIGS)
+    assert all(rate > 0 for rate in res["agent_steps_per_s"].values())
+    assert res["relative_to_paper"]["paper (all off)"] == 1.0

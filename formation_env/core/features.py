@@ -26,6 +26,11 @@ error, ``1e-2``, sits above the default convergence tolerance on purpose:
 below it a policy sees only scale-free ratios, so the linearised dynamics
 look the same at every error level and a policy that converges from there
 keeps converging after the tolerance is met.
+
+For the double integrator (:mod:`formation_env.core.dynamics`) ``g_i`` is
+replaced everywhere by the law's ``G_i = g_i + k_v nu_i`` (what an event sets
+``-u_i`` to), so the same six features describe the same decision; the
+length-time scaling then differs (time scales as ``1/s``, not ``1/s^2``).
 """
 
 from __future__ import annotations
