@@ -32,9 +32,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
+from .dynamics import DYNAMICS_MODES
 from .events import EventRule, PeriodicRule, check_real, make_trigger
 from .formation import Formation, check_positions, resolve_formation
 from .geometry import distance_errors, edge_vectors, gradient_from_edge_errors, normalized_errors
@@ -53,11 +55,18 @@ THRESHOLD_RTOL = 1e-12
 _ULPS = 4.0
 _STEP_RTOL = 1e-12
 
-# Anti-diagonal sums: (4 x 4) outer products of cubic coefficients -> degree 6.
-_CONV44 = np.zeros((16, 7))
-for _i in range(4):
-    for _j in range(4):
-        _CONV44[_i * 4 + _j, _i + _j] = 1.0
+def conv_matrix(a: int, b: int) -> np.ndarray:
+    """``(a b, a + b - 1)`` anti-diagonal sums: the flattened ``(a, b)`` outer product of two
+    coefficient vectors (ascending) times this matrix is their product polynomial's coefficients."""
+    out = np.zeros((a * b, a + b - 1))
+    for i in range(a):
+        for j in range(b):
+            out[i * b + j, i + j] = 1.0
+    return out
+
+
+# (4 x 4) outer products of cubic coefficients -> degree 6.
+_CONV44 = conv_matrix(4, 4)
 
 
 #: Extra break points, geometric in (0, 1] times the search window: they only
@@ -81,8 +90,8 @@ MAX_WINDOW_UNITS = 2.0**64
 #: scenario (time_unit = 4 / s) as before, and the same floor relative to the
 #: dynamics for a formation of any size.
 ZENO_FLOOR_UNITS = 4e-9
-#: The event polynomial of a row that cannot fire: negative everywhere.
-_NEVER = np.array([-1.0, 0, 0, 0, 0, 0, 0])
+#: Degree of the single integrator's event polynomials (|delta|^2, |g|^2: g is cubic in s).
+SINGLE_DEGREE = 6
 
 
 #: Carry errors and inputs in units of 2^-k once max_k |e_k| / d_k^2 falls below
@@ -145,6 +154,8 @@ class SimulationResult:
     message: str = ""
     at_rest_from: float | None = None
     _metrics: dict = field(default=None, repr=False)
+    #: ``"single"`` here; ``"double"`` for :class:`~formation_env.core.simulator_double.DoubleSimulationResult`.
+    dynamics: ClassVar[str] = "single"
 
     @property
     def event_times(self) -> list[np.ndarray]:
@@ -237,46 +248,64 @@ def _segment_polynomials(z0, w, e0, held, graph, fresh=None, scale_exp: int = 0)
     return dd, gg, np.stack([e0, e1, e2], axis=-1)
 
 
+def _companion_template(size: int) -> np.ndarray:
+    """``(size, size)`` companion matrix with ones below the diagonal and an empty last column."""
+    comp = np.zeros((size, size))
+    comp[1:, :-1] = np.eye(size - 1)
+    return comp
+
+
+def root_real_parts(Q: np.ndarray, upper: float, comp: np.ndarray | None = None) -> np.ndarray:
+    """``(R, K - 1)`` real parts of all roots of each row of ascending coefficients ``Q`` ``(R, K)``.
+
+    Taking every eigenvalue's real part (not only the numerically real
+    ones) can only add candidate points, which is safe: it cannot lose a real
+    root. Time is scaled by ``upper`` so the coefficients are comparable;
+    a leading coefficient that is negligible on the window (or zero) is
+    replaced by a tiny one, which only adds a root far outside it.
+    ``comp`` is :func:`_companion_template` of size ``K - 1`` (built when None).
+    """
+    if comp is None:
+        comp = _companion_template(Q.shape[1] - 1)
+    c = Q * upper ** np.arange(Q.shape[1], dtype=np.float64)
+    scale = np.abs(c).max(axis=1, keepdims=True)
+    scale[scale == 0] = 1.0
+    c /= scale
+    lead = c[:, -1:]
+    floor = 1e-14
+    lead = np.where(np.abs(lead) < floor, np.copysign(floor, lead), lead)
+    comp = np.repeat(comp[None], len(c), axis=0)
+    comp[:, :, -1] = -c[:, :-1] / lead
+    return np.linalg.eigvals(comp).real * upper
+
+
 class _EventSearch:
     """Finds the next upward zero crossing of a rule's event functions on a segment.
 
     Everything that depends only on the rule (per-row parameters, the
-    companion-matrix template) is built once per simulation.
+    companion-matrix template) is built once per simulation. ``degree`` is the
+    event polynomials' degree: 6 for the single integrator, 12 for the double
+    integrator (:mod:`formation_env.core.simulator_double`).
     """
 
-    def __init__(self, rule: EventRule, n: int):
+    def __init__(self, rule: EventRule, n: int, degree: int = SINGLE_DEGREE):
         self.rule = rule
         self.rows = rows = 1 if rule.team else n
         self.decay = rule.has_decay and not rule.team
         self.b = np.zeros(rows) + (rule.b if self.decay else 0.0)
         self.theta = np.zeros(rows) + (rule.theta if self.decay else 0.0)
-        self.K = K = 7 if self.decay else 6  # coefficients of F' + theta F
+        self.K = K = degree + 1 if self.decay else degree  # coefficients of F' + theta F
         self.powers = np.arange(K, dtype=np.float64)
-        self.powers7 = np.arange(7, dtype=np.float64)  # F has degree 6
-        self.deriv = np.arange(1, 7, dtype=np.float64)
-        self.comp = np.zeros((K - 1, K - 1))
-        self.comp[1:, :-1] = np.eye(K - 2)
+        self.powers_f = np.arange(degree + 1, dtype=np.float64)  # F has degree `degree`
+        self.deriv = np.arange(1, degree + 1, dtype=np.float64)
+        self.never = np.zeros(degree + 1)  # the event polynomial of a row that cannot fire:
+        self.never[0] = -1.0  # negative everywhere
+        self.comp = _companion_template(K - 1)
         self.grid = len(_GRID)
 
     def breakpoints(self, Q: np.ndarray, upper: float) -> np.ndarray:
-        """``(rows, K - 1)`` real parts of all roots of each row of ``Q``, in units of time.
-
-        Taking every eigenvalue's real part (not only the numerically real
-        ones) can only add break points, which is safe: it cannot lose a real
-        root. Time is scaled by ``upper`` so the coefficients are comparable;
-        a leading coefficient that is negligible on the window (or zero) is
-        replaced by a tiny one, which only adds a root far outside it.
-        """
-        c = Q * upper**self.powers
-        scale = np.abs(c).max(axis=1, keepdims=True)
-        scale[scale == 0] = 1.0
-        c /= scale
-        lead = c[:, -1:]
-        floor = 1e-14
-        lead = np.where(np.abs(lead) < floor, np.copysign(floor, lead), lead)
-        comp = np.repeat(self.comp[None], len(c), axis=0)
-        comp[:, :, -1] = -c[:, :-1] / lead
-        return np.linalg.eigvals(comp).real * upper
+        """``(rows, K - 1)`` real parts of all roots of each row of ``Q`` (:func:`root_real_parts`)."""
+        return root_real_parts(Q, upper, self.comp)
 
     def next_event(self, F: np.ndarray, t0: float, upper: float, first_window: float, max_window: float,
                    log_gain: float = 0.0, idle=None):
@@ -322,15 +351,15 @@ class _EventSearch:
            bracket of their first crossing and a refinement.
         """
         if idle is not None and idle.any():
-            F = np.where(idle[:, None], _NEVER, F)
+            F = np.where(idle[:, None], self.never, F)
         grid = upper * _GRID
-        vals = F @ (grid[None, :] ** self.powers7[:, None])
+        vals = F @ (grid[None, :] ** self.powers_f[:, None])
         if self.decay:
             vals -= self.b[:, None] * np.exp(-self.theta[:, None] * (t0 + grid) + log_gain)
         nonneg = vals >= 0
         hit = nonneg.any(axis=1)
         T = float(grid[nonneg[hit].argmax(axis=1)].min()) if hit.any() else upper
-        bound = F[:, 0] + np.maximum(F[:, 1:], 0.0) @ (T ** self.powers7[1:])
+        bound = F[:, 0] + np.maximum(F[:, 1:], 0.0) @ (T ** self.powers_f[1:])
         cand = np.flatnonzero(bound >= 0)
         if not len(cand):
             return upper, None
@@ -439,9 +468,20 @@ def simulate(
     max_events: int = DEFAULT_MAX_EVENTS,
     on_zeno: str = "flag",
     divergence_bound: float = 1e3,
+    dynamics: str = "single",
+    damping: float | None = None,
+    damping_mode: str | None = None,
+    v0=None,
     **trigger_params,
 ) -> SimulationResult:
     """Simulate the event-triggered formation exactly on ``[0, horizon]``.
+
+    ``dynamics="double"`` simulates the double integrator ``p'' = u`` under the
+    damped-gradient law of :mod:`formation_env.core.dynamics` instead, exactly
+    too (:func:`formation_env.core.simulator_double.simulate_double`, which
+    documents ``damping`` (default ``DEFAULT_DAMPING``), ``damping_mode``
+    (default ``"absolute"``) and ``v0`` (default at rest); the three apply only
+    to it).
 
     Args:
         formation: a :class:`Formation`, library name or JSON path.
@@ -496,37 +536,22 @@ def simulate(
       fires after ``t = 0``, and the run reaches the horizon with
       ``status="ok"``, ``at_rest_from = 0`` and a message saying so.
     """
-    f = resolve_formation(formation)
-    rule = make_trigger(trigger, **trigger_params) if isinstance(trigger, str) else trigger
-    if not isinstance(rule, (EventRule, PeriodicRule)):
-        raise TypeError(f"trigger must be a name or an event rule, got {type(trigger).__name__}")
-    if isinstance(trigger, (EventRule, PeriodicRule)) and trigger_params:
-        raise TypeError(f"trigger parameters {sorted(trigger_params)} given with a ready-made rule; "
-                        f"build the rule with them instead")
-    rule.check_agents(f.n)
-    if isinstance(horizon, bool) or not isinstance(horizon, (int, float, np.floating, np.integer)):
-        raise TypeError(f"horizon must be a number of seconds, got {horizon!r}")
-    try:
-        finite, shown = math.isfinite(horizon), horizon
-    except OverflowError:  # an int too large for a float
-        finite, shown = False, f"{len(str(abs(horizon))) - 1}-digit int {str(horizon)[:8]}..."
-    if not finite or horizon <= 0:
-        raise ValueError(f"horizon must be positive and finite, got {shown}")
-    convergence_tol = check_real("convergence_tol", convergence_tol, low=0.0)
-    if min_inter_event_time is None:
-        min_inter_event_time = ZENO_FLOOR_UNITS / f.time_unit
-    min_inter_event_time = check_real("min_inter_event_time", min_inter_event_time, low=0.0, inclusive=True)
-    divergence_bound = check_real("divergence_bound", divergence_bound, low=0.0, allow_inf=True)
-    if not divergence_bound > convergence_tol:
-        raise ValueError(f"divergence_bound must exceed convergence_tol, got {divergence_bound}")
-    max_events = _check_max_events(max_events, f.n)
-    if not isinstance(on_zeno, str) or on_zeno not in ("flag", "raise"):
-        raise ValueError(f"on_zeno must be 'flag' or 'raise', got {on_zeno!r}")
-    if p0 is None:
-        if f.initial_positions is None:
-            raise ValueError(f"formation {f.name!r} has no initial_positions; pass p0 as an (n, d) array")
-        p0 = f.initial_positions
-    p = check_positions(p0, f.n, f.dim, "p0", f.graph)
+    if not isinstance(dynamics, str) or dynamics not in DYNAMICS_MODES:
+        raise ValueError(f"dynamics must be one of {DYNAMICS_MODES}, got {dynamics!r}")
+    if dynamics == "double":
+        from .simulator_double import simulate_double
+
+        return simulate_double(formation, trigger, horizon, p0, v0=v0, damping=damping, damping_mode=damping_mode,
+                               convergence_tol=convergence_tol, min_inter_event_time=min_inter_event_time,
+                               max_events=max_events, on_zeno=on_zeno, divergence_bound=divergence_bound,
+                               **trigger_params)
+    for name, value in (("damping", damping), ("damping_mode", damping_mode), ("v0", v0)):
+        if value is not None:
+            raise ValueError(f"{name} applies only to dynamics='double' (the single integrator has no velocity "
+                             f"state), got {name}={value!r:.60}")
+    f, rule, horizon, convergence_tol, min_inter_event_time, divergence_bound, max_events, p = _check_arguments(
+        formation, trigger, horizon, p0, convergence_tol, min_inter_event_time, max_events, on_zeno,
+        divergence_bound, trigger_params, lambda f: ZENO_FLOOR_UNITS / f.time_unit)
     horizon = float(horizon)
     graph, n = f.graph, f.n
     d_sq = f.distances**2
@@ -611,27 +636,10 @@ def simulate(
             continue
         g_now = gradient_from_edge_errors(edge_vectors(p, graph), e, graph)
         if isinstance(rule, EventRule) and not rule.team:
-            # Agents at their threshold at this instant fire too (a relative test),
-            # unless their staleness is exactly zero (nothing to update).
-            delta = -held - g_now
-            dsq = np.einsum("nd,nd->n", delta, delta)
-            gsq = np.einsum("nd,nd->n", g_now, g_now)
-            decay = rule.decay_rows(np.full((n, 1), t), n, log_gain)[:, 0]
-            fval = rule.combine(dsq, gsq) - decay
-            size = dsq + np.broadcast_to(rule.c, (n,)) * gsq + decay
-            fire = fire | ((fval >= -THRESHOLD_RTOL * size) & (dsq > 0))
-        gaps = t - last
-        zeno = fire & (gaps < min_inter_event_time)
-        if zeno.any():
-            i = int(np.argmax(zeno))
-            status, message = "zeno", (f"agent {i} fired twice within {gaps[i]:.3g} s "
-                                       f"(floor {min_inter_event_time:g} s) at t = {t:.12g}")
-            if not held[i].any():
-                # Its gradient was exactly zero at its last event while its neighbours moved:
-                # |delta_i| = |g_i| >= c |g_i| from then on, events accumulate there (true Zeno).
-                message += ("; its gradient was exactly zero at its previous event while its neighbours "
-                            "moved, where a rule without a decay term fires at once (the modified rule's "
-                            "decay term prevents it)")
+            fire = fire | at_threshold(rule, held, g_now, t, log_gain)
+        message = zeno_message(fire, t - last, t, min_inter_event_time, held)
+        if message:
+            status = "zeno"
             break
         if n_events + int(fire.sum()) > max_events:
             i = int(np.argmax(fire))
@@ -660,6 +668,78 @@ def simulate(
         final_errors=np.ldexp(e, -k) if k else e, end_time=t, convergence_time=conv_time,
         convergence_tol=convergence_tol, status=status, message=message, at_rest_from=0.0 if at_rest else None,
     )
+
+
+def at_threshold(rule: EventRule, held: np.ndarray, grad: np.ndarray, t: float, log_gain: float = 0.0) -> np.ndarray:
+    """``(n,)`` agents at their threshold at an event instant, who fire too (a relative test).
+
+    ``held`` and ``grad`` are ``(n, d)``: the held inputs and the law's current
+    gradients (``g``, or ``G`` for the double integrator). An agent whose
+    staleness ``-held - grad`` is exactly zero does not (nothing to update).
+    """
+    n = len(held)
+    delta = -held - grad
+    dsq = np.einsum("nd,nd->n", delta, delta)
+    gsq = np.einsum("nd,nd->n", grad, grad)
+    decay = rule.decay_rows(np.full((n, 1), t), n, log_gain)[:, 0]
+    fval = rule.combine(dsq, gsq) - decay
+    size = dsq + np.broadcast_to(rule.c, (n,)) * gsq + decay
+    return (fval >= -THRESHOLD_RTOL * size) & (dsq > 0)
+
+
+def zeno_message(fire: np.ndarray, gaps: np.ndarray, t: float, floor: float, held: np.ndarray) -> str:
+    """Why the run stops as Zeno (an agent in ``fire`` whose gap since its last event is below ``floor``), or ""."""
+    zeno = fire & (gaps < floor)
+    if not zeno.any():
+        return ""
+    i = int(np.argmax(zeno))
+    message = f"agent {i} fired twice within {gaps[i]:.3g} s (floor {floor:g} s) at t = {t:.12g}"
+    if not held[i].any():
+        # Its gradient was exactly zero at its last event while its neighbours moved:
+        # |delta_i| = |g_i| >= c |g_i| from then on, events accumulate there (true Zeno).
+        message += ("; its gradient was exactly zero at its previous event while its neighbours "
+                    "moved, where a rule without a decay term fires at once (the modified rule's "
+                    "decay term prevents it)")
+    return message
+
+
+def _check_arguments(formation, trigger, horizon, p0, convergence_tol, min_inter_event_time, max_events, on_zeno,
+                     divergence_bound, trigger_params, default_floor):
+    """The arguments every exact simulator shares, checked: ``(formation, rule, horizon, convergence_tol,
+    min_inter_event_time, divergence_bound, max_events, p0)``; ``default_floor(formation)`` is the Zeno
+    floor (s) used when ``min_inter_event_time`` is None."""
+    f = resolve_formation(formation)
+    rule = make_trigger(trigger, **trigger_params) if isinstance(trigger, str) else trigger
+    if not isinstance(rule, (EventRule, PeriodicRule)):
+        raise TypeError(f"trigger must be a name or an event rule, got {type(trigger).__name__}")
+    if isinstance(trigger, (EventRule, PeriodicRule)) and trigger_params:
+        raise TypeError(f"trigger parameters {sorted(trigger_params)} given with a ready-made rule; "
+                        f"build the rule with them instead")
+    rule.check_agents(f.n)
+    if isinstance(horizon, bool) or not isinstance(horizon, (int, float, np.floating, np.integer)):
+        raise TypeError(f"horizon must be a number of seconds, got {horizon!r}")
+    try:
+        finite, shown = math.isfinite(horizon), horizon
+    except OverflowError:  # an int too large for a float
+        finite, shown = False, f"{len(str(abs(horizon))) - 1}-digit int {str(horizon)[:8]}..."
+    if not finite or horizon <= 0:
+        raise ValueError(f"horizon must be positive and finite, got {shown}")
+    convergence_tol = check_real("convergence_tol", convergence_tol, low=0.0)
+    if min_inter_event_time is None:
+        min_inter_event_time = default_floor(f)
+    min_inter_event_time = check_real("min_inter_event_time", min_inter_event_time, low=0.0, inclusive=True)
+    divergence_bound = check_real("divergence_bound", divergence_bound, low=0.0, allow_inf=True)
+    if not divergence_bound > convergence_tol:
+        raise ValueError(f"divergence_bound must exceed convergence_tol, got {divergence_bound}")
+    max_events = _check_max_events(max_events, f.n)
+    if not isinstance(on_zeno, str) or on_zeno not in ("flag", "raise"):
+        raise ValueError(f"on_zeno must be 'flag' or 'raise', got {on_zeno!r}")
+    if p0 is None:
+        if f.initial_positions is None:
+            raise ValueError(f"formation {f.name!r} has no initial_positions; pass p0 as an (n, d) array")
+        p0 = f.initial_positions
+    p = check_positions(p0, f.n, f.dim, "p0", f.graph)
+    return f, rule, float(horizon), convergence_tol, min_inter_event_time, divergence_bound, max_events, p
 
 
 def _roundoff_floor(p: np.ndarray, graph, distances: np.ndarray) -> np.ndarray:
