@@ -38,8 +38,8 @@ import math
 
 import numpy as np
 
-__all__ = ["DYNAMICS_MODES", "DAMPING_MODES", "DEFAULT_DAMPING", "damping_gain", "damping_velocity",
-           "damping_velocity_edges", "law_gradient", "integrate"]
+__all__ = ["DYNAMICS_MODES", "DAMPING_MODES", "DEFAULT_DAMPING", "damping_gain", "double_time_scale",
+           "damping_velocity", "damping_velocity_edges", "law_gradient", "integrate"]
 
 #: ``dynamics=`` values: the paper's single integrator, or a double integrator.
 DYNAMICS_MODES = ("single", "double")
@@ -55,6 +55,16 @@ DEFAULT_DAMPING = 2.0
 def damping_gain(time_unit: float, damping: float) -> float:
     """``k_v = damping * sqrt(time_unit)`` (1/s): the law's velocity gain for a formation of this time unit."""
     return float(damping) * math.sqrt(float(time_unit))
+
+
+def double_time_scale(time_unit: float) -> float:
+    """The double integrator's time scale ``1 / sqrt(time_unit)`` (s): 0.5 s on the paper's scenario.
+
+    ``p'' = -g`` with ``g`` cubic in lengths makes ``1 / t^2`` scale like a
+    squared length (``time_unit = mean d_k^2``), where the single integrator's
+    ``1 / t`` does (its time scale is ``1 / time_unit``).
+    """
+    return 1.0 / math.sqrt(float(time_unit))
 
 
 def damping_velocity(velocities: np.ndarray, velocity_offsets: np.ndarray | None, mask, mode: str,
