@@ -23,6 +23,7 @@ COMMANDS = {
     "train": "formation_cli.train",
     "evaluate": "formation_cli.evaluate",
     "soak": "formation_cli.soak",
+    "double": "formation_cli.double",
 }
 
 

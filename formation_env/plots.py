@@ -2,7 +2,8 @@
 
 Each function takes a :class:`~formation_env.core.SimulationResult` and a path,
 writes one PNG, and returns the path. They are the counterparts of the
-paper's Figs. 2-7.
+paper's Figs. 2-7, plus the double integrator's velocities
+(:func:`plot_velocities`) and a sweep's heatmaps (:func:`plot_grid_heatmaps`).
 """
 
 from __future__ import annotations
@@ -13,7 +14,8 @@ import numpy as np
 
 from .core import SimulationResult, local_gradients
 
-__all__ = ["plot_trajectories", "plot_errors", "plot_centralized_staleness", "plot_events_and_errors"]
+__all__ = ["plot_trajectories", "plot_errors", "plot_centralized_staleness", "plot_events_and_errors",
+           "plot_velocities", "plot_grid_heatmaps"]
 
 #: Points of dense output per figure (positions are exact at every one).
 DENSE_POINTS = 3000
@@ -135,4 +137,76 @@ def plot_events_and_errors(result: SimulationResult, path, title: str = "") -> P
     _plot_errors_on(ax2, result)
     ax2.set_title("distance errors", fontsize=9)
     fig.suptitle(title or f"{result.trigger.name} trigger", fontsize=10)
+    return _save(fig, path)
+
+
+def plot_velocities(result, path, title: str = "") -> Path:
+    """Velocity consensus of a double-integrator run: ``|v_i - mean v|`` (log) and ``|v_i|`` over time,
+    with the drift of the mean velocity ``|mean v(t) - mean v(0)|``."""
+    t = _dense_times(result)
+    v = result.velocities_at(t)  # (T, n, d)
+    vbar = v.mean(axis=1)
+    fig = _figure(figsize=(11, 4))
+    ax1, ax2 = fig.subplots(1, 2)
+    for i in range(result.formation.n):
+        ax1.semilogy(t, np.linalg.norm(v[:, i] - vbar, axis=-1) + 1e-300, color=f"C{i}", lw=1,
+                     label=f"agent {i + 1}")
+        ax2.plot(t, np.linalg.norm(v[:, i], axis=-1), color=f"C{i}", lw=1, label=f"agent {i + 1}")
+    ax1.set_ylabel("‖v_i − v̄‖")
+    ax1.set_title("velocity consensus: spread about the mean velocity", fontsize=9)
+    ax2.plot(t, np.linalg.norm(vbar - vbar[0], axis=-1), color="k", ls="--", lw=1.2, label="‖v̄(t) − v̄(0)‖")
+    ax2.plot(t, np.linalg.norm(vbar, axis=-1), color="k", lw=1.6, label="‖v̄(t)‖")
+    ax2.set_ylabel("speed")
+    ax2.set_title("speeds, mean velocity and its drift", fontsize=9)
+    for ax in (ax1, ax2):
+        ax.set_xlabel("t (s)")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7)
+    fig.suptitle(title or f"{result.trigger.name} trigger: velocities", fontsize=10)
+    return _save(fig, path)
+
+
+def _tick(x) -> str:
+    return x if isinstance(x, str) else f"{x:g}"
+
+
+def plot_grid_heatmaps(panels: list, row_values, col_values, path, row_label: str, col_label: str,
+                       title: str = "") -> Path:
+    """Heatmaps over a (rows x columns) parameter grid, one panel per entry of ``panels``.
+
+    ``row_values`` / ``col_values`` are numbers or strings (the tick labels).
+    Each panel is a dict with ``values`` ``(R, C)`` (NaN: no value, drawn grey), ``labels`` ``(R, C)``
+    strings written in the cells, ``title`` and optional ``log`` (log colour scale) and ``cbar`` label.
+    """
+    from matplotlib.colors import LogNorm, Normalize
+    from matplotlib.ticker import FormatStrFormatter, NullFormatter
+
+    cols = min(len(panels), 2)
+    rows = -(-len(panels) // cols)
+    fig = _figure(figsize=(6.2 * cols, 4.4 * rows), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(rows, cols)).ravel()
+    for ax, panel in zip(axes, panels):
+        values = np.asarray(panel["values"], dtype=np.float64)
+        finite = values[np.isfinite(values)]
+        if panel.get("log") and finite.size and finite.min() > 0:
+            norm = LogNorm(finite.min(), max(finite.max(), finite.min() * 1.01))
+        else:
+            norm = Normalize(*(finite.min(), finite.max()) if finite.size else (0, 1))
+        ax.set_facecolor("0.8")
+        im = ax.imshow(np.ma.masked_invalid(values), origin="lower", aspect="auto", cmap="viridis", norm=norm)
+        for (r, c), text in np.ndenumerate(np.asarray(panel["labels"], dtype=object)):
+            ax.text(c, r, text, ha="center", va="center", fontsize=7,
+                    color="k" if not np.isfinite(values[r, c]) or norm(values[r, c]) > 0.5 else "w")
+        ax.set_xticks(range(len(col_values)), [_tick(x) for x in col_values])
+        ax.set_yticks(range(len(row_values)), [_tick(x) for x in row_values])
+        ax.set_xlabel(col_label)
+        ax.set_ylabel(row_label)
+        ax.set_title(panel["title"], fontsize=9)
+        cbar = fig.colorbar(im, ax=ax, label=panel.get("cbar", ""))
+        cbar.ax.yaxis.set_major_formatter(FormatStrFormatter("%g"))
+        cbar.ax.yaxis.set_minor_formatter(NullFormatter())
+    for ax in axes[len(panels):]:
+        ax.set_visible(False)
+    if title:
+        fig.suptitle(title, fontsize=10)
     return _save(fig, path)

@@ -1,5 +1,8 @@
 """The exact double-integrator simulator: cross-checks against solve_ivp, laws, guards, bad input."""
 
+import json
+
+import matplotlib.image
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -221,3 +224,34 @@ def test_scipy_reference_double_bad_input():
         scipy_reference.simulate_scipy("double_tetrahedron", dynamics="double", damping_mode="x")
     with pytest.raises(ValueError, match="dynamics must be 'single' or 'double'"):
         scipy_reference.simulate_scipy("double_tetrahedron", dynamics="triple")
+
+
+# ------------------------------------------------------------ the sweep and its command
+def test_double_command_writes_table_heatmap_and_figures(tmp_path, capsys):
+    from formation_cli import main
+
+    out = tmp_path / "double"
+    assert main(["double", "--out", str(out), "--gammas", "0.8", "--dampings", "0.1", "2", "--perturbed", "0",
+                 "--horizon", "12", "--figure-horizon", "4"]) == 0
+    md = (out / "sweep.md").read_text()
+    assert "## absolute damping" in md and "## relative damping" in md and "gamma 0.8" in md
+    data = json.loads((out / "sweep.json").read_text())
+    cell = {(r["mode"], r["damping"], r["gamma"]): r for r in data["rows"]}
+    # the paper's gamma at the default damping converges from the paper's start; at damping 0.1 it diverges
+    assert cell[("absolute", 2.0, 0.8)]["converged"] == 1
+    assert cell[("absolute", 0.1, 0.8)]["statuses"] == {"diverged": 1}
+    for name in ("sweep_heatmap", "absolute_trajectories", "absolute_errors", "absolute_velocities",
+                 "absolute_events", "relative_trajectories", "relative_velocities", "relative_events"):
+        assert matplotlib.image.imread(out / f"{name}.png").ndim == 3
+    assert "[8/8]" in capsys.readouterr().err  # progress per cell
+
+
+@pytest.mark.parametrize("argv,match", [(["--gammas", "1.5"], "gammas must lie in"),
+                                        (["--dampings", "-1"], "dampings must be positive"),
+                                        (["--modes", "viscous"], "modes must be among"),
+                                        (["--figure-horizon", "0"], "figure-horizon must be positive")])
+def test_double_command_bad_input(argv, match, tmp_path, capsys):
+    from formation_cli import main
+
+    assert main(["double", "--out", str(tmp_path / "x"), *argv]) == 2
+    assert match in capsys.readouterr().err
