@@ -37,7 +37,8 @@ def run(args) -> int:
                              f"{r.message}); choose another --figure-horizon")
         what = f"double integrator, {mode} damping {r.damping:g} (k_v = {r.k_v:g}/s), transferred distributed rule"
         written += [
-            plots.plot_trajectories(r, out / f"{mode}_trajectories.png", f"{what}: trajectories"),
+            plots.plot_trajectories(r, out / f"{mode}_trajectories.png",
+                                    f"{what}: trajectories (centroid drift {r.metrics['centroid_drift']:.3g})"),
             plots.plot_errors(r, out / f"{mode}_errors.png", f"{what}: distance errors"),
             plots.plot_velocities(r, out / f"{mode}_velocities.png", f"{what}: velocities"),
             plots.plot_events_and_errors(r, out / f"{mode}_events.png", what),
@@ -55,15 +56,15 @@ def run(args) -> int:
         bad = lambda c: "".join(f"\n{k[0]}{v}" for k, v in sorted(c.statuses.items()) if k != "ok")  # noqa: E731
         panels += [
             {"values": time_, "title": f"{mode} damping: mean convergence time (s); converged/runs",
-             "labels": [[f"{c.converged}/{c.runs}{bad(c)}" for c in row] for row in grid], "log": True,
-             "cbar": "s"},
+             "labels": [[f"{c.converged}/{c.runs}{bad(c)}" for c in row] for row in grid], "cbar": "s"},
             {"values": events, "title": f"{mode} damping: mean events to convergence",
              "labels": [["–" if c.events_to_convergence is None else f"{c.events_to_convergence:.0f}" for c in row]
                         for row in grid], "log": True, "cbar": "events"},
         ]
     written.append(plots.plot_grid_heatmaps(
         panels, dampings, cols, out / "sweep_heatmap.png", "damping (k_v / sqrt(time_unit))", "rule (gamma; a = 0.6)",
-        "double integrator, transferred distributed rule (grey: no run converged; d = diverged, z = zeno)"))
+        f"double integrator, transferred distributed rule, {1 + sweep_args.perturbed} starts per cell (grey: no run "
+        f"converged within {sweep_args.horizon:g} s; d = diverged, z = zeno)"))
     md = sweep_markdown(rows, sweep_args)
     md += "\n## The figures' runs\n\n| damping mode | events | events to convergence | convergence time (s) | " \
           "min inter-event (s) | mean-velocity drift | final velocity spread |\n|---|---|---|---|---|---|---|\n"

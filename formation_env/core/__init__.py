@@ -1,7 +1,8 @@
 """The numeric core: numpy only, no gymnasium or pettingzoo.
 
 Geometry (errors, gradients, rigidity matrix), rigidity tests, the formation
-library, the event functions and the exact event-driven simulator. Everything
+library, the event functions and the exact event-driven simulators (single and
+double integrator). Everything
 the environments, baselines and evaluation compute about the formation comes
 from here.
 """
@@ -45,3 +46,4 @@ from .events import (  # noqa: F401  (re-exported)
 )
 from .features import FEATURE_HIGH, FEATURE_LOW, FEATURE_RANGES, INVARIANT_FEATURES, invariant_features  # noqa: F401
 from .simulator import SimulationResult, ZenoError, simulate  # noqa: F401
+from .simulator_double import DoubleSimulationResult, simulate_double  # noqa: F401
