@@ -39,8 +39,8 @@ import math
 import numpy as np
 
 __all__ = ["DYNAMICS_MODES", "DAMPING_MODES", "DEFAULT_DAMPING", "DEFAULT_RELATIVE_DAMPING", "default_damping",
-           "damping_gain", "damping_velocity",
-           "damping_velocity_edges", "law_gradient", "integrate"]
+           "damping_gain", "double_time_scale", "damping_velocity", "damping_velocity_edges", "law_gradient",
+           "integrate"]
 
 #: ``dynamics=`` values: the paper's single integrator, or a double integrator.
 DYNAMICS_MODES = ("single", "double")
@@ -49,7 +49,7 @@ DAMPING_MODES = ("absolute", "relative")
 #: Default dimensionless damping: ``k_v = 2 sqrt(time_unit)`` (4 / s on the paper's
 #: scenario, d = 2). Under continuous updates from the paper's start this reaches
 #: max |e_k| / d_k^2 <= 1e-3 fastest among 0.25..4 (4.7 s; 7.1 s at 1, 7.5 s at 4),
-#: measured with ``solve_ivp`` (tests/test_dynamics.py keeps the check).
+#: measured with ``solve_ivp`` (``formation-env double`` sweeps damping against the event rules).
 DEFAULT_DAMPING = 2.0
 #: Default damping of ``damping_mode="relative"``: the graph Laplacian's eigenvalues (up to about twice
 #: the degree) multiply it, so its best value is lower; from perturbed starts of the paper's shape (16
@@ -68,6 +68,16 @@ def default_damping(mode: str) -> float:
 def damping_gain(time_unit: float, damping: float) -> float:
     """``k_v = damping * sqrt(time_unit)`` (1/s): the law's velocity gain for a formation of this time unit."""
     return float(damping) * math.sqrt(float(time_unit))
+
+
+def double_time_scale(time_unit: float) -> float:
+    """The double integrator's time scale ``1 / sqrt(time_unit)`` (s): 0.5 s on the paper's scenario.
+
+    ``p'' = -g`` with ``g`` cubic in lengths makes ``1 / t^2`` scale like a
+    squared length (``time_unit = mean d_k^2``), where the single integrator's
+    ``1 / t`` does (its time scale is ``1 / time_unit``).
+    """
+    return 1.0 / math.sqrt(float(time_unit))
 
 
 def damping_velocity(velocities: np.ndarray, velocity_offsets: np.ndarray | None, mask, mode: str,
