@@ -6,7 +6,8 @@ observations a learned policy sees:
     policy.bind(env)                      # read the observation layout, dt, formation
     actions = policy.act(obs, state)      # obs (..., n, obs_dim) -> actions (..., n) of 0/1
 
-``state`` (the environment's ``state()``, ``(..., 2 n d + 1)``) is read only by
+``state`` (the environment's ``state()``, ``(..., 2 n d + 1)``; ``3 n d + 1`` for the
+double integrator) is read only by
 policies with ``needs_state = True`` (the centralized trigger). Local
 policies decide each agent's action from that agent's observation row alone,
 through the core's event functions (:mod:`formation_env.core.events`).

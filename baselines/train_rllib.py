@@ -76,8 +76,8 @@ def episode_callback_class(torch_threads: int = 1):
             _set_torch_threads(torch_threads)  # (2 cores: one thread per runner is 8x faster than torch's default)
 
         def on_episode_end(self, *, episode, prev_episode_chunks=None, metrics_logger=None, **kwargs):
-            # (RLlib's own episode_len_mean read 102 at max_cycles=100, above the horizon: the lengths and
-            # returns here are the whole episodes', from the final chunk and the earlier ones.)
+            # (RLlib's own episode_len_mean read 102 at max_cycles=100, above the horizon: the returns here are
+            # the whole episodes', from the final chunk and the earlier ones; the lengths the env's own.)
             infos = episode.get_infos(-1)
             agents = 1
             if not isinstance(infos, dict) or "episode_metrics" not in infos:  # a MultiAgentEpisode: {agent: info}
@@ -96,7 +96,7 @@ def episode_callback_class(torch_threads: int = 1):
             values = (1, int(converged), int(m["diverged"]),
                       float(np.mean(m["events_to_convergence"])) if converged else 0.0,
                       float(m["convergence_time"]) if converged else 0.0,
-                      int(episode.env_t if hasattr(episode, "env_t") else episode.t))
+                      int(m["steps"]))  # (our own count: RLlib's env_t read one short in 1 of ~10 runs)
             for key, v in zip(_COUNTS, values):
                 metrics_logger.log_value(key, v, reduce="sum")
 

@@ -466,6 +466,7 @@ class FormationEngine:
                 np.ascontiguousarray(self._pT[:, :, b]).mean(axis=0) - self.initial_centroid[b]).sum())),
             "control_effort": float(self.control_effort[b]),
             "time": float(self.steps[b] * dt),
+            "steps": int(self.steps[b]),
             "converged_at_end": bool(self.worst[b] <= self.config.convergence_tol),
             "diverged": bool(not np.isfinite(self.worst[b]) or self.worst[b] > self.config.divergence_bound),
             **({"dropped_events": self.dropped[b].tolist()} if self.config.event_dropout else {}),

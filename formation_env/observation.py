@@ -81,7 +81,9 @@ class ObservationLayout:
         """
         obs = np.asarray(obs)
         if obs.shape[-1] != self.size:
-            raise ValueError(f"observation has last axis {obs.shape[-1]}, expected {self.size}")
+            raise ValueError(f"observation has last axis {obs.shape[-1]}, expected {self.size} (a layout of "
+                             f"dynamics={self.dynamics!r}, dropout={self.dropout}; split an env's rows with its own "
+                             "env.layout.split)")
         s = self.slices()
         lead = obs.shape[:-1]
         out = {

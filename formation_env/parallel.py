@@ -73,11 +73,16 @@ class FormationParallelEnv(EngineView, ParallelEnv):
       probability; its input stays as it was. The attempt still counts as an
       event (the communication was spent); the observation gains a last entry,
       ``trigger_ok``: 1 if the agent's last trigger went through. The update at
-      t = 0 never fails. ``episode_metrics`` gain ``dropped_events``.
+      t = 0 never fails. ``episode_metrics`` gain ``dropped_events``;
+      ``time_since_event`` and ``min_inter_event_time`` count from the last
+      attempt, failed or not (a periodic trigger keeps its clock).
     - ``input_bound`` (length/s; length/s^2 for ``"double"``): the input that
       acts on each agent has its norm clipped to this (direction kept); the
       commanded ``held_input`` is not clipped. ``control_effort`` is that of
       the applied input.
+
+    ``state()`` holds neither the inputs still in the delay line nor the
+    dropout flags: under ``actuation_delay`` it is not the whole state.
 
     ## Action Space
 
@@ -124,7 +129,7 @@ class FormationParallelEnv(EngineView, ParallelEnv):
     | 1 | log_staleness_ratio | ``log10(|delta_i| / |g_i|)``, what the paper's rules threshold | [-4, 2] |
     | 2 | log_input_ratio | ``log10(|u_i| / |g_i|)`` | [-4, 2] |
     | 3 | staleness_cosine | ``cos(delta_i, g_i)`` (0 while ``|delta_i| < 1e-4 |g_i|``) | [-1, 1] |
-    | 4 | scaled_time_since_event | seconds since the last event times ``mean_j d_ij^2`` (dimensionless) | [0, 10] |
+    | 4 | scaled_time_since_event | seconds since the last event times ``mean_j d_ij^2`` (its square root for ``"double"``; dimensionless) | [0, 10] |
     | 5 | log_local_error | ``log10`` RMS of ``e_ij / d_ij^2`` over agent i's edges | [-2, 1] |
 
     Each is invariant to rotations, reflections and translations of the agent's
@@ -188,6 +193,13 @@ class FormationParallelEnv(EngineView, ParallelEnv):
       ``terminate_on_convergence=True``, convergence ``max_k |e_k| / d_k^2 <=
       convergence_tol``.
     - Truncation (all agents): after ``max_cycles`` steps.
+
+    "Converged" is DESIGN.md's, on the shape alone, for either dynamics: an
+    underdamped double integrator (small ``damping``) can pass through the
+    tolerance while still moving and leave it again, so with
+    ``terminate_on_convergence=True`` keep ``damping`` near its default, and
+    in evaluation read ``converged_at_end`` (still within tolerance at the
+    horizon) beside ``convergence_time``.
 
     ``infos[agent]`` holds ``events`` (this agent's, t = 0 included),
     ``error_norm`` (``||e||``), ``max_normalized_error``, ``converged`` and

@@ -170,8 +170,13 @@ class FormationVecEnv(EngineView):
             # copy may hold huge or non-finite values, hence the errstate.
             a = a.copy()
             a[idx] = 0
+            # The discarded step must not use up their random numbers (sensing noise and dropout
+            # draw every step): their next episode is then the one same_step mode starts.
+            saved = {int(b): eng.rngs[b].bit_generator.state for b in idx}
             with np.errstate(over="ignore", invalid="ignore"):
                 rewards, terminated, truncated = eng.step(a)
+            for b, state in saved.items():
+                eng.rngs[b].bit_generator.state = state
             eng.reset(idx)
             rewards[idx] = 0.0
             terminated[idx] = False

@@ -6,6 +6,7 @@ are the paper's environment bit for bit; noise and dropout replay by seed.
 """
 
 import functools
+import json
 
 import numpy as np
 import pytest
@@ -17,7 +18,7 @@ from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test, see
 import formation_env
 from baselines.policies import CentralizedEventTrigger, DistributedEventTrigger
 from formation_env import FormationGymEnv, parallel_env
-from formation_env.core import distance_errors, neighbour_offsets
+from formation_env.core import distance_errors, make_formation, neighbour_offsets
 from formation_env.core.effects import DelayLine, saturate
 from formation_env.vector import FormationVecEnv
 
@@ -357,3 +358,37 @@ def test_any_options_give_finite_observations_and_rewards(noise, delay, dropout,
               event_dropout=dropout, input_bound=bound, dynamics="double" if double else "single", max_cycles=60)
     obs, rew, state = _rollout(kw, steps=80, p=0.5)
     assert np.all(np.isfinite(obs)) and np.all(np.isfinite(rew)) and np.all(np.isfinite(state))
+
+
+@pytest.mark.parametrize("dynamics", ["single", "double"])
+def test_invariant_features_are_scale_free_for_either_dynamics(dynamics, tmp_path):
+    """Every length times s, time times 1/s^2 (single integrator) or 1/s (double) is the same motion: the six
+    invariant features agree step for step along the two runs."""
+    s, dt = 3.0, 0.01
+    f = make_formation("hexagon")
+    p0 = np.asarray(f.target_positions) + np.random.default_rng(0).normal(scale=0.2, size=(f.n, f.dim))
+    time_factor = 1 / s**2 if dynamics == "single" else 1 / s
+    feats = []
+    for scale, step in ((1.0, dt), (s, dt * time_factor)):
+        path = tmp_path / f"hexagon_{scale}.json"
+        path.write_text(json.dumps({"dim": 2, "edges": f.edges.tolist(), "distances": (f.distances * scale).tolist(),
+                                    "target_positions": (np.asarray(f.target_positions) * scale).tolist()}))
+        env = FormationVecEnv(1, formation=str(path), init=p0 * scale, dt=step, observation="invariant",
+                              dynamics=dynamics)
+        env.reset(seed=0)
+        rows = [env.step(np.full((1, f.n), int(k % 7 == 3)))[0].copy() for k in range(30)]
+        feats.append(np.array(rows))
+    np.testing.assert_allclose(feats[0], feats[1], rtol=1e-4, atol=1e-4)
+
+
+def test_a_delay_line_too_large_for_memory_is_refused_naming_its_size():
+    with pytest.raises(ValueError, match="GiB"):
+        FormationVecEnv(1024, actuation_delay=100_000)
+
+
+def test_a_double_integrator_row_split_with_the_papers_layout_says_what_to_use():
+    env = parallel_env(dynamics="double")
+    obs, _ = env.reset(seed=0)
+    with pytest.raises(ValueError, match="env.layout.split"):
+        formation_env.split_observation(obs["agent_0"])
+    assert env.layout.split(obs["agent_0"])["velocity"].shape == (3,)

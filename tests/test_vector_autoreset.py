@@ -97,3 +97,18 @@ def test_autoreset_mode_is_checked_by_name(bad):
     with pytest.raises(ValueError, match=r"autoreset must be one of 'same_step', 'next_step', got"):
         FormationVecEnv(2, autoreset=bad, **KW)
 
+
+
+@pytest.mark.parametrize("effects", [dict(sensing_noise=0.02), dict(event_dropout=0.3),
+                                     dict(dynamics="double", sensing_noise=0.02, event_dropout=0.3,
+                                          actuation_delay=2, input_bound=1.0)],
+                         ids=["noise", "dropout", "all"])
+def test_next_step_mode_gives_the_same_episodes_with_random_effects(effects):
+    """The discarded step of a finished copy draws no random numbers of its next episode."""
+    kw = {**KW, **effects}
+    same, m_same = _episodes("same_step", kw, 3, 7, 0.4, 120)
+    nxt, m_next = _episodes("next_step", kw, 3, 7, 0.4, 120)
+    assert sum(len(m) for m in m_same) >= 3
+    for b in range(3):
+        _assert_same(same[b], nxt[b])
+        assert m_same[b] == m_next[b]

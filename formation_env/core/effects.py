@@ -23,7 +23,10 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["sensing_noise", "trigger_outcomes", "saturate", "DelayLine"]
+__all__ = ["sensing_noise", "trigger_outcomes", "saturate", "DelayLine", "MAX_DELAY_BYTES"]
+
+#: Largest delay line (bytes): ``actuation_delay * n * d * copies`` float64 inputs wait in it.
+MAX_DELAY_BYTES = 2**31
 
 
 def sensing_noise(rngs, shape: tuple[int, ...], std: float, mask: np.ndarray) -> np.ndarray:
@@ -81,6 +84,11 @@ class DelayLine:
 
     def __init__(self, steps: int, shape: tuple[int, ...]):
         self.steps = int(steps)
+        size = self.steps * int(np.prod(shape)) * 8
+        if size > MAX_DELAY_BYTES:
+            raise ValueError(f"an actuation delay of {self.steps} steps on inputs of shape {shape} needs "
+                             f"{size / 2**30:.1f} GiB (at most {MAX_DELAY_BYTES / 2**30:g} GiB): shorten the delay or "
+                             "use fewer copies")
         self._buf = np.zeros((self.steps, *shape)) if self.steps else None
         self._head = 0
 

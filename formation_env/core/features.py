@@ -29,8 +29,9 @@ keeps converging after the tolerance is met.
 
 For the double integrator (:mod:`formation_env.core.dynamics`) ``g_i`` is
 replaced everywhere by the law's ``G_i = g_i + k_v nu_i`` (what an event sets
-``-u_i`` to), so the same six features describe the same decision; the
-length-time scaling then differs (time scales as ``1/s``, not ``1/s^2``).
+``-u_i`` to), so the same six features describe the same decision; its law is
+invariant under lengths times ``s`` and time times ``1/s`` (not ``1/s^2``), so
+feature 4 is then ``(t - t_h^i) s_i``.
 """
 
 from __future__ import annotations
@@ -85,7 +86,9 @@ def invariant_features(offsets, errors, mask, desired, held, time_since_event, l
         time_since_event: ``(...)`` seconds since the agent's last event.
         law_gradient: ``(..., d)`` the law's ``G_i`` to use in place of ``g_i`` (the
             double integrator's ``g_i + k_v nu_i``, :mod:`formation_env.core.dynamics`);
-            None: ``g_i`` from the offsets and errors.
+            None: ``g_i`` from the offsets and errors (the single integrator). With it,
+            the time since the event is scaled by ``s_i`` (the double integrator's time
+            unit is ``1 / s_i``), not ``s_i^2``.
 
     Returns:
         ``(..., 6)`` float64, every entry finite and within its clip range.
@@ -118,7 +121,7 @@ def invariant_features(offsets, errors, mask, desired, held, time_since_event, l
                 _log_ratio(un, gn, *FEATURE_RANGES["log_input_ratio"]),
                 # (a staleness below the ratio's clip is float32 roundoff: its direction means nothing)
                 np.where(dn > 10.0 ** FEATURE_RANGES["log_staleness_ratio"][0] * gn, _cosine(delta, g, dn, gn), 0.0),
-                since * scale_sq,
+                since * (scale_sq if law_gradient is None else np.sqrt(scale_sq)),
                 _log_ratio(local_error, np.ones_like(local_error), *FEATURE_RANGES["log_local_error"]),
             ],
             axis=-1,
