@@ -96,11 +96,15 @@ def policy_from_spec(spec: str) -> Policy:
     return policy
 
 
-def run_batch(policy: Policy, seeds, **env_kwargs) -> list[dict]:
+def run_batch(policy: Policy, seeds, *, on_step=None, **env_kwargs) -> list[dict]:
     """One episode per seed, all at once in a :class:`FormationVecEnv`; DESIGN.md's metrics of each, plus ``return``.
 
     An episode ends at divergence or after ``max_cycles`` steps (no
     termination at convergence unless ``env_kwargs`` ask for it).
+    ``on_step(env, actions, infos, live)``, if given, is called after every
+    step, before the ended copies leave ``live`` (``(B,)`` bool: the copies
+    whose episode that step belonged to; a copy that ended is already reset,
+    so read its ``env`` arrays only where ``live & ~infos["done"]``).
     """
     seeds = [int(s) for s in seeds]
     env = FormationVecEnv(len(seeds), **env_kwargs)
@@ -113,6 +117,8 @@ def run_batch(policy: Policy, seeds, **env_kwargs) -> list[dict]:
         actions = policy.act(obs, env.state() if policy.needs_state else None)
         obs, rewards, _, _, infos = env.step(actions)
         returns[live] += rewards[live, 0]
+        if on_step is not None:
+            on_step(env, actions, infos, live)
         for b in np.flatnonzero(infos["done"] & live):
             results[b] = {**infos["episode_metrics"][b], "return": float(returns[b]), "seed": seeds[b]}
         live &= ~infos["done"]

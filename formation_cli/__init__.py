@@ -23,6 +23,7 @@ COMMANDS = {
     "train": "formation_cli.train",
     "evaluate": "formation_cli.evaluate",
     "soak": "formation_cli.soak",
+    "robustness": "formation_cli.robustness",
 }
 
 

@@ -1,0 +1,499 @@
+"""Robustness of the hand-designed triggers to sensing noise, actuation delay, event dropout and saturation.
+
+Each effect is applied alone, at increasing levels from its "off" level (the
+paper's setting, shared by every effect), to the paper's distributed trigger,
+its modified form and a periodic trigger, by DESIGN.md's evaluation protocol:
+the same sampled environment and seeds for every policy and level (paired),
+perturbed starts, local frames, no termination at convergence and
+:data:`baselines.evaluate.HORIZON_UNITS` of dimensionless time. Episodes run
+through :func:`baselines.evaluate.run_batch`, as ``formation-env evaluate``
+runs them.
+
+**Converged under noise.** With sensing noise of std ``sigma`` on every
+measured relative position, no rule can hold the true errors at zero: every
+input is computed from a noisy ``e``, so the true state jitters around the
+target. The tolerance at a noise level is therefore
+
+    tol(sigma) = max(convergence_tol, TOL_FACTOR * floor(sigma))
+
+where ``floor(sigma)`` is the noise floor of the continuous-update law (the
+``always`` policy: every agent fires every step, the best any trigger can
+track the noisy gradient): the median, over the evaluation episodes and the
+steps of the second half of the horizon (far past convergence), of the true
+``max_k |e_k| / d_k^2``. The same tolerance is used for every policy at that
+level, and its value is in the table. The other effects are deterministic
+(delay, saturation) or leave the target a fixed point of every update
+(dropout: a failed event keeps the held input, which the next event replaces),
+so their floor is zero and they use ``convergence_tol`` itself.
+
+Metrics per (effect, level, policy): converged / diverged fractions, events
+to convergence (per agent, t = 0 included, as ``evaluate`` counts them) and
+convergence time over the converged episodes, and after convergence the
+event rate per agent, ``(events over the horizon - events to convergence) /
+(horizon - convergence time)`` per second, and the same count per step (the
+fraction of steps an agent fires; under noise the paper's rule compares two
+noise samples near the target and can fire every step).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from formation_env.core import distance_errors, local_gradients, normalized_errors, resolve_formation
+
+from .evaluate import (EVAL_SEED, HORIZON_UNITS, EvalArgs, check_disjoint_seeds, env_kwargs_for, mean_ci,
+                       policy_from_spec, run_batch, summarize)
+
+__all__ = ["RobustnessArgs", "sweep", "noise_floor", "tolerance", "effect_kwargs", "reference_input",
+           "post_convergence", "parse_levels", "markdown", "plot", "EFFECTS", "OFF_LEVEL", "DEFAULT_LEVELS",
+           "DEFAULT_POLICIES", "FLOOR_POLICY", "TOL_FACTOR", "FLOOR_START_FRACTION"]
+
+#: The effects, in the order of the table and the plot's panels.
+EFFECTS = ("noise", "delay", "dropout", "saturation")
+#: Each effect's "off" level: the paper's setting, shared by every effect (run once).
+OFF_LEVEL = {"noise": 0.0, "delay": 0, "dropout": 0.0, "saturation": math.inf}
+#: Default levels, from off to most severe (see docs/robustness.md for why these).
+#: noise: std of each measured offset component, as a fraction of the mean desired distance;
+#: delay: steps between an event and its input taking effect (dt = 0.01 s: up to 0.1 s);
+#: dropout: probability that a trigger fails (the attempt still counts as an event);
+#: saturation: bound on each agent's applied |u| as a fraction of the largest |u| at the paper's start
+#: (smaller = more severe; inf = no bound).
+DEFAULT_LEVELS = {
+    "noise": (0.0, 1e-3, 1e-2, 3e-2),
+    "delay": (0, 1, 2, 5, 10),
+    "dropout": (0.0, 0.1, 0.3, 0.5),
+    "saturation": (math.inf, 1.0, 0.5, 0.25, 0.1),
+}
+#: Units of each effect's level (for tables and axes).
+LEVEL_UNITS = {"noise": "σ / mean d", "delay": "steps", "dropout": "p", "saturation": "bound / max|u(0)|"}
+#: The compared policies: the paper's distributed trigger, its modified form, and the periodic trigger at
+#: 0.02 s, the longest period of evaluate's sweep that converges from every one of the 100 default starts
+#: (0.03 s misses 2%; 0.01 s, every step, is the ``always`` policy that sets the noise floor).
+DEFAULT_POLICIES = ("paper", "modified", "periodic:0.02")
+#: The continuous-update law whose noise floor sets the tolerance under noise.
+FLOOR_POLICY = "always"
+#: tol(sigma) = max(convergence_tol, TOL_FACTOR * floor(sigma)). The floor is a median: a factor of 3
+#: puts the tolerance above the bulk of the continuous law's steady fluctuations (its 99th percentile is
+#: about 2x its median, measured: see docs/robustness.md), so "converged" means "reached the shape as well
+#: as the noise lets the best update track it", not "hit a lucky noise sample".
+TOL_FACTOR = 3.0
+#: The floor is measured over the steps from this fraction of the horizon on (half of 12 s on the paper's
+#: scenario: the slowest default start converges in under 3 s).
+FLOOR_START_FRACTION = 0.5
+
+
+@dataclass
+class RobustnessArgs:
+    """Arguments of ``formation-env robustness`` (CleanRL style: one field per flag)."""
+
+    policies: tuple[str, ...] = DEFAULT_POLICIES
+    """policy specs (``baselines.evaluate.policy_from_spec``), each run at every level of every effect"""
+    effects: tuple[str, ...] = EFFECTS
+    """effects to sweep, each alone (a subset of EFFECTS)"""
+    noise_levels: tuple[float, ...] = DEFAULT_LEVELS["noise"]
+    """sensing-noise std per offset component, as a fraction of the mean desired distance (0 = off)"""
+    delay_levels: tuple[int, ...] = DEFAULT_LEVELS["delay"]
+    """actuation delay in steps of dt (0 = off)"""
+    dropout_levels: tuple[float, ...] = DEFAULT_LEVELS["dropout"]
+    """probability in [0, 1) that a trigger fails (0 = off)"""
+    saturation_levels: tuple[float, ...] = DEFAULT_LEVELS["saturation"]
+    """bound on each agent's applied |u|, as a fraction of the largest |u| at the paper's start (inf = off)"""
+    formation: str = "double_tetrahedron"
+    """formation (the saturation reference is its own initial positions, else the first evaluation start)"""
+    init: str = "perturbed"
+    """starts: the formation's initial positions ("formation") or "perturbed" """
+    init_noise: float = 0.3
+    """perturbation of the starts, fraction of the mean desired distance"""
+    episodes: int = 100
+    """episodes (starts) per policy and level; episode k uses seed + k at every level (paired)"""
+    seed: int = EVAL_SEED
+    """first evaluation seed (disjoint from training seeds)"""
+    dt: float = 0.01
+    """sampling period (s), the same for every policy and level"""
+    max_cycles: int | None = None
+    """horizon in steps; default HORIZON_UNITS of dimensionless time (12 s on the paper's scenario)"""
+    convergence_tol: float = 1e-3
+    """tolerance without noise (DESIGN.md's), and the least tolerance under noise"""
+    tol_factor: float = TOL_FACTOR
+    """tolerance under noise: this many times the continuous-update law's noise floor"""
+
+    def levels(self, effect: str) -> tuple:
+        return getattr(self, f"{effect}_levels")
+
+    def validate(self) -> None:
+        """Check every field; levels are checked by :func:`check_levels`."""
+        if not self.policies:
+            raise ValueError("policies must name at least one policy")
+        bad = [e for e in self.effects if e not in EFFECTS]
+        if bad or not self.effects or len(set(self.effects)) != len(self.effects):
+            raise ValueError(f"effects must be distinct names among {', '.join(EFFECTS)}, got {self.effects!r}")
+        for effect in EFFECTS:
+            setattr(self, f"{effect}_levels", check_levels(effect, self.levels(effect)))
+        for name in ("episodes", "seed"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < (1 if name == "episodes" else 0):
+                raise ValueError(f"{name} must be a {'positive' if name == 'episodes' else 'non-negative'} "
+                                 f"integer, got {v!r}")
+        for name in ("convergence_tol", "tol_factor", "dt"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+
+
+def check_levels(effect: str, levels) -> tuple:
+    """``levels`` of ``effect`` as a tuple, refused unless valid and strictly increasing in severity.
+
+    noise: finite, >= 0; delay: integers >= 0; dropout: in [0, 1); saturation: > 0 (``inf`` = off),
+    given from the least severe (largest) to the most severe (smallest).
+    """
+    if effect not in EFFECTS:
+        raise ValueError(f"unknown effect {effect!r}; expected one of {', '.join(EFFECTS)}")
+    levels = tuple(levels)
+    if not levels:
+        raise ValueError(f"{effect} needs at least one level")
+    out = []
+    for v in levels:
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
+            raise ValueError(f"{effect} level {v!r} is not a number")
+        v = float(v)
+        if effect == "noise" and not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"noise level {v!r} must be a finite std >= 0 (a fraction of the mean desired distance)")
+        if effect == "delay" and not (math.isfinite(v) and v >= 0 and v == int(v)):
+            raise ValueError(f"delay level {v!r} must be a whole number of steps >= 0")
+        if effect == "dropout" and not 0 <= v < 1:
+            raise ValueError(f"dropout level {v!r} must be a probability in [0, 1)")
+        if effect == "saturation" and not v > 0:
+            raise ValueError(f"saturation level {v!r} must be a bound > 0 (a fraction of the largest initial |u|; "
+                             "inf = no bound)")
+        out.append(int(v) if effect == "delay" else v)
+    severity = [-v for v in out] if effect == "saturation" else out
+    if any(b <= a for a, b in zip(severity, severity[1:])):
+        order = "decreasing (inf = no bound first)" if effect == "saturation" else "increasing"
+        raise ValueError(f"{effect} levels must be strictly {order}, got {', '.join(map(str, out))}")
+    return tuple(out)
+
+
+def parse_levels(text: str) -> tuple[str, tuple]:
+    """``"EFFECT=V1,V2,..."`` (the CLI's ``--levels``) as ``(effect, levels)``, checked by :func:`check_levels`."""
+    effect, eq, values = text.partition("=")
+    effect = effect.strip()
+    if not eq or not values.strip():
+        raise ValueError(f"--levels {text!r}: expected EFFECT=V1,V2,... with EFFECT one of {', '.join(EFFECTS)}")
+    if effect not in EFFECTS:
+        raise ValueError(f"--levels {text!r}: unknown effect {effect!r}; expected one of {', '.join(EFFECTS)}")
+    parsed = []
+    for item in values.split(","):
+        try:
+            parsed.append(float(item))
+        except ValueError:
+            raise ValueError(f"--levels {text!r}: {item.strip()!r} is not a number") from None
+    try:
+        return effect, check_levels(effect, parsed)
+    except ValueError as exc:
+        raise ValueError(f"--levels {text!r}: {exc}") from None
+
+
+def reference_input(args: RobustnessArgs, formation=None) -> float:
+    """The saturation reference: the largest agent input norm ``max_i |g_i(p(0))|`` at the formation's own
+    initial positions (the paper's start: 93.9 length/s on the double tetrahedron), or, for a formation with
+    none, at the first evaluation start."""
+    f = resolve_formation(formation if formation is not None else args.formation)
+    if f.initial_positions is not None:
+        p0 = np.asarray(f.initial_positions, dtype=np.float64)
+    else:
+        from formation_env.vector import FormationVecEnv
+
+        env = FormationVecEnv(1, **_base_kwargs(args, f))
+        env.reset(seed=[args.seed])
+        p0 = env.positions[0]
+    return float(np.linalg.norm(local_gradients(p0, f.graph, f.distances), axis=-1).max())
+
+
+def effect_kwargs(effect: str, level, formation, u_ref: float) -> dict:
+    """The environment arguments of one effect at one level (empty at the off level, so that the off level is
+    exactly the environment without the option)."""
+    if level == OFF_LEVEL[effect]:
+        return {}
+    if effect == "noise":
+        return {"sensing_noise": float(level) * resolve_formation(formation).scale}
+    if effect == "delay":
+        return {"actuation_delay": int(level)}
+    if effect == "dropout":
+        return {"event_dropout": float(level)}
+    if effect == "saturation":
+        return {"input_bound": float(level) * u_ref}
+    raise ValueError(f"unknown effect {effect!r}; expected one of {', '.join(EFFECTS)}")
+
+
+def _eval_args(args: RobustnessArgs) -> EvalArgs:
+    return EvalArgs(policies=tuple(args.policies), formations=(args.formation,), init=args.init,
+                    init_noise=args.init_noise, episodes=args.episodes, seed=args.seed, dt=args.dt,
+                    max_cycles=args.max_cycles, local_frames=True)
+
+
+def _base_kwargs(args: RobustnessArgs, formation) -> dict:
+    """evaluate's environment (perturbed starts, local frames, no termination at convergence, its horizon)."""
+    return env_kwargs_for(_eval_args(args), formation)
+
+
+def noise_floor(seeds, start_step: int, **env_kwargs) -> dict:
+    """The continuous-update law's steady error under ``env_kwargs`` (with its ``sensing_noise``).
+
+    Runs :data:`FLOOR_POLICY` from ``seeds`` and pools the true ``max_k |e_k| / d_k^2`` of every episode at
+    every step from ``start_step`` on. Returns ``{"median", "p99", "samples"}`` (the median is the floor).
+    """
+    f = resolve_formation(env_kwargs["formation"])
+    pooled = []
+
+    def record(env, actions, infos, live):
+        keep = live & ~infos["done"]
+        if record.step >= start_step and keep.any():
+            e = distance_errors(env.positions[keep], f.graph, f.distances)
+            pooled.append(np.abs(normalized_errors(e, f.distances)).max(axis=-1))
+        record.step += 1
+
+    record.step = 1  # on_step runs after each step: the first call sees the state at step 1
+    run_batch(policy_from_spec(FLOOR_POLICY), seeds, on_step=record, **env_kwargs)
+    if not pooled:
+        raise ValueError(f"no step from {start_step} on to measure the noise floor: the horizon is too short")
+    v = np.concatenate(pooled)
+    return {"median": float(np.median(v)), "p99": float(np.quantile(v, 0.99)), "samples": int(v.size)}
+
+
+def tolerance(floor: float | None, args: RobustnessArgs) -> float:
+    """``max(convergence_tol, tol_factor * floor)`` (``floor`` None: no noise, ``convergence_tol``)."""
+    if floor is None:
+        return float(args.convergence_tol)
+    return float(max(args.convergence_tol, args.tol_factor * floor))
+
+
+def post_convergence(metrics: dict, dt: float) -> tuple[float | None, float | None]:
+    """Per agent after convergence: ``(events per second, fraction of steps with an event)``; None if the
+    episode never converged or ended at its convergence step.
+
+    ``(mean_i events_i over the run - mean_i events_to_convergence_i) / (run time - convergence time)``;
+    the per-step fraction divides the same count by the steps after convergence instead.
+    """
+    t_conv = metrics["convergence_time"]
+    if t_conv is None:
+        return None, None
+    span = metrics["time"] - t_conv
+    steps = int(round(span / dt))
+    if steps <= 0:
+        return None, None
+    after = float(np.mean(metrics["events_per_agent"])) - float(np.mean(metrics["events_to_convergence"]))
+    return after / span, after / steps
+
+
+def _summary(episodes: list[dict], dt: float) -> dict:
+    """evaluate's summary of one run, plus the post-convergence rates (and dropped attempts, when counted)."""
+    out = summarize(episodes)
+    rates = [post_convergence(m, dt) for m in episodes]
+    conv = [r for r, m in zip(rates, episodes) if m["convergence_time"] is not None]
+    out["events_per_second_after_convergence"] = mean_ci([r[0] for r in conv])
+    out["fire_fraction_after_convergence"] = mean_ci([r[1] for r in conv])
+    if all("dropped_events" in m for m in episodes):
+        out["dropped_fraction"] = mean_ci([float(np.sum(m["dropped_events"])) / float(np.sum(m["events_per_agent"]))
+                                           for m in episodes])
+    return out
+
+
+def sweep(args: RobustnessArgs, progress=None) -> dict:
+    """Every policy at every level of every effect; ``{"protocol", "tolerances", "results"}``.
+
+    ``results``: one object per (effect, level, policy) with ``effect``, ``level``, ``env`` (the effect's
+    environment arguments), ``convergence_tol``, ``policy`` and the summary (evaluate's, plus
+    ``events_per_second_after_convergence`` and ``fire_fraction_after_convergence``). The off level's runs
+    are made once and listed under every effect. ``progress(text)`` is called before each run.
+    """
+    args = replace(args)
+    args.validate()
+    f = resolve_formation(args.formation)
+    base = _base_kwargs(args, f)
+    seeds = list(range(args.seed, args.seed + args.episodes))
+    specs = list(dict.fromkeys(args.policies))
+    policies = {spec: policy_from_spec(spec) for spec in specs}  # (every spec checked before any run)
+    for p in policies.values():
+        check_disjoint_seeds(p, seeds)
+    u_ref = reference_input(args, f) if "saturation" in args.effects else None
+    settings = [(e, lv) for e in args.effects for lv in args.levels(e)]
+    distinct = {_key(effect_kwargs(e, lv, f, u_ref)) for e, lv in settings}
+    noisy = sorted({lv for e, lv in settings if e == "noise" and lv > 0})
+    total = len(noisy) + len(distinct) * len(specs)
+    done, started = 0, time.perf_counter()
+
+    def say(text):
+        nonlocal done
+        done += 1
+        if progress is not None:
+            progress(f"[{done}/{total}, {time.perf_counter() - started:.0f} s] {text}")
+
+    start_step = int(math.ceil(FLOOR_START_FRACTION * base["max_cycles"]))
+    tolerances = {}
+    for lv in noisy:
+        say(f"noise floor at noise {lv:g} ({FLOOR_POLICY})")
+        fl = noise_floor(seeds, start_step, **base, **effect_kwargs("noise", lv, f, u_ref))
+        tolerances[lv] = {"floor": fl["median"], "floor_p99": fl["p99"], "floor_samples": fl["samples"],
+                          "convergence_tol": tolerance(fl["median"], args)}
+    cache: dict = {}
+    results = []
+    for effect, lv in settings:
+        kw = effect_kwargs(effect, lv, f, u_ref)
+        tol = tolerances[lv]["convergence_tol"] if effect == "noise" and lv > 0 else tolerance(None, args)
+        for spec in specs:
+            key = (spec, _key(kw))
+            if key not in cache:
+                say(f"{effect} {lv:g} ({_setting(kw)}): {spec}")
+                eps = run_batch(policies[spec], seeds, **{**base, "convergence_tol": tol, **kw})
+                cache[key] = _summary(eps, args.dt)
+            results.append({"effect": effect, "level": lv, "env": kw, "convergence_tol": tol, "policy": spec,
+                            **cache[key]})
+    protocol = {"formation": f.name, "dt": args.dt, "horizon_steps": base["max_cycles"],
+                "horizon_s": round(base["max_cycles"] * args.dt, 9), "horizon_units": HORIZON_UNITS,
+                "init": args.init, "init_noise": args.init_noise, "episodes": args.episodes,
+                "seeds": [seeds[0], seeds[-1]], "local_frames": True, "policies": specs,
+                "effects": list(args.effects), "levels": {e: list(args.levels(e)) for e in args.effects},
+                "saturation_reference_input": u_ref, "convergence_tol": args.convergence_tol,
+                "tol_factor": args.tol_factor, "floor_policy": FLOOR_POLICY,
+                "floor_from_step": start_step, "events": "per agent, t = 0 included",
+                "ci": "95% t interval of the mean", "wall_time_s": round(time.perf_counter() - started, 1)}
+    return {"protocol": protocol, "tolerances": {str(k): v for k, v in tolerances.items()}, "results": results}
+
+
+def _key(kwargs: dict) -> tuple:
+    return tuple(sorted(kwargs.items()))
+
+
+def _setting(kwargs: dict) -> str:
+    return ", ".join(f"{k}={v:.4g}" for k, v in kwargs.items()) or "off"
+
+
+# ------------------------------------------------------------------ writers
+def _fmt(stat, digits: int, episodes: int | None = None, sig: bool = False) -> str:
+    """``mean ± ci`` (``(n=…)`` when the mean covers fewer than all ``episodes``)."""
+    if stat is None or stat["mean"] is None:
+        return "-"
+    f = (lambda x: f"{x:.{digits}g}") if sig else (lambda x: f"{x:.{digits}f}")
+    out = f(stat["mean"]) + ("" if stat["ci95"] is None else f" ± {f(stat['ci95'])}")
+    return out + (f" (n={stat['n']})" if episodes is not None and stat["n"] < episodes else "")
+
+
+def _level_text(effect: str, level) -> str:
+    if effect == "saturation":
+        return "none" if math.isinf(level) else f"{level:g}"
+    return f"{level:g}"
+
+
+def markdown(report: dict, command: str | None = None) -> str:
+    """The robustness table (one row per effect, level and policy; the off level once, first)."""
+    p = report["protocol"]
+    out = []
+    if command:
+        out += ["Written by", "", "```bash", command, "```", ""]
+    out.append(
+        f"{p['episodes']} perturbed starts (noise {p['init_noise']}) of the {p['formation']} per row, the same seeds "
+        f"({p['seeds'][0]}–{p['seeds'][1]}) for every policy and level; dt = {p['dt']} s (sampled: no inter-event "
+        f"time below dt), horizon {p['horizon_s']:g} s, local frames, no termination at convergence. Events per "
+        f"agent (t = 0 included); ± is a {p['ci']}; (n=…): a mean over fewer episodes (the converged ones). "
+        f"Converged: max_k |e_k|/d_k² ≤ tol, with tol = {p['convergence_tol']:g} except under noise, where "
+        f"tol = max({p['convergence_tol']:g}, {p['tol_factor']:g} × floor) and floor is the median true error "
+        f"of the continuous-update law (`{p['floor_policy']}`) from step {p['floor_from_step']} on at that "
+        f"noise. After convergence: events per second per agent, and the fraction of steps an agent fires.")
+    if p.get("saturation_reference_input") is not None:
+        out.append(f"Saturation levels are fractions of {p['saturation_reference_input']:.4g} length/s, the "
+                   "largest |u| at the paper's start.")
+    out += ["", "| effect | level | tol | policy | converged | diverged | events to convergence | convergence "
+            "time (s) | events/s after convergence | fires per step after convergence |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
+    shown_off = set()
+    for r in report["results"]:
+        off = r["level"] == OFF_LEVEL[r["effect"]]
+        if off and r["policy"] in shown_off:
+            continue
+        if off:
+            shown_off.add(r["policy"])
+        n = r["episodes"]
+        effect, level = ("none (the paper's setting)", "-") if off else (
+            r["effect"], f"{_level_text(r['effect'], r['level'])} {LEVEL_UNITS[r['effect']]}")
+        out.append(f"| {effect} | {level} | {r['convergence_tol']:.2g} | {r['policy']} | "
+                   f"{r['converged_fraction']:.0%} | {r['diverged_fraction']:.0%} | "
+                   f"{_fmt(r['events_to_convergence'], 1, n)} | {_fmt(r['convergence_time'], 3, n)} | "
+                   f"{_fmt(r['events_per_second_after_convergence'], 1, n)} | "
+                   f"{_fmt(r['fire_fraction_after_convergence'], 3, n)} |")
+    if report["tolerances"]:
+        out += ["", "Noise floors of the continuous-update law (true max_k |e_k|/d_k², pooled over episodes and "
+                "steps):", "", "| noise (σ / mean d) | floor (median) | 99th percentile | tol |", "|---|---|---|---|"]
+        for lv, t in report["tolerances"].items():
+            out.append(f"| {float(lv):g} | {t['floor']:.3g} | {t['floor_p99']:.3g} | {t['convergence_tol']:.3g} |")
+    return "\n".join(out) + "\n"
+
+
+_ROWS = (("converged_fraction", "converged fraction"),
+         ("events_to_convergence", "events to convergence\nper agent"),
+         ("events_per_second_after_convergence", "events / s per agent\nafter convergence"))
+
+
+def plot(report: dict, path) -> "Path":  # noqa: F821
+    """One column of panels per effect (rows: converged fraction, events to convergence, events per second
+    after convergence) against the level, one line per policy; hollow markers where some episode did not
+    converge (the means cover the converged ones)."""
+    from pathlib import Path
+
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    p = report["protocol"]
+    effects, specs = p["effects"], p["policies"]
+    fig, axes = plt.subplots(len(_ROWS), len(effects), figsize=(3.4 * len(effects) + 1.2, 8.2), dpi=110,
+                             squeeze=False, sharey="row")
+    markers = "osD^vP"
+    for c, effect in enumerate(effects):
+        levels = p["levels"][effect]
+        for k, spec in enumerate(specs):
+            rows = [r for r in report["results"] if r["effect"] == effect and r["policy"] == spec]
+            x = np.arange(len(rows))
+            for row_i, (key, _) in enumerate(_ROWS):
+                ax = axes[row_i, c]
+                if key == "converged_fraction":
+                    y = np.array([r[key] for r in rows])
+                    err = None
+                else:
+                    y = np.array([np.nan if r[key]["mean"] is None else r[key]["mean"] for r in rows])
+                    err = np.array([0.0 if r[key]["ci95"] is None else r[key]["ci95"] for r in rows])
+                full = np.array([r["converged_fraction"] == 1 for r in rows])
+                color = f"C{k}"
+                ax.errorbar(x, y, yerr=err, color=color, lw=1.2, capsize=2, marker=None,
+                            label=spec if (row_i, c) == (0, 0) else None)
+                ax.plot(x[full], y[full], markers[k % len(markers)], color=color, ms=5)
+                ax.plot(x[~full], y[~full], markers[k % len(markers)], color=color, ms=6, mfc="white")
+        for row_i, (key, label) in enumerate(_ROWS):
+            ax = axes[row_i, c]
+            ax.set_xticks(range(len(levels)), [_level_text(effect, lv) for lv in levels], fontsize=8)
+            ax.grid(True, which="both", alpha=0.3)
+            if key != "converged_fraction":
+                ax.set_yscale("log")
+            if c == 0:
+                ax.set_ylabel(label, fontsize=9)
+        axes[0, c].set_title(f"{effect}", fontsize=10)
+        axes[-1, c].set_xlabel(f"{effect} level ({LEVEL_UNITS[effect]})", fontsize=8)
+        axes[0, c].set_ylim(-0.05, 1.05)
+    every_step = 1.0 / p["dt"]
+    for c in range(len(effects)):
+        axes[2, c].axhline(every_step, color="grey", ls=":", lw=1)
+    axes[2, 0].annotate(f"every step ({every_step:g}/s)", (0, every_step), textcoords="offset points",
+                        xytext=(2, -10), fontsize=7, color="grey")
+    fig.legend(loc="upper right", fontsize=8, ncol=len(specs), bbox_to_anchor=(0.99, 0.995))
+    fig.suptitle(f"{p['formation']}: {p['episodes']} perturbed starts per point (same seeds everywhere), dt = "
+                 f"{p['dt']} s, horizon {p['horizon_s']:g} s; bars: 95% intervals; hollow: not every episode "
+                 "converged", fontsize=9, x=0.01, ha="left", y=0.995)
+    fig.tight_layout(rect=(0, 0, 1, 0.96))
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path

@@ -1,0 +1,120 @@
+"""``formation-env robustness``: the paper's triggers under sensing noise, actuation delay, event dropout and
+saturation (each alone, at increasing levels), as a table and a plot."""
+
+from __future__ import annotations
+
+import json
+import math
+import shlex
+import sys
+from dataclasses import fields
+
+from .common import check_output_file, seed_type
+
+HELP = ("the paper's distributed and modified triggers and a periodic one under increasing sensing noise, "
+        "actuation delay, event dropout and input saturation: converged fraction, events to convergence, events "
+        "per second after convergence")
+
+
+def add_arguments(p) -> None:
+    from baselines.robustness import DEFAULT_LEVELS, DEFAULT_POLICIES, EFFECTS, EVAL_SEED, TOL_FACTOR
+
+    p.add_argument("--policy", action="append", dest="policies", metavar="SPEC",
+                   help=f"repeatable: any spec of `formation-env evaluate --policy` (default: {' '.join(DEFAULT_POLICIES)})")
+    p.add_argument("--effect", action="append", dest="effects", choices=EFFECTS,
+                   help=f"repeatable: the effects to sweep (default: all of {', '.join(EFFECTS)})")
+    defaults = "; ".join(f"{e}={','.join(f'{v:g}' for v in lv)}" for e, lv in DEFAULT_LEVELS.items())
+    p.add_argument("--levels", action="append", default=[], metavar="EFFECT=V1,V2,...",
+                   help="repeatable: one effect's levels, from off to most severe (noise: std / mean desired "
+                        "distance; delay: steps; dropout: probability; saturation: bound / largest |u| at the "
+                        f"paper's start, inf = none, decreasing). Defaults: {defaults}")
+    p.add_argument("--formation", default="double_tetrahedron", help="library name or formation JSON")
+    p.add_argument("--init-noise", type=float, default=0.3, help="perturbation, fraction of the mean desired distance")
+    p.add_argument("--episodes", type=int, default=100, help="starts per policy and level (the same at every level)")
+    p.add_argument("--seed", type=seed_type, default=EVAL_SEED, help="first evaluation seed")
+    p.add_argument("--dt", type=float, default=0.01)
+    p.add_argument("--max-cycles", type=int, default=None,
+                   help="horizon in steps (default: 48 units of dimensionless time, 12 s on the paper's scenario)")
+    p.add_argument("--tol-factor", type=float, default=TOL_FACTOR,
+                   help="tolerance under noise: this many times the continuous-update law's noise floor")
+    p.add_argument("--markdown", metavar="FILE", help="write the table as markdown ('-' for stdout; the default "
+                                                      "when no output is named)")
+    p.add_argument("--plot", metavar="FILE", help="write the plot (PNG)")
+    p.add_argument("--json", metavar="FILE", help="write the results as JSON ('-' for stdout)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+
+
+def _robustness_args(args):
+    from baselines.robustness import DEFAULT_POLICIES, EFFECTS, RobustnessArgs, parse_levels
+
+    levels = {}
+    for text in args.levels:
+        effect, values = parse_levels(text)
+        if effect in levels:
+            raise ValueError(f"--levels names {effect!r} twice; give each effect once")
+        levels[f"{effect}_levels"] = values
+    effects = tuple(dict.fromkeys(args.effects)) if args.effects else EFFECTS
+    if args.max_cycles is not None and args.max_cycles < 1:
+        raise ValueError(f"--max-cycles must be at least 1, got {args.max_cycles}")
+    ra = RobustnessArgs(policies=tuple(args.policies or DEFAULT_POLICIES), effects=effects,
+                        formation=args.formation, init_noise=args.init_noise, episodes=args.episodes,
+                        seed=args.seed, dt=args.dt, max_cycles=args.max_cycles, tol_factor=args.tol_factor, **levels)
+    ra.validate()
+    return ra
+
+
+def command_line(ra, outputs: dict) -> str:
+    """The ``formation-env robustness`` command that reproduces ``ra`` (flags only where not the default) and
+    writes ``outputs`` (``{"markdown": path, "plot": path, "json": path}``)."""
+    from baselines.robustness import EFFECTS, RobustnessArgs
+
+    default = RobustnessArgs()
+    words = ["formation-env", "robustness"]
+    if ra.policies != default.policies:
+        words += [w for spec in ra.policies for w in ("--policy", spec)]
+    if ra.effects != default.effects:
+        words += [w for e in ra.effects for w in ("--effect", e)]
+    for e in EFFECTS:
+        if e in ra.effects and ra.levels(e) != default.levels(e):
+            words += ["--levels", f"{e}=" + ",".join("inf" if math.isinf(v) else f"{v:g}" for v in ra.levels(e))]
+    for f in fields(RobustnessArgs):
+        if f.name in ("policies", "effects", "init", "convergence_tol") or f.name.endswith("_levels"):
+            continue
+        value = getattr(ra, f.name)
+        if value != getattr(default, f.name):
+            words += [f"--{f.name.replace('_', '-')}", str(value)]
+    for flag in ("markdown", "plot", "json"):
+        if outputs.get(flag) and outputs[flag] != "-":
+            words += [f"--{flag}", str(outputs[flag])]
+    return shlex.join(words)
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from baselines.robustness import markdown, plot, sweep
+
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
+    ra = _robustness_args(args)
+    for flag in ("json", "markdown"):  # (checked before the sweep, not after)
+        check_output_file(getattr(args, flag), f"--{flag}")
+    check_output_file(args.plot, "--plot", (".png",))
+    say = (lambda text: None) if args.quiet else (
+        lambda text: print(f"robustness: {text}", file=sys.stderr, flush=True))
+    report = sweep(ra, progress=say)
+    outputs = {"markdown": args.markdown, "plot": args.plot, "json": args.json}
+    report["protocol"]["command"] = command_line(ra, outputs)
+    md = markdown(report, report["protocol"]["command"])
+    targets = [(args.markdown if (args.markdown or args.json or args.plot) else "-", md),
+               (args.json, json.dumps(report, indent=2) + "\n")]
+    for target, text in targets:  # (the table first: a plotting failure must not lose it)
+        if target == "-":
+            sys.stdout.write(text)
+        elif target:
+            Path(target).write_text(text)
+            say(f"wrote {target}")
+    if args.plot:
+        plot(report, args.plot)
+        say(f"wrote {args.plot}")
+    return 0
