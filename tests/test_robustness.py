@@ -1,0 +1,117 @@
+"""The robustness sweep (baselines.robustness, ``formation-env robustness``) on tiny budgets."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from baselines.evaluate import EvalArgs, env_kwargs_for, evaluate, policy_from_spec, run_batch, summarize
+from baselines.robustness import (OFF_LEVEL, RobustnessArgs, check_levels, effect_kwargs, noise_floor, parse_levels,
+                                  post_convergence, reference_input, sweep)
+from formation_cli import main
+
+#: A short horizon (4 s: the paper's trigger converges from these starts in under 3 s) and a few starts.
+STEPS, EPISODES = 400, 4
+OFF = {f"{e}_levels": (lv,) for e, lv in OFF_LEVEL.items()}
+
+
+def _args(**kw) -> RobustnessArgs:
+    return RobustnessArgs(**{"episodes": EPISODES, "max_cycles": STEPS, **OFF, **kw})
+
+
+def _row(report, effect, level, policy="paper"):
+    (r,) = [r for r in report["results"] if r["effect"] == effect and r["level"] == level and r["policy"] == policy]
+    return r
+
+
+def test_with_every_effect_off_the_sweep_is_evaluate():
+    """The off level is exactly evaluate's protocol: the same episodes, the same numbers, for every effect."""
+    report = sweep(_args(policies=("paper", "modified")))
+    ev = evaluate(EvalArgs(policies=("paper", "modified"), episodes=EPISODES, max_cycles=STEPS))
+    for expected in ev["results"]:
+        for effect in OFF_LEVEL:
+            got = _row(report, effect, OFF_LEVEL[effect], expected["policy"])
+            assert got["env"] == {} and got["convergence_tol"] == 1e-3
+            for key in ("converged_fraction", "diverged_fraction", "events_to_convergence", "convergence_time",
+                        "events_per_agent", "control_effort"):
+                assert got[key] == expected[key], key
+    assert report["tolerances"] == {}
+
+
+def test_post_convergence_rate_by_hand():
+    m = {"convergence_time": 1.0, "time": 3.0, "events_per_agent": [30, 50], "events_to_convergence": [10, 10]}
+    rate, frac = post_convergence(m, 0.01)
+    assert rate == pytest.approx(15.0) and frac == pytest.approx(0.15)  # (40 - 10) / 2 s, / 200 steps
+    assert post_convergence({**m, "convergence_time": None, "events_to_convergence": None}, 0.01) == (None, None)
+    assert post_convergence({**m, "convergence_time": 3.0}, 0.01) == (None, None)  # converged at the last step
+
+
+def test_run_batch_calls_on_step_every_step_with_the_live_copies():
+    kw = env_kwargs_for(EvalArgs(max_cycles=50), "double_tetrahedron")
+    calls = []
+    eps = run_batch(policy_from_spec("paper"), [1, 2, 3], on_step=lambda env, a, infos, live: calls.append(
+        (a.shape, live.copy(), infos["done"].copy())), **kw)
+    assert len(calls) == 50 and all(shape == (3, 5) for shape, _, _ in calls)
+    assert all(live.all() for _, live, _ in calls) and calls[-1][2].all() and not calls[-2][2].any()
+    assert eps == run_batch(policy_from_spec("paper"), [1, 2, 3], **kw)  # the hook changes nothing
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(0, 1e3, allow_nan=False), min_size=1, max_size=6, unique=True))
+def test_levels_parse_back_and_must_increase(values):
+    inc = sorted(values)
+    assert parse_levels("noise=" + ",".join(map(repr, inc))) == ("noise", tuple(inc))
+    bounds = [v for v in inc[::-1] if v > 0]
+    assert parse_levels("saturation=" + ",".join(["inf", *map(repr, bounds)])) == ("saturation", (math.inf, *bounds))
+    if len(values) > 1:
+        with pytest.raises(ValueError, match="strictly increasing"):
+            check_levels("noise", inc[::-1])
+
+
+@pytest.mark.parametrize("text, excerpt", [
+    ("noise=0,-1", "finite std >= 0"), ("bogus=1", "unknown effect 'bogus'"), ("delay=0,1.5", "whole number"),
+    ("dropout=0,1", "probability in [0, 1)"), ("saturation=1,inf", "strictly decreasing"),
+    ("noise", "expected EFFECT=V1,V2"), ("noise=0,x", "'x' is not a number"), ("saturation=inf,0", "bound > 0")])
+def test_bad_levels_are_named(text, excerpt):
+    with pytest.raises(ValueError, match="--levels") as exc:
+        parse_levels(text)
+    assert excerpt in str(exc.value)
+
+
+def test_effect_kwargs_scale_with_the_formation():
+    assert effect_kwargs("noise", 0.01, "double_tetrahedron", 1.0) == {"sensing_noise": pytest.approx(0.02)}
+    assert effect_kwargs("saturation", 0.5, "double_tetrahedron", 90.0) == {"input_bound": 45.0}
+    assert effect_kwargs("delay", 5, "double_tetrahedron", 1.0) == {"actuation_delay": 5}
+    assert all(effect_kwargs(e, lv, "double_tetrahedron", 1.0) == {} for e, lv in OFF_LEVEL.items())
+    assert reference_input(RobustnessArgs()) == pytest.approx(93.92, abs=0.01)  # the paper's start
+
+
+def test_the_cli_writes_the_table_and_the_plot(tmp_path, capsys):
+    import matplotlib.image
+
+    md, png, js = tmp_path / "r.md", tmp_path / "r.png", tmp_path / "r.json"
+    argv = ["robustness", "--episodes", "2", "--max-cycles", "300", "--policy", "paper", "--quiet",
+            *[w for e, lv in OFF_LEVEL.items() for w in ("--levels", f"{e}={lv:g}")],
+            "--markdown", str(md), "--plot", str(png), "--json", str(js)]
+    assert main(argv) == 0
+    text = md.read_text()
+    command = json.loads(js.read_text())["protocol"]["command"]
+    assert command.startswith("formation-env robustness ") and f"```bash\n{command}\n```" in text
+    assert main(command.split()[1:]) == 0 and md.read_text() == text  # the command shown writes this table
+    assert "| none (the paper's setting) | - | 0.001 | paper | 100% |" in text
+    assert matplotlib.image.imread(png).shape[2] in (3, 4)
+
+
+@pytest.mark.parametrize("levels, excerpt", [("noise=0,-1", "finite std >= 0"), ("dropout=0.5,0.1", "strictly"),
+                                             ("speed=1", "unknown effect 'speed'")])
+def test_the_cli_refuses_bad_levels_in_one_line(levels, excerpt, tmp_path, capsys):
+    out = tmp_path / "out" / "r.md"
+    assert main(["robustness", "--levels", levels, "--markdown", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("formation-env robustness: error: --levels") and excerpt in err and err.count("\n") == 1
+    assert not out.parent.exists()  # refused before any work or output
