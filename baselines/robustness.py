@@ -48,7 +48,7 @@ from formation_env.core import distance_errors, local_gradients, normalized_erro
 from .evaluate import (EVAL_SEED, HORIZON_UNITS, EvalArgs, check_disjoint_seeds, env_kwargs_for, mean_ci,
                        policy_from_spec, run_batch, summarize)
 
-__all__ = ["RobustnessArgs", "sweep", "noise_floor", "tolerance", "effect_kwargs", "reference_input",
+__all__ = ["RobustnessArgs", "sweep", "run_recorded", "noise_floor", "tolerance", "effect_kwargs", "reference_input",
            "post_convergence", "parse_levels", "markdown", "plot", "EFFECTS", "OFF_LEVEL", "DEFAULT_LEVELS",
            "DEFAULT_POLICIES", "FLOOR_POLICY", "TOL_FACTOR", "FLOOR_START_FRACTION"]
 
@@ -63,10 +63,10 @@ OFF_LEVEL = {"noise": 0.0, "delay": 0, "dropout": 0.0, "saturation": math.inf}
 #: saturation: bound on each agent's applied |u| as a fraction of the largest |u| at the paper's start
 #: (smaller = more severe; inf = no bound).
 DEFAULT_LEVELS = {
-    "noise": (0.0, 1e-3, 1e-2, 3e-2),
-    "delay": (0, 1, 2, 5, 10),
-    "dropout": (0.0, 0.1, 0.3, 0.5),
-    "saturation": (math.inf, 1.0, 0.5, 0.25, 0.1),
+    "noise": (0.0, 1e-6, 1e-4, 1e-3, 1e-2, 3e-2),
+    "delay": (0, 1, 2, 3, 4, 5, 10),
+    "dropout": (0.0, 0.1, 0.3, 0.5, 0.7, 0.9),
+    "saturation": (math.inf, 0.3, 0.1, 0.03, 0.01, 0.003),
 }
 #: Units of each effect's level (for tables and axes).
 LEVEL_UNITS = {"noise": "σ / mean d", "delay": "steps", "dropout": "p", "saturation": "bound / max|u(0)|"}
@@ -240,12 +240,10 @@ def _base_kwargs(args: RobustnessArgs, formation) -> dict:
     return env_kwargs_for(_eval_args(args), formation)
 
 
-def noise_floor(seeds, start_step: int, **env_kwargs) -> dict:
-    """The continuous-update law's steady error under ``env_kwargs`` (with its ``sensing_noise``).
-
-    Runs :data:`FLOOR_POLICY` from ``seeds`` and pools the true ``max_k |e_k| / d_k^2`` of every episode at
-    every step from ``start_step`` on. Returns ``{"median", "p99", "samples"}`` (the median is the floor).
-    """
+def run_recorded(policy, seeds, start_step: int, **env_kwargs) -> tuple[list[dict], np.ndarray]:
+    """:func:`run_batch`, also recording the true ``max_k |e_k| / d_k^2`` of every running episode at every step
+    from ``start_step`` on: ``(episodes, errors (samples,))`` (the last step, where every episode ends, is not
+    recorded: its copies are already reset)."""
     f = resolve_formation(env_kwargs["formation"])
     pooled = []
 
@@ -257,11 +255,28 @@ def noise_floor(seeds, start_step: int, **env_kwargs) -> dict:
         record.step += 1
 
     record.step = 1  # on_step runs after each step: the first call sees the state at step 1
-    run_batch(policy_from_spec(FLOOR_POLICY), seeds, on_step=record, **env_kwargs)
-    if not pooled:
+    episodes = run_batch(policy, seeds, on_step=record, **env_kwargs)
+    return episodes, (np.concatenate(pooled) if pooled else np.zeros(0))
+
+
+def _quantiles(v: np.ndarray) -> dict | None:
+    """``{"median", "p99", "samples"}`` of pooled errors (None if there are none)."""
+    if v.size == 0:
+        return None
+    with np.errstate(invalid="ignore"):
+        return {"median": float(np.median(v)), "p99": float(np.quantile(v, 0.99)), "samples": int(v.size)}
+
+
+def noise_floor(seeds, start_step: int, **env_kwargs) -> dict:
+    """The continuous-update law's steady error under ``env_kwargs`` (with its ``sensing_noise``).
+
+    Runs :data:`FLOOR_POLICY` from ``seeds`` and pools the true ``max_k |e_k| / d_k^2`` of every episode at
+    every step from ``start_step`` on. Returns ``{"median", "p99", "samples"}`` (the median is the floor).
+    """
+    _, v = run_recorded(policy_from_spec(FLOOR_POLICY), seeds, start_step, **env_kwargs)
+    if v.size == 0:
         raise ValueError(f"no step from {start_step} on to measure the noise floor: the horizon is too short")
-    v = np.concatenate(pooled)
-    return {"median": float(np.median(v)), "p99": float(np.quantile(v, 0.99)), "samples": int(v.size)}
+    return _quantiles(v)
 
 
 def tolerance(floor: float | None, args: RobustnessArgs) -> float:
@@ -289,9 +304,11 @@ def post_convergence(metrics: dict, dt: float) -> tuple[float | None, float | No
     return after / span, after / steps
 
 
-def _summary(episodes: list[dict], dt: float) -> dict:
-    """evaluate's summary of one run, plus the post-convergence rates (and dropped attempts, when counted)."""
+def _summary(episodes: list[dict], dt: float, errors: np.ndarray) -> dict:
+    """evaluate's summary of one run, plus the post-convergence rates, the steady error (quantiles of the
+    recorded ``errors``) and, when counted, the fraction of dropped attempts."""
     out = summarize(episodes)
+    out["steady_error"] = _quantiles(errors)
     rates = [post_convergence(m, dt) for m in episodes]
     conv = [r for r, m in zip(rates, episodes) if m["convergence_time"] is not None]
     out["events_per_second_after_convergence"] = mean_ci([r[0] for r in conv])
@@ -348,8 +365,8 @@ def sweep(args: RobustnessArgs, progress=None) -> dict:
             key = (spec, _key(kw))
             if key not in cache:
                 say(f"{effect} {lv:g} ({_setting(kw)}): {spec}")
-                eps = run_batch(policies[spec], seeds, **{**base, "convergence_tol": tol, **kw})
-                cache[key] = _summary(eps, args.dt)
+                eps, errors = run_recorded(policies[spec], seeds, start_step, **{**base, "convergence_tol": tol, **kw})
+                cache[key] = _summary(eps, args.dt, errors)
             results.append({"effect": effect, "level": lv, "env": kw, "convergence_tol": tol, "policy": spec,
                             **cache[key]})
     protocol = {"formation": f.name, "dt": args.dt, "horizon_steps": base["max_cycles"],
@@ -382,6 +399,11 @@ def _fmt(stat, digits: int, episodes: int | None = None, sig: bool = False) -> s
     return out + (f" (n={stat['n']})" if episodes is not None and stat["n"] < episodes else "")
 
 
+def _steady(r: dict) -> str:
+    st = r["steady_error"]
+    return "-" if st is None else f"{st['median']:.2g}"
+
+
 def _level_text(effect: str, level) -> str:
     if effect == "saturation":
         return "none" if math.isinf(level) else f"{level:g}"
@@ -402,13 +424,15 @@ def markdown(report: dict, command: str | None = None) -> str:
         f"Converged: max_k |e_k|/d_k² ≤ tol, with tol = {p['convergence_tol']:g} except under noise, where "
         f"tol = max({p['convergence_tol']:g}, {p['tol_factor']:g} × floor) and floor is the median true error "
         f"of the continuous-update law (`{p['floor_policy']}`) from step {p['floor_from_step']} on at that "
-        f"noise. After convergence: events per second per agent, and the fraction of steps an agent fires.")
+        f"noise. After convergence: events per second per agent, and the fraction of steps an agent fires. "
+        f"Steady error: the median true max_k |e_k|/d_k² over every running episode's steps from step "
+        f"{p['floor_from_step']} on (float64 roundoff, about 1e-16, without noise).")
     if p.get("saturation_reference_input") is not None:
         out.append(f"Saturation levels are fractions of {p['saturation_reference_input']:.4g} length/s, the "
                    "largest |u| at the paper's start.")
     out += ["", "| effect | level | tol | policy | converged | diverged | events to convergence | convergence "
-            "time (s) | events/s after convergence | fires per step after convergence |",
-            "|---|---|---|---|---|---|---|---|---|---|"]
+            "time (s) | events/s after convergence | fires per step after convergence | steady error |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
     shown_off = set()
     for r in report["results"]:
         off = r["level"] == OFF_LEVEL[r["effect"]]
@@ -423,7 +447,7 @@ def markdown(report: dict, command: str | None = None) -> str:
                    f"{r['converged_fraction']:.0%} | {r['diverged_fraction']:.0%} | "
                    f"{_fmt(r['events_to_convergence'], 1, n)} | {_fmt(r['convergence_time'], 3, n)} | "
                    f"{_fmt(r['events_per_second_after_convergence'], 1, n)} | "
-                   f"{_fmt(r['fire_fraction_after_convergence'], 3, n)} |")
+                   f"{_fmt(r['fire_fraction_after_convergence'], 3, n)} | {_steady(r)} |")
     if report["tolerances"]:
         out += ["", "Noise floors of the continuous-update law (true max_k |e_k|/d_k², pooled over episodes and "
                 "steps):", "", "| noise (σ / mean d) | floor (median) | 99th percentile | tol |", "|---|---|---|---|"]
@@ -434,50 +458,74 @@ def markdown(report: dict, command: str | None = None) -> str:
 
 _ROWS = (("converged_fraction", "converged fraction"),
          ("events_to_convergence", "events to convergence\nper agent"),
-         ("events_per_second_after_convergence", "events / s per agent\nafter convergence"))
+         ("events_per_second_after_convergence", "events / s per agent\nafter convergence"),
+         ("steady_error", "steady error: median\nmax|e_k|/d_k², 2nd half"))
+#: Horizontal offset between the policies' markers at one level (fraction of the level spacing), so that
+#: equal values stay visible.
+_JITTER = 0.07
+#: Floor of the steady-error axis: noise-free errors reach float64 roundoff (about 1e-16) and below.
+_ERROR_AXIS_FLOOR = 1e-17
+
+
+def _stat(r: dict, key: str):
+    """``(value, ci)`` of one cell of the plot (NaN where undefined)."""
+    v = r[key]
+    if key == "converged_fraction":
+        return v, 0.0
+    if key == "steady_error":
+        return (np.nan, 0.0) if v is None else (max(v["median"], _ERROR_AXIS_FLOOR), 0.0)
+    return (np.nan if v["mean"] is None else v["mean"]), (0.0 if v["ci95"] is None else v["ci95"])
 
 
 def plot(report: dict, path) -> "Path":  # noqa: F821
     """One column of panels per effect (rows: converged fraction, events to convergence, events per second
-    after convergence) against the level, one line per policy; hollow markers where some episode did not
-    converge (the means cover the converged ones)."""
+    after convergence, steady error) against the level, one line per policy; hollow markers where some
+    episode did not converge (the means cover the converged ones); dashed grey: the tolerance at each level."""
     from pathlib import Path
 
     import matplotlib
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
     p = report["protocol"]
     effects, specs = p["effects"], p["policies"]
-    fig, axes = plt.subplots(len(_ROWS), len(effects), figsize=(3.4 * len(effects) + 1.2, 8.2), dpi=110,
+    fig, axes = plt.subplots(len(_ROWS), len(effects), figsize=(3.6 * len(effects) + 1.0, 10.5), dpi=110,
                              squeeze=False, sharey="row")
-    markers = "osD^vP"
+    markers, styles = "osD^vP", ("-", "--", "-.", ":")
     for c, effect in enumerate(effects):
         levels = p["levels"][effect]
+        tols = []
         for k, spec in enumerate(specs):
             rows = [r for r in report["results"] if r["effect"] == effect and r["policy"] == spec]
-            x = np.arange(len(rows))
+            tols = [r["convergence_tol"] for r in rows]
+            x = np.arange(len(rows)) + _JITTER * (k - (len(specs) - 1) / 2)
+            full = np.array([r["converged_fraction"] == 1 for r in rows])
             for row_i, (key, _) in enumerate(_ROWS):
-                ax = axes[row_i, c]
-                if key == "converged_fraction":
-                    y = np.array([r[key] for r in rows])
-                    err = None
-                else:
-                    y = np.array([np.nan if r[key]["mean"] is None else r[key]["mean"] for r in rows])
-                    err = np.array([0.0 if r[key]["ci95"] is None else r[key]["ci95"] for r in rows])
-                full = np.array([r["converged_fraction"] == 1 for r in rows])
-                color = f"C{k}"
-                ax.errorbar(x, y, yerr=err, color=color, lw=1.2, capsize=2, marker=None,
-                            label=spec if (row_i, c) == (0, 0) else None)
-                ax.plot(x[full], y[full], markers[k % len(markers)], color=color, ms=5)
-                ax.plot(x[~full], y[~full], markers[k % len(markers)], color=color, ms=6, mfc="white")
+                y, err = map(np.array, zip(*[_stat(r, key) for r in rows]))
+                ax, color, m = axes[row_i, c], f"C{k}", markers[k % len(markers)]
+                ax.errorbar(x, y, yerr=err if err.any() else None, color=color, ls=styles[k % len(styles)], lw=1.2,
+                            capsize=2, label=spec if (row_i, c) == (0, 0) else None)
+                ax.plot(x[full], y[full], m, color=color, ms=5)
+                ax.plot(x[~full], y[~full], m, color=color, ms=6, mfc="white")
+        axes[3, c].plot(np.arange(len(tols)), tols, color="grey", ls="--", lw=1,
+                        label="tolerance" if c == 0 else None)
+        labels = [_level_text(effect, lv) for lv in levels]
+        if effect == "noise":  # (the tolerance grows with the noise: say so under each level)
+            labels = [f"{t}\ntol {tol:.2g}" for t, tol in zip(labels, tols)]
         for row_i, (key, label) in enumerate(_ROWS):
             ax = axes[row_i, c]
-            ax.set_xticks(range(len(levels)), [_level_text(effect, lv) for lv in levels], fontsize=8)
-            ax.grid(True, which="both", alpha=0.3)
+            ax.set_xticks(range(len(levels)), labels, fontsize=7)
+            ax.grid(True, which="major", alpha=0.3)
             if key != "converged_fraction":
                 ax.set_yscale("log")
+                ax.yaxis.set_minor_formatter(NullFormatter())
+            if key == "steady_error":
+                ax.yaxis.set_major_locator(LogLocator(base=10, numticks=8))
+            elif key != "converged_fraction":  # (counts and rates: plain numbers at 1, 2, 5 x 10^k)
+                ax.yaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+                ax.yaxis.set_major_formatter(FuncFormatter(lambda y, _: f"{y:g}"))
             if c == 0:
                 ax.set_ylabel(label, fontsize=9)
         axes[0, c].set_title(f"{effect}", fontsize=10)
@@ -485,14 +533,20 @@ def plot(report: dict, path) -> "Path":  # noqa: F821
         axes[0, c].set_ylim(-0.05, 1.05)
     every_step = 1.0 / p["dt"]
     for c in range(len(effects)):
-        axes[2, c].axhline(every_step, color="grey", ls=":", lw=1)
-    axes[2, 0].annotate(f"every step ({every_step:g}/s)", (0, every_step), textcoords="offset points",
-                        xytext=(2, -10), fontsize=7, color="grey")
-    fig.legend(loc="upper right", fontsize=8, ncol=len(specs), bbox_to_anchor=(0.99, 0.995))
-    fig.suptitle(f"{p['formation']}: {p['episodes']} perturbed starts per point (same seeds everywhere), dt = "
-                 f"{p['dt']} s, horizon {p['horizon_s']:g} s; bars: 95% intervals; hollow: not every episode "
-                 "converged", fontsize=9, x=0.01, ha="left", y=0.995)
-    fig.tight_layout(rect=(0, 0, 1, 0.96))
+        axes[2, c].axhline(every_step, color="grey", ls=":", lw=1,
+                           label=f"an event every step ({every_step:g}/s)" if c == 0 else None)
+    handles, names = [], []
+    for ax in axes.flat:
+        for h, n in zip(*ax.get_legend_handles_labels()):
+            if n not in names:
+                handles.append(h)
+                names.append(n)
+    fig.legend(handles, names, loc="upper right", fontsize=8, ncol=len(names), bbox_to_anchor=(0.99, 0.995))
+    fig.suptitle(f"{p['formation']}: {p['episodes']} perturbed starts per point (the same seeds everywhere), dt = "
+                 f"{p['dt']} s, horizon {p['horizon_s']:g} s\nbars: 95% intervals; hollow: not every episode "
+                 "converged (means over the converged ones); each effect alone", fontsize=9, x=0.01, ha="left",
+                 y=0.995)
+    fig.tight_layout(rect=(0, 0, 1, 0.975))
     path = Path(path)
     fig.savefig(path)
     plt.close(fig)
