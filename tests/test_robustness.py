@@ -115,3 +115,46 @@ def test_the_cli_refuses_bad_levels_in_one_line(levels, excerpt, tmp_path, capsy
     err = capsys.readouterr().err
     assert err.startswith("formation-env robustness: error: --levels") and excerpt in err and err.count("\n") == 1
     assert not out.parent.exists()  # refused before any work or output
+
+
+@pytest.fixture(scope="module")
+def severe():
+    """Each effect off and at one severe level, the paper's rule, a few starts (one sweep for the tests below)."""
+    return sweep(_args(policies=("paper",), noise_levels=(0.0, 1e-3), delay_levels=(0, 10),
+                       dropout_levels=(0.0, 0.5), saturation_levels=(math.inf, 0.01)))
+
+
+def test_noise_makes_the_paper_rule_fire_most_steps_after_convergence(severe):
+    clean, noisy = _row(severe, "noise", 0.0), _row(severe, "noise", 1e-3)
+    assert clean["converged_fraction"] == noisy["converged_fraction"] == 1
+    assert clean["fire_fraction_after_convergence"]["mean"] < 0.2 < 0.6 < noisy["fire_fraction_after_convergence"]["mean"]
+    r = noisy["events_per_second_after_convergence"]["mean"]
+    assert r == pytest.approx(noisy["fire_fraction_after_convergence"]["mean"] / 0.01)  # per second = per step / dt
+    assert noisy["env"] == {"sensing_noise": pytest.approx(2e-3)}  # 1e-3 of the mean desired distance, 2
+
+
+def test_the_tolerance_under_noise_is_the_factor_times_the_floor(severe):
+    (t,) = severe["tolerances"].values()
+    assert t["convergence_tol"] == pytest.approx(3 * t["floor"]) and t["convergence_tol"] > 1e-3
+    assert _row(severe, "noise", 1e-3)["convergence_tol"] == t["convergence_tol"]
+    assert t["floor"] < t["floor_p99"] < 3 * t["floor"]  # the factor covers the floor's fluctuations
+    # The paper's rule holds the shape about as well as the continuous law under the same noise.
+    assert _row(severe, "noise", 1e-3)["steady_error"]["median"] < 1.5 * t["floor"]
+
+
+def test_dropout_costs_events_and_delay_and_saturation_cost_time(severe):
+    off = _row(severe, "dropout", 0.0)
+    drop = _row(severe, "dropout", 0.5)
+    assert drop["events_to_convergence"]["mean"] > 1.5 * off["events_to_convergence"]["mean"]
+    assert 0.4 < drop["dropped_fraction"]["mean"] < 0.6 and "dropped_fraction" not in off
+    assert _row(severe, "delay", 10)["converged_fraction"] == 0  # 0.1 s late: the law oscillates or diverges
+    sat = _row(severe, "saturation", 0.01)  # (0.94 length/s: a tenth of the median start's initial |u|)
+    assert sat["converged_fraction"] == 1 and sat["convergence_time"]["mean"] > 1.3 * off["convergence_time"]["mean"]
+
+
+def test_the_noise_floor_is_linear_in_the_noise():
+    """A linear system driven by additive noise: the floor scales with sigma (about 0.87 sigma / mean d here)."""
+    kw = env_kwargs_for(EvalArgs(max_cycles=300, init_noise=0.0), "double_tetrahedron")  # (start on the shape)
+    lo, hi = (noise_floor([5, 6], 100, **kw, sensing_noise=s)["median"] for s in (2e-5, 2e-3))
+    assert hi / lo == pytest.approx(100, rel=0.1)
+    assert hi / 1e-3 == pytest.approx(0.87, rel=0.2)
