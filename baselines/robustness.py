@@ -78,8 +78,9 @@ DEFAULT_POLICIES = ("paper", "modified", "periodic:0.02")
 FLOOR_POLICY = "always"
 #: tol(sigma) = max(convergence_tol, TOL_FACTOR * floor(sigma)). The floor is a median: a factor of 3
 #: puts the tolerance above the bulk of the continuous law's steady fluctuations (its 99th percentile is
-#: about 2x its median, measured: see docs/robustness.md), so "converged" means "reached the shape as well
-#: as the noise lets the best update track it", not "hit a lucky noise sample".
+#: 1.85 times its median at every noise level of the default sweep: see docs/robustness.md), so
+#: "converged" means "reached the shape as well as the noise lets the best update track it", not "hit a
+#: lucky noise sample".
 TOL_FACTOR = 3.0
 #: The floor is measured over the steps from this fraction of the horizon on (half of 12 s on the paper's
 #: scenario: the slowest default start converges in under 3 s).
@@ -213,6 +214,16 @@ def reference_input(args: RobustnessArgs, formation=None) -> float:
     return float(np.linalg.norm(local_gradients(p0, f.graph, f.distances), axis=-1).max())
 
 
+def _start_input_median(seeds, env_kwargs: dict) -> float:
+    """The median over the evaluation starts of their largest initial |u| = max_i |g_i(p(0))|."""
+    from formation_env.vector import FormationVecEnv
+
+    f = resolve_formation(env_kwargs["formation"])
+    env = FormationVecEnv(len(seeds), **env_kwargs)
+    env.reset(seed=list(seeds))
+    return float(np.median(np.linalg.norm(local_gradients(env.positions, f.graph, f.distances), axis=-1).max(-1)))
+
+
 def effect_kwargs(effect: str, level, formation, u_ref: float) -> dict:
     """The environment arguments of one effect at one level (empty at the off level, so that the off level is
     exactly the environment without the option)."""
@@ -337,6 +348,7 @@ def sweep(args: RobustnessArgs, progress=None) -> dict:
     for p in policies.values():
         check_disjoint_seeds(p, seeds)
     u_ref = reference_input(args, f) if "saturation" in args.effects else None
+    start_u = _start_input_median(seeds, base) if u_ref is not None else None
     settings = [(e, lv) for e in args.effects for lv in args.levels(e)]
     distinct = {_key(effect_kwargs(e, lv, f, u_ref)) for e, lv in settings}
     noisy = sorted({lv for e, lv in settings if e == "noise" and lv > 0})
@@ -374,7 +386,8 @@ def sweep(args: RobustnessArgs, progress=None) -> dict:
                 "init": args.init, "init_noise": args.init_noise, "episodes": args.episodes,
                 "seeds": [seeds[0], seeds[-1]], "local_frames": True, "policies": specs,
                 "effects": list(args.effects), "levels": {e: list(args.levels(e)) for e in args.effects},
-                "saturation_reference_input": u_ref, "convergence_tol": args.convergence_tol,
+                "saturation_reference_input": u_ref, "start_input_median": start_u,
+                "convergence_tol": args.convergence_tol,
                 "tol_factor": args.tol_factor, "floor_policy": FLOOR_POLICY,
                 "floor_from_step": start_step, "events": "per agent, t = 0 included",
                 "ci": "95% t interval of the mean", "wall_time_s": round(time.perf_counter() - started, 1)}
@@ -410,10 +423,64 @@ def _level_text(effect: str, level) -> str:
     return f"{level:g}"
 
 
-def markdown(report: dict, command: str | None = None) -> str:
-    """The robustness table (one row per effect, level and policy; the off level once, first)."""
+def _reading(report: dict) -> str:
+    """What the table's words mean and why the default levels are these (numbers from ``report``)."""
+    p, tols = report["protocol"], report["tolerances"]
+    if tols:
+        slopes = [t["floor"] / float(lv) for lv, t in tols.items()]
+        spread = [t["floor_p99"] / t["floor"] for t in tols.values()]
+        at_default = [float(lv) for lv, t in tols.items() if t["convergence_tol"] == p["convergence_tol"]]
+        floor_text = (
+            f"On this run the floor is {min(slopes):.2f}–{max(slopes):.2f} σ / mean d (linear in σ) and its 99th "
+            f"percentile is {min(spread):.2f}–{max(spread):.2f} times its median. ")
+        floor_text += (f"tol is the default {p['convergence_tol']:g} up to σ = {max(at_default):g}. "
+                       if at_default else "")
+    else:
+        floor_text = ""
+    sat = ""
+    if p.get("saturation_reference_input") is not None:
+        sat = (f" The paper's start is extreme (largest |u| {p['saturation_reference_input']:.3g} length/s; the "
+               f"median over these perturbed starts is {p['start_input_median']:.3g}), so only bounds well below "
+               "it bind for long: the default levels go down to 0.003 of it.")
+    return f"""\
+## How to read it
+
+- **Effects** (the environment's options, each alone, every other one off): `noise` is the std of Gaussian
+  noise on each component of every relative position an agent measures, fresh each step, as a fraction of
+  the mean desired distance (the policy sees only noisy offsets and errors; physics, reward and convergence
+  use the true positions); `delay` is the number of steps between an event and its input acting on the
+  agent; `dropout` is the probability that a trigger fails (the held input stays; the attempt still counts
+  as an event); `saturation` bounds each agent's applied input norm, as a fraction of the largest |u| at
+  the paper's start.
+- **Paired**: episode k starts from the same perturbed start (seed k) at every level and for every policy;
+  the off level is one run shared by every effect (the paper's setting: `formation-env evaluate`'s numbers
+  for these policies, exactly).
+- **Converged under noise.** No rule can hold the true errors at zero when every input comes from a noisy
+  measurement. The continuous-update law (`{p['floor_policy']}`: every agent fires every step, the closest any
+  trigger can follow the noisy gradient) settles to a noise floor, the median of its true max_k |e_k|/d_k²
+  from step {p['floor_from_step']} on. tol(σ) = max({p['convergence_tol']:g}, {p['tol_factor']:g} × floor(σ))
+  sits above the floor's fluctuations, so "converged" means "as close as the noise lets the best update
+  get", not "one lucky sample"; the same tol holds for every policy at a level. {floor_text}A larger
+  tolerance is reached sooner: events to convergence and convergence time under noise compare policies at
+  one level, not levels.
+- **After convergence**: (events over the horizon − events to convergence) / (horizon − convergence time)
+  per agent, averaged over the converged episodes; "fires per step" divides the same count by the steps
+  instead (1 = an event every step). **Steady error**: the median true max_k |e_k|/d_k² over every running
+  episode's steps from step {p['floor_from_step']} on (float64 roundoff, about 1e-16, without noise).
+- **Why these levels** (the defaults). Noise from 1e-6 of the mean distance (far below the default
+  tolerance) to 3% (0.06 on the paper's edges of length 2). Delay from one step ({p['dt'] * 1000:g} ms) to 10 steps.
+  Dropout from 10% to 90% of triggers lost.{sat}
+- The periodic trigger's default period, 0.02 s, is the longest of `formation-env evaluate`'s period sweep
+  that converges from every default start (0.01 s, every step, is `{p['floor_policy']}`).
+"""
+
+
+def markdown(report: dict, command: str | None = None, image: str | None = None) -> str:
+    """The robustness table (one row per effect, level and policy; the off level once, first), the noise
+    floors, and what the words mean; ``command`` (the command line that wrote it) on top, ``image`` (the plot's
+    path relative to the table) under the tables."""
     p = report["protocol"]
-    out = []
+    out = ["# Robustness of the hand-designed triggers", ""]
     if command:
         out += ["Written by", "", "```bash", command, "```", ""]
     out.append(
@@ -453,7 +520,9 @@ def markdown(report: dict, command: str | None = None) -> str:
                 "steps):", "", "| noise (σ / mean d) | floor (median) | 99th percentile | tol |", "|---|---|---|---|"]
         for lv, t in report["tolerances"].items():
             out.append(f"| {float(lv):g} | {t['floor']:.3g} | {t['floor_p99']:.3g} | {t['convergence_tol']:.3g} |")
-    return "\n".join(out) + "\n"
+    if image:
+        out += ["", f"![robustness]({image})"]
+    return "\n".join(out) + "\n\n" + _reading(report)
 
 
 _ROWS = (("converged_fraction", "converged fraction"),

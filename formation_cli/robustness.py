@@ -20,7 +20,8 @@ def add_arguments(p) -> None:
     from baselines.robustness import DEFAULT_LEVELS, DEFAULT_POLICIES, EFFECTS, EVAL_SEED, TOL_FACTOR
 
     p.add_argument("--policy", action="append", dest="policies", metavar="SPEC",
-                   help=f"repeatable: any spec of `formation-env evaluate --policy` (default: {' '.join(DEFAULT_POLICIES)})")
+                   help="repeatable: any spec of `formation-env evaluate --policy` "
+                        f"(default: {' '.join(DEFAULT_POLICIES)})")
     p.add_argument("--effect", action="append", dest="effects", choices=EFFECTS,
                    help=f"repeatable: the effects to sweep (default: all of {', '.join(EFFECTS)})")
     defaults = "; ".join(f"{e}={','.join(f'{v:g}' for v in lv)}" for e, lv in DEFAULT_LEVELS.items())
@@ -105,7 +106,12 @@ def run(args) -> int:
     report = sweep(ra, progress=say)
     outputs = {"markdown": args.markdown, "plot": args.plot, "json": args.json}
     report["protocol"]["command"] = command_line(ra, outputs)
-    md = markdown(report, report["protocol"]["command"])
+    image = None
+    if args.plot and args.markdown and args.markdown != "-":
+        import os
+
+        image = os.path.relpath(os.path.abspath(args.plot), os.path.dirname(os.path.abspath(args.markdown)))
+    md = markdown(report, report["protocol"]["command"], image)
     targets = [(args.markdown if (args.markdown or args.json or args.plot) else "-", md),
                (args.json, json.dumps(report, indent=2) + "\n")]
     for target, text in targets:  # (the table first: a plotting failure must not lose it)

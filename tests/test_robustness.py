@@ -127,7 +127,8 @@ def severe():
 def test_noise_makes_the_paper_rule_fire_most_steps_after_convergence(severe):
     clean, noisy = _row(severe, "noise", 0.0), _row(severe, "noise", 1e-3)
     assert clean["converged_fraction"] == noisy["converged_fraction"] == 1
-    assert clean["fire_fraction_after_convergence"]["mean"] < 0.2 < 0.6 < noisy["fire_fraction_after_convergence"]["mean"]
+    fires = [r["fire_fraction_after_convergence"]["mean"] for r in (clean, noisy)]
+    assert fires[0] < 0.2 < 0.6 < fires[1]
     r = noisy["events_per_second_after_convergence"]["mean"]
     assert r == pytest.approx(noisy["fire_fraction_after_convergence"]["mean"] / 0.01)  # per second = per step / dt
     assert noisy["env"] == {"sensing_noise": pytest.approx(2e-3)}  # 1e-3 of the mean desired distance, 2
