@@ -60,7 +60,8 @@ OFF_LEVEL = {"noise": 0.0, "delay": 0, "dropout": 0.0, "saturation": math.inf}
 #: noise: std of each measured offset component, as a fraction of the mean desired distance;
 #: delay: steps between an event and its input taking effect (dt = 0.01 s: up to 0.1 s);
 #: dropout: probability that a trigger fails (the attempt still counts as an event);
-#: saturation: bound on each agent's applied |u| as a fraction of the largest |u| at the paper's start
+#: saturation: bound on each agent's applied |u| as a fraction of the largest |u| at the paper's start (for a
+#: formation without one, the first evaluation start)
 #: (smaller = more severe; inf = no bound).
 DEFAULT_LEVELS = {
     "noise": (0.0, 1e-6, 1e-4, 1e-3, 1e-2, 3e-2),
@@ -69,7 +70,7 @@ DEFAULT_LEVELS = {
     "saturation": (math.inf, 0.3, 0.1, 0.03, 0.01, 0.003),
 }
 #: Units of each effect's level (for tables and axes).
-LEVEL_UNITS = {"noise": "σ / mean d", "delay": "steps", "dropout": "p", "saturation": "bound / max|u(0)|"}
+LEVEL_UNITS = {"noise": "σ / mean d", "delay": "steps", "dropout": "p", "saturation": "bound / max ‖u(0)‖"}
 #: The compared policies: the paper's distributed trigger, its modified form, and the periodic trigger at
 #: 0.02 s, the longest period of evaluate's sweep that converges from every one of the 100 default starts
 #: (0.03 s misses 2%; 0.01 s, every step, is the ``always`` policy that sets the noise floor).
@@ -102,7 +103,8 @@ class RobustnessArgs:
     dropout_levels: tuple[float, ...] = DEFAULT_LEVELS["dropout"]
     """probability in [0, 1) that a trigger fails (0 = off)"""
     saturation_levels: tuple[float, ...] = DEFAULT_LEVELS["saturation"]
-    """bound on each agent's applied |u|, as a fraction of the largest |u| at the paper's start (inf = off)"""
+    """bound on each agent's applied |u|, as a fraction of the largest |u| at the paper's start (or, for a
+    formation without one, the first evaluation start; inf = off)"""
     formation: str = "double_tetrahedron"
     """formation (the saturation reference is its own initial positions, else the first evaluation start)"""
     init: str = "perturbed"
@@ -198,20 +200,22 @@ def parse_levels(text: str) -> tuple[str, tuple]:
         raise ValueError(f"--levels {text!r}: {exc}") from None
 
 
-def reference_input(args: RobustnessArgs, formation=None) -> float:
-    """The saturation reference: the largest agent input norm ``max_i |g_i(p(0))|`` at the formation's own
-    initial positions (the paper's start: 93.9 length/s on the double tetrahedron), or, for a formation with
-    none, at the first evaluation start."""
+def reference_input(args: RobustnessArgs, formation=None) -> tuple[float, str]:
+    """The saturation reference and where it comes from: the largest agent input norm ``max_i |g_i(p(0))|``
+    at the formation's own initial positions (the paper's start: 93.9 length/s on the double tetrahedron),
+    or, for a formation with none, at the first evaluation start."""
     f = resolve_formation(formation if formation is not None else args.formation)
     if f.initial_positions is not None:
         p0 = np.asarray(f.initial_positions, dtype=np.float64)
+        where = "the paper's start" if f.name == "double_tetrahedron" else f"the {f.name}'s initial positions"
     else:
+        where = f"the first evaluation start (seed {args.seed})"
         from formation_env.vector import FormationVecEnv
 
         env = FormationVecEnv(1, **_base_kwargs(args, f))
         env.reset(seed=[args.seed])
         p0 = env.positions[0]
-    return float(np.linalg.norm(local_gradients(p0, f.graph, f.distances), axis=-1).max())
+    return float(np.linalg.norm(local_gradients(p0, f.graph, f.distances), axis=-1).max()), where
 
 
 def _start_input_median(seeds, env_kwargs: dict) -> float:
@@ -347,7 +351,7 @@ def sweep(args: RobustnessArgs, progress=None) -> dict:
     policies = {spec: policy_from_spec(spec) for spec in specs}  # (every spec checked before any run)
     for p in policies.values():
         check_disjoint_seeds(p, seeds)
-    u_ref = reference_input(args, f) if "saturation" in args.effects else None
+    u_ref, u_ref_from = reference_input(args, f) if "saturation" in args.effects else (None, None)
     start_u = _start_input_median(seeds, base) if u_ref is not None else None
     settings = [(e, lv) for e in args.effects for lv in args.levels(e)]
     distinct = {_key(effect_kwargs(e, lv, f, u_ref)) for e, lv in settings}
@@ -386,7 +390,8 @@ def sweep(args: RobustnessArgs, progress=None) -> dict:
                 "init": args.init, "init_noise": args.init_noise, "episodes": args.episodes,
                 "seeds": [seeds[0], seeds[-1]], "local_frames": True, "policies": specs,
                 "effects": list(args.effects), "levels": {e: list(args.levels(e)) for e in args.effects},
-                "saturation_reference_input": u_ref, "start_input_median": start_u,
+                "saturation_reference_input": u_ref, "saturation_reference": u_ref_from,
+                "start_input_median": start_u,
                 "convergence_tol": args.convergence_tol,
                 "tol_factor": args.tol_factor, "floor_policy": FLOOR_POLICY,
                 "floor_from_step": start_step, "events": "per agent, t = 0 included",
@@ -439,9 +444,11 @@ def _reading(report: dict) -> str:
         floor_text = ""
     sat = ""
     if p.get("saturation_reference_input") is not None:
-        sat = (f" The paper's start is extreme (largest |u| {p['saturation_reference_input']:.3g} length/s; the "
-               f"median over these perturbed starts is {p['start_input_median']:.3g}), so only bounds well below "
-               "it bind for long: the default levels go down to 0.003 of it.")
+        sat = (f" Saturation is relative to the largest |u| at {p['saturation_reference']} "
+               f"({p['saturation_reference_input']:.3g} length/s; the median over these perturbed starts is "
+               f"{p['start_input_median']:.3g})")
+        sat += ("; that start is farther out than most, so only bounds well below it bind for long: the default "
+                "levels go down to 0.003 of it." if p["saturation_reference_input"] > p["start_input_median"] else ".")
     return f"""\
 ## How to read it
 
@@ -451,7 +458,7 @@ def _reading(report: dict) -> str:
   use the true positions); `delay` is the number of steps between an event and its input acting on the
   agent; `dropout` is the probability that a trigger fails (the held input stays; the attempt still counts
   as an event); `saturation` bounds each agent's applied input norm, as a fraction of the largest |u| at
-  the paper's start.
+  {p.get('saturation_reference') or "the paper's start"}.
 - **Paired**: episode k starts from the same perturbed start (seed k) at every level and for every policy;
   the off level is one run shared by every effect (the paper's setting: `formation-env evaluate`'s numbers
   for these policies, exactly).
@@ -496,7 +503,7 @@ def markdown(report: dict, command: str | None = None, image: str | None = None)
         f"{p['floor_from_step']} on (float64 roundoff, about 1e-16, without noise).")
     if p.get("saturation_reference_input") is not None:
         out.append(f"Saturation levels are fractions of {p['saturation_reference_input']:.4g} length/s, the "
-                   "largest |u| at the paper's start.")
+                   f"largest |u| at {p['saturation_reference']}.")
     out += ["", "| effect | level | tol | policy | converged | diverged | events to convergence | convergence "
             "time (s) | events/s after convergence | fires per step after convergence | steady error |",
             "|---|---|---|---|---|---|---|---|---|---|---|"]

@@ -88,7 +88,9 @@ def test_effect_kwargs_scale_with_the_formation():
     assert effect_kwargs("saturation", 0.5, "double_tetrahedron", 90.0) == {"input_bound": 45.0}
     assert effect_kwargs("delay", 5, "double_tetrahedron", 1.0) == {"actuation_delay": 5}
     assert all(effect_kwargs(e, lv, "double_tetrahedron", 1.0) == {} for e, lv in OFF_LEVEL.items())
-    assert reference_input(RobustnessArgs()) == pytest.approx(93.92, abs=0.01)  # the paper's start
+    assert reference_input(RobustnessArgs()) == (pytest.approx(93.92, abs=0.01), "the paper's start")
+    u, where = reference_input(RobustnessArgs(formation="hexagon"))  # (no initial positions: the first start)
+    assert where == f"the first evaluation start (seed {RobustnessArgs().seed})" and 0 < u < 100
 
 
 def test_the_cli_writes_the_table_and_the_plot(tmp_path, capsys):
@@ -96,7 +98,8 @@ def test_the_cli_writes_the_table_and_the_plot(tmp_path, capsys):
 
     md, png, js = tmp_path / "r.md", tmp_path / "r.png", tmp_path / "r.json"
     argv = ["robustness", "--episodes", "2", "--max-cycles", "300", "--policy", "paper", "--quiet",
-            *[w for e, lv in OFF_LEVEL.items() for w in ("--levels", f"{e}={lv:g}")],
+            *[w for e, lv in OFF_LEVEL.items() if e != "saturation" for w in ("--levels", f"{e}={lv:g}")],
+            "--levels", "saturation=inf,0.5",
             "--markdown", str(md), "--plot", str(png), "--json", str(js)]
     assert main(argv) == 0
     text = md.read_text()
@@ -104,6 +107,9 @@ def test_the_cli_writes_the_table_and_the_plot(tmp_path, capsys):
     assert command.startswith("formation-env robustness ") and f"```bash\n{command}\n```" in text
     assert main(command.split()[1:]) == 0 and md.read_text() == text  # the command shown writes this table
     assert "| none (the paper's setting) | - | 0.001 | paper | 100% |" in text
+    rows = [line for line in text.splitlines() if line.startswith("| ")]
+    assert any(line.startswith("| saturation | 0.5 ") for line in rows)
+    assert len({line.count("|") for line in rows}) == 1  # (no '|' inside a cell: every row has its columns)
     assert matplotlib.image.imread(png).shape[2] in (3, 4)
 
 
