@@ -24,6 +24,7 @@ COMMANDS = {
     "evaluate": "formation_cli.evaluate",
     "soak": "formation_cli.soak",
     "double": "formation_cli.double",
+    "robustness": "formation_cli.robustness",
 }
 
 
