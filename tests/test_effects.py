@@ -392,3 +392,26 @@ def test_a_double_integrator_row_split_with_the_papers_layout_says_what_to_use()
     with pytest.raises(ValueError, match="env.layout.split"):
         formation_env.split_observation(obs["agent_0"])
     assert env.layout.split(obs["agent_0"])["velocity"].shape == (3,)
+
+
+@pytest.mark.parametrize("mode", ["absolute", "relative"])
+def test_sampled_double_integrator_equals_the_exact_simulator_under_periodic_updates(mode):
+    """Every agent updating every step is the exact simulator's periodic rule with period dt: one law, two
+    engines (the sampled env and simulate(dynamics="double")), the same trajectory up to roundoff."""
+    dt, steps = 0.01, 150
+    env = parallel_env(formation="double_tetrahedron", init="perturbed", dynamics="double", damping_mode=mode,
+                       init_velocity_noise=0.2, dt=dt, max_cycles=steps)
+    env.reset(seed=3)
+    p0, v0 = env.positions, env._engine.velocities[0].copy()
+    positions, velocities = [], []
+    for _ in range(steps):
+        env.step({a: 1 for a in env.possible_agents})
+        positions.append(env.positions)
+        velocities.append(env._engine.velocities[0].copy())
+    r = formation_env.simulate("double_tetrahedron", "periodic", steps * dt * (1 - 1e-9), p0, period=dt,
+                               dynamics="double", damping_mode=mode, v0=v0)
+    assert r.status == "ok"
+    t = dt * np.arange(1, steps)
+    np.testing.assert_allclose(r.positions_at(t), np.array(positions[:-1]), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(r.velocities_at(t), np.array(velocities[:-1]), rtol=0, atol=1e-9)
+    assert np.abs(np.array(positions[-1]) - p0).max() > 0.1  # (it moved: the comparison is not of a resting start)
