@@ -40,7 +40,7 @@ import numpy as np
 
 __all__ = ["DYNAMICS_MODES", "DAMPING_MODES", "DEFAULT_DAMPING", "DEFAULT_RELATIVE_DAMPING", "default_damping",
            "damping_gain", "double_time_scale", "damping_velocity", "damping_velocity_edges", "law_gradient",
-           "integrate"]
+           "integrate", "resolve_damping"]
 
 #: ``dynamics=`` values: the paper's single integrator, or a double integrator.
 DYNAMICS_MODES = ("single", "double")
@@ -63,6 +63,18 @@ def default_damping(mode: str) -> float:
     if mode not in DAMPING_MODES:
         raise ValueError(f"unknown damping mode {mode!r}; expected one of {DAMPING_MODES}")
     return DEFAULT_RELATIVE_DAMPING if mode == "relative" else DEFAULT_DAMPING
+
+
+def resolve_damping(damping, damping_mode) -> tuple[float, str]:
+    """``(damping, mode)`` checked, defaults filled in: the mode ``"absolute"`` when None, the damping
+    :func:`default_damping` of the mode when None, else a real ``>= 0``."""
+    from .events import check_real
+
+    mode = "absolute" if damping_mode is None else damping_mode
+    if not isinstance(mode, str) or mode not in DAMPING_MODES:
+        raise ValueError(f"damping_mode must be one of {DAMPING_MODES}, got {mode!r}")
+    return (default_damping(mode) if damping is None
+            else check_real("damping", damping, low=0.0, inclusive=True)), mode
 
 
 def damping_gain(time_unit: float, damping: float) -> float:

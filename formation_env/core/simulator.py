@@ -162,13 +162,18 @@ class SimulationResult:
         """Each agent's event times (t = 0 included)."""
         return [self.times[self.fired[:, i]] for i in range(self.formation.n)]
 
-    def positions_at(self, t) -> np.ndarray:
-        """Exact dense output: ``(..., n, d)`` positions at times ``t`` in ``[0, end_time]``."""
+    def _segments(self, t):
+        """``(k, s)``: the segment (event instant) holding each time ``t`` in ``[0, end_time]``, ``t - times[k]``."""
         t = np.asarray(t, dtype=np.float64)
         if np.any(t < 0) or np.any(t > self.end_time * (1 + 1e-12)):
             raise ValueError(f"times must lie in [0, {self.end_time}], got {t.min()}..{t.max()}")
         k = np.clip(np.searchsorted(self.times, t, side="right") - 1, 0, len(self.times) - 1)
-        return self.positions[k] + self.inputs[k] * (t - self.times[k])[..., None, None]
+        return k, t - self.times[k]
+
+    def positions_at(self, t) -> np.ndarray:
+        """Exact dense output: ``(..., n, d)`` positions at times ``t`` in ``[0, end_time]``."""
+        k, s = self._segments(t)
+        return self.positions[k] + self.inputs[k] * s[..., None, None]
 
     def errors_at(self, t) -> np.ndarray:
         """``(..., m)`` squared-distance errors at times ``t``, exactly.
@@ -177,14 +182,10 @@ class SimulationResult:
         ``e_k + 2 z_k.w_k s + |w_k|^2 s^2``, so they stay accurate long after
         ``|z|^2 - d^2`` from positions would be roundoff.
         """
-        t = np.asarray(t, dtype=np.float64)
-        self.positions_at(t)  # range check
-        k = np.clip(np.searchsorted(self.times, t, side="right") - 1, 0, len(self.times) - 1)
-        s = (t - self.times[k])[..., None]
+        k, s = self._segments(t)
         g = self.formation.graph
-        z = edge_vectors(self.positions[k], g)
-        w = edge_vectors(self.inputs[k], g)
-        return self.errors[k] + s * (2 * np.einsum("...kd,...kd->...k", z, w) + s * np.einsum("...kd,...kd->...k", w, w))
+        coef = _error_quadratic(edge_vectors(self.positions[k], g), edge_vectors(self.inputs[k], g), self.errors[k])
+        return _horner(coef, s[..., None, None])[..., 0]
 
     @property
     def metrics(self) -> dict:
@@ -209,10 +210,10 @@ class SimulationResult:
 
 # ------------------------------------------------------------ polynomials
 def _horner(coef: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Evaluate ascending coefficients ``(R, K)`` at points ``(R, P)``: ``(R, P)``."""
+    """Evaluate ascending coefficients ``(..., R, K)`` at points ``(..., R, P)`` (broadcast): ``(..., R, P)``."""
     out = np.zeros(s.shape)
     for k in range(coef.shape[-1] - 1, -1, -1):
-        out = out * s + coef[:, k : k + 1]
+        out = out * s + coef[..., k : k + 1]
     return out
 
 
@@ -231,21 +232,36 @@ def _segment_polynomials(z0, w, e0, held, graph, fresh=None, scale_exp: int = 0)
     arithmetic would give wherever that does not underflow.
     """
     wz = np.ldexp(w, -scale_exp) if scale_exp else w  # the true relative velocity, for z(s)
-    e1 = 2.0 * np.einsum("kd,kd->k", z0, w)
-    e2 = np.einsum("kd,kd->k", w, w)
-    if scale_exp:
-        e2 = np.ldexp(e2, -scale_exp)
+    e_coef = _error_quadratic(z0, w, e0, scale_exp)
+    e1, e2 = e_coef[:, 1], e_coef[:, 2]
     ze = np.stack([z0 * e0[:, None], z0 * e1[:, None] + wz * e0[:, None],
                    z0 * e2[:, None] + wz * e1[:, None], wz * e2[:, None]], axis=-1)  # (m, d, 4)
     g = np.einsum("kn,kdc->ndc", graph.incidence, ze)  # (n, d, 4)
-    delta = -g
+    return (*staleness_polynomials(g, held, fresh, _CONV44), e_coef)
+
+
+def staleness_polynomials(G: np.ndarray, held: np.ndarray, fresh, conv: np.ndarray):
+    """``(|delta_i|^2, |G_i|^2)``: two ``(n, 2K - 1)`` ascending coefficients, from the law's gradient
+    ``G`` ``(n, d, K)`` (ascending in s) and the held inputs ``(n, d)``; ``delta_i = -u_i - G_i``, exactly
+    zero at ``s = 0`` for the agents in ``fresh`` (``(n,)`` bool or None). ``conv`` is ``conv_matrix(K, K)``."""
+    delta = -G
     delta[..., 0] -= held
     if fresh is not None:
         delta[fresh, :, 0] = 0.0
-    n = g.shape[0]
-    dd = np.einsum("ndi,ndj->nij", delta, delta).reshape(n, 16) @ _CONV44
-    gg = np.einsum("ndi,ndj->nij", g, g).reshape(n, 16) @ _CONV44
-    return dd, gg, np.stack([e0, e1, e2], axis=-1)
+    n, _, K = G.shape
+    dd = np.einsum("ndi,ndj->nij", delta, delta).reshape(n, K * K) @ conv
+    GG = np.einsum("ndi,ndj->nij", G, G).reshape(n, K * K) @ conv
+    return dd, GG
+
+
+def _error_quadratic(z0: np.ndarray, w: np.ndarray, e0: np.ndarray, scale_exp: int = 0) -> np.ndarray:
+    """``(..., m, 3)`` ascending coefficients of ``e_k(s) = e0 + 2 (z0.w) s + |w|^2 s^2`` from the edge vectors
+    ``(..., m, d)`` of the positions and held inputs and the carried errors ``e0`` ``(..., m)``; with
+    ``scale_exp = k``, ``w`` and ``e0`` are given times ``2^k`` and so is the result."""
+    e2 = np.einsum("...kd,...kd->...k", w, w)
+    if scale_exp:
+        e2 = np.ldexp(e2, -scale_exp)
+    return np.stack([e0, 2.0 * np.einsum("...kd,...kd->...k", z0, w), e2], axis=-1)
 
 
 def _companion_template(size: int) -> np.ndarray:
@@ -552,68 +568,148 @@ def simulate(
     f, rule, horizon, convergence_tol, min_inter_event_time, divergence_bound, max_events, p = _check_arguments(
         formation, trigger, horizon, p0, convergence_tol, min_inter_event_time, max_events, on_zeno,
         divergence_bound, trigger_params, lambda f: ZENO_FLOOR_UNITS / f.time_unit)
-    horizon = float(horizon)
-    graph, n = f.graph, f.n
-    d_sq = f.distances**2
-    tol_sq = convergence_tol * d_sq
+    return SimulationResult(formation=f, trigger=rule, horizon=horizon, convergence_tol=convergence_tol,
+                            **_run_segments(_SingleIntegrator(f, p, convergence_tol), rule, horizon, max_events,
+                                            min_inter_event_time, divergence_bound, on_zeno))
 
-    e = distance_errors(p, graph, f.distances)
-    at_rest = bool(np.all(np.abs(e) <= _roundoff_floor(p, graph, f.distances)))
-    if at_rest:
-        e = np.zeros_like(e)
-    held = -gradient_from_edge_errors(edge_vectors(p, graph), e, graph)
+
+class _Dynamics:
+    """One dynamics' side of :func:`_run_segments`: the state carried between segments, and the law.
+
+    Subclasses hold the state (at least errors ``e`` ``(m,)`` and held inputs ``held`` ``(n, d)``, carried
+    times ``2^k``), set ``degree``, ``first_window`` and ``max_window`` (s), ``window_units`` and
+    ``at_rest_message``, and give ``tiny_errors(worst, t)`` ("" to go on, else why to stop: "underflow"),
+    ``segment(fresh, polynomials)`` -> ``(e_coef, |delta|^2, |G|^2)`` (None, None unless ``polynomials``),
+    ``first_converged(e_coef, length, t0)``, ``advance(e_coef, s)`` -> ``(max_k |e_k| / d_k^2, finite)``,
+    ``law()`` (``G`` ``(n, d)`` now) and ``snapshot()`` (this instant's state by result field).
+    """
+
+    k = 0  # the carried errors and inputs are 2^k times the true ones (the single integrator rescales)
+    log_gain = 0.0  # the decay term's log factor (the single integrator's rescaling sets it)
+
+    def __init__(self, f: Formation, p: np.ndarray, convergence_tol: float, still: bool = True):
+        """``still``: the velocities (if any) cannot change the shape, so a start at the target is at rest."""
+        self.graph, self.distances, self.d_sq = f.graph, f.distances, f.distances**2
+        self.tol_sq = convergence_tol * self.d_sq
+        self.e = distance_errors(p, f.graph, f.distances)
+        self.at_rest = bool(np.all(np.abs(self.e) <= _roundoff_floor(p, f.graph, f.distances)) and still)
+        if self.at_rest:
+            self.e = np.zeros_like(self.e)
+        self.records = {}
+
+    def _true(self, x: np.ndarray) -> np.ndarray:
+        """A carried quantity in true units, as a new array."""
+        return np.ldexp(x, -self.k) if self.k else x.copy()
+
+    def _worst(self) -> float:
+        """``max_k |e_k| / d_k^2`` in true units."""
+        return np.abs(normalized_errors(self._true(self.e), self.distances)).max()
+
+    def record(self) -> None:
+        for name, x in self.snapshot().items():
+            self.records.setdefault(name, []).append(x)
+
+    def results(self) -> dict:
+        """The recorded instants' arrays, and the final state as the ``final_`` fields (all but inputs)."""
+        return {**{name: np.asarray(rows) for name, rows in self.records.items()},
+                **{f"final_{name}": x for name, x in self.snapshot().items() if name != "inputs"}}
+
+
+class _SingleIntegrator(_Dynamics):
+    """``p' = u``: on a segment ``p`` is linear in ``s``, ``e`` quadratic, the event polynomials of degree 6;
+    errors and inputs are rescaled by powers of two once they get tiny (see :func:`simulate`)."""
+
+    degree = SINGLE_DEGREE
+    at_rest_message = ("the start is the target up to roundoff of the positions (every |e_k| within it): "
+                       "at rest, no event after t = 0")
+
+    def __init__(self, f: Formation, p: np.ndarray, convergence_tol: float):
+        super().__init__(f, p, convergence_tol)
+        # The windows in the formation's time scale, MAX_WINDOW_UNITS read per call (a test shrinks it).
+        self.window_units = MAX_WINDOW_UNITS
+        self.first_window, self.max_window = WINDOW_UNITS / f.time_unit, MAX_WINDOW_UNITS / f.time_unit
+        self.p = p
+        self.held = -self.law()
+
+    def tiny_errors(self, worst: float, t: float) -> str:
+        j = -math.frexp(worst)[1]  # brings max |e_k| / d_k^2 into [1/2, 1), exactly
+        self.k += j
+        self.e, self.held = np.ldexp(self.e, j), np.ldexp(self.held, j)
+        self.log_gain = 2 * self.k * _LN2  # the decay term in the units of |g|^2 (times 4^k)
+        return ""
+
+    def segment(self, fresh: np.ndarray, polynomials: bool):
+        z0, w = edge_vectors(self.p, self.graph), edge_vectors(self.held, self.graph)
+        if not polynomials:
+            return _error_quadratic(z0, w, self.e, self.k), None, None
+        dd, gg, e_coef = _segment_polynomials(z0, w, self.e, self.held, self.graph, fresh, self.k)
+        return e_coef, dd, gg
+
+    def first_converged(self, e_coef: np.ndarray, length: float, t0: float) -> float | None:
+        return _first_converged(e_coef, np.ldexp(self.tol_sq, self.k) if self.k else self.tol_sq, length, t0)
+
+    def advance(self, e_coef: np.ndarray, s: float):
+        self.e = e_coef[:, 0] + s * (e_coef[:, 1] + s * e_coef[:, 2])
+        self.p = self.p + self._true(self.held) * s
+        return self._worst(), np.all(np.isfinite(self.p))
+
+    def law(self) -> np.ndarray:
+        return gradient_from_edge_errors(edge_vectors(self.p, self.graph), self.e, self.graph)
+
+    def snapshot(self) -> dict:
+        return {"positions": self.p.copy(), "inputs": self._true(self.held), "errors": self._true(self.e)}
+
+
+def _run_segments(dyn: _Dynamics, rule, horizon: float, max_events: int, min_inter_event_time: float,
+                  divergence_bound: float, on_zeno: str) -> dict:
+    """The event loop of both exact simulators, from ``t = 0`` (every agent's first event) to ``horizon``.
+
+    A segment ends at the next event (the periodic rule's sampling instant, or the first upward crossing
+    of the rule's event functions), at the horizon, or after ``max_window`` without one (a quiet split:
+    nothing recorded, one event of the budget). At an event the agents at their threshold fire too, the
+    Zeno floor and the budget are checked, and the firing agents take ``-G``. Returns the result's fields.
+    """
+    n = len(dyn.held)
     fresh = np.ones(n, bool)
     t = 0.0
     last = np.zeros(n)
-    times, positions, inputs, fired, errors = [0.0], [p.copy()], [held.copy()], [np.ones(n, bool)], [e.copy()]
+    times, fired = [0.0], [np.ones(n, bool)]
+    dyn.record()
     n_events = n
-    conv_time = 0.0 if np.all(np.abs(e) <= tol_sq) else None
+    conv_time = 0.0 if np.all(np.abs(dyn.e) <= dyn.tol_sq) else None
     status, message = "ok", ""
-    # e and held are carried times 2^k (k = 0 until the errors get tiny; see the docstring).
-    k = 0
-
     periods_done = 0
-    search = _EventSearch(rule, n) if isinstance(rule, EventRule) else None
-    # The event search's windows, in the formation's time scale (not the horizon's).
-    first_window, max_window = WINDOW_UNITS / f.time_unit, MAX_WINDOW_UNITS / f.time_unit
-    quiet = False  # the last segment ended without an event: a split after max_window
+    search = _EventSearch(rule, n, dyn.degree) if isinstance(rule, EventRule) else None
     while t < horizon:
-        worst_now = float(np.max(np.abs(e) / d_sq)) if len(e) else 0.0
+        worst_now = float(np.max(np.abs(dyn.e) / dyn.d_sq)) if len(dyn.e) else 0.0
         if 0.0 < worst_now < _RESCALE_BELOW:
-            j = -math.frexp(worst_now)[1]  # brings max |e_k| / d_k^2 into [1/2, 1)
-            k += j
-            e, held = np.ldexp(e, j), np.ldexp(held, j)
-        log_gain = 2 * k * _LN2  # the decay term in the units of |g|^2 (times 4^k)
+            message = dyn.tiny_errors(worst_now, t)
+            if message:
+                status = "underflow"
+                break
         upper = horizon - t
-        z0 = edge_vectors(p, graph)
-        w = edge_vectors(held, graph)
+        e_coef, dd, gg = dyn.segment(fresh, polynomials=search is not None)
         fire = None
-        if isinstance(rule, PeriodicRule):
-            e2 = np.einsum("kd,kd->k", w, w)
-            e_coef = np.stack([e, 2 * np.einsum("kd,kd->k", z0, w), np.ldexp(e2, -k) if k else e2], -1)
+        if search is None:  # periodic
             s_star = rule.period * (periods_done + 1) - t
             if s_star <= upper:
                 fire = np.ones(n, bool)
                 periods_done += 1
         else:
-            dd, gg, e_coef = _segment_polynomials(z0, w, e, held, graph, fresh, k)
             idle = ~dd.any(axis=1)  # staleness identically zero: an update would change nothing
             if rule.team:
                 idle = np.array([idle.all()])
-            s_star, fire = search.next_event(rule.combine(dd, gg, axis=-2), t, upper, first_window,
-                                             max_window, log_gain, idle)
+            s_star, fire = search.next_event(rule.combine(dd, gg, axis=-2), t, upper, dyn.first_window,
+                                             dyn.max_window, dyn.log_gain, idle)
             if fire is not None and rule.team:
                 fire = np.ones(n, bool)
         quiet = fire is None and s_star < upper  # no event for max_window: split the segment there
         if fire is None and not quiet:
             s_star = upper
-        # convergence inside this segment (exact: e is quadratic in s)
-        if conv_time is None:
-            conv_time = _first_converged(e_coef, np.ldexp(tol_sq, k) if k else tol_sq, s_star, t)
-        e = e_coef[:, 0] + s_star * (e_coef[:, 1] + s_star * e_coef[:, 2])
-        p = p + (np.ldexp(held, -k) if k else held) * s_star
-        worst = np.abs(normalized_errors(np.ldexp(e, -k) if k else e, f.distances)).max()
-        if not np.isfinite(worst) or worst > divergence_bound or not np.all(np.isfinite(p)):
+        if conv_time is None:  # convergence inside this segment, exactly (e is a polynomial in s)
+            conv_time = dyn.first_converged(e_coef, s_star, t)
+        worst, finite = dyn.advance(e_coef, s_star)
+        if not np.isfinite(worst) or worst > divergence_bound or not finite:
             t = t + s_star
             status, message = "diverged", (f"max |e_k|/d_k^2 = {worst:.3g} passed divergence_bound="
                                            f"{divergence_bound:g} by t = {t:.6g}")
@@ -628,16 +724,16 @@ def simulate(
             if n_events + 1 > max_events:
                 status, message = "event_budget", (
                     f"event budget of max_events={max_events} spent: no agent fires within "
-                    f"{MAX_WINDOW_UNITS:g} time units (t = {t:.12g} of horizon {horizon:g}); raise "
+                    f"{dyn.window_units:g} time units (t = {t:.12g} of horizon {horizon:g}); raise "
                     f"max_events to go on")
                 break
             n_events += 1
             fresh = np.zeros(n, bool)
             continue
-        g_now = gradient_from_edge_errors(edge_vectors(p, graph), e, graph)
-        if isinstance(rule, EventRule) and not rule.team:
-            fire = fire | at_threshold(rule, held, g_now, t, log_gain)
-        message = zeno_message(fire, t - last, t, min_inter_event_time, held)
+        G_now = dyn.law()
+        if search is not None and not rule.team:
+            fire = fire | at_threshold(rule, dyn.held, G_now, t, dyn.log_gain)
+        message = zeno_message(fire, t - last, t, min_inter_event_time, dyn.held)
         if message:
             status = "zeno"
             break
@@ -646,28 +742,21 @@ def simulate(
             status, message = "event_budget", (f"event budget of max_events={max_events} spent: agent {i} at "
                                                f"t = {t:.12g} of horizon {horizon:g}; raise max_events to go on")
             break
-        held = held.copy()
-        held[fire] = -g_now[fire]
+        dyn.held = dyn.held.copy()
+        dyn.held[fire] = -G_now[fire]
         fresh = fire
         last[fire] = t
         n_events += int(fire.sum())
         times.append(t)
-        positions.append(p.copy())
-        inputs.append(np.ldexp(held, -k) if k else held.copy())
         fired.append(fire.copy())
-        errors.append(np.ldexp(e, -k) if k else e.copy())
+        dyn.record()
 
-    if at_rest:
-        message = ("the start is the target up to roundoff of the positions (every |e_k| within it): "
-                   "at rest, no event after t = 0")
+    if dyn.at_rest:
+        message = dyn.at_rest_message
     if status in ("zeno", "event_budget") and on_zeno == "raise":
         raise ZenoError(message)
-    return SimulationResult(
-        formation=f, trigger=rule, horizon=horizon, times=np.asarray(times), positions=np.asarray(positions),
-        inputs=np.asarray(inputs), fired=np.asarray(fired), errors=np.asarray(errors), final_positions=p,
-        final_errors=np.ldexp(e, -k) if k else e, end_time=t, convergence_time=conv_time,
-        convergence_tol=convergence_tol, status=status, message=message, at_rest_from=0.0 if at_rest else None,
-    )
+    return dict(times=np.asarray(times), fired=np.asarray(fired), end_time=t, convergence_time=conv_time,
+                status=status, message=message, at_rest_from=0.0 if dyn.at_rest else None, **dyn.results())
 
 
 def at_threshold(rule: EventRule, held: np.ndarray, grad: np.ndarray, t: float, log_gain: float = 0.0) -> np.ndarray:

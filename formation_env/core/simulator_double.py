@@ -23,9 +23,8 @@ distributed rule transferred to the held input of the damped law. No proof of
 the paper (nor of the continuous-time laws' sources) covers that transfer:
 ``docs/double_integrator.md`` measures where it converges.
 
-Unlike the single integrator's, this simulator does not rescale errors far
-below float64's range: once ``max_k |e_k| / d_k^2`` falls below
-``2^-RESCALE_EXPONENT`` it stops with ``status="underflow"`` and says so.
+The event loop is the single integrator's (:func:`.simulator._run_segments`),
+without its power-of-two rescaling: ``status="underflow"`` stops it instead.
 """
 
 from __future__ import annotations
@@ -35,34 +34,29 @@ from dataclasses import dataclass
 import numpy as np
 
 from .dynamics import (
-    DAMPING_MODES,
     DEFAULT_DAMPING,
-    default_damping,
     damping_gain,
     damping_velocity_edges,
     double_time_scale,
     integrate,
     law_gradient,
+    resolve_damping,
 )
-from .events import EventRule, PeriodicRule, check_real
 from .formation import check_positions
-from .geometry import distance_errors, edge_vectors, gradient_from_edge_errors, normalized_errors
+from .geometry import edge_vectors, gradient_from_edge_errors
 from .simulator import (
-    _RESCALE_BELOW,
     DEFAULT_MAX_EVENTS,
     RESCALE_EXPONENT,
     WINDOW_UNITS,
     ZENO_FLOOR_UNITS,
     SimulationResult,
-    ZenoError,
     _check_arguments,
-    _EventSearch,
+    _Dynamics,
     _horner,
-    _roundoff_floor,
-    at_threshold,
+    _run_segments,
     conv_matrix,
     root_real_parts,
-    zeno_message,
+    staleness_polynomials,
 )
 
 __all__ = ["simulate_double", "DoubleSimulationResult", "DOUBLE_DEGREE", "error_coefficients",
@@ -99,13 +93,6 @@ class DoubleSimulationResult(SimulationResult):
     k_v: float = 0.0
     dynamics = "double"
 
-    def _segments(self, t):
-        t = np.asarray(t, dtype=np.float64)
-        if np.any(t < 0) or np.any(t > self.end_time * (1 + 1e-12)):
-            raise ValueError(f"times must lie in [0, {self.end_time}], got {t.min()}..{t.max()}")
-        k = np.clip(np.searchsorted(self.times, t, side="right") - 1, 0, len(self.times) - 1)
-        return k, t - self.times[k]
-
     def positions_at(self, t) -> np.ndarray:
         """Exact dense output: ``(..., n, d)`` positions ``p + v s + u s^2 / 2`` at times ``t``."""
         k, s = self._segments(t)
@@ -123,10 +110,7 @@ class DoubleSimulationResult(SimulationResult):
         g = self.formation.graph
         coef = error_coefficients(edge_vectors(self.positions[k], g), edge_vectors(self.velocities[k], g),
                                   edge_vectors(self.inputs[k], g), self.errors[k])
-        out = np.zeros(coef.shape[:-1])
-        for j in range(coef.shape[-1] - 1, -1, -1):
-            out = out * s[..., None] + coef[..., j]
-        return out
+        return _horner(coef, s[..., None, None])[..., 0]
 
     @property
     def metrics(self) -> dict:
@@ -173,18 +157,10 @@ def segment_polynomials_double(z0, wv, e_coef, v, held, graph, mode: str, k_v: f
     m, d = z0.shape
     ze = np.einsum("kdi,kj->kdij", zc, e_coef).reshape(m, d, 15) @ _CONV35  # (m, d, 7)
     g = np.einsum("kn,kdc->ndc", graph.incidence, ze)  # (n, d, 7)
-    n = g.shape[0]
     nu = np.zeros_like(g)
     nu[..., 0] = damping_velocity_edges(v, graph, mode)
     nu[..., 1] = damping_velocity_edges(held, graph, mode)
-    G = law_gradient(g, nu, k_v)
-    delta = -G
-    delta[..., 0] -= held
-    if fresh is not None:
-        delta[fresh, :, 0] = 0.0
-    dd = np.einsum("ndi,ndj->nij", delta, delta).reshape(n, 49) @ _CONV77
-    GG = np.einsum("ndi,ndj->nij", G, G).reshape(n, 49) @ _CONV77
-    return dd, GG
+    return staleness_polynomials(law_gradient(g, nu, k_v), held, fresh, _CONV77)
 
 
 def _first_converged(e_coef: np.ndarray, tol_sq: np.ndarray, length: float, t0: float) -> float | None:
@@ -260,127 +236,57 @@ def simulate_double(
     f, rule, horizon, convergence_tol, min_inter_event_time, divergence_bound, max_events, p = _check_arguments(
         formation, trigger, horizon, p0, convergence_tol, min_inter_event_time, max_events, on_zeno,
         divergence_bound, trigger_params, lambda f: ZENO_FLOOR_UNITS * double_time_scale(f.time_unit))
-    if damping_mode is None:
-        damping_mode = "absolute"
-    if not isinstance(damping_mode, str) or damping_mode not in DAMPING_MODES:
-        raise ValueError(f"damping_mode must be one of {DAMPING_MODES}, got {damping_mode!r}")
-    damping = (default_damping(damping_mode) if damping is None
-               else check_real("damping", damping, low=0.0, inclusive=True))
+    damping, damping_mode = resolve_damping(damping, damping_mode)
     v = np.zeros((f.n, f.dim)) if v0 is None else check_positions(v0, f.n, f.dim, "v0")
-    graph, n = f.graph, f.n
-    d_sq = f.distances**2
-    tol_sq = convergence_tol * d_sq
     k_v = damping_gain(f.time_unit, damping)
+    return DoubleSimulationResult(formation=f, trigger=rule, horizon=horizon, convergence_tol=convergence_tol,
+                                  damping=damping, damping_mode=damping_mode, k_v=k_v,
+                                  **_run_segments(_DoubleIntegrator(f, p, v, convergence_tol, damping_mode, k_v),
+                                                  rule, horizon, max_events, min_inter_event_time,
+                                                  divergence_bound, on_zeno))
 
-    e = distance_errors(p, graph, f.distances)
-    at_rest = bool(np.all(np.abs(e) <= _roundoff_floor(p, graph, f.distances))
-                   and not damping_velocity_edges(v, graph, damping_mode).any())
-    if at_rest:
-        e = np.zeros_like(e)
 
-    def law(p, v, e):
-        g = gradient_from_edge_errors(edge_vectors(p, graph), e, graph)
-        return law_gradient(g, damping_velocity_edges(v, graph, damping_mode), k_v)
+class _DoubleIntegrator(_Dynamics):
+    """``p'' = u``: on a segment ``p`` is quadratic in ``s``, ``e`` quartic, the event polynomials of degree 12;
+    no rescaling (tiny errors stop the run), windows in units of ``1 / sqrt(time_unit)``."""
 
-    held = -law(p, v, e)
-    fresh = np.ones(n, bool)
-    t = 0.0
-    last = np.zeros(n)
-    times, positions, velocities, inputs, fired, errors = [0.0], [p.copy()], [v.copy()], [held.copy()], \
-        [np.ones(n, bool)], [e.copy()]
-    n_events = n
-    conv_time = 0.0 if np.all(np.abs(e) <= tol_sq) else None
-    status, message = "ok", ""
-    periods_done = 0
-    search = _EventSearch(rule, n, DOUBLE_DEGREE) if isinstance(rule, EventRule) else None
-    tau = double_time_scale(f.time_unit)
-    first_window, max_window = WINDOW_UNITS * tau, MAX_WINDOW_UNITS * tau
-    while t < horizon:
-        worst_now = float(np.max(np.abs(e) / d_sq)) if len(e) else 0.0
-        if 0.0 < worst_now < _RESCALE_BELOW:
-            status, message = "underflow", (
-                f"max |e_k|/d_k^2 = {worst_now:.3g} < 2^-{RESCALE_EXPONENT} at t = {t:.12g}: the double-integrator "
+    degree = DOUBLE_DEGREE
+    at_rest_message = ("the start is the target up to roundoff of the positions (every |e_k| within it) with "
+                       "nu(v0) = 0: no change of shape, no event after t = 0")
+
+    def __init__(self, f, p: np.ndarray, v: np.ndarray, convergence_tol: float, mode: str, k_v: float):
+        super().__init__(f, p, convergence_tol, still=not damping_velocity_edges(v, f.graph, mode).any())
+        tau = double_time_scale(f.time_unit)
+        self.window_units = MAX_WINDOW_UNITS  # read per call (a test shrinks it)
+        self.first_window, self.max_window = WINDOW_UNITS * tau, MAX_WINDOW_UNITS * tau
+        self.mode, self.k_v = mode, k_v
+        self.p, self.v = p, v
+        self.held = -self.law()
+
+    def tiny_errors(self, worst: float, t: float) -> str:
+        return (f"max |e_k|/d_k^2 = {worst:.3g} < 2^-{RESCALE_EXPONENT} at t = {t:.12g}: the double-integrator "
                 f"simulator carries no rescaling, so it stops here rather than lose accuracy to underflow")
-            break
-        upper = horizon - t
-        z0, wv = edge_vectors(p, graph), edge_vectors(v, graph)
-        e_coef = error_coefficients(z0, wv, edge_vectors(held, graph), e)
-        fire = None
-        if isinstance(rule, PeriodicRule):
-            s_star = rule.period * (periods_done + 1) - t
-            if s_star <= upper:
-                fire = np.ones(n, bool)
-                periods_done += 1
-        else:
-            dd, GG = segment_polynomials_double(z0, wv, e_coef, v, held, graph, damping_mode, k_v, fresh)
-            idle = ~dd.any(axis=1)  # staleness identically zero: an update would change nothing
-            if rule.team:
-                idle = np.array([idle.all()])
-            s_star, fire = search.next_event(rule.combine(dd, GG, axis=-2), t, upper, first_window, max_window,
-                                             0.0, idle)
-            if fire is not None and rule.team:
-                fire = np.ones(n, bool)
-        quiet = fire is None and s_star < upper  # no event for max_window: split the segment there
-        if fire is None and not quiet:
-            s_star = upper
-        if conv_time is None:
-            conv_time = _first_converged(e_coef, tol_sq, s_star, t)
-        e = _horner(e_coef, np.full((len(e), 1), s_star))[:, 0]
-        p, v = integrate(p, v, held, s_star)
-        worst = np.abs(normalized_errors(e, f.distances)).max()
-        if not np.isfinite(worst) or worst > divergence_bound or not (np.all(np.isfinite(p))
-                                                                     and np.all(np.isfinite(v))):
-            t = t + s_star
-            status, message = "diverged", (f"max |e_k|/d_k^2 = {worst:.3g} passed divergence_bound="
-                                           f"{divergence_bound:g} by t = {t:.6g}")
-            break
-        if fire is None and not quiet:
-            t = horizon
-            break
-        t = t + s_star
-        if quiet:
-            if n_events + 1 > max_events:
-                status, message = "event_budget", (
-                    f"event budget of max_events={max_events} spent: no agent fires within "
-                    f"{MAX_WINDOW_UNITS:g} time units (t = {t:.12g} of horizon {horizon:g}); raise "
-                    f"max_events to go on")
-                break
-            n_events += 1
-            fresh = np.zeros(n, bool)
-            continue
-        G_now = law(p, v, e)
-        if isinstance(rule, EventRule) and not rule.team:
-            fire = fire | at_threshold(rule, held, G_now, t)
-        message = zeno_message(fire, t - last, t, min_inter_event_time, held)
-        if message:
-            status = "zeno"
-            break
-        if n_events + int(fire.sum()) > max_events:
-            i = int(np.argmax(fire))
-            status, message = "event_budget", (f"event budget of max_events={max_events} spent: agent {i} at "
-                                               f"t = {t:.12g} of horizon {horizon:g}; raise max_events to go on")
-            break
-        held = held.copy()
-        held[fire] = -G_now[fire]
-        fresh = fire
-        last[fire] = t
-        n_events += int(fire.sum())
-        times.append(t)
-        positions.append(p.copy())
-        velocities.append(v.copy())
-        inputs.append(held.copy())
-        fired.append(fire.copy())
-        errors.append(e.copy())
 
-    if at_rest:
-        message = ("the start is the target up to roundoff of the positions (every |e_k| within it) with "
-                   "nu(v0) = 0: no change of shape, no event after t = 0")
-    if status in ("zeno", "event_budget") and on_zeno == "raise":
-        raise ZenoError(message)
-    return DoubleSimulationResult(
-        formation=f, trigger=rule, horizon=horizon, times=np.asarray(times), positions=np.asarray(positions),
-        inputs=np.asarray(inputs), fired=np.asarray(fired), errors=np.asarray(errors), final_positions=p,
-        final_errors=e, end_time=t, convergence_time=conv_time, convergence_tol=convergence_tol, status=status,
-        message=message, at_rest_from=0.0 if at_rest else None, velocities=np.asarray(velocities),
-        final_velocities=v, damping=damping, damping_mode=damping_mode, k_v=k_v,
-    )
+    def segment(self, fresh: np.ndarray, polynomials: bool):
+        z0, wv = edge_vectors(self.p, self.graph), edge_vectors(self.v, self.graph)
+        e_coef = error_coefficients(z0, wv, edge_vectors(self.held, self.graph), self.e)
+        if not polynomials:
+            return e_coef, None, None
+        return (e_coef, *segment_polynomials_double(z0, wv, e_coef, self.v, self.held, self.graph, self.mode,
+                                                    self.k_v, fresh))
+
+    def first_converged(self, e_coef: np.ndarray, length: float, t0: float) -> float | None:
+        return _first_converged(e_coef, self.tol_sq, length, t0)
+
+    def advance(self, e_coef: np.ndarray, s: float):
+        self.e = _horner(e_coef, np.full((len(self.e), 1), s))[:, 0]
+        self.p, self.v = integrate(self.p, self.v, self.held, s)
+        return self._worst(), np.all(np.isfinite(self.p)) and np.all(np.isfinite(self.v))
+
+    def law(self) -> np.ndarray:
+        g = gradient_from_edge_errors(edge_vectors(self.p, self.graph), self.e, self.graph)
+        return law_gradient(g, damping_velocity_edges(self.v, self.graph, self.mode), self.k_v)
+
+    def snapshot(self) -> dict:
+        return {"positions": self.p.copy(), "velocities": self.v.copy(), "inputs": self.held.copy(),
+                "errors": self.e.copy()}
