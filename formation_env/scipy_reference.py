@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from .core import EventRule, PeriodicRule, local_gradients, make_trigger, neighbour_offsets, resolve_formation
-from .core.dynamics import DAMPING_MODES, damping_gain, default_damping, damping_velocity, law_gradient
+from .core.dynamics import damping_gain, damping_velocity, law_gradient, resolve_damping
 from .core.events import check_real
 from .core.formation import check_positions
 from .core.simulator import _check_max_events
@@ -59,57 +59,74 @@ def simulate_scipy(formation, trigger="distributed", horizon=3.0, p0=None, *, ma
         raise ValueError(f"dynamics must be 'single' or 'double', got {dynamics!r}")
     if not isinstance(rule, EventRule):
         raise ValueError("the SciPy reference covers the event-triggered rules only")
+    horizon, max_step, rtol, atol, max_events, p = _check_run(f, rule, horizon, p0, max_step, rtol, atol, max_events)
+    n, d = f.n, f.dim
+    total = n
+    held = -local_gradients(p, f.graph, f.distances)
+    events = [[0.0] for _ in range(n)]
+    t = 0.0
+
+    def law(y):
+        return local_gradients(y.reshape(n, d), f.graph, f.distances)
+
+    rows = 1 if rule.team else n
+    while t < horizon:
+        velocity = held.reshape(-1)  # constant until the next event
+        sol = solve_ivp(lambda s, y: velocity, (t, horizon), p.reshape(-1),
+                        events=_event_functions(rule, rows, held, law), max_step=max_step, rtol=rtol, atol=atol)
+        hit = [r for r in range(rows) if len(sol.t_events[r])]
+        p = sol.y[:, -1].reshape(n, d)  # a terminal event ends the solution at the event
+        if not hit:
+            break
+        t = min(sol.t_events[r][0] for r in hit)
+        firing = range(n) if rule.team else [r for r in hit if abs(sol.t_events[r][0] - t) <= 1e-10 * t]
+        held, total = _fire(held, law(p.reshape(-1)), firing, events, t, total, max_events, horizon)
+    return [np.asarray(e) for e in events], p
+
+
+def _check_run(f, rule, horizon, p0, max_step, rtol, atol, max_events):
+    """The arguments both dynamics share, checked: ``(horizon, max_step, rtol, atol, max_events, p0)``."""
     rule.check_agents(f.n)
     horizon = check_real("horizon", horizon, low=0.0)
     max_step = check_real("max_step", max_step, low=0.0)
     rtol = check_real("rtol", rtol, low=0.0)
     atol = check_real("atol", atol, low=0.0)
     max_events = _check_max_events(max_events, f.n)
-    n, d = f.n, f.dim
     if p0 is None and f.initial_positions is None:
         raise ValueError(f"formation {f.name!r} has no initial_positions; pass p0 as an (n, d) array")
-    p = check_positions(f.initial_positions if p0 is None else p0, n, d, "p0", f.graph)
-    total = n
-    held = -local_gradients(p, f.graph, f.distances)
-    events = [[0.0] for _ in range(n)]
-    t = 0.0
+    p = check_positions(f.initial_positions if p0 is None else p0, f.n, f.dim, "p0", f.graph)
+    return horizon, max_step, rtol, atol, max_events, p
 
-    def make_event(row, held):
+
+def _event_functions(rule, rows, held, law):
+    """One terminal, upward ``solve_ivp`` event function per row of ``rule``: its event function at the
+    state ``y``, from the law's gradient ``law(y)`` ``(n, d)`` and the held inputs ``held`` ``(n, d)``."""
+    def make_event(row):
         def event(s, y):
-            q = y.reshape(n, d)
-            g = local_gradients(q, f.graph, f.distances)
-            delta = -held - g
-            val = rule.value(np.einsum("nd,nd->n", delta, delta), np.einsum("nd,nd->n", g, g), s)
+            G = law(y)
+            delta = -held - G
+            val = rule.value(np.einsum("nd,nd->n", delta, delta), np.einsum("nd,nd->n", G, G), s)
             return float(val[row])
 
         event.terminal = True
         event.direction = 1.0
         return event
 
-    rows = 1 if rule.team else n
-    while t < horizon:
-        fns = [make_event(r, held) for r in range(rows)]
-        velocity = held.reshape(-1)  # constant until the next event
-        sol = solve_ivp(lambda s, y: velocity, (t, horizon), p.reshape(-1), events=fns,
-                        max_step=max_step, rtol=rtol, atol=atol)
-        hit = [r for r in range(rows) if len(sol.t_events[r])]
-        if not hit:
-            p = sol.y[:, -1].reshape(n, d)
-            break
-        t_ev = min(sol.t_events[r][0] for r in hit)
-        p = sol.y[:, -1].reshape(n, d)  # a terminal event ends the solution at the event
-        t = t_ev
-        firing = range(n) if rule.team else [r for r in hit if abs(sol.t_events[r][0] - t_ev) <= 1e-10 * t_ev]
-        g = local_gradients(p, f.graph, f.distances)
-        held = held.copy()
-        total += len(firing)
-        if total > max_events:
-            raise RuntimeError(f"simulate_scipy: event budget of max_events={max_events} spent at t = {t:.6g} "
-                               f"of horizon {horizon:g}")
-        for i in firing:
-            held[i] = -g[i]
-            events[i].append(t)
-    return [np.asarray(e) for e in events], p
+    return [make_event(r) for r in range(rows)]
+
+
+def _fire(held, G, firing, events, t, total, max_events, horizon):
+    """The agents in ``firing`` take ``-G`` at ``t`` (appended to their ``events``): ``(held, total events)``;
+    a ``RuntimeError`` once the total passes ``max_events``."""
+    held = held.copy()
+    total += len(firing)
+    if total > max_events:
+        raise RuntimeError(f"simulate_scipy: event budget of max_events={max_events} spent at t = {t:.6g} "
+                           f"of horizon {horizon:g}")
+    for i in firing:
+        held[i] = -G[i]
+        events[i].append(t)
+    return held, total
 
 
 def _simulate_scipy_double(f, rule, horizon, p0, v0, damping, damping_mode, max_step, rtol, atol, max_events):
@@ -118,20 +135,9 @@ def _simulate_scipy_double(f, rule, horizon, p0, v0, damping, damping_mode, max_
 
     if not isinstance(rule, (EventRule, PeriodicRule)):  # pragma: no cover - make_trigger builds only these
         raise TypeError(f"unknown rule {rule!r}")
-    rule.check_agents(f.n)
-    horizon = check_real("horizon", horizon, low=0.0)
-    max_step = check_real("max_step", max_step, low=0.0)
-    rtol = check_real("rtol", rtol, low=0.0)
-    atol = check_real("atol", atol, low=0.0)
-    max_events = _check_max_events(max_events, f.n)
-    mode = "absolute" if damping_mode is None else damping_mode
-    if mode not in DAMPING_MODES:
-        raise ValueError(f"damping_mode must be one of {DAMPING_MODES}, got {mode!r}")
-    damping = default_damping(mode) if damping is None else check_real("damping", damping, low=0.0, inclusive=True)
+    horizon, max_step, rtol, atol, max_events, p = _check_run(f, rule, horizon, p0, max_step, rtol, atol, max_events)
+    damping, mode = resolve_damping(damping, damping_mode)
     n, d = f.n, f.dim
-    if p0 is None and f.initial_positions is None:
-        raise ValueError(f"formation {f.name!r} has no initial_positions; pass p0 as an (n, d) array")
-    p = check_positions(f.initial_positions if p0 is None else p0, n, d, "p0", f.graph)
     v = np.zeros((n, d)) if v0 is None else check_positions(v0, n, d, "v0")
     k_v = damping_gain(f.time_unit, damping)
 
@@ -144,25 +150,13 @@ def _simulate_scipy_double(f, rule, horizon, p0, v0, damping, damping_mode, max_
     held = -law(y)
     events = [[0.0] for _ in range(n)]
     total, t = n, 0.0
-
-    def make_event(row, held):
-        def event(s, y):
-            G = law(y)
-            delta = -held - G
-            val = rule.value(np.einsum("nd,nd->n", delta, delta), np.einsum("nd,nd->n", G, G), s)
-            return float(val[row])
-
-        event.terminal = True
-        event.direction = 1.0
-        return event
-
     periodic = isinstance(rule, PeriodicRule)
     rows = 1 if (periodic or rule.team) else n
     while t < horizon:
         accel = held.ravel()  # constant until the next event
         # the k-th sampling instant k * period (k = len(events[0])), or the horizon
         end = min(rule.period * len(events[0]), horizon) if periodic else horizon
-        fns = None if periodic else [make_event(r, held) for r in range(rows)]
+        fns = None if periodic else _event_functions(rule, rows, held, law)
         sol = solve_ivp(lambda s, y: np.concatenate([y[n * d :], accel]), (t, end), y, events=fns,
                         max_step=max_step, rtol=rtol, atol=atol)
         y = sol.y[:, -1]
@@ -176,13 +170,5 @@ def _simulate_scipy_double(f, rule, horizon, p0, v0, damping, damping_mode, max_
                 break
             t = min(sol.t_events[r][0] for r in hit)
             firing = range(n) if rule.team else [r for r in hit if abs(sol.t_events[r][0] - t) <= 1e-10 * t]
-        G = law(y)
-        held = held.copy()
-        total += len(firing)
-        if total > max_events:
-            raise RuntimeError(f"simulate_scipy: event budget of max_events={max_events} spent at t = {t:.6g} "
-                               f"of horizon {horizon:g}")
-        for i in firing:
-            held[i] = -G[i]
-            events[i].append(t)
+        held, total = _fire(held, law(y), firing, events, t, total, max_events, horizon)
     return [np.asarray(e) for e in events], y[: n * d].reshape(n, d), y[n * d :].reshape(n, d)
