@@ -143,7 +143,10 @@ def test_slot_env_is_what_rllibs_vector_entry_point_builds(local_ray):
     assert env.metadata["autoreset_mode"].value == "NextStep"
     episodes = runner.sample(num_timesteps=10 * 40, random_actions=True)
     done = [e for e in episodes if e.is_done]
-    assert done and all(e.t == FIXED["max_cycles"] and e.is_truncated for e in done)
+    odd = [(e.t, e.t_started, len(e), e.is_truncated, e.is_terminated) for e in done
+           if not (e.t == FIXED["max_cycles"] and e.is_truncated)]
+    # (failed once in ~30 runs under heavy load and never in 12 quiet ones: the message says how, next time)
+    assert done and not odd, f"episodes (t, t_started, len, truncated, terminated) not ending at max_cycles: {odd}"
     # the gymnasium vector API: spaces hold what reset/step return; infos convert to RLlib's list form
     obs, infos = DictInfoToList(env).reset(seed=0)
     assert env.observation_space.contains(obs) and len(infos) == 10 and infos[6]["agent"] == 1
