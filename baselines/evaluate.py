@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from formation_env.config import parse_env_options
 from formation_env.core import resolve_formation
 from formation_env.vector import FormationVecEnv
 
@@ -52,6 +53,9 @@ class EvalArgs:
     max_cycles: int | None = field(default=None, metadata={
         "help": "horizon in steps; default: HORIZON_UNITS of dimensionless time (12 s on the paper's scenario)"})
     local_frames: bool = field(default=True, metadata={"help": "each agent observes in its own random frame"})
+    env_options: tuple[str, ...] = field(default=(), metadata={
+        "help": "KEY=VALUE environment options beyond the paper (formation_env.config.OPTION_FIELDS), the same "
+                "for every policy"})
 
 
 def policy_from_spec(spec: str) -> Policy:
@@ -216,7 +220,8 @@ def env_kwargs_for(args: EvalArgs, formation) -> dict:
     base = EnvConfig()
     penalty = max(base.divergence_penalty, base.time_cost * f.time_unit * args.dt * steps)
     return dict(formation=f, init=args.init, init_noise=args.init_noise, dt=args.dt, max_cycles=steps,
-                local_frames=args.local_frames, terminate_on_convergence=False, divergence_penalty=penalty)
+                local_frames=args.local_frames, terminate_on_convergence=False, divergence_penalty=penalty,
+                **parse_env_options(args.env_options))
 
 
 def check_disjoint_seeds(policy: Policy, seeds: list[int]) -> None:
@@ -238,6 +243,7 @@ def evaluate(args: EvalArgs, progress=None, references: dict | None = None) -> d
     if isinstance(args.episodes, bool) or not isinstance(args.episodes, (int, np.integer)) or args.episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {args.episodes!r}")
     seeds = list(range(args.seed, args.seed + args.episodes))
+    options = parse_env_options(args.env_options)  # (names checked before any run; EnvConfig checks values)
     specs = list(dict.fromkeys(args.policies))
     policies = {spec: policy_from_spec(spec) for spec in specs}  # (every spec checked before any run)
     for p in policies.values():
@@ -259,5 +265,6 @@ def evaluate(args: EvalArgs, progress=None, references: dict | None = None) -> d
                 "init": args.init, "init_noise": args.init_noise, "episodes": args.episodes,
                 "seeds": [seeds[0], seeds[-1]], "local_frames": args.local_frames, "reference": REFERENCE,
                 "events": "per agent, t = 0 included", "ci": "95% t interval of the mean",
-                "return": "the env's default reward; divergence_penalty at least the whole horizon's time cost"}
+                "return": "the env's default reward; divergence_penalty at least the whole horizon's time cost",
+                **({"env_options": options} if options else {})}
     return {"protocol": protocol, "results": results}

@@ -31,6 +31,7 @@ import numpy as np
 
 from formation_env.core import INVARIANT_FEATURES
 from formation_env.core.features import feature_columns
+from formation_env.config import parse_env_options
 
 __all__ = ["TrainArgs", "train", "save_run", "write_run", "export_actor", "env_kwargs_of", "args_from_config",
            "EPISODE_METRICS", "BACKENDS"]
@@ -65,6 +66,9 @@ class TrainArgs:
         "help": "team: everyone pays the mean trigger cost; local: each agent pays for its own events"})
     max_cycles: int = field(default=500, metadata={"help": "steps per episode (it ends at convergence)"})
     local_frames: bool = field(default=True, metadata={"help": "each agent observes in its own random frame"})
+    env_options: tuple[str, ...] = field(default=(), metadata={
+        "help": "KEY=VALUE environment options beyond the paper: dynamics, damping, damping_mode, "
+                "init_velocity_noise, sensing_noise, actuation_delay, event_dropout, input_bound"})
     timesteps: int = field(default=15_000_000, metadata={"help": "agent-steps of experience (SB3 timesteps)"})
     copies: int = field(default=16, metadata={"help": "environment copies per formation (slots: copies x n)"})
     n_steps: int = field(default=128, metadata={"help": "PPO rollout length per slot"})
@@ -141,6 +145,8 @@ class TrainArgs:
                 if getattr(self, name) != default:
                     raise ValueError(f"{name} applies to backend='rllib' only, got {getattr(self, name)!r} with "
                                      f"backend={self.backend!r}")
+        self.env_options = (self.env_options,) if isinstance(self.env_options, str) else tuple(self.env_options)
+        parse_env_options(self.env_options)  # (names and syntax; EnvConfig below checks the values)
         if self.init not in ("perturbed", "formation"):
             raise ValueError(f"init must be 'perturbed' or 'formation', got {self.init!r}")
         for spec in self.formations:  # the environment's own checks, now rather than after a minute of setup
@@ -152,7 +158,7 @@ def env_kwargs_of(args: TrainArgs, formation: str) -> dict:
     return dict(formation=formation, observation="invariant", init=args.init, init_noise=args.init_noise, dt=args.dt,
                 trigger_cost=args.trigger_cost, time_cost=args.time_cost, error_weight=0.0,
                 divergence_penalty=args.divergence_penalty, reward_mode=args.reward_mode, max_cycles=args.max_cycles,
-                local_frames=args.local_frames, terminate_on_convergence=True)
+                local_frames=args.local_frames, terminate_on_convergence=True, **parse_env_options(args.env_options))
 
 
 def _episode_callback():

@@ -37,6 +37,10 @@ def add_arguments(p) -> None:
     p.add_argument("--max-cycles", type=int, default=None,
                    help="horizon in steps (default: 48 units of dimensionless time t * mean(d_k^2), 12 s on the "
                         "paper's double tetrahedron)")
+    p.add_argument("--env-option", action="append", dest="env_options", metavar="KEY=VALUE", default=[],
+                   help="repeatable: an environment option beyond the paper, the same for every policy (dynamics, "
+                        "damping, damping_mode, init_velocity_noise, sensing_noise, actuation_delay, event_dropout, "
+                        "input_bound), e.g. --env-option sensing_noise=0.002")
     p.add_argument("--json", metavar="FILE", help="write the results as JSON ('-' for stdout)")
     p.add_argument("--csv", metavar="FILE", help="write one CSV row per policy and formation ('-' for stdout)")
     p.add_argument("--markdown", metavar="FILE", help="write the results table as markdown ('-' for stdout)")
@@ -60,7 +64,7 @@ def run(args) -> int:
     ev = EvalArgs(policies=tuple(args.policies or DEFAULT_POLICIES),
                   formations=tuple(args.formations or ("double_tetrahedron",)), init=args.init,
                   init_noise=args.init_noise, episodes=args.episodes, seed=args.seed, dt=args.dt,
-                  max_cycles=args.max_cycles)
+                  max_cycles=args.max_cycles, env_options=tuple(args.env_options))
     say = (lambda text: None) if args.quiet else (lambda text: print(f"evaluate: {text}", file=sys.stderr, flush=True))
     references: dict = {}
     report = evaluate(ev, progress=say, references=references)
@@ -105,7 +109,9 @@ def markdown(report: dict) -> str:
            f"(noise {p['init_noise']}), dt = {p['dt']} s (sampled: no inter-event time below dt), horizon "
            f"{_horizon(report)}, no termination at convergence. Events per agent (t = 0 included); "
            f"± is a {p['ci']}; ratios are per-seed against `{p['reference']}` (the paper's distributed trigger). (n=…): a mean over "
-           f"fewer episodes (the converged ones; for events over the horizon, those that did not diverge).", "",
+           f"fewer episodes (the converged ones; for events over the horizon, those that did not diverge)."
+           + (f" Environment options: {', '.join(f'{k}={v}' for k, v in p['env_options'].items())}."
+              if p.get("env_options") else ""), "",
            "| formation | policy | converged | stays converged | diverged | events to convergence | convergence "
            "time (s) | events / paper | time / paper | events over horizon | min inter-event (s) |",
            "|---|---|---|---|---|---|---|---|---|---|---|"]

@@ -32,7 +32,7 @@ from .core.dynamics import DAMPING_MODES, DYNAMICS_MODES, default_damping
 
 __all__ = ["EnvConfig", "INIT_MODES", "REWARD_MODES", "OBSERVATION_MODES", "RENDER_MODES", "MAX_STEP_REWARD",
            "MAX_CYCLES", "MAX_DIVERGENCE_BOUND", "MAX_INIT_NOISE", "MAX_DAMPING", "MAX_SENSING_NOISE",
-           "MAX_ACTUATION_DELAY", "perturbed_start"]
+           "MAX_ACTUATION_DELAY", "OPTION_FIELDS", "parse_env_options", "perturbed_start"]
 
 #: Initial-condition names accepted by ``init``.
 INIT_MODES = ("formation", "paper", "perturbed")
@@ -84,6 +84,48 @@ _COINCIDENT_FRACTION = 1e-9
 #: :func:`perturbed_start`): 1100 halvings reach below float64's smallest
 #: positive number, 60 bisections resolve the factor to float64 precision.
 _SHRINK_HALVINGS, _SHRINK_BISECTIONS = 1100, 60
+
+
+#: The environment arguments beyond the paper that ``env_options`` (``formation-env train``, ``evaluate``,
+#: ``robustness``) may set: the dynamics and the sensing and actuation effects.
+OPTION_FIELDS = ("dynamics", "damping", "damping_mode", "init_velocity_noise", "sensing_noise", "actuation_delay",
+                 "event_dropout", "input_bound")
+
+
+def parse_env_options(items) -> dict:
+    """``("KEY=VALUE", ...)`` (or a dict) as environment keyword arguments, keys from :data:`OPTION_FIELDS`.
+
+    A value is read as JSON when it is one (``0.01``, ``3``, ``null`` for None), else kept as a string
+    (``double``); :class:`EnvConfig` then checks it. An unknown or repeated key is refused, with the closest
+    known name.
+    """
+    import json
+
+    if isinstance(items, dict):
+        pairs = list(items.items())
+    else:
+        if isinstance(items, str):
+            items = (items,)
+        pairs = []
+        for item in items:
+            key, eq, text = str(item).partition("=")
+            if not eq or not key:
+                raise ValueError(f"an environment option is KEY=VALUE (e.g. sensing_noise=0.01), got {item!r}")
+            try:
+                value = json.loads(text)
+            except ValueError:
+                value = text
+            pairs.append((key.strip(), value))
+    out: dict = {}
+    for key, value in pairs:
+        if key not in OPTION_FIELDS:
+            close = difflib.get_close_matches(key, OPTION_FIELDS, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise ValueError(f"unknown environment option {key!r}{hint}; options: {', '.join(OPTION_FIELDS)}")
+        if key in out:
+            raise ValueError(f"environment option {key!r} given twice")
+        out[key] = value
+    return out
 
 
 def _positive(name: str, value, *, integer: bool = False, allow_zero: bool = False, maximum=None):

@@ -415,3 +415,16 @@ def test_sampled_double_integrator_equals_the_exact_simulator_under_periodic_upd
     np.testing.assert_allclose(r.positions_at(t), np.array(positions[:-1]), rtol=0, atol=1e-9)
     np.testing.assert_allclose(r.velocities_at(t), np.array(velocities[:-1]), rtol=0, atol=1e-9)
     assert np.abs(np.array(positions[-1]) - p0).max() > 0.1  # (it moved: the comparison is not of a resting start)
+
+
+def test_env_options_parse_json_values_and_keep_names_as_strings():
+    from formation_env.config import parse_env_options
+
+    got = parse_env_options(["dynamics=double", "actuation_delay=3", "input_bound=null", "sensing_noise=1e-3"])
+    assert got == {"dynamics": "double", "actuation_delay": 3, "input_bound": None, "sensing_noise": 0.001}
+    assert isinstance(got["actuation_delay"], int)
+    assert parse_env_options({"event_dropout": 0.2}) == {"event_dropout": 0.2}
+    with pytest.raises(ValueError, match="given twice"):
+        parse_env_options(["event_dropout=0.1", "event_dropout=0.2"])
+    with pytest.raises(ValueError, match="unknown environment option 'dt'"):
+        parse_env_options(["dt=0.1"])  # (the paper's own arguments have their own flags)

@@ -357,3 +357,29 @@ def test_readme_sb3_snippet_trains_a_policy_that_converges(sb3, tmp_path):
     paper = summarize(run_batch(DistributedEventTrigger(), seeds, **kw))
     assert learned["converged_fraction"] == 1.0
     assert learned["events_to_convergence"]["mean"] < paper["events_to_convergence"]["mean"]
+
+
+def test_training_and_evaluation_take_environment_options_beyond_the_paper(sb3, tmp_path, capsys):
+    """--env-options reach the training copies (same seed, different weights than without them), are recorded
+    in config.json, and evaluate runs every policy under the same options."""
+    from baselines.train import TrainArgs
+
+    out = tmp_path / "double"
+    flags = ["train", "--formations", "square", "--timesteps", "3000", "--copies", "2", "--n-steps", "32",
+             "--batch-size", "64", "--net-arch", "8", "--no-progress"]
+    assert main([*flags, "--env-options", "dynamics=double", "sensing_noise=0.001", "--out", str(out)]) == 0
+    assert main([*flags, "--out", str(tmp_path / "plain")]) == 0
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["env_kwargs"][0]["dynamics"] == "double" and cfg["env_kwargs"][0]["sensing_noise"] == 0.001
+    assert not np.array_equal(np.load(out / "policy.npz")["W0"], np.load(tmp_path / "plain" / "policy.npz")["W0"])
+    capsys.readouterr()
+    assert main(["evaluate", "--policy", f"learned:{out}", "--policy", "paper", "--formation", "square",
+                 "--episodes", "2", "--env-option", "dynamics=double", "--json", "-", "--quiet"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["protocol"]["env_options"] == {"dynamics": "double"}
+    with pytest.raises(ValueError, match="did you mean 'event_dropout'"):
+        TrainArgs(env_options=("event_dropot=0.1",))
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        TrainArgs(env_options=("dynamics",))
+    with pytest.raises(ValueError, match="event_dropout must be a probability"):
+        TrainArgs(env_options=("event_dropout=1",))
