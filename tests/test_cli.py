@@ -164,3 +164,11 @@ def test_an_oserror_about_a_file_the_user_did_not_name_keeps_its_traceback(monke
     monkeypatch.setattr(sim, "run", broken)
     with pytest.raises(FileNotFoundError):
         main(["simulate"])
+
+
+def test_python_dash_m_runs_the_command_line():
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "formation_cli", "simulate", "--help"], capture_output=True, text=True)
+    assert out.returncode == 0 and "usage: formation-env simulate" in out.stdout
