@@ -474,6 +474,9 @@ def _reading(report: dict) -> str:
   per agent, averaged over the converged episodes; "fires per step" divides the same count by the steps
   instead (1 = an event every step). **Steady error**: the median true max_k |e_k|/d_k² over every running
   episode's steps from step {p['floor_from_step']} on (float64 roundoff, about 1e-16, without noise).
+  Without noise, most steps after convergence have the errors at that roundoff (the homogeneous rules
+  fire at a constant rate at any error size, but the sampled env's g is then roundoff too): the
+  noise-free rate is a lower reference, not the rate of a formation just inside tolerance.
 - **Why these levels** (the defaults). Noise from 1e-6 of the mean distance (far below the default
   tolerance) to 3% (0.06 on the paper's edges of length 2). Delay from one step ({p['dt'] * 1000:g} ms) to 10 steps.
   Dropout from 10% to 90% of triggers lost.{sat}

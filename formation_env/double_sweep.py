@@ -116,7 +116,8 @@ def _summarise(mode, damping, gamma, results) -> SweepRow:
     statuses: dict = {}
     for r in results:
         statuses[r.status] = statuses.get(r.status, 0) + 1
-    stays = sum(1 for r in results if r.status == "ok" and np.abs(normalized_errors(
+    # ("underflow": the errors fell below 2^-400, far inside the tolerance; the run stopped there, converged)
+    stays = sum(1 for r in results if r.status in ("ok", "underflow") and np.abs(normalized_errors(
         r.final_errors, r.formation.distances)).max() <= r.convergence_tol)
     return SweepRow(
         mode=mode, damping=damping, gamma=gamma, runs=len(results), converged=len(conv), stays_converged=stays,

@@ -255,3 +255,21 @@ def test_double_command_bad_input(argv, match, tmp_path, capsys):
 
     assert main(["double", "--out", str(tmp_path / "x"), *argv]) == 2
     assert match in capsys.readouterr().err
+
+
+def test_relative_damping_is_galilean_invariant_even_at_a_large_common_velocity():
+    """Relative damping sees velocity differences only: adding a common velocity c to v0 changes no event and
+    only translates the motion by c t. The simulator carries the state in the frame moving at the mean
+    velocity, so a large c (here 1000.5, exactly representable with the spread) cannot swallow the held inputs
+    once the spread nears roundoff of |c| (before, from about 47 s on, v + u s stopped moving)."""
+    f = make_formation("double_tetrahedron")
+    w0 = np.array([[3, -2, 1], [-1, 4, 0], [2, 1, -3], [-3, -2, 1], [-1, -1, 1]], dtype=float) / 64  # sum 0
+    c = np.array([1000.5, -250.25, 0.0])
+    a = simulate(f, "distributed", 80.0, dynamics="double", damping_mode="relative", v0=w0)
+    b = simulate(f, "distributed", 80.0, dynamics="double", damping_mode="relative", v0=w0 + c)
+    assert a.status == b.status == "ok" and len(a.times) > 500
+    np.testing.assert_array_equal(a.times, b.times)
+    np.testing.assert_array_equal(a.fired, b.fired)
+    np.testing.assert_array_equal(a.final_errors, b.final_errors)
+    np.testing.assert_allclose(b.final_positions - a.final_positions, np.broadcast_to(c * 80.0, (5, 3)), rtol=1e-12)
+    assert np.abs(a.final_errors / f.distances**2).max() < 1e-17  # below where the old carry stalled (5e-15)

@@ -218,8 +218,8 @@ def simulate_double(
         damping_mode: ``"absolute"`` (default; ``nu_i = v_i``) or ``"relative"``
             (``nu_i = sum_j (v_i - v_j)``: velocity consensus).
         min_inter_event_time: as for the single integrator, but the default is
-            ``ZENO_FLOOR_UNITS`` of the double integrator's time scale
-            ``1 / sqrt(time_unit)`` (2e-9 s on the paper's scenario).
+            ``ZENO_FLOOR_UNITS`` of the law's faster time scale, ``1 / sqrt(time_unit)``
+            or ``1 / k_v`` (1e-9 s on the paper's scenario at the default damping 2).
 
     The trigger's rule is applied to ``(delta, G)`` (see the module
     docstring); ``"periodic"`` updates every agent every ``period``. The at-rest
@@ -233,10 +233,15 @@ def simulate_double(
     past any convergence tolerance) it stops there rather than lose accuracy
     as ``|G|^2`` nears float64's underflow.
     """
+    damping, damping_mode = resolve_damping(damping, damping_mode)
+
+    def zeno_floor(f) -> float:  # the faster of the law's two time scales: 1 / sqrt(time_unit) and 1 / k_v
+        k = damping_gain(f.time_unit, damping)
+        return ZENO_FLOOR_UNITS * min(double_time_scale(f.time_unit), 1.0 / k if k > 0 else np.inf)
+
     f, rule, horizon, convergence_tol, min_inter_event_time, divergence_bound, max_events, p = _check_arguments(
         formation, trigger, horizon, p0, convergence_tol, min_inter_event_time, max_events, on_zeno,
-        divergence_bound, trigger_params, lambda f: ZENO_FLOOR_UNITS * double_time_scale(f.time_unit))
-    damping, damping_mode = resolve_damping(damping, damping_mode)
+        divergence_bound, trigger_params, zeno_floor)
     v = np.zeros((f.n, f.dim)) if v0 is None else check_positions(v0, f.n, f.dim, "v0")
     k_v = damping_gain(f.time_unit, damping)
     return DoubleSimulationResult(formation=f, trigger=rule, horizon=horizon, convergence_tol=convergence_tol,
@@ -260,7 +265,13 @@ class _DoubleIntegrator(_Dynamics):
         self.window_units = MAX_WINDOW_UNITS  # read per call (a test shrinks it)
         self.first_window, self.max_window = WINDOW_UNITS * tau, MAX_WINDOW_UNITS * tau
         self.mode, self.k_v = mode, k_v
-        self.p, self.v = p, v
+        # Relative damping sees only velocity differences, so the state is carried in the frame moving at the
+        # initial mean velocity c (p = q + c t, v = w + c): a large common velocity would otherwise swallow the
+        # held inputs in v + u s once the spread nears roundoff of |c| (Galilean invariance, tested).
+        # Absolute damping reads v itself and brings it to zero: no frame (c = 0).
+        self.c = v.mean(axis=0) if mode == "relative" else np.zeros(f.dim)
+        self.time = 0.0
+        self.p, self.v = p, v - self.c
         self.held = -self.law()
 
     def tiny_errors(self, worst: float, t: float) -> str:
@@ -280,7 +291,8 @@ class _DoubleIntegrator(_Dynamics):
 
     def advance(self, e_coef: np.ndarray, s: float):
         self.e = _horner(e_coef, np.full((len(self.e), 1), s))[:, 0]
-        self.p, self.v = integrate(self.p, self.v, self.held, s)
+        self.p, self.v = integrate(self.p, self.v, self.held, s)  # (q and w: the moving frame's)
+        self.time = self.time + s
         return self._worst(), np.all(np.isfinite(self.p)) and np.all(np.isfinite(self.v))
 
     def law(self) -> np.ndarray:
@@ -288,5 +300,8 @@ class _DoubleIntegrator(_Dynamics):
         return law_gradient(g, damping_velocity_edges(self.v, self.graph, self.mode), self.k_v)
 
     def snapshot(self) -> dict:
-        return {"positions": self.p.copy(), "velocities": self.v.copy(), "inputs": self.held.copy(),
+        """The state in the world frame (``p = q + c t``, ``v = w + c``)."""
+        moving = self.c.any()
+        return {"positions": self.p + self.c * self.time if moving else self.p.copy(),
+                "velocities": self.v + self.c if moving else self.v.copy(), "inputs": self.held.copy(),
                 "errors": self.e.copy()}
