@@ -66,6 +66,10 @@ class TrainArgs:
         "help": "team: everyone pays the mean trigger cost; local: each agent pays for its own events"})
     max_cycles: int = field(default=500, metadata={"help": "steps per episode (it ends at convergence)"})
     local_frames: bool = field(default=True, metadata={"help": "each agent observes in its own random frame"})
+    terminate_on_convergence: bool = field(default=True, metadata={
+        "help": "end a training episode at convergence (the shipped recipe); --no-terminate-on-convergence keeps "
+                "it running, so events after convergence cost too (what sensing noise needs: a policy that "
+                "fires rarely once converged; raise --divergence-penalty with it)"})
     env_options: tuple[str, ...] = field(default=(), metadata={
         "help": "KEY=VALUE environment options beyond the paper: dynamics, damping, damping_mode, "
                 "init_velocity_noise, sensing_noise, actuation_delay, event_dropout, input_bound"})
@@ -120,7 +124,7 @@ class TrainArgs:
             raise ValueError(f"seed must be an integer in [0, 2**32), got {self.seed!r}")
         if isinstance(self.verbose, bool) or self.verbose not in (0, 1, 2):
             raise ValueError(f"verbose must be 0, 1 or 2, got {self.verbose!r}")
-        for name in ("progress", "local_frames"):
+        for name in ("progress", "local_frames", "terminate_on_convergence"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name} must be True or False, got {getattr(self, name)!r}")
         for name, ok, want in (("learning_rate", self.learning_rate > 0, "positive"),
@@ -158,7 +162,8 @@ def env_kwargs_of(args: TrainArgs, formation: str) -> dict:
     return dict(formation=formation, observation="invariant", init=args.init, init_noise=args.init_noise, dt=args.dt,
                 trigger_cost=args.trigger_cost, time_cost=args.time_cost, error_weight=0.0,
                 divergence_penalty=args.divergence_penalty, reward_mode=args.reward_mode, max_cycles=args.max_cycles,
-                local_frames=args.local_frames, terminate_on_convergence=True, **parse_env_options(args.env_options))
+                local_frames=args.local_frames, terminate_on_convergence=args.terminate_on_convergence,
+                **parse_env_options(args.env_options))
 
 
 def _episode_callback():

@@ -362,7 +362,7 @@ def test_readme_sb3_snippet_trains_a_policy_that_converges(sb3, tmp_path):
 def test_training_and_evaluation_take_environment_options_beyond_the_paper(sb3, tmp_path, capsys):
     """--env-options reach the training copies (same seed, different weights than without them), are recorded
     in config.json, and evaluate runs every policy under the same options."""
-    from baselines.train import TrainArgs
+    from baselines.train import TrainArgs, env_kwargs_of
 
     out = tmp_path / "double"
     flags = ["train", "--formations", "square", "--timesteps", "3000", "--copies", "2", "--n-steps", "32",
@@ -377,6 +377,8 @@ def test_training_and_evaluation_take_environment_options_beyond_the_paper(sb3, 
                  "--episodes", "2", "--env-option", "dynamics=double", "--json", "-", "--quiet"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["protocol"]["env_options"] == {"dynamics": "double"}
+    assert env_kwargs_of(TrainArgs(terminate_on_convergence=False, divergence_penalty=50.0),
+                         "square")["terminate_on_convergence"] is False
     with pytest.raises(ValueError, match="did you mean 'event_dropout'"):
         TrainArgs(env_options=("event_dropot=0.1",))
     with pytest.raises(ValueError, match="KEY=VALUE"):
