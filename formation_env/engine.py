@@ -100,7 +100,11 @@ class FormationEngine:
         self._offT = np.zeros((n, D, d, B))
         self._seT = np.zeros((n, D, B))
         # What the agents measure: the true offsets and errors, or noisy ones (sensing noise).
-        self._moffT, self._mseT = self._offT, self._seT
+        if config.sensing_noise:
+            self._moffT, self._mseT = np.zeros_like(self._offT), np.zeros_like(self._seT)
+        else:
+            self._moffT, self._mseT = self._offT, self._seT
+        self._voffT = np.zeros((n, D, d, B)) if self.double else None  # relative velocities, kept by _refresh
         self._desired_sqT = self._desired_sq[:, :, None]
         self._maskT = self.graph.mask[:, :, None]
         self.rngs = [np.random.default_rng() for _ in range(B)]
@@ -210,11 +214,7 @@ class FormationEngine:
         else:
             idx = np.atleast_1d(idx)
             offT = neighbour_offsets(self._pT[:, :, idx], self.graph, batch_last=True)
-        # |offset|^2 one component at a time over contiguous rows.
-        sq = offT[:, :, 0] * offT[:, :, 0]
-        for c in range(1, self.dim):
-            sq += offT[:, :, c] * offT[:, :, c]
-        seT = (sq - self._desired_sqT) * self._maskT
+        seT = self._slot_errorsT(offT)
         errT = seT.reshape(-1, seT.shape[-1])[self.graph.edge_slots]
         if idx is None:
             self._offT, self._seT, self._errT[:] = offT, seT, errT
@@ -222,6 +222,17 @@ class FormationEngine:
             self._offT[..., idx] = offT
             self._seT[..., idx] = seT
             self._errT[:, idx] = errT
+        if self.double:  # relative velocities v_j - v_i: the observation's and the relative-damping law's
+            sel = slice(None) if idx is None else idx
+            self._voffT[..., sel] = neighbour_offsets(self._vT[..., sel], self.graph, batch_last=True)
+
+    def _slot_errorsT(self, offT: np.ndarray) -> np.ndarray:
+        """``(n, D, b)`` squared-distance errors ``|o|^2 - d^2`` of slot offsets ``(n, D, d, b)`` (0 on padding),
+        ``|o|^2`` one component at a time over contiguous rows."""
+        sq = offT[:, :, 0] * offT[:, :, 0]
+        for c in range(1, self.dim):
+            sq += offT[:, :, c] * offT[:, :, c]
+        return (sq - self._desired_sqT) * self._maskT
 
     def _measure(self, idx=None) -> None:
         """What the agents sense at the current positions: the true offsets, or with ``sensing_noise`` fresh
@@ -234,12 +245,8 @@ class FormationEngine:
         sel = slice(None) if idx is None else np.atleast_1d(idx)
         rngs = self.rngs if idx is None else [self.rngs[b] for b in sel]
         offT = self._offT[..., sel] + sensing_noise(rngs, self._offT.shape[:3], std, self.graph.mask)
-        sq = np.einsum("nkd...,nkd...->nk...", offT, offT)
-        seT = (sq - self._desired_sqT) * self._maskT
-        if self._moffT is self._offT or self._moffT.shape != self._offT.shape:
-            self._moffT, self._mseT = np.zeros_like(self._offT), np.zeros_like(self._seT)
         self._moffT[..., sel] = offT
-        self._mseT[..., sel] = seT
+        self._mseT[..., sel] = self._slot_errorsT(offT)
 
     def _law_gradientT(self, idx=None) -> np.ndarray:
         """``(n, d, b)`` the law's ``G`` (world frame) from what the agents measure, for all copies or ``idx``:
@@ -248,10 +255,9 @@ class FormationEngine:
         g = gradient_from_errors(self._moffT[..., sel], self._mseT[..., sel], batch_last=True)
         if not self.double:
             return g
-        vT = self._vT[..., sel]
-        voffT = neighbour_offsets(vT, self.graph, batch_last=True) if self.config.damping_mode == "relative" else None
-        return law_gradient(g, damping_velocity(vT, voffT, self._maskT[..., 0], self.config.damping_mode,
-                                                batch_last=True), self.k_v)
+        nu = damping_velocity(self._vT[..., sel], self._voffT[..., sel], self._maskT[..., 0], self.config.damping_mode,
+                              batch_last=True)
+        return law_gradient(g, nu, self.k_v)
 
     def _gradientsT(self) -> np.ndarray:
         """``(n, d, B)`` local gradients at the current positions (world frame)."""
@@ -381,7 +387,7 @@ class FormationEngine:
         held = self._hT[..., sel].transpose(2, 0, 1)
         if self.double:
             vel = self._vT[..., sel].transpose(2, 0, 1)
-            voff = neighbour_offsets(self._vT[..., sel], self.graph, batch_last=True).transpose(3, 0, 1, 2)
+            voff = self._voffT[..., sel].transpose(3, 0, 1, 2)
         if self.config.local_frames:
             frames = self.frames[sel]
             offsets = np.einsum("bnij,bnkj->bnki", frames, offsets)

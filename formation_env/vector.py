@@ -47,7 +47,7 @@ class FormationVecEnv(EngineView):
     | ``converged`` | (B,) | current | converged now |
     | ``done`` | (B,) | ended | the copy's episode ended this step (and it was reset) |
     | ``final_observation`` | (B, n, obs_dim) | ended | its last observation (rows where ``done``; present when any is) |
-    | ``final_state`` | (B, 2 n d + 1) | ended | its last global state (rows where ``done``; present when any is) |
+    | ``final_state`` | (B, state_size) | ended | its last global state (rows where ``done``; present when any is) |
     | ``episode_metrics`` | list of B | ended | DESIGN.md's metrics of each ended episode, else None |
 
     ``autoreset`` chooses when a copy whose episode ended starts its next one
@@ -211,7 +211,7 @@ class FormationVecEnv(EngineView):
 
     # ----------------------------------------------------------------- views
     def state(self) -> np.ndarray:
-        """``(B, 2 n d + 1)`` float64 global states."""
+        """``(B, 2 n d + 1)`` float64 global states (``3 n d + 1`` for the double integrator; see the engine's ``state``)."""
         self._engine.require_reset("state()")
         return self._engine.state()
 
