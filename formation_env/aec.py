@@ -14,7 +14,7 @@ from __future__ import annotations
 from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
-from .parallel import FormationParallelEnv, validate_action_value
+from .parallel import validate_action_value
 
 __all__ = ["FormationAECEnv", "FormationOrderEnforcingWrapper"]
 
@@ -30,17 +30,11 @@ class FormationAECEnv(parallel_to_aec_wrapper):
     env: Python or numpy integers, or booleans); a done agent's must be None.
     """
 
-    def __init__(self, parallel_env: FormationParallelEnv):
-        super().__init__(parallel_env)
-        self._has_reset = False
-
-    def reset(self, seed=None, options=None):
-        super().reset(seed=seed, options=options)
-        self._has_reset = True
+    def _require_reset(self, call: str) -> None:
+        self.env._engine.require_reset(call)  # (the engine's own check: one flag, one message, for every form)
 
     def step(self, action):
-        if not self._has_reset:
-            raise _before_reset("step()")
+        self._require_reset("step()")
         agent = self.agent_selection
         if self.terminations[agent] or self.truncations[agent]:
             if action is not None:
@@ -53,19 +47,12 @@ class FormationAECEnv(parallel_to_aec_wrapper):
         super().step(action)
 
     def observe(self, agent):
-        if not self._has_reset:
-            raise _before_reset("observe()")
+        self._require_reset("observe()")
         return super().observe(agent)
 
     def last(self, observe=True):
-        if not self._has_reset:
-            raise _before_reset("last()")
+        self._require_reset("last()")
         return super().last(observe)
-
-    def state(self):
-        if not self._has_reset:
-            raise _before_reset("state()")
-        return super().state()
 
 
 class FormationOrderEnforcingWrapper(OrderEnforcingWrapper):

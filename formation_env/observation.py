@@ -108,17 +108,20 @@ class ObservationLayout:
         The local gradient ``g_i`` for the single integrator; ``g_i + k_v nu_i``
         for the double integrator (an event sets ``u_i := -G_i``).
         """
+        return self._law_gradient(self.split(np.asarray(obs, dtype=np.float64)))
+
+    def staleness(self, obs: np.ndarray) -> np.ndarray:
+        """``delta_i = -u_i - G_i(t)`` (``= g_i(t_h) - g_i(t)`` for the paper's law), agent's frame: ``(..., d)``."""
         parts = self.split(np.asarray(obs, dtype=np.float64))
+        return -parts["held_input"] - self._law_gradient(parts)
+
+    def _law_gradient(self, parts: dict) -> np.ndarray:
+        """``G`` from split (float64) parts."""
         g = gradient_from_errors(parts["offsets"], parts["errors"], parts["mask"])
         if self.dynamics != "double":
             return g
         nu = damping_velocity(parts["velocity"], parts["velocity_offsets"], parts["mask"], self.damping_mode)
         return law_gradient(g, nu, self.k_v)
-
-    def staleness(self, obs: np.ndarray) -> np.ndarray:
-        """``delta_i = -u_i - G_i(t)`` (``= g_i(t_h) - g_i(t)`` for the paper's law), agent's frame: ``(..., d)``."""
-        held = self.split(np.asarray(obs, dtype=np.float64))["held_input"]
-        return -held - self.gradient(obs)
 
     def invariant(self, obs: np.ndarray) -> np.ndarray:
         """The frame-invariant, scale-free features of raw observations: ``(..., obs_dim) -> (..., 6)``.
@@ -128,7 +131,7 @@ class ObservationLayout:
         observations acts identically from raw ones.
         """
         p = self.split(np.asarray(obs, dtype=np.float64))
-        G = self.gradient(obs) if self.dynamics == "double" else None
+        G = self._law_gradient(p) if self.dynamics == "double" else None
         return invariant_features(p["offsets"], p["errors"], p["mask"], p["desired"], p["held_input"],
                                   p["time_since_event"], law_gradient=G)
 

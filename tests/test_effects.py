@@ -428,3 +428,29 @@ def test_env_options_parse_json_values_and_keep_names_as_strings():
         parse_env_options(["event_dropout=0.1", "event_dropout=0.2"])
     with pytest.raises(ValueError, match="unknown environment option 'dt'"):
         parse_env_options(["dt=0.1"])  # (the paper's own arguments have their own flags)
+
+
+@pytest.mark.parametrize("copy", ["pickle", "deepcopy"])
+@pytest.mark.parametrize("name", ["all", "double-relative"])
+def test_a_copy_mid_episode_with_every_option_continues_like_its_twin_and_resets_like_a_fresh_env(copy, name):
+    """Delay lines, noisy measurement caches, dropout flags and velocities travel with the copy."""
+    import copy as copy_module
+    import pickle
+
+    kw = dict(formation="hexagon", local_frames=True, max_cycles=60, **OPTIONS[name])
+    env = FormationVecEnv(2, **kw)
+    env.reset(seed=5)
+    rng = np.random.default_rng(1)
+    for _ in range(17):
+        env.step((rng.random((2, 6)) < 0.4).astype(np.int64))
+    twin = pickle.loads(pickle.dumps(env)) if copy == "pickle" else copy_module.deepcopy(env)
+    for _ in range(90):  # across the autoreset at step 60
+        a = (rng.random((2, 6)) < 0.4).astype(np.int64)
+        o1, r1, *_ = env.step(a)
+        o2, r2, *_ = twin.step(a)
+        np.testing.assert_array_equal(o1, o2)
+        np.testing.assert_array_equal(r1, r2)
+    fresh = FormationVecEnv(2, **kw)
+    np.testing.assert_array_equal(twin.reset(seed=8)[0], fresh.reset(seed=8)[0])
+    a = np.ones((2, 6), np.int64)
+    np.testing.assert_array_equal(twin.step(a)[0], fresh.step(a)[0])

@@ -137,13 +137,12 @@ def _levenberg_marquardt(p: np.ndarray, graph: Graph, distances: np.ndarray, sol
     Returns the best positions found and the solves used (every damped solve
     counts, accepted or not: each costs ``O((n d)^3)``).
     """
-    d2 = distances**2
     e = distance_errors(p, graph, distances)
     cost = float(e @ e)
     lam = None
     used = 0
     while used < solves:
-        if np.max(np.abs(e) / d2) <= REALIZATION_RTOL:
+        if np.abs(normalized_errors(e, distances)).max() <= REALIZATION_RTOL:
             break
         j = 2.0 * rigidity_matrix(p, graph)
         jtj = j.T @ j
@@ -166,7 +165,7 @@ def _levenberg_marquardt(p: np.ndarray, graph: Graph, distances: np.ndarray, sol
             lam *= 4.0
             if not np.isfinite(lam) or lam > 1e300:
                 return p, used
-        if stalled and np.max(np.abs(e) / d2) > _LM_LOCAL_MINIMUM:
+        if stalled and np.abs(normalized_errors(e, distances)).max() > _LM_LOCAL_MINIMUM:
             return p, used  # creeping into a local minimum of V: give the next start the time
     return p, used
 
