@@ -12,7 +12,10 @@ acts on raw or invariant observations alike, on any formation.
 from __future__ import annotations
 
 import json
+import math
 import os
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -21,32 +24,218 @@ from formation_env.core import INVARIANT_FEATURES
 
 from .policies import Policy
 
-__all__ = ["LearnedPolicy", "SHIPPED_MODEL"]
+__all__ = ["LearnedPolicy", "SHIPPED_MODEL", "read_config", "check_run_config", "RUN_FORMAT", "MAX_PARAMETERS"]
 
 #: The model shipped with the project (``formation-env evaluate --policy learned``).
 SHIPPED_MODEL = Path(__file__).parent / "models" / "ppo_trigger"
 
 
-def _load_layers(path: Path, n_inputs: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    """``[(W, b), ...]`` from ``policy.npz``, checked: chained shapes, ``n_inputs`` in, two logits out."""
+#: The run-folder layout this module reads: config.json's ``format`` (baselines.train.write_run writes it).
+RUN_FORMAT = "formation_env.learned_policy/1"
+#: The only activation and action the numpy actor implements (config.json's ``policy``).
+ACTIVATION, ACTION = "tanh", "argmax of the logits"
+#: Largest config.json read (the shipped one is 2 KB; a run's config holds arguments and versions, never data).
+MAX_CONFIG_BYTES = 1 << 20
+#: Largest actor network loaded, in weights and biases: 228 times the shipped 128x128 network (17,538), room
+#: for a 2000x2000 hidden pair. Loading and acting cost grow with it: evaluate's default run of the learned
+#: policy (100 episodes x 1,200 steps x 5 agents) costs that many multiply-adds per agent-step.
+MAX_PARAMETERS = 4_000_000
+#: Largest number of layers (hidden + output): far beyond any MLP train builds (net_arch; two hidden by default),
+#: and it bounds the numbers of members read from policy.npz and of products per step.
+MAX_LAYERS = 64
+#: Largest policy.npz on disk: every parameter as float64 (np.savez stores members uncompressed) plus its zip and
+#: .npy headers (under 1 KB per member; 1 MB in all covers MAX_LAYERS layers).
+MAX_WEIGHTS_BYTES = 8 * MAX_PARAMETERS + (1 << 20)
+#: .npy format versions read (np.savez writes 1.0, or 2.0 for headers over 64 KB; 3.0 only adds utf-8 field names
+#: of structured dtypes, which weights never have).
+NPY_VERSIONS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
+#: What reading a damaged zip or .npy member can raise (beside ValueError): truncated data, a bad CRC or
+#: deflate stream, an encrypted or unsupported member.
+_READ_ERRORS = (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, RuntimeError, NotImplementedError)
+
+
+def _show(value, limit: int = 80) -> str:
+    """``repr(value)``, cut to ``limit`` characters (a message stays one short line)."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def read_config(path: Path) -> dict:
+    """``path`` (a run folder's config.json) as a dict: a ``ValueError`` naming the file if it is too large,
+    unreadable, not JSON (or nested too deeply to parse) or not a JSON object."""
     try:
-        with np.load(path) as w:
-            files = set(w.files)
-            k = len(files) // 2
-            if k < 1 or files != {f"{p}{i}" for i in range(k) for p in "Wb"}:
-                raise ValueError(f"{path} must hold W0, b0, ..., W{{k}}, b{{k}}, got {sorted(files)}")
-            layers = [(np.asarray(w[f"W{i}"], np.float64), np.asarray(w[f"b{i}"], np.float64)) for i in range(k)]
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"cannot read the actor weights {path}: {exc}") from None
-    width = n_inputs
+        size = path.stat().st_size
+        if size > MAX_CONFIG_BYTES:
+            raise ValueError(f"{path} holds {size} bytes, more than a run's config.json may "
+                             f"(MAX_CONFIG_BYTES = {MAX_CONFIG_BYTES})")
+        text = path.read_bytes().decode("utf-8")
+        config = json.loads(text)
+    except OSError as exc:
+        raise ValueError(f"cannot read {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path} is not UTF-8 text: {exc.reason} at byte {exc.start}") from None
+    except RecursionError:
+        raise ValueError(f"{path} is nested too deeply to be a run's config.json") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path} is not valid JSON: {exc}") from None
+    if not isinstance(config, dict):
+        raise ValueError(f"{path} must hold a JSON object, got {type(config).__name__}")
+    return config
+
+
+def check_run_config(config: dict, path) -> list[int] | None:
+    """Check every field of a run's config.json that LearnedPolicy or evaluate reads (``path`` names the file in
+    the messages); return the ``policy.hidden`` sizes (None when the config does not list them).
+
+    ``features`` (required): distinct names of INVARIANT_FEATURES. When present: ``format`` is RUN_FORMAT;
+    ``observation`` is "invariant"; ``policy`` an object whose ``hidden`` lists positive layer sizes,
+    ``activation`` is "tanh" and ``action`` the argmax of the logits; ``normalization`` is null (the actor reads
+    the features as they are); ``env_kwargs`` a non-empty list of objects of EnvConfig's arguments (JSON scalars);
+    ``training_seeds`` ``{"first": int, "last": int}`` with 0 <= first <= last; ``checkpoint`` a folder inside the
+    run (relative, no ``..``).
+    """
+    from dataclasses import fields
+
+    from formation_env.core.features import feature_columns
+    from formation_env.engine import EnvConfig
+
+    def bad(field: str, expected: str, value) -> ValueError:
+        return ValueError(f"{path}: field {field!r} must be {expected}, got {_show(value)}")
+
+    names = config.get("features")
+    try:
+        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+            raise ValueError
+        feature_columns(names)  # (distinct, known, at least one)
+    except ValueError:
+        raise bad("features", f"a list of distinct names from {list(INVARIANT_FEATURES)}", names) from None
+    if "format" in config and config["format"] != RUN_FORMAT:
+        raise bad("format", f"{RUN_FORMAT!r} (the run layout this version reads)", config["format"])
+    if "observation" in config and config["observation"] != "invariant":
+        raise bad("observation", "'invariant' (the actor reads invariant features)", config["observation"])
+    hidden = None
+    if "policy" in config:
+        policy = config["policy"]
+        if not isinstance(policy, dict):
+            raise bad("policy", 'an object {"hidden": [sizes], "activation": "tanh", ...}', policy)
+        if "hidden" in policy:
+            hidden = policy["hidden"]
+            if (not isinstance(hidden, list) or len(hidden) >= MAX_LAYERS
+                    or not all(_is_int(h) and 0 < h <= MAX_PARAMETERS for h in hidden)):
+                raise bad("policy.hidden", f"a list of fewer than {MAX_LAYERS} positive layer sizes", hidden)
+        for key, want in (("activation", ACTIVATION), ("action", ACTION)):
+            if key in policy and policy[key] != want:
+                raise bad(f"policy.{key}", f"{want!r} (the only one the numpy actor implements)", policy[key])
+    if config.get("normalization", None) is not None:
+        raise bad("normalization", "null (the actor reads the features unnormalised)", config["normalization"])
+    if "env_kwargs" in config:
+        kwargs, known = config["env_kwargs"], {f.name for f in fields(EnvConfig)}
+        if not isinstance(kwargs, list) or not kwargs or not all(isinstance(k, dict) for k in kwargs):
+            raise bad("env_kwargs", "a non-empty list of objects (one per training formation)", kwargs)
+        for i, k in enumerate(kwargs):
+            unknown = sorted(set(k) - known)
+            if unknown:
+                raise bad(f"env_kwargs[{i}]", "environment arguments (EnvConfig's fields)", unknown)
+            odd = [name for name, v in k.items() if v is not None and not isinstance(v, (str, int, float, bool))]
+            if odd:
+                raise bad(f"env_kwargs[{i}].{odd[0]}", "a string, number, boolean or null", k[odd[0]])
+    if "training_seeds" in config:
+        seeds = config["training_seeds"]
+        if not (isinstance(seeds, dict) and _is_int(seeds.get("first")) and _is_int(seeds.get("last"))
+                and 0 <= seeds["first"] <= seeds["last"]):
+            raise bad("training_seeds", 'an object {"first": int, "last": int} with 0 <= first <= last', seeds)
+    if "checkpoint" in config:
+        _check_checkpoint(config["checkpoint"], path)
+    return hidden
+
+
+def _check_checkpoint(value, path) -> str:
+    """config.json's ``checkpoint``: the name of a folder inside the run (relative, no ``..``)."""
+    if not isinstance(value, str) or not value or os.path.isabs(value) or ".." in Path(value).parts:
+        raise ValueError(f"{path}: field 'checkpoint' must be the name of a folder inside the run (relative, no "
+                         f"'..'), got {_show(value)}")
+    return value
+
+
+def _npy_header(zf: zipfile.ZipFile, info: zipfile.ZipInfo, path: Path) -> tuple[tuple, np.dtype, int]:
+    """``(shape, dtype, data bytes)`` of one ``.npy`` member, from its header alone (nothing else decompressed)."""
+    name = info.filename
+    if info.flag_bits & 0x1:
+        raise ValueError(f"{path}: member {name} is encrypted")
+    with zf.open(info) as fp:
+        version = np.lib.format.read_magic(fp)
+        if version not in NPY_VERSIONS:
+            raise ValueError(f"{path}: member {name} has .npy format {version}; expected one of {sorted(NPY_VERSIONS)}")
+        shape, _, dtype = NPY_VERSIONS[version](fp)
+        header_bytes = fp.tell()
+    if dtype.kind != "f" or dtype.itemsize > 8:
+        raise ValueError(f"{path}: member {name} holds {dtype}; expected a float array (float16/32/64)")
+    data_bytes = math.prod(shape) * dtype.itemsize
+    if info.file_size != header_bytes + data_bytes:
+        raise ValueError(f"{path}: member {name} holds {info.file_size} bytes, but its header ({shape}, {dtype}) "
+                         f"says {header_bytes + data_bytes}")
+    return shape, dtype, data_bytes
+
+
+def _load_layers(path: Path, n_inputs: int, hidden: list[int] | None = None,
+                 source: str = "policy.hidden") -> list[tuple[np.ndarray, np.ndarray]]:
+    """``[(W, b), ...]`` from ``policy.npz``, checked before any array is decompressed: the members are
+    ``W0, b0, ..., Wk, bk``, each ``.npy`` header's shape chains from ``n_inputs`` through ``hidden`` (if given,
+    else whatever widths the headers say) to two logits, within MAX_PARAMETERS, each member's size is what its
+    header says; then the arrays are read (no pickle) and must be finite."""
+    try:
+        size = path.stat().st_size
+        if size > MAX_WEIGHTS_BYTES:
+            raise ValueError(f"{path} holds {size} bytes, more than a network of MAX_PARAMETERS = {MAX_PARAMETERS} "
+                             f"parameters needs ({MAX_WEIGHTS_BYTES})")
+        if not zipfile.is_zipfile(path):
+            raise ValueError(f"{path} is not an .npz archive (a zip of .npy arrays, as numpy.savez writes)")
+        with zipfile.ZipFile(path) as zf:
+            infos = zf.infolist()
+            names = [i.filename for i in infos]
+            k = len(names) // 2
+            if (len(set(names)) != len(names) or not 1 <= k <= MAX_LAYERS
+                    or set(names) != {f"{p}{i}.npy" for i in range(k) for p in "Wb"}):
+                raise ValueError(f"{path} must hold W0, b0, ..., Wk, bk (at most {MAX_LAYERS} layers), got "
+                                 f"{_show(sorted(names))}")
+            if hidden is not None and k != len(hidden) + 1:
+                raise ValueError(f"{path} holds {k} layers, but {source} {hidden} says {len(hidden) + 1}")
+            by_name = {i.filename: i for i in infos}
+            width, parameters = n_inputs, 0
+            outs = [*hidden, 2] if hidden is not None else [None] * (k - 1) + [2]  # (two logits: hold, trigger)
+            for i, out in enumerate(outs):
+                (w_shape, _, _), (b_shape, _, _) = (_npy_header(zf, by_name[f"{p}{i}.npy"], path) for p in "Wb")
+                expected = f"({out if out is not None else 'k'}, {width})"
+                if len(w_shape) != 2 or w_shape[1] != width or (out is not None and w_shape[0] != out):
+                    where = f" ({source} {hidden})" if hidden is not None else ""
+                    raise ValueError(f"{path}: W{i} has shape {w_shape}; expected {expected}{where}")
+                if b_shape != (w_shape[0],):
+                    raise ValueError(f"{path}: b{i} has shape {b_shape}; expected ({w_shape[0]},)")
+                parameters += math.prod(w_shape) + w_shape[0]
+                if parameters > MAX_PARAMETERS:
+                    raise ValueError(f"{path} holds a network of more than {parameters} parameters (layers 0..{i}); "
+                                     f"at most MAX_PARAMETERS = {MAX_PARAMETERS} are loaded")
+                width = w_shape[0]
+            layers = []
+            for i in range(k):  # (every header checked: now the arrays, each its header's size)
+                pair = []
+                for p in "Wb":
+                    with zf.open(by_name[f"{p}{i}.npy"]) as fp:
+                        pair.append(np.asarray(np.lib.format.read_array(fp, allow_pickle=False), np.float64))
+                layers.append(tuple(pair))
+    except ValueError as exc:
+        text = str(exc)
+        raise ValueError(text if text.startswith(str(path)) else f"cannot read the actor weights {path}: {text}") \
+            from None
+    except _READ_ERRORS as exc:
+        raise ValueError(f"cannot read the actor weights {path}: {type(exc).__name__}: {exc}") from None
     for i, (W, b) in enumerate(layers):
-        if W.ndim != 2 or W.shape[1] != width or b.shape != (W.shape[0],):
-            raise ValueError(f"{path}: layer {i} has W {W.shape} and b {b.shape}; expected W (k, {width}), b (k,)")
         if not (np.all(np.isfinite(W)) and np.all(np.isfinite(b))):
             raise ValueError(f"{path}: layer {i} holds non-finite weights")
-        width = W.shape[0]
-    if width != 2:
-        raise ValueError(f"{path}: the last layer has {width} outputs, expected 2 (hold, trigger)")
     return layers
 
 
@@ -54,12 +243,11 @@ def _run_folder(path: Path) -> Path:
     """``path``, or the run folder holding it when ``path`` is that run's RLlib checkpoint folder."""
     parent = path.parent
     if path.is_dir() and not (path / "config.json").is_file() and (parent / "config.json").is_file():
-        try:
-            checkpoint = json.loads((parent / "config.json").read_text()).get("checkpoint")
-        except (ValueError, AttributeError):
-            return path  # (the run folder's own checks report a bad config.json)
-        if checkpoint and (parent / checkpoint).resolve() == path.resolve():
-            return parent
+        config = read_config(parent / "config.json")
+        if "checkpoint" in config:
+            checkpoint = _check_checkpoint(config["checkpoint"], parent / "config.json")
+            if (parent / checkpoint).resolve() == path.resolve():
+                return parent
     return path
 
 
@@ -75,20 +263,12 @@ class LearnedPolicy(Policy):
             if not f.is_file():
                 raise ValueError(f"{self.path} is not a run folder: {f.name} is missing (formation-env train writes "
                                  "one)")
-        try:
-            self.config = json.loads(cfg_file.read_text())
-        except ValueError as exc:
-            raise ValueError(f"{cfg_file} is not valid JSON: {exc}") from None
-        if not isinstance(self.config, dict):
-            raise ValueError(f"{cfg_file} must hold a JSON object, got {type(self.config).__name__}")
-        names = list(self.config.get("features", ()))
-        unknown = [f for f in names if f not in INVARIANT_FEATURES]
-        if not names or unknown:
-            raise ValueError(f"{self.path} was trained on features {names}; this version computes "
-                             f"{list(INVARIANT_FEATURES)}")
+        self.config = read_config(cfg_file)
+        hidden = check_run_config(self.config, cfg_file)
+        names = self.config["features"]
         #: Columns of the invariant observation the network reads (all six, or the subset it was trained on).
         self.columns = [INVARIANT_FEATURES.index(f) for f in names]
-        self.layers = _load_layers(weights_file, len(names))
+        self.layers = _load_layers(weights_file, len(names), hidden, f"policy.hidden of {cfg_file}")
         self.name = name or "learned"
 
     def bind(self, env) -> "LearnedPolicy":

@@ -1,0 +1,327 @@
+"""Hardening, second round: the robustness study's arguments, run folders, and size caps (issue 16 items 5, 11,
+13, 15, 19). Each test is a hostile input that was mishandled before; docs/hardening.md lists them."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tracemalloc
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import baselines.robustness as robustness
+from baselines.learned import SHIPPED_MODEL, LearnedPolicy
+from baselines.robustness import RobustnessArgs
+from formation_cli import main
+from formation_env.core import INVARIANT_FEATURES
+
+#: A tiny robustness budget: a few starts, a horizon long enough for a noise floor (recorded from step 10 on).
+TINY = ["--episodes", "2", "--max-cycles", "20", "--policy", "paper", "--quiet"]
+
+
+def _one_line_error(capsys, command: str) -> str:
+    err = capsys.readouterr().err
+    assert err.startswith(f"formation-env {command}: error: ") and err.count("\n") == 1, err
+    return err
+
+
+@pytest.fixture
+def no_runs(monkeypatch):
+    """Fail the test if any episode is run (every check must come before the first run)."""
+    def refuse(*args, **kwargs):
+        raise AssertionError("an episode ran before the arguments were refused")
+
+    monkeypatch.setattr(robustness, "run_batch", refuse)
+
+
+# ------------------------------------------------------------------ robustness: levels and effects (item 5)
+def test_robustness_refuses_an_effect_given_twice_in_levels(tmp_path, capsys, no_runs):
+    out = tmp_path / "out" / "r.md"
+    assert main(["robustness", *TINY, "--effect", "noise", "--levels", "noise=0,0.01", "--levels", "noise=0,0.1",
+                 "--markdown", str(out)]) == 2
+    err = _one_line_error(capsys, "robustness")
+    assert "--levels" in err and "'noise' twice" in err
+    assert not out.parent.exists()
+
+
+def test_robustness_refuses_levels_of_an_effect_it_does_not_sweep(tmp_path, capsys, no_runs):
+    assert main(["robustness", *TINY, "--effect", "noise", "--levels", "delay=0,1", "--json", "-"]) == 2
+    err = _one_line_error(capsys, "robustness")
+    assert "--levels delay" in err and "--effect delay" in err
+    with pytest.raises(ValueError, match=r"delay_levels .*'delay' is not among effects"):
+        RobustnessArgs(effects=("noise",), delay_levels=(0, 1)).validate()
+    RobustnessArgs(effects=("noise", "delay"), delay_levels=(0, 1)).validate()  # (swept: accepted)
+
+
+# ------------------------------------------------------------------ robustness: every combination before any run (19)
+@pytest.mark.parametrize("extra, excerpt", [
+    (["--effect", "noise", "--tol-factor", "1e300"], "tol_factor"),
+    (["--effect", "noise", "--levels", "noise=0,1e300"], "sensing_noise"),
+    (["--effect", "delay", "--levels", "delay=0,1000000000"], "actuation_delay"),
+    (["--effect", "dropout", "--init-noise", "1e300"], "init_noise"),
+    (["--effect", "dropout", "--dt", "1e300"], "MAX_STEP_REWARD"),
+    (["--effect", "dropout", "--dt", "1e-9"], "max_cycles"),
+    (["--effect", "noise", "--levels", "noise=0,0.01", "--max-cycles", "1"], "noise floor"),
+])
+def test_robustness_checks_every_setting_before_any_run(extra, excerpt, tmp_path, capsys, no_runs):
+    out = tmp_path / "out" / "r.json"
+    argv = ["robustness", *TINY, *extra, "--json", str(out)]
+    assert main(argv) == 2
+    assert excerpt in _one_line_error(capsys, "robustness")
+    assert not out.parent.exists()
+
+
+def test_robustness_checks_the_tolerances_before_any_policy_runs(monkeypatch, capsys):
+    """A tolerance that only the measured floor shows too large (tol_factor x floor above the divergence bound) is
+    refused once the floors are measured, before any policy's run."""
+    ran = []
+    real = robustness.run_batch
+
+    def counting(policy, seeds, **kwargs):
+        ran.append(policy.name)
+        return real(policy, seeds, **kwargs)
+
+    monkeypatch.setattr(robustness, "run_batch", counting)
+    assert main(["robustness", *TINY, "--effect", "noise", "--levels", "noise=0,0.03", "--tol-factor", "5000",
+                 "--json", "-"]) == 2
+    err = _one_line_error(capsys, "robustness")
+    assert "tol_factor" in err and "noise 0.03" in err and "divergence_bound" in err
+    assert ran == ["always"]  # the floor's run only
+
+
+# ------------------------------------------------------------------ run folders (items 11, 15, 13)
+def _run(tmp_path: Path, name: str = "run") -> Path:
+    """A copy of the shipped model's run folder (config.json and policy.npz)."""
+    run = tmp_path / name
+    run.mkdir()
+    for f in ("config.json", "policy.npz"):
+        shutil.copy(SHIPPED_MODEL / f, run / f)
+    return run
+
+
+def _edit_config(run: Path, edit) -> Path:
+    cfg = json.loads((run / "config.json").read_text())
+    edit(cfg)
+    (run / "config.json").write_text(json.dumps(cfg))
+    return run
+
+
+def _set(path: str, value):
+    """An edit of config.json that sets ``a.b`` to ``value`` (``value`` ``...``: delete it)."""
+    def edit(cfg):
+        *outer, last = path.split(".")
+        d = cfg
+        for k in outer:
+            d = d[k]
+        if value is ...:
+            del d[last]
+        else:
+            d[last] = value
+    return edit
+
+
+@pytest.mark.parametrize("edit, field", [
+    (_set("training_seeds.first", ...), "training_seeds"),
+    (_set("training_seeds", "abc"), "training_seeds"),
+    (_set("training_seeds", {"first": 5, "last": 2}), "training_seeds"),
+    (_set("training_seeds", {"first": 0.5, "last": 2}), "training_seeds"),
+    (_set("features", 5), "features"),
+    (_set("features", "descent_cosine"), "features"),
+    (_set("features", ["descent_cosine"] * 6), "features"),
+    (_set("features", ["descent_cosine", 3]), "features"),
+    (_set("features", []), "features"),
+    (_set("format", "formation_env.learned_policy/2"), "format"),
+    (_set("policy", [128, 128]), "policy"),
+    (_set("policy.hidden", ["a", 128]), "policy.hidden"),
+    (_set("policy.hidden", [128]), "policy.hidden"),
+    (_set("policy.activation", "relu"), "policy.activation"),
+    (_set("normalization", {"mean": [0.0] * 6}), "normalization"),
+    (_set("env_kwargs", 5), "env_kwargs"),
+    (_set("env_kwargs", [{"formation": "double_tetrahedron", "no_such_option": 1}]), "env_kwargs"),
+    (_set("observation", "raw"), "observation"),
+    (_set("checkpoint", 7), "checkpoint"),
+])
+def test_a_malformed_config_field_is_named_with_its_file(edit, field, tmp_path):
+    run = _edit_config(_run(tmp_path), edit)
+    with pytest.raises(ValueError) as info:
+        LearnedPolicy(run)
+    text = str(info.value)
+    assert str(run / "config.json") in text and field in text and "\n" not in text
+
+
+def test_a_broken_run_folder_is_one_line_in_evaluate(tmp_path, capsys):
+    run = _edit_config(_run(tmp_path), _set("training_seeds", {"last": 15}))
+    assert main(["evaluate", "--policy", f"learned:{run}", "--episodes", "1", "--max-cycles", "5", "--quiet"]) == 2
+    assert "training_seeds" in _one_line_error(capsys, "evaluate")
+
+
+@pytest.mark.parametrize("text", ["[" * 100_000 + "]" * 100_000,
+                                  '{"features": ' + "[" * 100_000 + "]" * 100_000 + "}"])
+def test_a_deeply_nested_config_is_refused(text, tmp_path):
+    run = _run(tmp_path)
+    (run / "config.json").write_text(text)
+    with pytest.raises(ValueError, match="config.json"):
+        LearnedPolicy(run)
+    (run / "checkpoint").mkdir()  # (the checkpoint lookup reads the parent's config.json too)
+    with pytest.raises(ValueError, match="config.json"):
+        LearnedPolicy(run / "checkpoint")
+
+
+def test_an_oversized_config_is_refused_unread(tmp_path):
+    run = _run(tmp_path)
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["notes"] = "x" * 2_000_000
+    (run / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match=r"config.json .*bytes"):
+        LearnedPolicy(run)
+
+
+def _truncated(data: bytes) -> bytes:
+    return data[: len(data) // 2]
+
+
+def _corrupt_member(data: bytes) -> bytes:
+    """The zip with a byte of W1's array data flipped (its CRC no longer matches)."""
+    out = bytearray(data)
+    at = data.index(b"W1.npy") + 200  # (past W1's local header and .npy header, inside its data)
+    out[at] ^= 0xFF
+    return bytes(out)
+
+
+@pytest.mark.parametrize("damage", ["empty", "truncated", "npy", "corrupt", "text"])
+def test_a_broken_policy_npz_is_refused(damage, tmp_path):
+    run = _run(tmp_path)
+    path = run / "policy.npz"
+    data = path.read_bytes()
+    if damage == "empty":
+        path.write_bytes(b"")
+    elif damage == "truncated":
+        path.write_bytes(_truncated(data))
+    elif damage == "npy":
+        np.save(path.with_suffix(".npy"), np.zeros((128, 6)))
+        path.with_suffix(".npy").rename(path)
+    elif damage == "corrupt":
+        path.write_bytes(_corrupt_member(data))
+    else:
+        path.write_text("not weights")
+    with pytest.raises(ValueError) as info:
+        LearnedPolicy(run)
+    assert str(path) in str(info.value) and "\n" not in str(info.value)
+
+
+def _write_member(zf: zipfile.ZipFile, name: str, shape, dtype: str = "<f8", extra_bytes: int = 0,
+                  values: np.ndarray | None = None) -> None:
+    """One ``.npy`` member written in 1 MB chunks (zeros unless ``values``), then ``extra_bytes`` of zeros."""
+    with zf.open(name, "w", force_zip64=True) as fp:
+        np.lib.format.write_array_header_1_0(fp, {"descr": dtype, "fortran_order": False, "shape": tuple(shape)})
+        if values is not None:
+            fp.write(np.ascontiguousarray(values, dtype=dtype).tobytes())
+            left = extra_bytes
+        else:
+            left = int(np.prod(shape)) * np.dtype(dtype).itemsize + extra_bytes
+        chunk = bytes(1 << 20)
+        while left:
+            n = min(left, len(chunk))
+            fp.write(chunk[:n])
+            left -= n
+
+
+def _write_net(path: Path, widths, **member_kwargs) -> None:
+    """A deflated policy.npz of zero weights with layer widths ``widths`` (inputs first, 2 outputs last)."""
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for i, (n_in, n_out) in enumerate(zip(widths, widths[1:])):
+            _write_member(zf, f"W{i}.npy", (n_out, n_in), **member_kwargs)
+            _write_member(zf, f"b{i}.npy", (n_out,))
+
+
+def _peak_bytes(fn) -> int:
+    tracemalloc.start()
+    try:
+        with pytest.raises(ValueError) as info:
+            fn()
+        return tracemalloc.get_traced_memory()[1], str(info.value)
+    finally:
+        tracemalloc.stop()
+
+
+def test_a_weights_bomb_is_refused_before_decompressing(tmp_path):
+    """A network far larger than any trained one, deflated to a small file (zeros), with a config.json that names
+    only its features: refused from the members' headers, without decompressing the arrays."""
+    run = tmp_path / "bomb"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"features": list(INVARIANT_FEATURES)}))
+    _write_net(run / "policy.npz", [6, 2100, 2100, 2])  # 4.4 M parameters, 35 MB as float64
+    assert (run / "policy.npz").stat().st_size < 200_000
+    peak, text = _peak_bytes(lambda: LearnedPolicy(run))
+    assert "parameters" in text and str(run / "policy.npz") in text
+    assert peak < 5_000_000
+
+
+def test_weights_that_disagree_with_the_config_are_refused_before_decompressing(tmp_path):
+    run = _run(tmp_path)
+    _write_net(run / "policy.npz", [6, 128, 2000, 2])  # config.json says hidden [128, 128]
+    peak, text = _peak_bytes(lambda: LearnedPolicy(run))
+    assert "W1" in text and "(2000, 128)" in text and "policy.hidden" in text
+    assert peak < 5_000_000
+
+
+def test_a_member_longer_than_its_header_says_is_refused(tmp_path):
+    """W0's header says (128, 6) float64 and 30 MB of zeros follow (np.load would stop reading at the header's
+    size and accept the file)."""
+    run = _run(tmp_path)
+    with np.load(SHIPPED_MODEL / "policy.npz") as w:
+        layers = {k: w[k] for k in w.files}
+    with zipfile.ZipFile(run / "policy.npz", "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name, value in layers.items():
+            _write_member(zf, f"{name}.npy", value.shape, values=value,
+                          extra_bytes=30_000_000 if name == "W0" else 0)
+    peak, text = _peak_bytes(lambda: LearnedPolicy(run))
+    assert "W0" in text and "bytes" in text
+    assert peak < 5_000_000
+
+
+@pytest.mark.parametrize("dtype", ["<i8", "|O", "<c16"])
+def test_weights_that_are_not_real_floats_are_refused(dtype, tmp_path):
+    run = _run(tmp_path)
+    with zipfile.ZipFile(run / "policy.npz", "w") as zf:
+        for i, (n_in, n_out) in enumerate([(6, 128), (128, 128), (128, 2)]):
+            for name, shape in ((f"W{i}", (n_out, n_in)), (f"b{i}", (n_out,))):
+                _write_member(zf, f"{name}.npy", shape, dtype=dtype if name == "W1" else "<f8")
+    with pytest.raises(ValueError, match=r"W1.*float"):
+        LearnedPolicy(run)
+
+
+def test_the_shipped_model_still_loads_and_acts_as_before():
+    """The shipped run folder passes every check; its layers are the file's arrays, in float64."""
+    policy = LearnedPolicy()
+    with np.load(SHIPPED_MODEL / "policy.npz", allow_pickle=False) as w:
+        assert len(policy.layers) == len(w.files) // 2
+        for i, (W, b) in enumerate(policy.layers):
+            assert W.dtype == b.dtype == np.float64
+            assert np.array_equal(W, w[f"W{i}"]) and np.array_equal(b, w[f"b{i}"])
+    assert [W.shape[0] for W, _ in policy.layers[:-1]] == policy.config["policy"]["hidden"]
+
+
+# ------------------------------------------------------------------ soak: a cap on copies tied to memory (item 13)
+def test_soak_refuses_more_copies_than_memory_holds(capsys):
+    from formation_env.soak import soak
+
+    assert main(["soak", "--seconds", "1", "--num-envs", "1000000000"]) == 2
+    err = _one_line_error(capsys, "soak")
+    assert "--num-envs 1000000000" in err and "available" in err and "bytes per copy" in err
+    with pytest.raises(ValueError, match="num_envs"):
+        soak(1.0, num_envs=10**9)
+
+
+def test_the_soak_cap_follows_the_available_memory(monkeypatch):
+    from formation_env import soak as soak_module
+
+    per_copy = soak_module.bytes_per_copy(formation="triangle", init="perturbed", local_frames=True)
+    assert per_copy > 0
+    monkeypatch.setattr(soak_module, "available_memory", lambda: (100 * per_copy, "test"))
+    soak_module.check_num_envs(10, formation="triangle")  # (well within: accepted)
+    with pytest.raises(ValueError, match=r"num_envs=1000 .* bytes per copy"):
+        soak_module.check_num_envs(1000, formation="triangle")
