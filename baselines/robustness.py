@@ -40,6 +40,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, replace
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -136,6 +137,9 @@ class RobustnessArgs:
             raise ValueError(f"effects must be distinct names among {', '.join(EFFECTS)}, got {self.effects!r}")
         for effect in EFFECTS:
             setattr(self, f"{effect}_levels", check_levels(effect, self.levels(effect)))
+            if effect not in self.effects and self.levels(effect) != DEFAULT_LEVELS[effect]:
+                raise ValueError(f"{effect}_levels is set to {self.levels(effect)}, but {effect!r} is not among effects "
+                                 f"{self.effects}: add it to effects or leave its levels at the default")
         for name in ("episodes", "seed"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < (1 if name == "episodes" else 0):
@@ -290,7 +294,8 @@ def noise_floor(seeds, start_step: int, **env_kwargs) -> dict:
     """
     _, v = run_recorded(policy_from_spec(FLOOR_POLICY), seeds, start_step, **env_kwargs)
     if v.size == 0:
-        raise ValueError(f"no step from {start_step} on to measure the noise floor: the horizon is too short")
+        raise ValueError(f"no running episode from step {start_step} on to measure the noise floor: the horizon is "
+                         "too short, or every episode of the continuous-update law diverged before it")
     return _quantiles(v)
 
 
@@ -334,6 +339,45 @@ def _summary(episodes: list[dict], dt: float, errors: np.ndarray) -> dict:
     return out
 
 
+def _plan(args: RobustnessArgs) -> SimpleNamespace:
+    """Everything :func:`sweep` needs before its first run, with every argument combination checked: the fields,
+    the policies (and their training seeds), the environment of every (effect, level) setting (EnvConfig's own
+    checks), the horizon's room for a noise floor and a ``tol_factor`` that can fit under the divergence bound.
+    Only the tolerances under noise wait for the floors (sweep checks them before any policy runs)."""
+    from formation_env.engine import EnvConfig
+
+    args = replace(args)
+    args.validate()
+    f = resolve_formation(args.formation)
+    base = _base_kwargs(args, f)
+    seeds = list(range(args.seed, args.seed + args.episodes))
+    specs = list(dict.fromkeys(args.policies))
+    policies = {spec: policy_from_spec(spec) for spec in specs}
+    for p in policies.values():
+        check_disjoint_seeds(p, seeds)
+    u_ref, u_ref_from = reference_input(args, f) if "saturation" in args.effects else (None, None)
+    settings = [(e, lv) for e in args.effects for lv in args.levels(e)]
+    distinct = {_key(effect_kwargs(e, lv, f, u_ref)) for e, lv in settings}
+    configs = [EnvConfig.from_kwargs(**base, convergence_tol=args.convergence_tol, **dict(kw)) for kw in distinct]
+    bound = configs[0].divergence_bound  # (the same in every setting: no effect sets it)
+    noisy = sorted({lv for e, lv in settings if e == "noise" and lv > 0})
+    start_step = int(math.ceil(FLOOR_START_FRACTION * base["max_cycles"]))
+    if noisy:
+        if start_step > base["max_cycles"] - 1:  # (the last step is not recorded: its copies are already reset)
+            raise ValueError(f"max_cycles = {base['max_cycles']} leaves no step to measure the noise floor on (from "
+                             f"step {start_step}, FLOOR_START_FRACTION = {FLOOR_START_FRACTION:g} of the horizon, to "
+                             "the step before the last): give a longer horizon")
+        if args.tol_factor * args.convergence_tol >= bound:
+            raise ValueError(
+                f"tol_factor = {args.tol_factor:g} is too large: the tolerance under noise, tol_factor x floor, must "
+                f"stay below divergence_bound = {bound:g}, and from tol_factor = divergence_bound / convergence_tol "
+                f"= {bound / args.convergence_tol:g} on it can only for floors below convergence_tol = "
+                f"{args.convergence_tol:g}, where noise changes nothing (the default is {TOL_FACTOR:g})")
+    return SimpleNamespace(args=args, formation=f, base=base, seeds=seeds, specs=specs, policies=policies, u_ref=u_ref,
+                           u_ref_from=u_ref_from, settings=settings, distinct=distinct, noisy=noisy,
+                           start_step=start_step, divergence_bound=bound)
+
+
 def sweep(args: RobustnessArgs, progress=None) -> dict:
     """Every policy at every level of every effect; ``{"protocol", "tolerances", "results"}``.
 
@@ -342,21 +386,11 @@ def sweep(args: RobustnessArgs, progress=None) -> dict:
     ``events_per_second_after_convergence`` and ``fire_fraction_after_convergence``). The off level's runs
     are made once and listed under every effect. ``progress(text)`` is called before each run.
     """
-    args = replace(args)
-    args.validate()
-    f = resolve_formation(args.formation)
-    base = _base_kwargs(args, f)
-    seeds = list(range(args.seed, args.seed + args.episodes))
-    specs = list(dict.fromkeys(args.policies))
-    policies = {spec: policy_from_spec(spec) for spec in specs}  # (every spec checked before any run)
-    for p in policies.values():
-        check_disjoint_seeds(p, seeds)
-    u_ref, u_ref_from = reference_input(args, f) if "saturation" in args.effects else (None, None)
+    plan = _plan(args)
+    args, f, base, seeds, specs, u_ref = plan.args, plan.formation, plan.base, plan.seeds, plan.specs, plan.u_ref
+    noisy, start_step = plan.noisy, plan.start_step
     start_u = _start_input_median(seeds, base) if u_ref is not None else None
-    settings = [(e, lv) for e in args.effects for lv in args.levels(e)]
-    distinct = {_key(effect_kwargs(e, lv, f, u_ref)) for e, lv in settings}
-    noisy = sorted({lv for e, lv in settings if e == "noise" and lv > 0})
-    total = len(noisy) + len(distinct) * len(specs)
+    total = len(noisy) + len(plan.distinct) * len(specs)
     done, started = 0, time.perf_counter()
 
     def say(text):
@@ -365,23 +399,27 @@ def sweep(args: RobustnessArgs, progress=None) -> dict:
         if progress is not None:
             progress(f"[{done}/{total}, {time.perf_counter() - started:.0f} s] {text}")
 
-    start_step = int(math.ceil(FLOOR_START_FRACTION * base["max_cycles"]))
     tolerances = {}
     for lv in noisy:
         say(f"noise floor at noise {lv:g} ({FLOOR_POLICY})")
         fl = noise_floor(seeds, start_step, **base, **effect_kwargs("noise", lv, f, u_ref))
         tolerances[lv] = {"floor": fl["median"], "floor_p99": fl["p99"], "floor_samples": fl["samples"],
                           "convergence_tol": tolerance(fl["median"], args)}
+    for lv, t in tolerances.items():  # (every tolerance checked before any policy runs)
+        if not t["convergence_tol"] < plan.divergence_bound:
+            raise ValueError(f"tol_factor = {args.tol_factor:g} times the noise floor at noise {lv:g} ({t['floor']:.3g}) "
+                             f"gives a tolerance of {t['convergence_tol']:.3g}, not below divergence_bound = "
+                             f"{plan.divergence_bound:g}: lower tol_factor or the noise level")
     cache: dict = {}
     results = []
-    for effect, lv in settings:
+    for effect, lv in plan.settings:
         kw = effect_kwargs(effect, lv, f, u_ref)
         tol = tolerances[lv]["convergence_tol"] if effect == "noise" and lv > 0 else tolerance(None, args)
         for spec in specs:
             key = (spec, _key(kw))
             if key not in cache:
                 say(f"{effect} {lv:g} ({_setting(kw)}): {spec}")
-                eps, errors = run_recorded(policies[spec], seeds, start_step, **{**base, "convergence_tol": tol, **kw})
+                eps, errors = run_recorded(plan.policies[spec], seeds, start_step, **{**base, "convergence_tol": tol, **kw})
                 cache[key] = _summary(eps, args.dt, errors)
             results.append({"effect": effect, "level": lv, "env": kw, "convergence_tol": tol, "policy": spec,
                             **cache[key]})
@@ -390,7 +428,7 @@ def sweep(args: RobustnessArgs, progress=None) -> dict:
                 "init": args.init, "init_noise": args.init_noise, "episodes": args.episodes,
                 "seeds": [seeds[0], seeds[-1]], "local_frames": True, "policies": specs,
                 "effects": list(args.effects), "levels": {e: list(args.levels(e)) for e in args.effects},
-                "saturation_reference_input": u_ref, "saturation_reference": u_ref_from,
+                "saturation_reference_input": u_ref, "saturation_reference": plan.u_ref_from,
                 "start_input_median": start_u,
                 "convergence_tol": args.convergence_tol,
                 "tol_factor": args.tol_factor, "floor_policy": FLOOR_POLICY,

@@ -49,12 +49,15 @@ def _robustness_args(args):
     from baselines.robustness import DEFAULT_POLICIES, EFFECTS, RobustnessArgs, parse_levels
 
     levels = {}
+    effects = tuple(dict.fromkeys(args.effects)) if args.effects else EFFECTS
     for text in args.levels:
         effect, values = parse_levels(text)
-        if effect in levels:
+        if f"{effect}_levels" in levels:
             raise ValueError(f"--levels names {effect!r} twice; give each effect once")
+        if effect not in effects:
+            raise ValueError(f"--levels {text!r}: {effect} is not swept (--effect names {', '.join(effects)}); add "
+                             f"--effect {effect} or drop these levels")
         levels[f"{effect}_levels"] = values
-    effects = tuple(dict.fromkeys(args.effects)) if args.effects else EFFECTS
     if args.max_cycles is not None and args.max_cycles < 1:
         raise ValueError(f"--max-cycles must be at least 1, got {args.max_cycles}")
     ra = RobustnessArgs(policies=tuple(args.policies or DEFAULT_POLICIES), effects=effects,

@@ -18,8 +18,9 @@ from baselines.robustness import RobustnessArgs
 from formation_cli import main
 from formation_env.core import INVARIANT_FEATURES
 
-#: A tiny robustness budget: a few starts, a horizon long enough for a noise floor (recorded from step 10 on).
-TINY = ["--episodes", "2", "--max-cycles", "20", "--policy", "paper", "--quiet"]
+#: A tiny robustness budget: two starts, one policy, a horizon of 20 steps (the noise floor is recorded from step 10).
+QUICK, SHORT = ["--episodes", "2", "--policy", "paper", "--quiet"], ["--max-cycles", "20"]
+TINY = [*QUICK, *SHORT]
 
 
 def _one_line_error(capsys, command: str) -> str:
@@ -50,27 +51,28 @@ def test_robustness_refuses_an_effect_given_twice_in_levels(tmp_path, capsys, no
 def test_robustness_refuses_levels_of_an_effect_it_does_not_sweep(tmp_path, capsys, no_runs):
     assert main(["robustness", *TINY, "--effect", "noise", "--levels", "delay=0,1", "--json", "-"]) == 2
     err = _one_line_error(capsys, "robustness")
-    assert "--levels delay" in err and "--effect delay" in err
+    assert "--levels 'delay=0,1'" in err and "--effect delay" in err
     with pytest.raises(ValueError, match=r"delay_levels .*'delay' is not among effects"):
         RobustnessArgs(effects=("noise",), delay_levels=(0, 1)).validate()
     RobustnessArgs(effects=("noise", "delay"), delay_levels=(0, 1)).validate()  # (swept: accepted)
 
 
 # ------------------------------------------------------------------ robustness: every combination before any run (19)
-@pytest.mark.parametrize("extra, excerpt", [
-    (["--effect", "noise", "--tol-factor", "1e300"], "tol_factor"),
-    (["--effect", "noise", "--levels", "noise=0,1e300"], "sensing_noise"),
-    (["--effect", "delay", "--levels", "delay=0,1000000000"], "actuation_delay"),
-    (["--effect", "dropout", "--init-noise", "1e300"], "init_noise"),
-    (["--effect", "dropout", "--dt", "1e300"], "MAX_STEP_REWARD"),
-    (["--effect", "dropout", "--dt", "1e-9"], "max_cycles"),
-    (["--effect", "noise", "--levels", "noise=0,0.01", "--max-cycles", "1"], "noise floor"),
+@pytest.mark.parametrize("extra, excerpts", [
+    (["--effect", "noise", "--tol-factor", "1e300", *SHORT], ("tol_factor",)),
+    (["--effect", "noise", "--levels", "noise=0,1e300", *SHORT], ("sensing_noise",)),
+    (["--effect", "delay", "--levels", "delay=0,1000000000", *SHORT], ("actuation_delay",)),
+    (["--effect", "dropout", "--init-noise", "1e300", *SHORT], ("init_noise",)),
+    (["--effect", "dropout", "--dt", "1e300", *SHORT], ("dt", "MAX_STEP_REWARD")),
+    (["--effect", "dropout", "--dt", "1e-9"], ("dt", "max_cycles")),  # (the default horizon: 1.2e10 steps)
+    (["--effect", "noise", "--levels", "noise=0,0.01", "--max-cycles", "1"], ("noise floor",)),
 ])
-def test_robustness_checks_every_setting_before_any_run(extra, excerpt, tmp_path, capsys, no_runs):
+def test_robustness_checks_every_setting_before_any_run(extra, excerpts, tmp_path, capsys, no_runs):
+    """Each of these was refused only when its run came (after the runs before it)."""
     out = tmp_path / "out" / "r.json"
-    argv = ["robustness", *TINY, *extra, "--json", str(out)]
-    assert main(argv) == 2
-    assert excerpt in _one_line_error(capsys, "robustness")
+    assert main(["robustness", *QUICK, *extra, "--json", str(out)]) == 2
+    err = _one_line_error(capsys, "robustness")
+    assert any(x in err for x in excerpts), err
     assert not out.parent.exists()
 
 
