@@ -22,11 +22,13 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from formation_env.soak import soak, soak_markdown
+    from formation_env.soak import check_num_envs, soak, soak_markdown
 
+    formation = load_formation(args)
+    kwargs = dict(formation=formation, observation=args.observation, init_noise=args.init_noise)
+    check_num_envs(args.num_envs, "--num-envs", init="perturbed", local_frames=True, **kwargs)  # (soak's own env)
     markdown = check_output_file(args.markdown, "--markdown", (".md",))
-    report = soak(args.seconds, num_envs=args.num_envs, seed=args.seed, formation=load_formation(args),
-                  observation=args.observation, init_noise=args.init_noise,
+    report = soak(args.seconds, num_envs=args.num_envs, seed=args.seed, **kwargs,
                   progress=lambda msg: print(msg, file=sys.stderr, flush=True))
     table = soak_markdown(report)
     if markdown is not None:

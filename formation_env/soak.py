@@ -17,18 +17,31 @@ import os
 import resource
 import sys
 import time
+import tracemalloc
 from typing import Callable
 
 import numpy as np
 
 from .vector import FormationVecEnv
 
-__all__ = ["rss_bytes", "soak", "soak_markdown"]
+__all__ = ["rss_bytes", "soak", "soak_markdown", "available_memory", "bytes_per_copy", "check_num_envs"]
 
 #: Seconds between two progress lines.
 PROGRESS_EVERY = 5.0
 #: Steps between two clock reads (a clock read per step would be part of what is measured).
 STEPS_PER_CHECK = 50
+#: Copies of the two probe environments whose peak memory, built, reset and stepped once, differs by the bytes
+#: of PROBE_COPIES[1] - PROBE_COPIES[0] copies (the difference cancels what does not grow with the copies).
+PROBE_COPIES = (2, 10)
+#: Share of the available memory a soak's copies may take: the rest is for the interpreter, the libraries,
+#: temporaries the one-step probe does not see (a longer episode's metrics, the renderer) and other programs.
+MEMORY_FRACTION = 0.5
+#: Memory assumed available where the system does not say (neither /proc/meminfo nor os.sysconf answers):
+#: 2 GiB, less than any machine the project's CI or a laptop runs on.
+FALLBACK_AVAILABLE_BYTES = 2 * 2**30
+#: cgroup (container) memory limit and usage files, v2 then v1, read when present.
+CGROUP_FILES = (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+                ("/sys/fs/cgroup/memory/memory.limit_in_bytes", "/sys/fs/cgroup/memory/memory.usage_in_bytes"))
 
 
 def rss_bytes() -> int:
@@ -39,6 +52,80 @@ def rss_bytes() -> int:
     except (OSError, ValueError, IndexError):  # pragma: no cover - not Linux
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         return peak if sys.platform == "darwin" else peak * 1024
+
+
+def available_memory() -> tuple[int, str]:
+    """Bytes of memory available to this process now, and where the number comes from: /proc/meminfo's
+    MemAvailable (Linux), lowered to a cgroup's limit less its usage where one is set; else os.sysconf's
+    available pages; else FALLBACK_AVAILABLE_BYTES (assumed)."""
+    found = None
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    found = (int(line.split()[1]) * 1024, "MemAvailable in /proc/meminfo")  # (kB)
+                    break
+    except (OSError, ValueError, IndexError):
+        pass
+    if found is None:
+        try:
+            found = (os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"), "os.sysconf's available pages")
+        except (AttributeError, OSError, ValueError):
+            return FALLBACK_AVAILABLE_BYTES, "assumed: the system does not say (FALLBACK_AVAILABLE_BYTES)"
+    for limit_file, usage_file in CGROUP_FILES:
+        try:
+            with open(limit_file) as lf, open(usage_file) as uf:
+                limit, usage = lf.read().strip(), int(uf.read().strip())
+        except (OSError, ValueError):
+            continue
+        if limit.isdigit() and int(limit) - usage < found[0]:  # ("max": no limit)
+            found = (max(int(limit) - usage, 0), f"the cgroup's limit less its usage ({limit_file})")
+        break
+    return found
+
+
+def bytes_per_copy(**env_kwargs) -> int:
+    """Peak bytes one more copy of ``FormationVecEnv(num_envs, **env_kwargs)`` takes, built, reset and stepped
+    once with every agent triggering (tracemalloc, which numpy reports its arrays to: the difference of two
+    probes of PROBE_COPIES copies, after an unmeasured one that pays the first use's one-time costs)."""
+    def probe(copies: int) -> None:
+        env = FormationVecEnv(copies, **env_kwargs)
+        env.reset(seed=0)
+        env.step(np.ones((copies, env.n_agents), dtype=np.int64))
+        env.close()
+
+    probe(PROBE_COPIES[0])
+    peaks = []
+    for copies in PROBE_COPIES:
+        tracing = tracemalloc.is_tracing()
+        if not tracing:
+            tracemalloc.start()
+        try:
+            tracemalloc.reset_peak()
+            before = tracemalloc.get_traced_memory()[0]
+            probe(copies)
+            peaks.append(tracemalloc.get_traced_memory()[1] - before)
+        finally:
+            if not tracing:
+                tracemalloc.stop()
+    return max(1, -(-(peaks[1] - peaks[0]) // (PROBE_COPIES[1] - PROBE_COPIES[0])))  # (rounded up)
+
+
+def check_num_envs(num_envs, name: str = "num_envs", **env_kwargs) -> None:
+    """Refuse ``num_envs`` copies that would need more than MEMORY_FRACTION of the available memory
+    (:func:`bytes_per_copy` times ``num_envs``), before any is built; ``name`` is the argument's name in the
+    message (the CLI passes its flag)."""
+    shown = f"{name} {num_envs!r}" if name.startswith("--") else f"{name}={num_envs!r}"
+    if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+        raise ValueError(f"{shown}: expected a positive number of copies")
+    per_copy = bytes_per_copy(**env_kwargs)
+    available, source = available_memory()
+    allowed = int(MEMORY_FRACTION * available)
+    if num_envs * per_copy > allowed:
+        raise ValueError(
+            f"{shown} needs about {num_envs * per_copy / 2**30:.3g} GiB ({per_copy:,} bytes per copy, measured) but "
+            f"{available / 2**30:.3g} GiB are available ({source}) and a soak takes at most {MEMORY_FRACTION:.0%} "
+            f"of it: use at most {max(allowed // per_copy, 0):,} copies")
 
 
 def soak(seconds: float, *, num_envs: int = 64, seed: int = 0,
@@ -56,6 +143,7 @@ def soak(seconds: float, *, num_envs: int = 64, seed: int = 0,
     if isinstance(seconds, bool) or not isinstance(seconds, (int, float)) or not np.isfinite(seconds) or seconds <= 0:
         raise ValueError(f"seconds must be a positive finite number, got {seconds!r}")
     kwargs = {"init": "perturbed", "local_frames": True, **env_kwargs}
+    check_num_envs(num_envs, **kwargs)
     env = FormationVecEnv(num_envs, **kwargs)
     rng = np.random.default_rng(seed)
     trigger_prob = rng.uniform(0.0, 1.0, size=(env.num_envs, 1))
