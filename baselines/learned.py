@@ -7,6 +7,13 @@ observation row only: the row's invariant features (the very call the
 environment's ``observation="invariant"`` makes) through the actor network,
 then the argmax of its two logits (deterministic). It needs no torch, and it
 acts on raw or invariant observations alike, on any formation.
+
+Both files are checked before use, with messages that name the file and the
+field: every field of ``config.json`` that this module or evaluate reads
+(:func:`check_run_config`), and ``policy.npz`` member by member from the
+``.npy`` headers (shapes through ``policy.hidden``, at most
+:data:`MAX_PARAMETERS` weights, sizes as the headers say) before any array is
+decompressed. No pickle is ever loaded.
 """
 
 from __future__ import annotations

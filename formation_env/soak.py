@@ -9,6 +9,10 @@ perturbed starts and local frames for a wall-clock budget and counts them.
 Each copy triggers with its own probability, drawn uniformly from [0, 1] when
 the run starts, so the batch spans never-triggering copies (which diverge) to
 always-triggering ones (which converge): both ends of an episode get exercised.
+
+The number of copies is checked against memory before any is built
+(:func:`check_num_envs`: bytes per copy measured on two small probes, against
+:data:`MEMORY_FRACTION` of the available memory).
 """
 
 from __future__ import annotations

@@ -239,7 +239,8 @@ def _write_net(path: Path, widths, **member_kwargs) -> None:
             _write_member(zf, f"b{i}.npy", (n_out,))
 
 
-def _peak_bytes(fn) -> int:
+def _peak_bytes(fn) -> tuple[int, str]:
+    """Peak traced bytes while ``fn()`` raises its ValueError, and the message."""
     tracemalloc.start()
     try:
         with pytest.raises(ValueError) as info:
@@ -256,7 +257,7 @@ def test_a_weights_bomb_is_refused_before_decompressing(tmp_path):
     run.mkdir()
     (run / "config.json").write_text(json.dumps({"features": list(INVARIANT_FEATURES)}))
     _write_net(run / "policy.npz", [6, 2100, 2100, 2])  # 4.4 M parameters, 35 MB as float64
-    assert (run / "policy.npz").stat().st_size < 200_000
+    assert (run / "policy.npz").stat().st_size < 100_000
     peak, text = _peak_bytes(lambda: LearnedPolicy(run))
     assert "parameters" in text and str(run / "policy.npz") in text
     assert peak < 5_000_000
