@@ -25,7 +25,7 @@ def run(args) -> int:
     from formation_env.soak import check_num_envs, soak, soak_markdown
 
     formation = load_formation(args)
-    kwargs = dict(formation=formation, observation=args.observation, init_noise=args.init_noise)
+    kwargs = {"formation": formation, "observation": args.observation, "init_noise": args.init_noise}
     check_num_envs(args.num_envs, "--num-envs", init="perturbed", local_frames=True, **kwargs)  # (soak's own env)
     markdown = check_output_file(args.markdown, "--markdown", (".md",))
     report = soak(args.seconds, num_envs=args.num_envs, seed=args.seed, **kwargs,
