@@ -33,14 +33,41 @@ from formation_env.core import INVARIANT_FEATURES
 from formation_env.core.features import feature_columns
 from formation_env.config import parse_env_options
 
-__all__ = ["TrainArgs", "train", "save_run", "write_run", "export_actor", "env_kwargs_of", "args_from_config",
-           "EPISODE_METRICS", "BACKENDS"]
+__all__ = ["TrainArgs", "train", "train_seeds", "save_run", "write_run", "export_actor", "env_kwargs_of",
+           "args_from_config", "recorded_args", "check_folders", "check_out_folder", "seed_folder", "available_cores",
+           "EPISODE_METRICS", "BACKENDS", "RUN_FILES", "RUN_CONTROL_FIELDS"]
 
 #: The episode metrics logged during training, as ``trigger/<name>``.
 EPISODE_METRICS = ("events_to_convergence", "convergence_time", "converged_fraction", "diverged_fraction")
 
 #: Training libraries ``train`` can run on.
 BACKENDS = ("sb3", "rllib")
+
+#: What a run folder's layout owns (either backend): ``--overwrite`` removes these and nothing else.
+RUN_FILES = ("model.zip", "policy.npz", "config.json", "progress.csv")
+#: ... and these patterns (SB3's TensorBoard files) and folders (RLlib's checkpoint).
+RUN_GLOBS = ("events.out.tfevents.*",)
+RUN_DIRS = ("checkpoint",)
+
+#: Fields that say how to run the training, not what is trained: not recorded in ``config.json``'s ``args``
+#: (so a seed folder's config is the one ``--seed s`` writes, and a retrain from it never overwrites by itself).
+RUN_CONTROL_FIELDS = ("seeds", "workers", "overwrite")
+
+#: Progress lines per seed when several seeds train (one at each tenth of the budget).
+_PROGRESS_LINES = 10
+
+
+def available_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the OS tells it, else ``os.cpu_count()``)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # (macOS and Windows have no sched_getaffinity)
+        return max(1, os.cpu_count() or 1)
+
+
+def seed_folder(root, seed: int) -> Path:
+    """The run folder of training seed ``seed`` inside a folder of seed runs: ``ROOT/seed_<seed>``."""
+    return Path(root) / f"seed_{int(seed)}"
 
 
 @dataclass
@@ -86,6 +113,14 @@ class TrainArgs:
     ent_coef: float = field(default=0.0, metadata={"help": "entropy bonus"})
     net_arch: tuple[int, ...] = field(default=(128, 128), metadata={"help": "hidden layer sizes (actor and critic)"})
     seed: int = field(default=0, metadata={"help": "seed of PPO and of the training copies (seed + k)"})
+    seeds: tuple[int, ...] = field(default=(), metadata={
+        "type": int, "help": "train one run per seed, OUT/seed_<s> for each (instead of --seed: one run at OUT)"})
+    workers: int = field(default=1, metadata={
+        "help": "with --seeds: seeds trained at once in worker processes, each with --torch-threads threads "
+                "(at most this machine's cores)"})
+    overwrite: bool = field(default=False, metadata={
+        "help": "train into a run folder that is not empty: first remove the run's own files there (model.zip, "
+                "policy.npz, config.json, progress.csv, events.out.tfevents.*, checkpoint/), keep anything else"})
     torch_threads: int = field(default=1, metadata={"help": "torch threads (1 is fastest on 2 cores)"})
     out: str = field(default="runs/ppo", metadata={"help": "run folder (created)"})
     backend: str = field(default="sb3", metadata={
@@ -122,6 +157,24 @@ class TrainArgs:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or not 0 <= self.seed < 2**32:
             raise ValueError(f"seed must be an integer in [0, 2**32), got {self.seed!r}")
+        self.seeds = (self.seeds,) if isinstance(self.seeds, (int, np.integer)) else tuple(self.seeds)
+        for s in self.seeds:
+            if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or not 0 <= s < 2**32:
+                raise ValueError(f"seeds must be integers in [0, 2**32), got {s!r} in {list(self.seeds)}")
+        self.seeds = tuple(int(s) for s in self.seeds)
+        if len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"seeds must not repeat a seed, got {list(self.seeds)}")
+        if self.seeds and self.seed != 0:
+            raise ValueError(f"give seed ({self.seed}) or seeds ({list(self.seeds)}), not both")
+        cores = available_cores()
+        if isinstance(self.workers, bool) or not isinstance(self.workers, (int, np.integer)) or self.workers < 1:
+            raise ValueError(f"workers must be a positive integer, got {self.workers!r}")
+        if self.workers > 1 and not self.seeds:
+            raise ValueError(f"workers ({self.workers}) trains several seeds at once: give seeds too")
+        if self.workers > cores:  # (more processes than cores only slows every seed down)
+            raise ValueError(f"workers must be at most this machine's {cores} cores, got {self.workers}")
+        if not isinstance(self.overwrite, bool):
+            raise TypeError(f"overwrite must be True or False, got {self.overwrite!r}")
         if isinstance(self.verbose, bool) or self.verbose not in (0, 1, 2):
             raise ValueError(f"verbose must be 0, 1 or 2, got {self.verbose!r}")
         for name in ("progress", "local_frames", "terminate_on_convergence"):
@@ -144,6 +197,13 @@ class TrainArgs:
                 raise ValueError(f"{name} must be a non-negative integer, got {v!r}")
         if not isinstance(self.ray_address, str):
             raise TypeError(f"ray_address must be a string (empty: a local Ray), got {self.ray_address!r}")
+        if self.backend == "rllib" and not self.ray_address and self.num_env_runners > cores:
+            # (a local Ray queues the runners it has no CPU for: with 1,000,000 it started over 100 and hung)
+            raise ValueError(f"num_env_runners must be at most this machine's {cores} cores for a local Ray, got "
+                             f"{self.num_env_runners} (a cluster: --ray-address)")
+        if self.backend == "rllib" and self.workers > 1:
+            raise ValueError(f"workers applies to backend='sb3' only (RLlib samples in parallel itself: "
+                             f"num_env_runners), got {self.workers}")
         if self.backend != "rllib":
             for name, default in (("num_env_runners", 0), ("envs_per_runner", 0), ("ray_address", "")):
                 if getattr(self, name) != default:
@@ -264,15 +324,161 @@ def tanh_mlp_weights(hidden, head, hint: str) -> dict[str, np.ndarray]:
 
 
 def train(args: TrainArgs) -> Path:
-    """Train PPO as ``args`` says (on ``args.backend``); returns the run folder."""
+    """Train PPO as ``args`` says (on ``args.backend``); returns the run folder.
+
+    With ``args.seeds``, one run per seed in ``args.out/seed_<s>`` (:func:`train_seeds`); returns ``args.out``.
+    A non-empty run folder is refused unless ``args.overwrite`` (:func:`check_folders`), before any training.
+    """
+    if args.seeds:
+        train_seeds(args)
+        return Path(args.out)
+    ((one, clear, label),) = check_folders(args)
+    _remove(clear)
+    return _train_one(one, label)
+
+
+def _train_one(args: TrainArgs, label: str = "") -> Path:
     if args.backend == "rllib":
         from .train_rllib import train_rllib
 
-        return train_rllib(args)
-    return _train_sb3(args)
+        return train_rllib(args, label=label)
+    return _train_sb3(args, label=label)
 
 
-def _train_sb3(args: TrainArgs) -> Path:
+def check_folders(args: TrainArgs, flag: str = "out") -> list[tuple[TrainArgs, list[Path], str]]:
+    """Every run folder ``args`` will write, checked now (:func:`check_out_folder`; with seeds, every seed's and
+    the root's, before any training starts): ``[(arguments of one run, what overwrite removes first, label)]``.
+    ``flag`` names the argument in messages (``--out`` on the command line)."""
+    if not args.seeds:
+        return [(args, check_out_folder(args.out, args.overwrite, flag), "")]
+    root = Path(args.out)
+    if root.exists() and not root.is_dir():
+        raise ValueError(f"{flag} {str(root)!r} is a file, not a folder")
+    root_clear = []
+    if _is_run(root):
+        if not args.overwrite:
+            raise ValueError(f"{flag} {str(root)!r} holds a run ({', '.join(_run_entries(root))}); seed runs go into "
+                             "its seed_<s> folders, and a run beside them would hide them from evaluate: choose "
+                             "another folder, or pass --overwrite (overwrite=True) to remove that run's own files")
+        root_clear = _run_entries(root, full=True)
+    plan = []
+    for s in args.seeds:
+        one = _seed_args(args, s)
+        plan.append((one, check_out_folder(one.out, args.overwrite, flag), f"seed {s}"))
+    if root_clear:
+        plan[0] = (plan[0][0], root_clear + plan[0][1], plan[0][2])
+    return plan
+
+
+def _seed_args(args: TrainArgs, seed: int) -> TrainArgs:
+    """The arguments of one seed of a seeds run: exactly ``train --seed SEED --out OUT/seed_SEED``."""
+    from dataclasses import replace
+
+    return replace(args, seed=seed, seeds=(), workers=1, out=str(seed_folder(args.out, seed)))
+
+
+def train_seeds(args: TrainArgs) -> list[Path]:
+    """One run per seed of ``args.seeds``, ``args.out/seed_<s>``, each the run ``--seed s --out`` that folder
+    writes; ``args.workers`` at a time in worker processes (spawned: each its own torch threads). Every seed's
+    folder is checked before the first starts. Returns the run folders, in the order of ``args.seeds``."""
+    if not args.seeds:
+        raise ValueError("train_seeds needs seeds, got none (train(args) trains the one seed of args.seed)")
+    plan = check_folders(args)
+    workers = min(args.workers, len(plan))
+    if workers == 1:
+        return [_clear_and_train(*job) for job in plan]
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    # (spawn, not fork: a forked torch can deadlock, and every worker then starts from the same clean state)
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(_clear_and_train, *job) for job in plan]
+        try:
+            return [f.result() for f in futures]
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
+
+
+def _clear_and_train(args: TrainArgs, clear: list[Path], label: str) -> Path:
+    """Remove what overwrite clears, then train (module level: a spawned worker gets it by name)."""
+    _remove(clear)
+    return _train_one(args, label)
+
+
+def _run_entries(folder: Path, full: bool = False) -> list:
+    """The entries of ``folder`` that a run's layout owns (names, or paths with ``full``)."""
+    found = [folder / n for n in (*RUN_FILES, *RUN_DIRS) if (folder / n).exists()]
+    for pattern in RUN_GLOBS:
+        found += sorted(folder.glob(pattern))
+    return found if full else [p.name + ("/" if p.is_dir() else "") for p in found]
+
+
+def _is_run(folder: Path) -> bool:
+    return folder.is_dir() and any((folder / n).is_file() for n in ("config.json", "policy.npz"))
+
+
+def check_out_folder(out, overwrite: bool, flag: str = "out") -> list[Path]:
+    """Refuse to train into a non-empty folder unless ``overwrite``; return what ``overwrite`` then removes.
+
+    Only the run layout's own entries (:data:`RUN_FILES`, :data:`RUN_GLOBS`, :data:`RUN_DIRS`) are removed:
+    a TensorBoard file of the old run must not sit beside the new one, and anything else of the user's stays.
+    A folder of seed runs (``seed_<s>/`` run folders) is refused as the folder of one run even with
+    ``overwrite``: the run would hide the seeds from ``evaluate``.
+    """
+    folder = Path(out)
+    if folder.exists() and not folder.is_dir():
+        raise ValueError(f"{flag} {str(out)!r} is a file, not a folder")
+    if not folder.is_dir():
+        return []
+    entries = sorted(p.name for p in folder.iterdir())
+    if not entries:
+        return []
+    seeds = [e for e in entries if e.startswith("seed_") and _is_run(folder / e)]
+    if seeds:
+        more = ", ..." if len(seeds) > 3 else ""
+        raise ValueError(f"{flag} {str(out)!r} holds seed runs ({', '.join(seeds[:3])}{more}): train one run "
+                         "elsewhere, or add seeds there with seeds (--seeds)")
+    if not overwrite:
+        shown = ", ".join(entries[:4]) + (f", ... ({len(entries)} entries)" if len(entries) > 4 else "")
+        raise ValueError(f"{flag} {str(out)!r} is not empty ({shown}); training would overwrite it: choose an "
+                         "empty folder, or pass --overwrite (overwrite=True) to remove the run's own files there "
+                         f"({', '.join((*RUN_FILES, *RUN_GLOBS, *(d + '/' for d in RUN_DIRS)))}) and keep the rest")
+    return _run_entries(folder, full=True)
+
+
+def _remove(paths: list[Path]) -> None:
+    import shutil
+
+    for path in paths:
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        elif path.exists() or path.is_symlink():
+            path.unlink()
+
+
+def _progress_callback(label: str, total: int):
+    """Plain progress lines ``LABEL: 40% (N/TOTAL timesteps, F agent-steps/s)``, one per tenth of ``total``
+    (several seeds share one terminal: progress bars and SB3's tables would overwrite or interleave there)."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class ProgressLines(BaseCallback):
+        def _on_training_start(self) -> None:
+            self._next, self._start = 1, time.perf_counter()
+
+        def _on_step(self) -> bool:
+            while self.num_timesteps >= self._next * total / _PROGRESS_LINES and self._next <= _PROGRESS_LINES:
+                fps = self.num_timesteps / max(time.perf_counter() - self._start, 1e-9)
+                print(f"train [{label}]: {self._next * 100 // _PROGRESS_LINES}% ({self.num_timesteps}/{total} "
+                      f"timesteps, {fps:.0f} agent-steps/s)", flush=True)
+                self._next += 1
+            return True
+
+    return ProgressLines()
+
+
+def _train_sb3(args: TrainArgs, label: str = "") -> Path:
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.logger import configure
@@ -291,9 +497,11 @@ def _train_sb3(args: TrainArgs) -> Path:
         venv = _select_features(venv, feature_columns(args.features))
     # (SB3's rollout is n_steps per slot: say so, since slots = copies x agents)
     rollout = args.n_steps * venv.num_envs
+    prefix = f"train [{label}]" if label else "train"
     if args.verbose:
         names = ", ".join(f"{f.name} (n={f.n}, {f.dim}-D)" for f in formations)
-        print(f"train: {names}; {venv.num_envs} slots, rollout {rollout} agent-steps, {args.timesteps} timesteps")
+        print(f"{prefix}: {names}; {venv.num_envs} slots, rollout {rollout} agent-steps, {args.timesteps} timesteps",
+              flush=True)
 
     model = PPO(
         "MlpPolicy", venv, n_steps=args.n_steps,
@@ -303,7 +511,7 @@ def _train_sb3(args: TrainArgs) -> Path:
         gae_lambda=args.gae_lambda, clip_range=args.clip_range, ent_coef=args.ent_coef,
         policy_kwargs=dict(net_arch=list(args.net_arch)), seed=args.seed, device="cpu", verbose=0,
     )
-    formats = ["csv"] + (["stdout"] if args.verbose else [])
+    formats = ["csv"] + (["stdout"] if args.verbose and not label else [])
     try:
         import tensorboard  # noqa: F401
 
@@ -312,15 +520,17 @@ def _train_sb3(args: TrainArgs) -> Path:
         print("train: tensorboard is not installed; logging to stdout and CSV only")
     model.set_logger(configure(str(out), formats))
     start = time.perf_counter()
-    model.learn(args.timesteps, callback=_episode_callback(), progress_bar=args.progress)
+    callbacks = [_episode_callback()] + ([_progress_callback(label, args.timesteps)] if label and args.progress else [])
+    model.learn(args.timesteps, callback=callbacks, progress_bar=args.progress and not label)
     wall = time.perf_counter() - start
     venv.close()
 
-    config = save_run(model, out, kwargs, features=args.features, args=asdict(args),
+    config = save_run(model, out, kwargs, features=args.features, args=recorded_args(args),
                       training_seeds={"first": args.seed, "last": args.seed + args.copies * len(parts) - 1},
                       wall_time_s=round(wall, 1), fps=round(model.num_timesteps / wall))
     if args.verbose:
-        print(f"train: {model.num_timesteps} timesteps in {wall:.0f} s ({config['fps']} agent-steps/s) -> {out}")
+        print(f"{prefix}: {model.num_timesteps} timesteps in {wall:.0f} s ({config['fps']} agent-steps/s) -> {out}",
+              flush=True)
     return out
 
 
@@ -371,6 +581,11 @@ def _versions(own: str, libraries: dict) -> dict:
     import platform
 
     return {"formation_env": own, **libraries, "numpy": np.__version__, "python": platform.python_version()}
+
+
+def recorded_args(args: TrainArgs) -> dict:
+    """``args`` as ``config.json`` records them: every field but :data:`RUN_CONTROL_FIELDS`."""
+    return {k: v for k, v in asdict(args).items() if k not in RUN_CONTROL_FIELDS}
 
 
 def args_from_config(path: str | os.PathLike) -> TrainArgs:

@@ -27,14 +27,13 @@ from __future__ import annotations
 
 import csv
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
 from formation_env.core import INVARIANT_FEATURES
 
-from .train import EPISODE_METRICS, TrainArgs, env_kwargs_of, tanh_mlp_weights, write_run
+from .train import EPISODE_METRICS, TrainArgs, env_kwargs_of, recorded_args, tanh_mlp_weights, write_run
 
 __all__ = ["train_rllib", "build_config", "export_rl_module", "episode_callback_class", "CSV_FIELDS",
            "training_seed_range"]
@@ -213,12 +212,16 @@ def _row(result: dict, iteration: int, wall: float) -> dict:
     return {k: row.get(k, "") for k in CSV_FIELDS}
 
 
-def train_rllib(args: TrainArgs) -> Path:
-    """Train PPO on RLlib as ``args`` says; returns the run folder (see the module docstring)."""
+def train_rllib(args: TrainArgs, label: str = "") -> Path:
+    """Train PPO on RLlib as ``args`` says; returns the run folder (see the module docstring).
+
+    ``label`` (e.g. ``seed 3`` in a seeds run) prefixes every line it prints. The folder is not checked here
+    (:func:`baselines.train.train` refuses a non-empty one first)."""
     import ray
     import torch
 
     _set_torch_threads(args.torch_threads)
+    prefix = f"train (rllib) [{label}]" if label else "train (rllib)"
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     kwargs, copies, slots = _layout(args)
@@ -239,7 +242,7 @@ def train_rllib(args: TrainArgs) -> Path:
         config = build_config(args)
         algo = config.build_algo()
         if args.verbose:
-            print(f"train (rllib): {len(kwargs)} formation(s); {max(1, args.num_env_runners)} runner(s) x {slots} "
+            print(f"{prefix}: {len(kwargs)} formation(s); {max(1, args.num_env_runners)} runner(s) x {slots} "
                   f"slots ({copies} copies each), rollout {config.train_batch_size_per_learner} agent-steps, "
                   f"{args.timesteps} timesteps; Ray at {ray.get_runtime_context().gcs_address}")
         steps, iteration = 0, 0
@@ -255,18 +258,19 @@ def train_rllib(args: TrainArgs) -> Path:
                 fh.flush()
                 steps = row["time/total_timesteps"]
                 if args.verbose:
-                    print(f"  iter {iteration}: {steps} timesteps, {row['time/fps']} agent-steps/s, "
+                    print(f"  {label + ' ' if label else ''}iter {iteration}: {steps} timesteps, "
+                          f"{row['time/fps']} agent-steps/s, "
                           f"return {row['rollout/ep_rew_mean']}, converged {row['trigger/converged_fraction']}")
         wall = time.perf_counter() - start
         algo.save_to_path(str((out / "checkpoint").resolve()))
         weights = export_rl_module(algo.get_module())
         copies_total = copies * len(kwargs)
         write_run(out, weights, kwargs, args.features, steps, {"ray": ray.__version__, "torch": torch.__version__},
-                  args=asdict(args), backend="rllib", checkpoint="checkpoint",
+                  args=recorded_args(args), backend="rllib", checkpoint="checkpoint",
                   training_seeds=training_seed_range(args, copies_total), wall_time_s=round(wall, 1),
                   fps=round(steps / wall))
         if args.verbose:
-            print(f"train (rllib): {steps} timesteps in {wall:.0f} s ({round(steps / wall)} agent-steps/s) -> {out}")
+            print(f"{prefix}: {steps} timesteps in {wall:.0f} s ({round(steps / wall)} agent-steps/s) -> {out}")
     finally:
         if algo is not None:
             algo.stop()

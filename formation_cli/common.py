@@ -117,7 +117,8 @@ def check_output_file(path, flag: str, suffixes: tuple[str, ...] | None = None) 
 def add_dataclass_arguments(parser: argparse.ArgumentParser, cls) -> None:
     """One flag per field of a dataclass (``--snake-case``), typed from its default, help from ``metadata``.
 
-    Tuples take one or more values; booleans take ``--flag`` / ``--no-flag``.
+    Tuples take one or more values (of the type of their first default, or ``metadata["type"]`` when the
+    default is empty); booleans take ``--flag`` / ``--no-flag``.
     """
     import dataclasses
 
@@ -128,9 +129,9 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls) -> None:
         if isinstance(default, bool):
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_)
         elif isinstance(default, tuple):
-            kind = type(default[0]) if default else str
+            kind = f.metadata.get("type") or (type(default[0]) if default else str)
             parser.add_argument(flag, nargs="+", type=kind, default=default, dest=f.name,
-                                help=f"{help_} (default: {' '.join(map(str, default))})")
+                                help=f"{help_} (default: {' '.join(map(str, default)) or 'none'})")
         else:
             parser.add_argument(flag, type=type(default), default=default, dest=f.name,
                                 help=f"{help_} (default: {default})")

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 HELP = ("train a shared trigger policy with PPO (needs the train extra, or the rllib extra with --backend rllib); "
-        "writes a run folder")
+        "writes a run folder (with --seeds, one per seed: OUT/seed_<s>)")
 
 
 def add_arguments(p) -> None:
@@ -15,7 +15,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from baselines.train import TrainArgs, train
+    from baselines.train import TrainArgs, check_folders, train
 
     from .common import check_output_dir, dataclass_from_args
 
@@ -33,6 +33,7 @@ def run(args) -> int:
         except ImportError:
             raise ValueError("training needs Stable-Baselines3: pip install -e '.[train]' "
                              "(the CPU build of torch first: pip install torch==2.13.0)") from None
-    check_output_dir(targs.out, "--out")  # (before the training, not after)
+    check_folders(targs, "--out")  # (every run folder, before any training: not empty unless --overwrite)
+    check_output_dir(targs.out, "--out")  # (writable, before the training, not after)
     train(targs)
     return 0
