@@ -6,12 +6,23 @@ no termination at convergence and a horizon long enough for every compared
 policy to converge. Per policy and formation: means with 95% confidence
 intervals, the converged / diverged / stays-converged fractions, and paired
 per-seed ratios against the paper's distributed trigger at its defaults.
+
+``learned:PATH`` of a folder of seed runs (``PATH/seed_<s>/``, each a run folder, as ``formation-env train
+--seeds`` writes) evaluates every seed on the same starts, each as its own row, and adds an across-seed
+summary per formation (:func:`across_seeds`): training seeds are the unit of replication of a learning
+result, so each metric gets its mean over seeds with a 95% bootstrap interval over seeds (the per-start
+interval beside it), the interquartile mean, the worst seed, the fraction of seeds converging on every start,
+and the median seed by events-to-convergence ratio (the one to ship).
 """
 
 from __future__ import annotations
 
 import math
+import os
+import re
+import warnings
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -21,14 +32,19 @@ from formation_env.vector import FormationVecEnv
 
 from .policies import POLICY_NAMES, Policy, make_policy
 
-__all__ = ["EvalArgs", "run_batch", "summarize", "evaluate", "check_disjoint_seeds", "policy_from_spec", "horizon_steps", "env_kwargs_for",
-           "mean_ci", "EVAL_SEED", "REFERENCE", "DEFAULT_POLICIES", "HORIZON_UNITS"]
+__all__ = ["EvalArgs", "run_batch", "summarize", "evaluate", "check_disjoint_seeds", "policy_from_spec",
+           "horizon_steps", "env_kwargs_for", "mean_ci", "seed_runs", "across_seeds", "bootstrap_ci", "check_eval_fields",
+           "plan_evaluation", "option_mismatch", "memory_estimate", "EVAL_SEED", "SELECTION_SEED", "REFERENCE",
+           "DEFAULT_POLICIES", "HORIZON_UNITS", "ACROSS_SEED_METRICS", "BOOTSTRAP_SEED", "BOOTSTRAP_RESAMPLES"]
 
 #: First evaluation seed. Training seeds are ``seed + k`` for a few hundred k
 #: at most (``config.json`` records the range), far below this. (Seeds
 #: 1,000,000-1,000,099 were used to choose the shipped policy's recipe among
 #: candidates; these were used for nothing before its reported numbers.)
 EVAL_SEED = 10_000_000
+#: First selection seed: starts for choosing among trained candidates (recipes, the median seed to ship), kept
+#: apart from the evaluation seeds the chosen one is then reported on.
+SELECTION_SEED = 1_000_000
 #: The policy every ratio is taken against: the paper's distributed trigger at its defaults.
 REFERENCE = "paper"
 #: Default horizon in dimensionless time ``t * mean_k d_k^2``: 12 s on the double
@@ -37,6 +53,24 @@ REFERENCE = "paper"
 HORIZON_UNITS = 48.0
 #: What ``formation-env evaluate`` compares with no ``--policy``.
 DEFAULT_POLICIES = ("learned", "paper", "modified", "centralized", "descent")
+
+#: Across-seed metrics and which way is worse (``max``: a larger value is the worse seed).
+ACROSS_SEED_METRICS = {
+    "converged_fraction": "min", "stays_converged_fraction": "min", "diverged_fraction": "max",
+    "events_to_convergence": "max", "convergence_time": "max", "ratio_events_to_convergence": "max",
+    "ratio_convergence_time": "max", "events_per_agent": "max", "return": "min", "control_effort": "max"}
+#: The bootstrap over seeds: a fixed seed (the report is reproducible) and scipy's default resample count.
+BOOTSTRAP_SEED = 0
+BOOTSTRAP_RESAMPLES = 9999
+#: A seed-runs folder's subfolders: ``seed_<s>``.
+_SEED_DIR = re.compile(r"seed_(\d+)")
+#: Memory per episode, measured with tracemalloc on this project's policies (the shipped 128x128 network is the
+#: largest): a batch holds about 4 KB per agent per start while it runs (activations, state, observations), and
+#: each finished episode's metrics about 1 KB, kept for every policy run and formation (2 KB: a margin).
+_BYTES_IN_FLIGHT_PER_AGENT = 4_000
+_BYTES_KEPT_PER_EPISODE = 2_000
+#: Share of the available memory an evaluation may plan to use (the rest: Python, numpy, plots, other programs).
+_MEMORY_SHARE = 0.5
 
 
 @dataclass
@@ -56,6 +90,38 @@ class EvalArgs:
     env_options: tuple[str, ...] = field(default=(), metadata={
         "help": "KEY=VALUE environment options beyond the paper (formation_env.config.OPTION_FIELDS), the same "
                 "for every policy"})
+
+    def __post_init__(self) -> None:
+        """The scalar fields checked now (formations, policies and memory: :func:`plan_evaluation`)."""
+        for name in ("policies", "formations", "env_options"):
+            value = getattr(self, name)
+            setattr(self, name, (value,) if isinstance(value, str) else tuple(value))
+        check_eval_fields(self)
+
+
+def _name(field_name: str) -> str:
+    return field_name
+
+
+def check_eval_fields(args, flag=_name) -> None:
+    """``episodes``, ``seed``, ``dt``, ``max_cycles`` of ``args`` (an :class:`EvalArgs` or the command line's
+    namespace: same names), each refused with ``flag(name)`` (e.g. ``--dt``), its value and what is expected."""
+    from formation_env.config import MAX_CYCLES
+
+    def integer(v) -> bool:
+        return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+    if not integer(args.episodes) or args.episodes < 1:
+        raise ValueError(f"{flag('episodes')} must be a positive integer, got {args.episodes!r}")
+    if not integer(args.seed) or args.seed < 0:
+        raise ValueError(f"{flag('seed')} must be a non-negative integer, got {args.seed!r}")
+    if isinstance(args.dt, bool) or not isinstance(args.dt, (int, float, np.floating, np.integer)):
+        raise TypeError(f"{flag('dt')} must be a number, got {args.dt!r}")
+    if not (math.isfinite(args.dt) and args.dt > 0):
+        raise ValueError(f"{flag('dt')} must be positive and finite, got {args.dt!r}")
+    if args.max_cycles is not None and (not integer(args.max_cycles) or not 1 <= args.max_cycles <= MAX_CYCLES):
+        raise ValueError(f"{flag('max_cycles')} must be an integer from 1 to the environment's MAX_CYCLES = "
+                         f"{MAX_CYCLES:.0e}, got {args.max_cycles!r}")
 
 
 def policy_from_spec(spec: str) -> Policy:
@@ -204,19 +270,31 @@ def summarize(episodes: list[dict], reference: list[dict] | None = None) -> dict
 
 def horizon_steps(args: EvalArgs, formation) -> int:
     """``args.max_cycles``, or :data:`HORIZON_UNITS` of the formation's dimensionless time in steps."""
+    return _horizon_steps(args, formation)
+
+
+def _horizon_steps(args: EvalArgs, formation, flag=_name) -> int:
+    from formation_env.config import MAX_CYCLES
+
     if args.max_cycles is not None:
         return args.max_cycles
     f = resolve_formation(formation)
-    return int(math.ceil(HORIZON_UNITS / (f.time_unit * args.dt) - 1e-9))
+    steps = HORIZON_UNITS / (f.time_unit * args.dt)
+    if not steps <= MAX_CYCLES:  # (also NaN; ceil would overflow or fail there)
+        raise ValueError(f"{flag('dt')} {args.dt:g} makes the default horizon ({HORIZON_UNITS:g} units of "
+                         f"dimensionless time on {f.name}) {steps:.3g} steps, more than the environment's "
+                         f"MAX_CYCLES = {MAX_CYCLES:.0e}; use a larger {flag('dt')} or set {flag('max_cycles')}")
+    # (the 1e-9: a horizon that is a whole number of steps up to roundoff is that number, not one more)
+    return max(1, int(math.ceil(steps - 1e-9)))
 
 
-def env_kwargs_for(args: EvalArgs, formation) -> dict:
+def env_kwargs_for(args: EvalArgs, formation, flag=_name) -> dict:
     """The evaluation environment: the env's default reward, except a divergence penalty at least the time cost of
     the whole horizon (so that ``return`` never ranks a diverging episode above one that never converges)."""
     from formation_env.engine import EnvConfig
 
     f = resolve_formation(formation)
-    steps = horizon_steps(args, f)
+    steps = _horizon_steps(args, f, flag)
     base = EnvConfig()
     penalty = max(base.divergence_penalty, base.time_cost * f.time_unit * args.dt * steps)
     return dict(formation=f, init=args.init, init_noise=args.init_noise, dt=args.dt, max_cycles=steps,
@@ -232,26 +310,134 @@ def check_disjoint_seeds(policy: Policy, seeds: list[int]) -> None:
                          f"{rng['first']}..{rng['last']}; use --seed {EVAL_SEED} (the default) or another disjoint range")
 
 
-def evaluate(args: EvalArgs, progress=None, references: dict | None = None) -> dict:
-    """Every policy on every formation; ``{"protocol": ..., "results": [one object per policy and formation]}``.
+def seed_runs(path) -> list[tuple[int, Path]]:
+    """``[(seed, PATH/seed_<seed>), ...]`` (by seed) when ``path`` is a folder of seed runs, else ``[]``.
 
-    ``progress(text)`` is called before each run, if given; ``references``, if
-    a dict, receives the paper's episodes per formation name (for plots).
+    A folder of seed runs is one that is not itself a run folder (no ``config.json``) and holds ``seed_<s>/``
+    folders, as ``formation-env train --seeds`` writes (each is then read as a run folder by LearnedPolicy).
     """
-    if isinstance(args.seed, bool) or not isinstance(args.seed, (int, np.integer)) or args.seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {args.seed!r}")
-    if isinstance(args.episodes, bool) or not isinstance(args.episodes, (int, np.integer)) or args.episodes < 1:
-        raise ValueError(f"episodes must be a positive integer, got {args.episodes!r}")
+    folder = Path(path)
+    if not folder.is_dir() or (folder / "config.json").exists():
+        return []
+    found = [(int(m.group(1)), d) for d in folder.iterdir() if d.is_dir() and (m := _SEED_DIR.fullmatch(d.name))]
+    return sorted(found)
+
+
+def option_mismatch(policy: Policy, env_kwargs: dict) -> str | None:
+    """How the environment a learned policy was trained in (its ``config.json``'s ``env_kwargs``) differs from
+    ``env_kwargs`` in ``dt`` and the options beyond the paper (:data:`~formation_env.config.OPTION_FIELDS`), or
+    None. The defaults fill what either side leaves out (a run trained without options trained at them)."""
+    from formation_env.config import OPTION_FIELDS
+    from formation_env.engine import EnvConfig
+
+    trained = getattr(policy, "config", {}).get("env_kwargs")
+    if not isinstance(trained, list) or not trained:
+        return None
+    base = EnvConfig()
+    keys = ("dt", *OPTION_FIELDS)
+    now = {k: env_kwargs.get(k, getattr(base, k)) for k in keys}
+    diffs = []
+    for k in keys:
+        was = sorted({json_key(kw.get(k, getattr(base, k))) for kw in trained if isinstance(kw, dict)})
+        if was and was != [json_key(now[k])]:
+            diffs.append(f"{k}={'/'.join(was)} (here {json_key(now[k])})")
+    if not diffs:
+        return None
+    return (f"{policy.name} was trained with {', '.join(diffs)}: this evaluation runs it off its training "
+            "conditions (pass the same --env-option / --dt to evaluate it as trained)")
+
+
+def json_key(value) -> str:
+    """A value as ``config.json`` would spell it (so 0.3 read back and 0.3 given compare equal)."""
+    import json
+
+    return json.dumps(value)
+
+
+def _available_memory() -> int | None:
+    """Bytes of memory available now (Linux ``MemAvailable``; else the free pages where the OS tells; else None)."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def memory_estimate(episodes: int, agents: int, runs: int, formations: int) -> int:
+    """Bytes an evaluation keeps at its peak: one batch of ``episodes`` starts of the largest formation
+    (``agents``) in flight, and the metrics of every episode of ``runs`` policy runs on ``formations``."""
+    return episodes * agents * _BYTES_IN_FLIGHT_PER_AGENT + episodes * runs * formations * _BYTES_KEPT_PER_EPISODE
+
+
+def plan_evaluation(args: EvalArgs, flag=_name) -> dict:
+    """Everything :func:`evaluate` checks before it runs anything: every policy spec built (a folder of seed
+    runs expanded into one ``learned:PATH/seed_<s>`` per seed), the seeds disjoint from training, every
+    formation's environment, the memory the run needs against what is available, and the env-option mismatches
+    of learned policies. ``flag(name)`` names an argument in messages (``--dt`` on the command line)."""
+    check_eval_fields(args, flag)
     seeds = list(range(args.seed, args.seed + args.episodes))
     options = parse_env_options(args.env_options)  # (names checked before any run; EnvConfig checks values)
-    specs = list(dict.fromkeys(args.policies))
+    from formation_env.engine import EnvConfig
+
+    formations = [resolve_formation(spec) for spec in args.formations]
+    kwargs = {}
+    for f in formations:
+        kwargs[f.name] = env_kwargs_for(args, f, flag)
+        EnvConfig.from_kwargs(**kwargs[f.name])
+    specs, groups = [], {}
+    for spec in dict.fromkeys(args.policies):
+        name, _, path = spec.partition(":") if isinstance(spec, str) else ("", "", "")
+        runs = seed_runs(path) if name == "learned" and path else []
+        if runs:
+            groups[spec] = {f"learned:{d}": s for s, d in runs}
+            specs += [x for x in groups[spec] if x not in specs]
+        elif spec not in specs:
+            specs.append(spec)
     policies = {spec: policy_from_spec(spec) for spec in specs}  # (every spec checked before any run)
-    for p in policies.values():
-        check_disjoint_seeds(p, seeds)
+    for pol in policies.values():
+        check_disjoint_seeds(pol, seeds)
+    need = memory_estimate(args.episodes, max(f.n for f in formations), len(specs) + 1, len(formations))
+    have = _available_memory()
+    if have is not None and need > _MEMORY_SHARE * have:
+        per = need / args.episodes
+        raise ValueError(f"{flag('episodes')} {args.episodes} would need about {need / 1e9:.3g} GB of memory "
+                         f"({len(specs) + 1} policy runs on {len(formations)} formation(s), up to "
+                         f"{max(f.n for f in formations)} agents), more than {_MEMORY_SHARE:.0%} of the "
+                         f"{have / 1e9:.3g} GB available; evaluate at most {int(_MEMORY_SHARE * have / per)} "
+                         "episodes at once")
+    mismatches = []
+    for f in formations:
+        for spec in specs:
+            note = option_mismatch(policies[spec], kwargs[f.name])
+            if note and note not in mismatches:
+                mismatches.append(note)
+    return {"seeds": seeds, "options": options, "formations": formations, "env_kwargs": kwargs, "specs": specs,
+            "policies": policies, "groups": groups, "mismatches": mismatches}
+
+
+def evaluate(args: EvalArgs, progress=None, references: dict | None = None) -> dict:
+    """Every policy on every formation; ``{"protocol": ..., "results": [one object per policy and formation]}``,
+    and ``"across_seeds"`` (one object per folder of seed runs and formation, :func:`across_seeds`) when a
+    ``learned:PATH`` names such a folder.
+
+    ``progress(text)`` is called before each run, if given; ``references``, if
+    a dict, receives the paper's episodes per formation name (for plots). A learned policy trained with other
+    env options or ``dt`` than the evaluation's is run, with a ``UserWarning`` and a note in the protocol
+    (a policy off its training conditions is a fair question, e.g. under noise, but never a silent one).
+    """
+    plan = plan_evaluation(args)
+    seeds, specs, policies = plan["seeds"], plan["specs"], plan["policies"]
+    for note in plan["mismatches"]:
+        warnings.warn(note, UserWarning, stacklevel=2)
     results = []
-    for spec_f in args.formations:
-        f = resolve_formation(spec_f)
-        kwargs = env_kwargs_for(args, f)
+    for f in plan["formations"]:
+        kwargs = plan["env_kwargs"][f.name]
         ref = run_batch(policy_from_spec(REFERENCE), seeds, **kwargs)
         if references is not None:
             references[f.name] = ref
@@ -261,10 +447,86 @@ def evaluate(args: EvalArgs, progress=None, references: dict | None = None) -> d
             eps = ref if spec == REFERENCE else run_batch(policies[spec], seeds, **kwargs)
             results.append({"policy": spec, "formation": f.name, "horizon_s": round(kwargs["max_cycles"] * args.dt, 9),
                             **summarize(eps, ref)})
+    across = []
+    for group, members in plan["groups"].items():
+        for f in plan["formations"]:
+            rows = {members[r["policy"]]: r for r in results if r["formation"] == f.name and r["policy"] in members}
+            across.append({"policy": group, "formation": f.name, **across_seeds(rows)})
     protocol = {"dt": args.dt, "max_cycles": args.max_cycles, "horizon_units": HORIZON_UNITS,
                 "init": args.init, "init_noise": args.init_noise, "episodes": args.episodes,
                 "seeds": [seeds[0], seeds[-1]], "local_frames": args.local_frames, "reference": REFERENCE,
                 "events": "per agent, t = 0 included", "ci": "95% t interval of the mean",
                 "return": "the env's default reward; divergence_penalty at least the whole horizon's time cost",
-                **({"env_options": options} if options else {})}
-    return {"protocol": protocol, "results": results}
+                **({"env_options": plan["options"]} if plan["options"] else {}),
+                **({"warnings": plan["mismatches"]} if plan["mismatches"] else {})}
+    if across:
+        protocol["across_seeds"] = {
+            "unit": "training seed (each seed's value is its mean over the same starts)",
+            "ci": f"95% percentile bootstrap interval of the mean over seeds (scipy.stats.bootstrap, "
+                  f"{BOOTSTRAP_RESAMPLES} resamples, Generator seed {BOOTSTRAP_SEED})",
+            "per_start_ci95": "mean over seeds of each seed's 95% t half-width over starts",
+            "iqm": "interquartile mean over seeds (scipy.stats.trim_mean, 25% cut from each end)",
+            "median_seed": "the seed whose events-to-convergence ratio is the median (the lower one of an even "
+                           "count; a seed that never converged ranks last)"}
+    report = {"protocol": protocol, "results": results}
+    if across:
+        report["across_seeds"] = across
+    return report
+
+
+def bootstrap_ci(values, rng: np.random.Generator, resamples: int = BOOTSTRAP_RESAMPLES) -> list[float] | None:
+    """``[low, high]``: the 95% percentile bootstrap interval of the mean of ``values`` (None below 2 values;
+    ``[v, v]`` when they are all equal, where the bootstrap has nothing to resample)."""
+    import inspect
+
+    from scipy import stats
+
+    v = np.asarray(values, dtype=np.float64)
+    if v.size < 2:
+        return None
+    if np.all(v == v[0]):
+        return [float(v[0]), float(v[0])]
+    # (scipy >= 1.15 takes rng=, older versions random_state=; both accept a Generator)
+    key = "rng" if "rng" in inspect.signature(stats.bootstrap).parameters else "random_state"
+    res = stats.bootstrap((v,), np.mean, n_resamples=resamples, confidence_level=0.95, method="percentile",
+                          **{key: rng})
+    return [float(res.confidence_interval.low), float(res.confidence_interval.high)]
+
+
+def across_seeds(rows: dict[int, dict]) -> dict:
+    """One formation's summaries of the runs of several training seeds (``{seed: summarize(...)}``) as numbers
+    across seeds: per metric of :data:`ACROSS_SEED_METRICS` the mean over seeds, its 95% bootstrap interval over
+    seeds (a fresh Generator seeded :data:`BOOTSTRAP_SEED` per metric: the same numbers whatever else is in the
+    report), the interquartile mean, the worst seed and its value, the mean per-start half-width, and over how
+    many seeds (a seed whose metric is undefined, e.g. that never converged, is left out and counted apart);
+    then the fraction of seeds converging on every start and the median seed by events-to-convergence ratio."""
+    from scipy import stats
+
+    seeds = sorted(rows)
+    out: dict = {"seeds": seeds, "metrics": {}}
+    for metric, worse in ACROSS_SEED_METRICS.items():
+        per_seed, halves = {}, []
+        for s in seeds:
+            v = rows[s].get(metric)
+            if isinstance(v, dict):
+                if v.get("ci95") is not None:
+                    halves.append(v["ci95"])
+                v = v.get("mean")
+            if v is not None and np.isfinite(v):
+                per_seed[s] = float(v)
+        if not per_seed:
+            out["metrics"][metric] = {"mean": None, "n": 0}
+            continue
+        vals = np.array(list(per_seed.values()))
+        pick = max if worse == "max" else min
+        worst = pick(per_seed, key=lambda s: per_seed[s])
+        out["metrics"][metric] = {
+            "mean": float(vals.mean()), "ci95": bootstrap_ci(vals, np.random.default_rng(BOOTSTRAP_SEED)),
+            "iqm": float(stats.trim_mean(vals, 0.25)), "worst": per_seed[worst], "worst_seed": worst,
+            "per_start_ci95": float(np.mean(halves)) if halves else None, "n": len(per_seed),
+            "per_seed": per_seed}
+    out["all_starts_converged_fraction"] = float(np.mean([rows[s]["converged_fraction"] == 1.0 for s in seeds]))
+    ratio = {s: (rows[s].get("ratio_events_to_convergence") or {}).get("mean") for s in seeds}
+    ranked = sorted(seeds, key=lambda s: (ratio[s] is None, ratio[s] if ratio[s] is not None else 0.0, s))
+    out["median_seed"] = ranked[(len(ranked) - 1) // 2]
+    return out

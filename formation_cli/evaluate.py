@@ -48,13 +48,17 @@ def add_arguments(p) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
 
 
-def run(args) -> int:
-    from baselines.evaluate import DEFAULT_POLICIES, EvalArgs, evaluate
+def _flag(name: str) -> str:
+    """The command-line flag of an :class:`~baselines.evaluate.EvalArgs` field (``max_cycles``: ``--max-cycles``)."""
+    return "--" + name.replace("_", "-")
 
-    if args.episodes < 1:
-        raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
-    if args.seed < 0:
-        raise ValueError(f"--seed must be a non-negative integer, got {args.seed}")
+
+def run(args) -> int:
+    import warnings
+
+    from baselines.evaluate import DEFAULT_POLICIES, EvalArgs, check_eval_fields, evaluate, plan_evaluation
+
+    check_eval_fields(args, _flag)  # (--episodes, --seed, --dt, --max-cycles: named, before anything else)
     from .common import check_output_dir, check_output_file
 
     for flag in ("json", "csv", "markdown"):  # (checked before the evaluation, not after)
@@ -65,9 +69,14 @@ def run(args) -> int:
                   formations=tuple(args.formations or ("double_tetrahedron",)), init=args.init,
                   init_noise=args.init_noise, episodes=args.episodes, seed=args.seed, dt=args.dt,
                   max_cycles=args.max_cycles, env_options=tuple(args.env_options))
+    plan = plan_evaluation(ev, _flag)  # (horizon steps, memory, policies: named flags, before any work)
+    for note in plan["mismatches"]:  # (always shown, even with --quiet: the numbers depend on it)
+        print(f"formation-env evaluate: warning: {note}", file=sys.stderr, flush=True)
     say = (lambda text: None) if args.quiet else (lambda text: print(f"evaluate: {text}", file=sys.stderr, flush=True))
     references: dict = {}
-    report = evaluate(ev, progress=say, references=references)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*off its training conditions", category=UserWarning)
+        report = evaluate(ev, progress=say, references=references)
     _write(args, report, say)  # (the tables first: a plotting failure must not lose them)
     if args.plot:
         report["plots"] = [str(p) for p in _plots(ev, report, references, Path(args.plot), say)]
@@ -122,7 +131,43 @@ def markdown(report: dict) -> str:
                    f"{_fmt(r['events_to_convergence'], 1, n)} | {_fmt(r['convergence_time'], 3, n)} | "
                    f"{_fmt(r['ratio_events_to_convergence'], 3, n)} | {_fmt(r['ratio_convergence_time'], 3, n)} | "
                    f"{_fmt(r['events_per_agent'], 1, n)} | {'-' if gap is None else f'{gap:.2g}'} |")
+    for note in p.get("warnings", ()):
+        out += ["", f"**Warning:** {note}."]
+    if report.get("across_seeds"):
+        out += ["", *_across_markdown(report)]
     return "\n".join(out) + "\n"
+
+
+#: Across-seed rows of the markdown table: metric, label, digits.
+_ACROSS_ROWS = (("converged_fraction", "converged", 3), ("diverged_fraction", "diverged", 3),
+                ("events_to_convergence", "events to convergence", 2), ("convergence_time", "convergence time (s)", 3),
+                ("ratio_events_to_convergence", "events / paper", 3), ("ratio_convergence_time", "time / paper", 3),
+                ("events_per_agent", "events over horizon", 1))
+
+
+def _across_markdown(report: dict) -> list[str]:
+    a = report["protocol"]["across_seeds"]
+    out = ["### Across training seeds", "",
+           f"Each training seed's value is its mean over the starts above; the mean over seeds with a {a['ci']}; "
+           f"per-start ±: {a['per_start_ci95']}; IQM: {a['iqm']}; worst: the worst seed's value. Median seed: "
+           f"{a['median_seed']}."]
+    for g in report["across_seeds"]:
+        seeds = g["seeds"]
+        out += ["", f"**{g['policy']}** on {g['formation']}: {len(seeds)} seeds ({', '.join(map(str, seeds))}); "
+                    f"{g['all_starts_converged_fraction']:.0%} of them converge on every start; median seed by "
+                    f"events / paper: **{g['median_seed']}**.", "",
+                "| metric | mean over seeds | 95% interval over seeds | per-start ± | IQM | worst (seed) | seeds |",
+                "|---|---|---|---|---|---|---|"]
+        for metric, label, d in _ACROSS_ROWS:
+            m = g["metrics"][metric]
+            if m["mean"] is None:
+                out.append(f"| {label} | - | - | - | - | - | 0 |")
+                continue
+            ci = "-" if m["ci95"] is None else f"[{m['ci95'][0]:.{d}f}, {m['ci95'][1]:.{d}f}]"
+            half = "-" if m["per_start_ci95"] is None else f"{m['per_start_ci95']:.{d}f}"
+            out.append(f"| {label} | {m['mean']:.{d}f} | {ci} | {half} | {m['iqm']:.{d}f} | "
+                       f"{m['worst']:.{d}f} ({m['worst_seed']}) | {m['n']} |")
+    return out
 
 
 def _horizon(report: dict) -> str:
@@ -131,17 +176,31 @@ def _horizon(report: dict) -> str:
 
 
 def to_csv(report: dict) -> str:
+    """One row per policy and formation; with a folder of seed runs, a first column ``table`` and then one
+    ``across_seeds`` row per (folder, formation, metric) after them (cells that do not apply left empty)."""
     buf = io.StringIO()
     rows = []
+    across = report.get("across_seeds") or []
     for r in report["results"]:
-        row = {}
+        row = {"table": "policies"} if across else {}
         for k, v in r.items():
             if isinstance(v, dict):
                 row[f"{k}_mean"], row[f"{k}_ci95"] = v["mean"], v["ci95"]
             else:
                 row[k] = v
         rows.append(row)
-    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    for g in across:
+        for metric, m in g["metrics"].items():
+            ci = m.get("ci95") or (None, None)
+            rows.append({"table": "across_seeds", "policy": g["policy"], "formation": g["formation"],
+                         "metric": metric, "seeds": " ".join(map(str, g["seeds"])), "n_seeds": m["n"],
+                         "mean": m["mean"], "ci95_low": ci[0], "ci95_high": ci[1],
+                         "per_start_ci95": m.get("per_start_ci95"), "iqm": m.get("iqm"), "worst": m.get("worst"),
+                         "worst_seed": m.get("worst_seed"),
+                         "all_starts_converged_fraction": g["all_starts_converged_fraction"],
+                         "median_seed": g["median_seed"]})
+    fields = list(dict.fromkeys(k for row in rows for k in row))
+    w = csv.DictWriter(buf, fieldnames=fields, restval="")
     w.writeheader()
     w.writerows(rows)
     return buf.getvalue()
