@@ -71,6 +71,8 @@ _BYTES_IN_FLIGHT_PER_AGENT = 4_000
 _BYTES_KEPT_PER_EPISODE = 2_000
 #: Share of the available memory an evaluation may plan to use (the rest: Python, numpy, plots, other programs).
 _MEMORY_SHARE = 0.5
+#: Memory assumed available where the OS does not say (a small laptop's free memory).
+_ASSUMED_MEMORY = 4 * 10**9
 
 
 @dataclass
@@ -403,8 +405,8 @@ def plan_evaluation(args: EvalArgs, flag=_name) -> dict:
     for pol in policies.values():
         check_disjoint_seeds(pol, seeds)
     need = memory_estimate(args.episodes, max(f.n for f in formations), len(specs) + 1, len(formations))
-    have = _available_memory()
-    if have is not None and need > _MEMORY_SHARE * have:
+    have = _available_memory() or _ASSUMED_MEMORY
+    if need > _MEMORY_SHARE * have:
         per = need / args.episodes
         raise ValueError(f"{flag('episodes')} {args.episodes} would need about {need / 1e9:.3g} GB of memory "
                          f"({len(specs) + 1} policy runs on {len(formations)} formation(s), up to "

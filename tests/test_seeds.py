@@ -143,3 +143,167 @@ def test_train_seeds_checks_every_seed_folder_before_any_training(sb3, tmp_path,
     (root / "seed_2" / "config.json").write_text("{}")
     with pytest.raises(ValueError, match=r"holds seed runs \(seed_2\)"):
         check_folders(_tiny(root, overwrite=True))
+
+
+# ------------------------------------------------------------------ evaluate over a folder of seed runs
+def _seed_runs(root: Path, seeds=(0, 1, 2), shifts=None) -> Path:
+    """A folder of seed runs without training: the shipped actor with its trigger logit shifted per seed (so
+    the seeds differ, as trained seeds do, and still converge)."""
+    import shutil
+
+    from baselines.learned import SHIPPED_MODEL
+
+    for k, s in enumerate(seeds):
+        d = root / f"seed_{s}"
+        shutil.copytree(SHIPPED_MODEL, d)
+        w = dict(np.load(d / "policy.npz"))
+        last = len(w) // 2 - 1
+        shift = 0.3 * (k - 1) if shifts is None else shifts[k]
+        w[f"b{last}"] = w[f"b{last}"] + np.array([0.0, shift])
+        np.savez(d / "policy.npz", **w)
+    return root
+
+
+def test_evaluate_a_folder_of_seed_runs_reports_numbers_across_seeds(tmp_path, capsys):
+    root = _seed_runs(tmp_path / "runs", seeds=(0, 2, 7))
+    flags = ["evaluate", "--policy", f"learned:{root}", "--policy", "paper", "--episodes", "6", "--max-cycles",
+             "300", "--quiet"]
+    assert main([*flags, "--json", "-"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    rows = {r["policy"]: r for r in report["results"]}
+    assert set(rows) == {f"learned:{root / f'seed_{s}'}" for s in (0, 2, 7)} | {"paper"}
+    (g,) = report["across_seeds"]
+    assert g["policy"] == f"learned:{root}" and g["formation"] == "double_tetrahedron" and g["seeds"] == [0, 2, 7]
+    seed_rows = {s: rows[f"learned:{root / f'seed_{s}'}"] for s in (0, 2, 7)}
+    ratio = {s: r["ratio_events_to_convergence"]["mean"] for s, r in seed_rows.items()}
+    m = g["metrics"]["ratio_events_to_convergence"]
+    assert m["n"] == 3 and m["mean"] == pytest.approx(np.mean(list(ratio.values())), rel=1e-12)
+    assert m["ci95"][0] <= m["mean"] <= m["ci95"][1] and min(ratio.values()) <= m["ci95"][0]
+    assert m["ci95"][1] <= max(ratio.values()) and min(ratio.values()) <= m["iqm"] <= max(ratio.values())
+    assert m["worst_seed"] == max(ratio, key=ratio.get) and m["worst"] == max(ratio.values())
+    assert m["per_start_ci95"] == pytest.approx(np.mean([r["ratio_events_to_convergence"]["ci95"]
+                                                         for r in seed_rows.values()]))
+    assert g["median_seed"] == sorted(ratio, key=ratio.get)[1]
+    assert g["all_starts_converged_fraction"] == np.mean([r["converged_fraction"] == 1.0 for r in seed_rows.values()])
+    assert g["metrics"]["converged_fraction"]["worst_seed"] in (0, 2, 7)
+    assert "bootstrap" in report["protocol"]["across_seeds"]["ci"]
+    # The markdown and the CSV carry the same table; the bootstrap is seeded, so a rerun is the same report.
+    assert main([*flags, "--markdown", "-", "--csv", str(tmp_path / "r.csv"), "--json", str(tmp_path / "r.json")]) == 0
+    md = capsys.readouterr().out
+    assert "### Across training seeds" in md and f"**learned:{root}** on double_tetrahedron: 3 seeds (0, 2, 7)" in md
+    assert f"median seed by events / paper: **{g['median_seed']}**" in md
+    assert json.loads((tmp_path / "r.json").read_text())["across_seeds"] == report["across_seeds"]
+    import csv
+
+    table = list(csv.DictReader((tmp_path / "r.csv").open()))
+    across = [r for r in table if r["table"] == "across_seeds"]
+    assert {r["metric"] for r in across} >= {"converged_fraction", "ratio_events_to_convergence"}
+    assert float(next(r for r in across if r["metric"] == "ratio_events_to_convergence")["mean"]) == m["mean"]
+    assert len([r for r in table if r["table"] == "policies"]) == 4
+
+
+def test_a_single_run_folder_keeps_the_per_policy_table_alone(tmp_path, capsys):
+    from baselines.learned import SHIPPED_MODEL
+
+    assert main(["evaluate", "--policy", f"learned:{SHIPPED_MODEL}", "--episodes", "2", "--max-cycles", "100",
+                 "--quiet", "--json", "-"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert "across_seeds" not in report and "across_seeds" not in report["protocol"]
+    assert main(["evaluate", "--policy", "never", "--episodes", "2", "--max-cycles", "50", "--quiet",
+                 "--csv", "-"]) == 0
+    assert capsys.readouterr().out.startswith("policy,formation,")  # (no table column without seed runs)
+
+
+def test_bootstrap_interval_over_seeds_is_seeded_and_handles_few_or_equal_values():
+    from baselines.evaluate import bootstrap_ci
+
+    vals = [0.62, 0.70, 0.65, 0.74, 0.64]
+    a = bootstrap_ci(vals, np.random.default_rng(0))
+    assert a == bootstrap_ci(vals, np.random.default_rng(0))
+    assert min(vals) <= a[0] < np.mean(vals) < a[1] <= max(vals)
+    assert bootstrap_ci([0.7], np.random.default_rng(0)) is None
+    assert bootstrap_ci([1.0, 1.0, 1.0], np.random.default_rng(0)) == [1.0, 1.0]
+
+
+def test_median_seed_ranks_a_seed_that_never_converged_last():
+    from baselines.evaluate import across_seeds
+
+    def row(ratio, conv):
+        stat = None if ratio is None else {"mean": ratio, "ci95": 0.01, "n": 10}
+        return {"converged_fraction": conv, "ratio_events_to_convergence": stat or {"mean": None, "ci95": None}}
+
+    rows = {0: row(0.7, 1.0), 1: row(None, 0.0), 2: row(0.6, 1.0), 3: row(0.9, 0.9), 4: row(0.65, 1.0)}
+    out = across_seeds(rows)
+    assert out["median_seed"] == 0  # ranks 2 (0.6), 4 (0.65), 0 (0.7), 3 (0.9), 1 (never)
+    assert out["all_starts_converged_fraction"] == 0.6
+    m = out["metrics"]["ratio_events_to_convergence"]
+    assert m["n"] == 4 and m["worst_seed"] == 3 and out["metrics"]["converged_fraction"]["worst_seed"] == 1
+    assert out["metrics"]["return"] == {"mean": None, "n": 0}
+
+
+# ------------------------------------------------------------------ evaluate: hardening (issue 16)
+def test_evaluate_warns_when_a_run_was_trained_with_other_env_options(tmp_path, capsys):
+    import shutil
+
+    from baselines.learned import SHIPPED_MODEL
+
+    run = tmp_path / "noisy"
+    shutil.copytree(SHIPPED_MODEL, run)
+    cfg = json.loads((run / "config.json").read_text())
+    for kw in cfg["env_kwargs"]:
+        kw["sensing_noise"] = 0.002
+    (run / "config.json").write_text(json.dumps(cfg))
+    flags = ["evaluate", "--policy", f"learned:{run}", "--episodes", "2", "--max-cycles", "100", "--quiet"]
+    assert main([*flags, "--json", "-"]) == 0
+    captured = capsys.readouterr()
+    (line,) = [x for x in captured.err.splitlines() if "warning" in x]
+    assert line.startswith("formation-env evaluate: warning: ") and "sensing_noise=0.002 (here 0.0)" in line
+    assert json.loads(captured.out)["protocol"]["warnings"] == [line.split("warning: ", 1)[1]]
+    assert main([*flags, "--env-option", "sensing_noise=0.002", "--json", "-"]) == 0
+    captured = capsys.readouterr()
+    assert "warning" not in captured.err and "warnings" not in json.loads(captured.out)["protocol"]
+    from baselines.evaluate import EvalArgs, evaluate
+
+    with pytest.warns(UserWarning, match="off its training conditions"):
+        evaluate(EvalArgs(policies=(f"learned:{run}",), episodes=1, max_cycles=20, dt=0.02))
+
+
+@pytest.mark.parametrize("argv,excerpt", [
+    (["--dt", "0"], "--dt must be positive and finite, got 0.0"),
+    (["--dt", "nan"], "--dt must be positive and finite, got nan"),
+    (["--dt", "inf"], "--dt must be positive and finite, got inf"),
+    (["--dt", "-0.01"], "--dt must be positive and finite, got -0.01"),
+    (["--dt", "1e-8"], "--dt 1e-08 makes the default horizon"),
+    (["--dt", "1e-300"], "--dt 1e-300 makes the default horizon"),
+    (["--max-cycles", "0"], "--max-cycles must be an integer from 1"),
+    (["--max-cycles", "2000000000"], "--max-cycles must be an integer from 1"),
+    (["--episodes", "0"], "--episodes must be a positive integer, got 0"),
+])
+def test_evaluate_flag_mistakes_are_one_line_naming_the_flag_before_any_work(argv, excerpt, capsys, monkeypatch):
+    import baselines.evaluate as be
+
+    def no_work(*a, **k):
+        raise AssertionError("an episode ran")
+
+    monkeypatch.setattr(be, "run_batch", no_work)
+    assert main(["evaluate", *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("formation-env evaluate: error: ") and excerpt in err, err
+    assert err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_evaluate_refuses_more_episodes_than_memory_holds_before_any_work(capsys, monkeypatch):
+    import baselines.evaluate as be
+
+    monkeypatch.setattr(be, "_available_memory", lambda: 8 * 10**9)
+    assert main(["evaluate", "--episodes", "10000000"]) == 2
+    err = capsys.readouterr().err
+    assert "--episodes 10000000 would need about" in err and "of the 8 GB available" in err and "Traceback" not in err
+    ok = int(err.split("evaluate at most ")[1].split()[0])
+    assert 10_000 <= ok < 10_000_000  # (the default 100 and thousands fit easily in 4 GB)
+    be.plan_evaluation(be.EvalArgs(episodes=ok))
+    with pytest.raises(ValueError, match="episodes 400000 would need"):
+        be.plan_evaluation(be.EvalArgs(episodes=400_000))
+    monkeypatch.setattr(be, "_available_memory", lambda: None)  # (an OS that does not say: 4 GB assumed)
+    with pytest.raises(ValueError, match="of the 4 GB available"):
+        be.plan_evaluation(be.EvalArgs(episodes=10_000_000))
