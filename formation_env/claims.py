@@ -11,7 +11,8 @@ import numpy as np
 
 from .core import SimulationResult, random_rotations, resolve_formation, simulate
 
-__all__ = ["exponential_rate", "check_claims", "claims_markdown", "PAPER_TRIGGERS"]
+__all__ = ["exponential_rate", "check_claims", "claims_markdown", "PAPER_TRIGGERS", "event_set_change_time",
+           "matched_time_difference"]
 
 PAPER_TRIGGERS = ("centralized", "distributed", "modified")
 #: Fit the exponential rate once ||e|| has fallen below this fraction of ||e(0)||
@@ -25,8 +26,25 @@ MIN_R2 = 0.98
 #: (relative to the formation's scale), and at least this for the others.
 ROUNDOFF_DRIFT = 1e-12
 NONZERO_DRIFT = 1e-6
-#: Event times of a rotated and translated run must match to this (s).
-INVARIANCE_TOL = 1e-9
+#: Perturbations of p(0) by one ulp of the moved start's largest coordinate (the size of the roundoff a
+#: rotation and translation introduce) whose spread is the floor of the SE(d) check: the event map
+#: amplifies roundoff as e shrinks, and past some time a perturbation that small changes which agents
+#: fire (measured on the paper's scenario over 10 s, six such perturbations: the modified trigger's from
+#: t = 4.5-4.9 s on; the distributed, centralized and threshold triggers' not within 10 s, though rotated
+#: starts changed the distributed trigger's at 9.8 s).
+ULP_RUNS = 3
+#: The rotated run is compared over this fraction of the time up to which none of the ULP_RUNS changed
+#: the event set (or of the horizon). The spread grows exponentially in t, so over the first half of that
+#: window it is at most about the square root of what changes the event set: a perturbation many orders
+#: of magnitude larger than one ulp would still leave the events alone there.
+TRUSTED_FRACTION = 0.5
+#: The rotated run's event times may differ from the original's by at most this multiple of the largest
+#: one-ulp difference over the same window. Both are roundoff amplified by the same event map, but the moved
+#: run also rounds every position at the scale of |b| (about 28x the formation's) all the way, so its
+#: differences run above the floor's now and then: over rotation seeds 0-19 on the paper's scenario the
+#: ratio reached 4.2 / 9.5 / 5.5 under the OpenBLAS Haswell / SandyBridge / Nehalem kernels (median 0.6-1.6).
+#: A broken invariance shows as a different event set or differences of milliseconds, orders above 100x.
+SPREAD_FACTOR = 100.0
 
 
 def exponential_rate(result: SimulationResult, points: int = 4000) -> tuple[float, float, tuple[float, float]]:
@@ -78,36 +96,54 @@ def check_claims(formation="double_tetrahedron", horizon: float = 3.0, seed: int
     shift = rng.normal(scale=10 * f.scale, size=f.dim)
     for name, r in results.items():
         p0 = r.positions[0]
-        moved = simulate(f, name, horizon, p0 @ rot.T + shift)
-        # The event map amplifies roundoff as e shrinks, so late event times
-        # differ even under a one-ulp change of p(0): that is the floor.
-        ulp = simulate(f, name, horizon, p0 + np.spacing(np.abs(p0).max()) * rng.standard_normal(p0.shape))
-        same_counts = [len(t) for t in moved.event_times] == [len(t) for t in r.event_times]
-        conv = r.convergence_time if r.convergence_time is not None else horizon
-        early = _max_time_difference(moved, r, conv)
-        whole = _max_time_difference(moved, r, horizon)
-        floor = _max_time_difference(ulp, r, horizon)
+        p_moved = p0 @ rot.T + shift
+        moved = simulate(f, r.trigger, horizon, p_moved)
+        ulp = np.spacing(np.abs(p_moved).max())
+        nudged = [simulate(f, r.trigger, horizon, p0 + ulp * rng.standard_normal(p0.shape))
+                  for _ in range(ULP_RUNS)]
+        change = min(event_set_change_time(u, r) for u in nudged)
+        trusted = TRUSTED_FRACTION * min(change, r.end_time)
+        floor = max(matched_time_difference(u, r, trusted) for u in nudged)
+        diff = matched_time_difference(moved, r, trusted)
+        changed = event_set_change_time(moved, r)
         out.append({
-            "claim": "SE(d) invariance", "trigger": name, "value": early,
-            "holds": bool(same_counts and early <= INVARIANCE_TOL),
-            "detail": f"random rotation and translation (‖b‖ = {np.linalg.norm(shift):.1f}) of p(0): same event "
-                      f"counts: {same_counts}; event times up to convergence (t <= {conv:.3f} s) differ by at "
-                      f"most {early:.2e} s; over the whole horizon by {whole:.2e} s, against {floor:.2e} s from "
-                      f"a one-ulp perturbation of p(0) (roundoff amplified by the event map)",
+            "claim": "SE(d) invariance", "trigger": name, "value": diff,
+            "holds": bool(diff <= SPREAD_FACTOR * floor),
+            "detail": f"random rotation and translation (‖b‖ = {np.linalg.norm(shift):.1f}) of p(0): up to "
+                      f"t = {trusted:.3f} s ({TRUSTED_FRACTION:g} x the time up to which {ULP_RUNS} perturbations of p(0) by "
+                      f"one ulp of the moved start leave the event set alone; they first change it "
+                      f"{_time(change)}) the same events, times "
+                      f"apart by at most {diff:.2e} s against {floor:.2e} s from those perturbations "
+                      f"(<= {SPREAD_FACTOR:g}x required; roundoff amplified by the event map); the moved run's "
+                      f"event set first differs {_time(changed)}",
         })
     return out
 
 
-def _max_time_difference(a: SimulationResult, b: SimulationResult, until: float) -> float:
-    """Largest difference of matching event times up to ``until`` (inf if the counts differ there)."""
-    worst = 0.0
-    for ta, tb in zip(a.event_times, b.event_times):
-        ta, tb = ta[ta <= until], tb[tb <= until]
-        if len(ta) != len(tb):
-            return float("inf")
-        if len(ta):
-            worst = max(worst, float(np.abs(ta - tb).max()))
-    return worst
+def event_set_change_time(a: SimulationResult, b: SimulationResult) -> float:
+    """The first instant at which two runs' event sets differ (which agents fire at the k-th event instant,
+    or one run has events the other does not, up to the shorter run's end); ``inf`` if they never do."""
+    k = min(len(a.times), len(b.times))
+    differ = np.flatnonzero(np.any(a.fired[:k] != b.fired[:k], axis=1))
+    if len(differ):
+        return float(min(a.times[differ[0]], b.times[differ[0]]))
+    end = min(a.end_time, b.end_time)
+    extra = [x.times[k] for x in (a, b) if len(x.times) > k and x.times[k] <= end]
+    return float(min(extra)) if extra else float("inf")
+
+
+def matched_time_difference(a: SimulationResult, b: SimulationResult, until: float) -> float:
+    """Largest difference of the k-th event instants of ``a`` and ``b`` over ``b``'s instants up to
+    ``until``, matched by index (an event just past ``until`` in one run is not a difference); ``inf``
+    if the event sets differ there."""
+    k = int(np.searchsorted(b.times, until, side="right"))
+    if len(a.times) < k or event_set_change_time(a, b) <= until:
+        return float("inf")
+    return float(np.abs(a.times[:k] - b.times[:k]).max(initial=0.0))
+
+
+def _time(t: float) -> str:
+    return "never" if t == float("inf") else f"at t = {t:.3f} s"
 
 
 def claims_markdown(claims: list[dict], header: str = "") -> str:
