@@ -40,6 +40,7 @@ def _spread_velocities(f, seed=5, mean=0.4, spread=0.3):
     return mean + spread * np.random.default_rng(seed).standard_normal((f.n, f.dim))
 
 
+@pytest.mark.numerics
 @pytest.mark.parametrize("name", ["double_tetrahedron", "hexagon"])
 @pytest.mark.parametrize("mode", ["absolute", "relative"])
 @pytest.mark.parametrize("trigger", ["distributed", "modified", "periodic"])
@@ -110,6 +111,7 @@ def _energy(r, t):
     return potential(r.positions_at(t), f.graph, f.distances) + 0.5 * np.einsum("tnd,tnd->t", v, v)
 
 
+@pytest.mark.numerics
 def test_energy_is_nonincreasing_in_the_continuous_update_limit():
     """Absolute damping, every agent updated every 1 ms: W = V + |v|^2 / 2 decreases (W' = -k_v |v|^2 in the
     limit); at a 10 ms period it visibly does not, so the bound below is not vacuous."""
@@ -122,6 +124,7 @@ def test_energy_is_nonincreasing_in_the_continuous_update_limit():
     assert fine[-1] < 1e-3 * fine[0]
 
 
+@pytest.mark.numerics
 @pytest.mark.parametrize("mode", ["absolute", "relative"])
 def test_energy_rate_between_events(mode):
     """W' = -k_v v.nu - v.delta under held inputs (docs/double_integrator.md), against finite differences."""
@@ -151,6 +154,7 @@ def test_relative_damping_keeps_the_mean_velocity_when_everyone_updates_together
     assert d.metrics["mean_velocity_drift"] > 1e-3
 
 
+@pytest.mark.numerics
 @settings(max_examples=4, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), mode=st.sampled_from(["absolute", "relative"]),
        trigger=st.sampled_from(["distributed", "modified"]))
@@ -171,6 +175,7 @@ def test_event_times_invariant_to_rotation_and_translation(seed, mode, trigger):
         np.testing.assert_allclose(x, y, rtol=1e-7, atol=1e-12)
 
 
+@pytest.mark.numerics
 def test_at_rest_start_carries_over():
     f = make_formation("double_tetrahedron")
     r = simulate(f, "distributed", 5.0, f.target_positions, dynamics="double")
@@ -257,6 +262,7 @@ def test_double_command_bad_input(argv, match, tmp_path, capsys):
     assert match in capsys.readouterr().err
 
 
+@pytest.mark.numerics
 def test_relative_damping_is_galilean_invariant_even_at_a_large_common_velocity():
     """Relative damping sees velocity differences only: adding a common velocity c to v0 changes no event and
     only translates the motion by c t. The simulator carries the state in the frame moving at the mean
@@ -272,4 +278,7 @@ def test_relative_damping_is_galilean_invariant_even_at_a_large_common_velocity(
     np.testing.assert_array_equal(a.fired, b.fired)
     np.testing.assert_array_equal(a.final_errors, b.final_errors)
     np.testing.assert_allclose(b.final_positions - a.final_positions, np.broadcast_to(c * 80.0, (5, 3)), rtol=1e-12)
-    assert np.abs(a.final_errors / f.distances**2).max() < 1e-17  # below where the old carry stalled (5e-15)
+    # Below where the old carry stalled (5e-15 ~ 23 eps of d_k^2, roundoff of |c|): the errors end at the
+    # roundoff of the relative positions, a plateau from about 60 s on at 7e-19 to 4e-17 of d_k^2 depending on
+    # the BLAS kernel (measured under OpenBLAS Haswell and SandyBridge), so one eps of d_k^2 is the bound.
+    assert np.abs(a.final_errors / f.distances**2).max() < np.finfo(float).eps

@@ -8,7 +8,6 @@ t = 60 s). A start that the positions cannot tell from the target is at rest.
 
 import functools
 import warnings
-import hashlib
 
 import numpy as np
 import pytest
@@ -16,27 +15,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from formation_env.core import make_formation, random_rotations, simulate
-from formation_env.core.simulator import RESCALE_EXPONENT
+from formation_env.core.geometry import distance_errors
+from formation_env.core.simulator import RESCALE_EXPONENT, _roundoff_floor
 
 PAPER = ("centralized", "distributed", "modified", "threshold")
 #: Past the first rescale (max |e_k| / d_k^2 < 2^-400 from about t = 45 s on)
 #: and past where |g|^2 used to underflow (t = 60-67 s).
 LONG = 100.0
-#: sha256 (first 16 hex digits) of times and fired up to t = 30 s of the 100 s
-#: paper runs (this machine's numpy/LAPACK). First pinned before rescaling
-#: existed (commit 9c662f4); re-pinned when the event search stopped depending
-#: on the horizon (its grid was (horizon - t) times a fixed geometric grid, so
-#: these runs' events were those of horizon=100 only: 2013 / 1287 events for
-#: distributed / modified then). That rescaling leaves them alone is checked
-#: without a pin by test_rescaling_changes_nothing_before_it.
-BEFORE = {
-    "centralized": (589, "f02200117ced9d50"),
-    "distributed": (1993, "a3e0f80a6019c11e"),
-    "modified": (1297, "39877489f9696cd4"),
-    "threshold": (2178, "e5528a0e5f4dbd35"),
-}
-
-
 @functools.lru_cache(maxsize=None)
 def _paper_run(trigger):
     return simulate("double_tetrahedron", trigger, LONG)
@@ -60,18 +45,17 @@ def test_paper_scenario_runs_100_s_at_a_constant_late_rate(trigger):
 
 
 @pytest.mark.parametrize("trigger", PAPER)
-def test_results_before_the_underflow_are_unchanged_bit_for_bit(trigger):
-    r = _paper_run(trigger)
-    k = int(np.searchsorted(r.times, 30.0, side="right"))
-    digest = hashlib.sha256(r.times[:k].tobytes() + r.fired[:k].tobytes()).hexdigest()[:16]
-    assert (k, digest) == BEFORE[trigger]
-
-
-@pytest.mark.parametrize("trigger", PAPER)
 def test_rescaling_changes_nothing_before_it(trigger):
     """A 30 s run never rescales (the first rescale is after ~45 s); the 100 s run's events up to
-    30 s are the same bits (the event search does not depend on the horizon)."""
+    30 s are the same bits (the event search does not depend on the horizon).
+
+    This in-run comparison replaces digests of these events recorded on one machine: past a few seconds
+    the event set depends on roundoff (a one-ulp nudge of p(0) changes the modified trigger's from
+    t = 2.4-4.9 s on, depending on the machine and the nudge), so a 30 s result recorded on one CPU or
+    BLAS kernel does not hold on another (1317 modified events on one machine, 1297 on another)."""
     short, long = simulate("double_tetrahedron", trigger, 30.0), _paper_run(trigger)
+    # (the premise: the short run's errors are still above the rescale threshold at its end)
+    assert (np.abs(short.final_errors) / short.formation.distances**2).max() > 2.0**-RESCALE_EXPONENT
     k = len(short.times)
     np.testing.assert_array_equal(long.times[:k], short.times)
     np.testing.assert_array_equal(long.fired[:k], short.fired)
@@ -88,6 +72,7 @@ def test_a_2d_formation_runs_long_past_several_rescales(trigger):
     assert _rate(r, 250, 300) == pytest.approx(_rate(r, 20, 70), rel=0.1)
 
 
+@pytest.mark.numerics
 @pytest.mark.parametrize("trigger", PAPER)
 @pytest.mark.parametrize("name", ["square", "hexagon", "double_tetrahedron", "octahedron"])
 @pytest.mark.parametrize("moved", [False, True])
@@ -97,6 +82,12 @@ def test_a_start_at_the_target_is_at_rest_for_any_horizon(name, trigger, moved):
     if moved:  # a rotated and translated copy: its errors are roundoff, not zero
         rng = np.random.default_rng(7)
         p0 = p0 @ random_rotations(rng, (), f.dim).T + rng.normal(scale=50.0, size=f.dim)
+        # The premise, checked so that another machine's rounding cannot fail this test for a hidden reason:
+        # the start's errors are within the simulator's roundoff bound with room to spare (the largest
+        # |e_k| / bound_k was 0.074 over 2000 rotation seeds of these formations under the OpenBLAS
+        # Haswell and SandyBridge kernels; 0.016-0.036 for seed 7). Past the bound the start is not at rest.
+        ratio = np.abs(distance_errors(p0, f.graph, f.distances)) / _roundoff_floor(p0, f.graph, f.distances)
+        assert ratio.max() < 0.5, f"the rotated start's roundoff is {ratio.max():.2f} of the at-rest bound"
     r = simulate(f, trigger, 1000.0, p0)
     assert r.status == "ok" and r.end_time == 1000.0 and r.at_rest_from == 0.0
     assert len(r.times) == 1 and r.metrics["events_per_agent"] == [1] * f.n
@@ -104,6 +95,7 @@ def test_a_start_at_the_target_is_at_rest_for_any_horizon(name, trigger, moved):
     assert "at rest" in r.message
 
 
+@pytest.mark.numerics
 def test_a_start_just_off_the_target_is_not_at_rest():
     """The at-rest test is relative to roundoff: 1e-9 of the size is a real error and fires."""
     f = make_formation("double_tetrahedron")
@@ -112,6 +104,7 @@ def test_a_start_just_off_the_target_is_not_at_rest():
     assert r.at_rest_from is None and r.status == "ok" and len(r.times) > 10
 
 
+@pytest.mark.numerics
 def test_scaled_formation_scales_time_exactly():
     """Lengths x2 make the gradient x8 and time /4: the same events (a start at any scale is the same run)."""
     f = make_formation("double_tetrahedron")
@@ -211,6 +204,7 @@ def _scaled_params(trigger, s):
 HORIZON_OFF_GRID = 1.005
 
 
+@pytest.mark.numerics
 @settings(max_examples=12, deadline=None)
 @given(trigger=st.sampled_from(ALL), exponent=st.floats(-6, 6))
 def test_a_formation_of_any_size_runs_the_same_events_faster(trigger, exponent):
@@ -235,6 +229,7 @@ def test_the_zeno_floor_is_relative_to_the_formations_time_scale(scale):
     assert r.status == "zeno" and f"floor {1.0 / scale**2:g} s" in r.message
 
 
+@pytest.mark.numerics
 @pytest.mark.parametrize("trigger", ["distributed", "modified"])
 def test_a_stretch_without_events_longer_than_the_longest_window_is_split_not_lost(trigger, monkeypatch):
     """Past MAX_WINDOW_UNITS without an event the segment is carried on from there (no event
@@ -276,6 +271,10 @@ def test_reproduce_refuses_a_horizon_its_runs_cannot_reach(horizon, tmp_path, ca
 
 
 def test_the_default_event_budget_reaches_reproduces_longest_horizon():
+    """The centralized run spends 97,310 of the 100,000 events by t = 1000 s (a 2.7% margin). That count is
+    a late rate times the horizon, not a chaotic event set: it was the same under the OpenBLAS Haswell,
+    SandyBridge and Nehalem kernels here, and another machine's run stopped at t = 1028 s (about 97,280
+    events by 1000 s), 0.03% apart, so roundoff cannot use up the margin."""
     from formation_cli.reproduce import MAX_HORIZON
 
     r = simulate("double_tetrahedron", "centralized", MAX_HORIZON)  # the first to run out of budget

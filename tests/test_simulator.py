@@ -32,6 +32,7 @@ CROSS = [
 ]
 
 
+@pytest.mark.numerics
 @pytest.mark.parametrize("name,trigger,init", CROSS)
 def test_matches_independent_solve_ivp(name, trigger, init):
     f, p0 = (_hexagon_start() if init else (make_formation(name), None))
@@ -43,6 +44,7 @@ def test_matches_independent_solve_ivp(name, trigger, init):
     np.testing.assert_allclose(ours.final_positions, p_end, atol=1e-6)
 
 
+@pytest.mark.numerics
 def test_paper_event_counts_over_three_seconds():
     counts = {t: sum(simulate("double_tetrahedron", t, 3.0).metrics["events_per_agent"])
               for t in ("centralized", "distributed", "modified")}
@@ -51,6 +53,7 @@ def test_paper_event_counts_over_three_seconds():
     assert counts["modified"] < counts["distributed"]
 
 
+@pytest.mark.numerics
 def test_segment_polynomials_match_direct_evaluation():
     f = make_formation("double_tetrahedron")
     rng = np.random.default_rng(0)
@@ -67,6 +70,7 @@ def test_segment_polynomials_match_direct_evaluation():
         np.testing.assert_allclose(gg @ s ** np.arange(7), (g**2).sum(-1), rtol=1e-10, atol=1e-10)
 
 
+@pytest.mark.numerics
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 10_000), trigger=st.sampled_from(["centralized", "distributed"]),
        name=st.sampled_from(["triangle", "square", "tetrahedron", "octahedron"]))
@@ -80,6 +84,7 @@ def test_v_decreases_monotonically_along_the_exact_trajectory(seed, trigger, nam
     assert v[-1] < v[0]
 
 
+@pytest.mark.numerics
 @settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 10_000), name=st.sampled_from(["square", "tetrahedron", "double_tetrahedron"]))
 def test_centralized_trigger_keeps_the_centroid(seed, name):
@@ -88,6 +93,7 @@ def test_centralized_trigger_keeps_the_centroid(seed, name):
     assert r.metrics["centroid_drift"] <= 1e-12 * f.scale * max(1, len(r.times) / 100)
 
 
+@pytest.mark.numerics
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 10_000), trigger=st.sampled_from(["centralized", "distributed", "modified"]))
 def test_event_times_invariant_to_rotation_and_translation(seed, trigger):
@@ -102,6 +108,7 @@ def test_event_times_invariant_to_rotation_and_translation(seed, trigger):
         np.testing.assert_allclose(ta, tb, atol=1e-9, rtol=0)
 
 
+@pytest.mark.numerics
 def test_dense_output_and_metrics():
     r = simulate("double_tetrahedron", "distributed", 1.0)
     np.testing.assert_allclose(r.positions_at(r.times), r.positions, atol=1e-12)
@@ -227,12 +234,16 @@ def test_a_ready_made_rule_refuses_extra_parameters():
         simulate("double_tetrahedron", distributed(), 1.0, gamma=0.5)
 
 
+@pytest.mark.numerics
 def test_solve_ivp_agrees_on_a_long_run_while_both_are_meaningful():
     """The 100 s exact run, cut where its errors reach 1e-6 of d_k^2 (solve_ivp reads them from
     positions, so below roundoff it would see noise), has the reference's events there."""
     r = simulate("double_tetrahedron", "distributed", 100.0)
     rel = np.abs(r.errors) / r.formation.distances**2
-    cut = float(r.times[np.argmax(rel.max(axis=1) < 1e-6)])
+    k = int(np.argmax(rel.max(axis=1) < 1e-6))
+    # Cut halfway between two events, not at one: the reference finds each event to ~1e-9 s, and an event
+    # exactly at the cut was in one run and out of the other under some BLAS kernels (36 against 35 events).
+    cut = float(0.5 * (r.times[k - 1] + r.times[k]))
     ref, _ = scipy_reference.simulate_scipy("double_tetrahedron", "distributed", cut)
     ours = [t[t <= cut] for t in r.event_times]
     assert [len(t) for t in ours] == [len(t) for t in ref]
