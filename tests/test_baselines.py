@@ -95,6 +95,7 @@ def test_sampled_distributed_baseline_converges_within_ten_percent_of_exact():
     assert 0.5 * exact["events"] <= sampled["events"] <= 1.5 * exact["events"]
 
 
+@pytest.mark.numerics
 @pytest.mark.parametrize("policy", ["distributed", "modified"])
 def test_local_frames_do_not_change_what_the_paper_triggers_do(policy):
     """SE(d) invariance in the sampled env: per-agent random frames leave the decisions unchanged

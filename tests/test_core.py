@@ -79,6 +79,7 @@ def test_pebble_game_matches_rank_at_random_realization(n, seed):
     assert independent == rigidity_rank(rng.standard_normal((n, 2)), edges)
 
 
+@pytest.mark.numerics
 def test_gradient_equals_finite_difference_of_potential(formation):
     f = formation
     rng = np.random.default_rng(1)

@@ -131,6 +131,7 @@ def test_observation_gives_gradient_and_staleness():
     assert env.layout.split(obs["agent_0"])["time"] == pytest.approx(5 * env.config.dt)
 
 
+@pytest.mark.numerics
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), shift=st.floats(-100, 100), formation=st.sampled_from(["hexagon", "octahedron"]))
 def test_observations_invariant_to_global_rotation_and_translation(seed, shift, formation):

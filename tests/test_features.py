@@ -20,6 +20,7 @@ def _random_row(rng, D=4, d=3):
     return offsets * mask[:, None], errors, mask, desired, held, since
 
 
+@pytest.mark.numerics
 @settings(max_examples=200, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), log_scale=st.floats(-2, 2), reflect=st.booleans(), dim=st.sampled_from([2, 3]))
 def test_features_invariant_to_frame_and_scale(seed, log_scale, reflect, dim):

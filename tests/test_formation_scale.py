@@ -226,6 +226,7 @@ def test_a_realization_the_search_misses_is_a_warning_not_a_silent_pass():
     assert f.realization is None
 
 
+@pytest.mark.numerics
 def test_rigidity_margin_is_scale_free_and_zero_when_degenerate():
     from formation_env.core.rigidity import rigidity_margin
 

@@ -14,6 +14,7 @@ BIG = dict(formation=make_formation("random_3d", n=30, seed=0), init="perturbed"
            reward_mode="local", local_frames=True, max_cycles=60, dt=0.002)
 
 
+@pytest.mark.numerics
 @pytest.mark.parametrize("kw,steps", [(KW, 1000), (BIG, 200), ({**BIG, "reward_mode": "team"}, 200)],
                          ids=["hexagon", "random_3d_n30_local", "random_3d_n30_team"])
 def test_vector_env_equals_parallel_envs_for_1000_steps_across_resets(kw, steps):
@@ -89,6 +90,7 @@ def test_render_copy_zero():
     assert frame.shape == (480, 480, 3) and frame.dtype == np.uint8
 
 
+@pytest.mark.numerics
 @pytest.mark.parametrize("B", [2, 64, 1024])
 @pytest.mark.parametrize("formation", ["double_tetrahedron", "random_3d_30"])
 def test_batched_arithmetic_does_not_depend_on_batch_size(B, formation):
