@@ -170,6 +170,8 @@ def test_event_times_invariant_to_rotation_and_translation(seed, mode, trigger):
     a = simulate(f, trigger, 1.5, dynamics="double", damping_mode=mode, v0=v0)
     b = simulate(f, trigger, 1.5, f.initial_positions @ rot.T + shift, dynamics="double", damping_mode=mode,
                  v0=v0 @ rot.T + boost)
+    # Exact counts are safe on any machine here: one-ulp nudges of p0 left the event set alone over 6 s for
+    # every mode and trigger (6 velocity seeds each), four times this horizon.
     assert [len(t) for t in a.event_times] == [len(t) for t in b.event_times]
     for x, y in zip(a.event_times, b.event_times):
         np.testing.assert_allclose(x, y, rtol=1e-7, atol=1e-12)

@@ -103,6 +103,9 @@ def test_event_times_invariant_to_rotation_and_translation(seed, trigger):
     shift = rng.normal(scale=5.0, size=3)
     a = simulate(f, trigger, 0.8)
     b = simulate(f, trigger, 0.8, f.initial_positions @ rot.T + shift)
+    # Safe on any machine: one-ulp nudges of p(0) change no event set before 4.5 s (modified; never within
+    # 10 s for the others), no event lies within 2 ms of 0.8 s, and the one-ulp spread of the times up to
+    # 0.8 s is at most 4e-12 s, 250x below the tolerance.
     assert [len(t) for t in a.event_times] == [len(t) for t in b.event_times]
     for ta, tb in zip(a.event_times, b.event_times):
         np.testing.assert_allclose(ta, tb, atol=1e-9, rtol=0)
