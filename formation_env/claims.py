@@ -110,12 +110,11 @@ def check_claims(formation="double_tetrahedron", horizon: float = 3.0, seed: int
             "claim": "SE(d) invariance", "trigger": name, "value": diff,
             "holds": bool(diff <= SPREAD_FACTOR * floor),
             "detail": f"random rotation and translation (‖b‖ = {np.linalg.norm(shift):.1f}) of p(0): up to "
-                      f"t = {trusted:.3f} s ({TRUSTED_FRACTION:g} x the time up to which {ULP_RUNS} perturbations of p(0) by "
-                      f"one ulp of the moved start leave the event set alone; they first change it "
-                      f"{_time(change)}) the same events, times "
-                      f"apart by at most {diff:.2e} s against {floor:.2e} s from those perturbations "
-                      f"(<= {SPREAD_FACTOR:g}x required; roundoff amplified by the event map); the moved run's "
-                      f"event set first differs {_time(changed)}",
+                      f"t = {trusted:.3f} s ({TRUSTED_FRACTION:g} x the time up to which {ULP_RUNS} perturbations "
+                      f"of p(0) by one ulp of the moved start leave the event set alone; "
+                      f"{_when(change, 'they change it')}) the same events, times apart by at most {diff:.2e} s "
+                      f"against {floor:.2e} s from those perturbations (<= {SPREAD_FACTOR:g}x required; roundoff "
+                      f"amplified by the event map); {_when(changed, 'the moved run differs')}",
         })
     return out
 
@@ -142,8 +141,8 @@ def matched_time_difference(a: SimulationResult, b: SimulationResult, until: flo
     return float(np.abs(a.times[:k] - b.times[:k]).max(initial=0.0))
 
 
-def _time(t: float) -> str:
-    return "never" if t == float("inf") else f"at t = {t:.3f} s"
+def _when(t: float, what: str) -> str:
+    return f"{what} from t = {t:.3f} s on" if t < float("inf") else f"{what} nowhere in the horizon"
 
 
 def claims_markdown(claims: list[dict], header: str = "") -> str:

@@ -29,7 +29,7 @@ def test_se_d_invariance_holds_past_where_roundoff_changes_the_event_set():
                 if c["claim"] == "SE(d) invariance"]
     assert claim["holds"], claim["detail"]
     # the window was cut short by a perturbation that changed the event set within the horizon
-    assert "they first change it at t = " in claim["detail"]
+    assert "they change it from t = " in claim["detail"]
     trusted = float(claim["detail"].split("up to t = ")[1].split(" s")[0])
     assert trusted < TRUSTED_FRACTION * PAST_THE_CHANGE
     assert 0 < claim["value"] < 1e-6  # roundoff-sized, far below a broken invariance's milliseconds
