@@ -63,7 +63,7 @@ ACROSS_SEED_METRICS = {
 BOOTSTRAP_SEED = 0
 BOOTSTRAP_RESAMPLES = 9999
 #: A seed-runs folder's subfolders: ``seed_<s>``.
-_SEED_DIR = re.compile(r"seed_(\d+)")
+_SEED_DIR = re.compile(r"seed_([0-9]+)")  # (ASCII digits, as train writes: \d matches other scripts' too)
 #: Memory per episode, measured with tracemalloc on this project's policies (the shipped 128x128 network is the
 #: largest): a batch holds about 4 KB per agent per start while it runs (activations, state, observations), and
 #: each finished episode's metrics about 1 KB, kept for every policy run and formation (2 KB: a margin).
@@ -321,8 +321,13 @@ def seed_runs(path) -> list[tuple[int, Path]]:
     folder = Path(path)
     if not folder.is_dir() or (folder / "config.json").exists():
         return []
-    found = [(int(m.group(1)), d) for d in folder.iterdir() if d.is_dir() and (m := _SEED_DIR.fullmatch(d.name))]
-    return sorted(found)
+    found = sorted((int(m.group(1)), d) for d in folder.iterdir()
+                   if d.is_dir() and (m := _SEED_DIR.fullmatch(d.name)))
+    for (s, a), (t, b) in zip(found, found[1:]):  # (the across-seed table is keyed by seed: one run would be lost)
+        if s == t:
+            raise ValueError(f"{folder} holds two runs of seed {s}, {a.name} and {b.name} (both name seed {s}); "
+                             "keep one (train writes seed_<s>)")
+    return found
 
 
 def option_mismatch(policy: Policy, env_kwargs: dict) -> str | None:
@@ -383,7 +388,7 @@ def plan_evaluation(args: EvalArgs, flag=_name) -> dict:
     formation's environment, the memory the run needs against what is available, and the env-option mismatches
     of learned policies. ``flag(name)`` names an argument in messages (``--dt`` on the command line)."""
     check_eval_fields(args, flag)
-    seeds = list(range(args.seed, args.seed + args.episodes))
+    seeds = range(args.seed, args.seed + args.episodes)  # (listed after the memory check: 10**9 of them is 36 GB)
     options = parse_env_options(args.env_options)  # (names checked before any run; EnvConfig checks values)
     from formation_env.engine import EnvConfig
 
@@ -401,9 +406,6 @@ def plan_evaluation(args: EvalArgs, flag=_name) -> dict:
             specs += [x for x in groups[spec] if x not in specs]
         elif spec not in specs:
             specs.append(spec)
-    policies = {spec: policy_from_spec(spec) for spec in specs}  # (every spec checked before any run)
-    for pol in policies.values():
-        check_disjoint_seeds(pol, seeds)
     need = memory_estimate(args.episodes, max(f.n for f in formations), len(specs) + 1, len(formations))
     have = _available_memory() or _ASSUMED_MEMORY
     if need > _MEMORY_SHARE * have:
@@ -413,6 +415,10 @@ def plan_evaluation(args: EvalArgs, flag=_name) -> dict:
                          f"{max(f.n for f in formations)} agents), more than {_MEMORY_SHARE:.0%} of the "
                          f"{have / 1e9:.3g} GB available; evaluate at most {int(_MEMORY_SHARE * have / per)} "
                          "episodes at once")
+    seeds = list(seeds)
+    policies = {spec: policy_from_spec(spec) for spec in specs}  # (every spec checked before any run)
+    for pol in policies.values():
+        check_disjoint_seeds(pol, seeds)
     mismatches = []
     for f in formations:
         for spec in specs:

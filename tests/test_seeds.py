@@ -307,3 +307,33 @@ def test_evaluate_refuses_more_episodes_than_memory_holds_before_any_work(capsys
     monkeypatch.setattr(be, "_available_memory", lambda: None)  # (an OS that does not say: 4 GB assumed)
     with pytest.raises(ValueError, match="of the 4 GB available"):
         be.plan_evaluation(be.EvalArgs(episodes=10_000_000))
+
+
+def test_two_folders_of_one_seed_are_refused_not_merged(tmp_path):
+    """seed_1 and seed_01 both parse as seed 1: the across-seed table (keyed by seed) would keep one of the two
+    runs and drop the other without a word."""
+    from baselines.evaluate import seed_runs
+
+    root = _seed_runs(tmp_path / "runs", seeds=(0, 1))
+    (root / "seed_1").rename(root / "seed_01")
+    assert seed_runs(root) == [(0, root / "seed_0"), (1, root / "seed_01")]
+    _seed_runs(root, seeds=(1,), shifts=(0.0,))
+    with pytest.raises(ValueError, match=r"seed_01.*seed_1.*both"):
+        seed_runs(root)
+
+
+def test_only_ascii_digits_name_a_seed_folder(tmp_path):
+    from baselines.evaluate import seed_runs
+
+    root = _seed_runs(tmp_path / "runs", seeds=(0,))
+    (root / "seed_\u0661").mkdir()  # (ARABIC-INDIC DIGIT ONE: \d matches it, train never writes it)
+    assert seed_runs(root) == [(0, root / "seed_0")]
+
+
+@pytest.mark.parametrize("episodes", [10**12, 10**20])
+def test_evaluate_refuses_a_huge_episode_count_before_listing_its_seeds(episodes, capsys):
+    """The memory check comes before the seeds are listed: 10**12 seeds as a Python list is a MemoryError traceback
+    (and 10**9 tens of GB: an OOM kill, not tried here), 10**20 an OverflowError traceback."""
+    assert main(["evaluate", "--policy", "paper", "--episodes", str(episodes)]) == 2
+    err = capsys.readouterr().err
+    assert f"--episodes {episodes} would need about" in err and err.count("\n") == 1, err
