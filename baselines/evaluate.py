@@ -355,9 +355,12 @@ def option_mismatch(policy: Policy, env_kwargs: dict) -> str | None:
 
 
 def json_key(value) -> str:
-    """A value as ``config.json`` would spell it (so 0.3 read back and 0.3 given compare equal)."""
+    """A value as ``config.json`` would spell it (so 0.3 read back and 0.3 given compare equal), a number as a
+    float (``damping=1`` at training and ``damping=1.0`` here are one setting: EnvConfig reads both as 1.0)."""
     import json
 
+    if isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_)):
+        value = float(value)
     return json.dumps(value)
 
 

@@ -337,3 +337,26 @@ def test_evaluate_refuses_a_huge_episode_count_before_listing_its_seeds(episodes
     assert main(["evaluate", "--policy", "paper", "--episodes", str(episodes)]) == 2
     err = capsys.readouterr().err
     assert f"--episodes {episodes} would need about" in err and err.count("\n") == 1, err
+
+
+def test_an_integer_option_at_training_matches_the_same_number_as_a_float(tmp_path):
+    """damping=1 in config.json and --env-option damping=1.0 are one setting: no 'off its training conditions'."""
+    import shutil
+
+    from baselines.evaluate import EvalArgs, env_kwargs_for, option_mismatch
+    from baselines.learned import SHIPPED_MODEL, LearnedPolicy
+
+    run = tmp_path / "double"
+    shutil.copytree(SHIPPED_MODEL, run)
+    cfg = json.loads((run / "config.json").read_text())
+    for kw in cfg["env_kwargs"]:
+        kw.update(dynamics="double", damping=1)
+    (run / "config.json").write_text(json.dumps(cfg))
+    policy = LearnedPolicy(run)
+
+    def note(*options):
+        return option_mismatch(policy, env_kwargs_for(EvalArgs(env_options=options), "double_tetrahedron"))
+
+    assert note("dynamics=double", "damping=1.0") is None and note("dynamics=double", "damping=1") is None
+    assert "damping=1.0 (here 2.0)" in note("dynamics=double", "damping=2")
+    assert "dynamics" in note("damping=1")
