@@ -17,6 +17,7 @@ and the median seed by events-to-convergence ratio (the one to ship).
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import re
@@ -323,7 +324,7 @@ def seed_runs(path) -> list[tuple[int, Path]]:
         return []
     found = sorted((int(m.group(1)), d) for d in folder.iterdir()
                    if d.is_dir() and (m := _SEED_DIR.fullmatch(d.name)))
-    for (s, a), (t, b) in zip(found, found[1:]):  # (the across-seed table is keyed by seed: one run would be lost)
+    for (s, a), (t, b) in itertools.pairwise(found):  # (the across-seed table is keyed by seed: one run would be lost)
         if s == t:
             raise ValueError(f"{folder} holds two runs of seed {s}, {a.name} and {b.name} (both name seed {s}); "
                              "keep one (train writes seed_<s>)")
