@@ -307,3 +307,56 @@ def test_evaluate_refuses_more_episodes_than_memory_holds_before_any_work(capsys
     monkeypatch.setattr(be, "_available_memory", lambda: None)  # (an OS that does not say: 4 GB assumed)
     with pytest.raises(ValueError, match="of the 4 GB available"):
         be.plan_evaluation(be.EvalArgs(episodes=10_000_000))
+
+
+def test_two_folders_of_one_seed_are_refused_not_merged(tmp_path):
+    """seed_1 and seed_01 both parse as seed 1: the across-seed table (keyed by seed) would keep one of the two
+    runs and drop the other without a word."""
+    from baselines.evaluate import seed_runs
+
+    root = _seed_runs(tmp_path / "runs", seeds=(0, 1))
+    (root / "seed_1").rename(root / "seed_01")
+    assert seed_runs(root) == [(0, root / "seed_0"), (1, root / "seed_01")]
+    _seed_runs(root, seeds=(1,), shifts=(0.0,))
+    with pytest.raises(ValueError, match=r"seed_01.*seed_1.*both"):
+        seed_runs(root)
+
+
+def test_only_ascii_digits_name_a_seed_folder(tmp_path):
+    from baselines.evaluate import seed_runs
+
+    root = _seed_runs(tmp_path / "runs", seeds=(0,))
+    (root / "seed_\u0661").mkdir()  # (ARABIC-INDIC DIGIT ONE: \d matches it, train never writes it)
+    assert seed_runs(root) == [(0, root / "seed_0")]
+
+
+@pytest.mark.parametrize("episodes", [10**12, 10**20])
+def test_evaluate_refuses_a_huge_episode_count_before_listing_its_seeds(episodes, capsys):
+    """The memory check comes before the seeds are listed: 10**12 seeds as a Python list is a MemoryError traceback
+    (and 10**9 tens of GB: an OOM kill, not tried here), 10**20 an OverflowError traceback."""
+    assert main(["evaluate", "--policy", "paper", "--episodes", str(episodes)]) == 2
+    err = capsys.readouterr().err
+    assert f"--episodes {episodes} would need about" in err and err.count("\n") == 1, err
+
+
+def test_an_integer_option_at_training_matches_the_same_number_as_a_float(tmp_path):
+    """damping=1 in config.json and --env-option damping=1.0 are one setting: no 'off its training conditions'."""
+    import shutil
+
+    from baselines.evaluate import EvalArgs, env_kwargs_for, option_mismatch
+    from baselines.learned import SHIPPED_MODEL, LearnedPolicy
+
+    run = tmp_path / "double"
+    shutil.copytree(SHIPPED_MODEL, run)
+    cfg = json.loads((run / "config.json").read_text())
+    for kw in cfg["env_kwargs"]:
+        kw.update(dynamics="double", damping=1)
+    (run / "config.json").write_text(json.dumps(cfg))
+    policy = LearnedPolicy(run)
+
+    def note(*options):
+        return option_mismatch(policy, env_kwargs_for(EvalArgs(env_options=options), "double_tetrahedron"))
+
+    assert note("dynamics=double", "damping=1.0") is None and note("dynamics=double", "damping=1") is None
+    assert "damping=1.0 (here 2.0)" in note("dynamics=double", "damping=2")
+    assert "dynamics" in note("damping=1")
