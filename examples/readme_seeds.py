@@ -6,6 +6,7 @@ is how that claim (and the README's table of it) is produced::
 
     python examples/readme_seeds.py                    # seeds 0-4, prints the markdown table
     python examples/readme_seeds.py --write-readme     # ... and puts it in README.md
+    python examples/readme_seeds.py --reuse            # re-evaluate runs/readme/seed_<s> without retraining
 
 For each seed it executes the README block verbatim except for ``seed=<s>``
 (taken from README.md the way ``tests/test_learning.py`` takes it), saves the
@@ -19,6 +20,7 @@ the ``train`` extra. Seeds run one after another, each with one torch thread
 
 import argparse
 import ast
+import json
 import re
 import sys
 import time
@@ -107,6 +109,9 @@ def main(argv=None) -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], help="training seeds")
     parser.add_argument("--out", default="runs/readme", help="run folders go to OUT/seed_<s>")
     parser.add_argument("--episodes", type=int, default=100, help="held-out starts per seed")
+    parser.add_argument("--reuse", action="store_true",
+                        help="evaluate run folders that already exist instead of retraining them (the table then "
+                             "reports the training seconds in their config.json)")
     parser.add_argument("--write-readme", action="store_true", help="put the table in README.md between its markers")
     cli = parser.parse_args(argv)
     if cli.episodes <= 0:
@@ -124,9 +129,13 @@ def main(argv=None) -> int:
     rows = []
     for k, seed in enumerate(cli.seeds):
         folder = Path(cli.out) / f"seed_{seed}"
-        print(f"seed {seed} ({k + 1}/{len(cli.seeds)}): training the README block -> {folder}", file=sys.stderr,
-              flush=True)
-        wall = train_seed(block, seed, folder)
+        if cli.reuse and (folder / "config.json").is_file():
+            print(f"seed {seed} ({k + 1}/{len(cli.seeds)}): reusing {folder}", file=sys.stderr, flush=True)
+            wall = json.loads((folder / "config.json").read_text())["wall_time_s"]
+        else:
+            print(f"seed {seed} ({k + 1}/{len(cli.seeds)}): training the README block -> {folder}", file=sys.stderr,
+                  flush=True)
+            wall = train_seed(block, seed, folder)
         s = summarize(run_batch(LearnedPolicy(folder), starts, **eval_kwargs), reference=paper)
         rows.append(dict(seed=seed, converged=s["converged_fraction"], diverged=s["diverged_fraction"],
                          events=s["ratio_events_to_convergence"]["mean"], time=s["ratio_convergence_time"]["mean"],

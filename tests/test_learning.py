@@ -1,6 +1,7 @@
 """Learning to trigger: the new baselines, LearnedPolicy, training and evaluation."""
 
 import json
+import re
 import runpy
 import sys
 from pathlib import Path
@@ -18,12 +19,22 @@ from baselines import (
     LearnedPolicy,
     ThresholdTrigger,
 )
-from baselines.evaluate import EvalArgs, evaluate, policy_from_spec, run_batch, summarize
+from baselines.evaluate import EvalArgs, env_kwargs_for, evaluate, policy_from_spec, run_batch, summarize
 from formation_env import parallel_env
 from formation_env.core import INVARIANT_FEATURES
 from formation_cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
+#: First held-out start of the training tests (and of examples/readme_seeds.py): disjoint from training seeds and
+#: from the README's evaluation seeds (10,000,000 on).
+HELD_OUT_SEED = 3_000_000
+#: The README's quick recipe, `formation-env train --timesteps 600000 ...` (TrainArgs fields; the README block's
+#: settings: SB3FormationVecEnv's reward defaults, PPO's 64x64 MlpPolicy).
+QUICK_RECIPE = dict(timesteps=600_000, trigger_cost=0.01, divergence_penalty=10.0, learning_rate=1e-3,
+                    convergence_tol=1e-4, net_arch=(64, 64))
+#: The largest events/paper ratio among the recipe's 5 training seeds (docs/learning/experiments.md, 100 starts)
+#: and the room the tests leave above it (20 starts: a seed's ratio moves by about this between start sets).
+RECIPE_MAX_EVENTS_RATIO, RECIPE_EVENTS_MARGIN = 0.80, 0.10
 
 
 def _obs_after(env, steps, seed=0):
@@ -281,17 +292,33 @@ def test_numpy_actor_equals_sb3_deterministic_predict(sb3, tmp_path):
         export_actor(relu)
 
 
+def _learned_against_paper(run, starts=20) -> dict:
+    """What a run folder's policy learned, on held-out starts (seeds from 3,000,000, disjoint from training) by the
+    evaluation protocol (12 s, no termination at convergence), with ratios paired per start against the paper's."""
+    kw = env_kwargs_for(EvalArgs(), "double_tetrahedron")
+    seeds = range(HELD_OUT_SEED, HELD_OUT_SEED + starts)
+    return summarize(run_batch(LearnedPolicy(run), seeds, **kw),
+                     reference=run_batch(DistributedEventTrigger(), seeds, **kw))
+
+
+def _assert_learned_the_recipe(s: dict) -> None:
+    """The recipe's promise, with margins no CPU's roundoff crosses: on docs/learning/experiments.md's 5 training
+    seeds (100 starts each) every seed converged on every start, at RECIPE_MAX_EVENTS_RATIO or less of the paper's
+    events; here one start in 20 may fail and the ratio has RECIPE_EVENTS_MARGIN of room."""
+    assert s["converged_fraction"] >= 0.95, s["converged_fraction"]
+    assert s["ratio_events_to_convergence"]["mean"] < RECIPE_MAX_EVENTS_RATIO + RECIPE_EVENTS_MARGIN, s
+
+
 def test_training_learns_to_trigger_less_than_it_started(sb3, tmp_path):
-    """Something is learned: at initialisation the policy mostly fails to converge; after a short run (about
-    20 s) it converges every time, with fewer events to convergence than the paper's trigger. (Shorter runs pass through a phase
-    that fires too rarely to converge; 600k timesteps are past it.)"""
+    """Something is learned: at initialisation the policy mostly fails to converge; after the quick recipe (the README's
+    `formation-env train --timesteps 600000 ...` line) it converges, with fewer events to convergence than the
+    paper's trigger (see _assert_learned_the_recipe for the margins)."""
     from stable_baselines3 import PPO
 
     from baselines.train import export_actor, train
     from formation_env.sb3 import SB3FormationVecEnv
 
-    args = _tiny_args(tmp_path / "t", timesteps=600_000, copies=16, n_steps=128, batch_size=2048, n_epochs=5,
-                      net_arch=(64, 64), trigger_cost=0.01)
+    args = _tiny_args(tmp_path / "t", **QUICK_RECIPE, copies=16, n_steps=128, batch_size=2048, n_epochs=5)
     run = train(args)
     untrained = PPO("MlpPolicy", SB3FormationVecEnv(2, observation="invariant"), seed=0,
                     policy_kwargs=dict(net_arch=[64, 64]), device="cpu")
@@ -299,14 +326,18 @@ def test_training_learns_to_trigger_less_than_it_started(sb3, tmp_path):
     u.mkdir()
     np.savez(u / "policy.npz", **export_actor(untrained))
     (u / "config.json").write_text(json.dumps({"features": list(INVARIANT_FEATURES)}))
-    kw = dict(init="perturbed", max_cycles=600, local_frames=True)
-    seeds = range(2_000_000, 2_000_020)
-    before = summarize(run_batch(LearnedPolicy(u), seeds, **kw))
-    after = summarize(run_batch(LearnedPolicy(run), seeds, **kw))
-    paper = summarize(run_batch(DistributedEventTrigger(), seeds, **kw))
-    assert before["converged_fraction"] < 0.5  # at initialisation it mostly fails
-    assert after["converged_fraction"] == 1.0
-    assert after["events_to_convergence"]["mean"] < paper["events_to_convergence"]["mean"]
+    assert _learned_against_paper(u)["converged_fraction"] < 0.5  # at initialisation it mostly fails
+    _assert_learned_the_recipe(_learned_against_paper(run))
+
+
+def test_the_quick_recipe_is_the_readmes():
+    """The README's quick `formation-env train` line has QUICK_RECIPE's flags (what the tests train)."""
+    line = next(ln for ln in (ROOT / "README.md").read_text().splitlines() if "--out runs/quick" in ln)
+    for name, value in QUICK_RECIPE.items():
+        flag = "--" + name.replace("_", "-")
+        text = " ".join(map(str, value)) if isinstance(value, tuple) else f"{value:g}" if isinstance(value, float) \
+            else str(value)
+        assert f"{flag} {text}" in line, (flag, text, line)
 
 
 def test_example_script_trains_on_a_tiny_budget(sb3, tmp_path, monkeypatch, capsys):
@@ -339,24 +370,31 @@ def test_train_cli_builds_its_flags_from_the_dataclass(sb3, tmp_path, capsys):
 
 
 def test_readme_sb3_snippet_trains_a_policy_that_converges(sb3, tmp_path):
-    """The README's SB3 block, run verbatim, gives a policy that converges and beats the paper on events."""
-    import re
+    """The README's SB3 block, run verbatim (as examples/readme_seeds.py runs it), gives a policy that converges and
+    beats the paper on events, for whichever seed the block names."""
+    seeds_script = runpy.run_path(str(ROOT / "examples" / "readme_seeds.py"))
+    block = seeds_script["readme_block"]()
+    seed = int(re.search(r"\bseed=(\d+)", block).group(1))
+    seeds_script["train_seed"](block, seed, tmp_path / "readme")
+    _assert_learned_the_recipe(_learned_against_paper(tmp_path / "readme"))
 
-    from baselines.train import save_run
 
-    text = (ROOT / "README.md").read_text()
-    blocks = [b for b in re.findall(r"```python\n(.*?)```", text, re.S) if "SB3FormationVecEnv(" in b]
-    assert len(blocks) == 1
-    scope: dict = {}
-    exec(blocks[0], scope)  # noqa: S102 - the README's own code
-    model = scope["model"]
-    save_run(model, tmp_path / "readme", [{}], hidden=(64, 64))
-    kw = dict(init="perturbed", max_cycles=600, local_frames=True)
-    seeds = range(3_000_000, 3_000_020)
-    learned = summarize(run_batch(LearnedPolicy(tmp_path / "readme"), seeds, **kw))
-    paper = summarize(run_batch(DistributedEventTrigger(), seeds, **kw))
-    assert learned["converged_fraction"] == 1.0
-    assert learned["events_to_convergence"]["mean"] < paper["events_to_convergence"]["mean"]
+def test_readme_seeds_script_runs_the_block_with_each_seed_and_fills_the_readme(tmp_path):
+    seeds_script = runpy.run_path(str(ROOT / "examples" / "readme_seeds.py"))
+    block = seeds_script["readme_block"]()
+    assert "seed=7," in seeds_script["with_seed"](block, 7) and block.count("seed=") == 1
+    assert seeds_script["block_env_kwargs"](block)["observation"] == "invariant"
+    with pytest.raises(ValueError, match="exactly one seed=<int>, found 0"):
+        seeds_script["with_seed"]("PPO()", 1)
+    readme = (ROOT / "README.md").read_text()
+    begin, end = seeds_script["BEGIN"], seeds_script["END"]
+    assert readme.count(begin) == 1 and readme.index(begin) < readme.index(end)
+    copy = tmp_path / "README.md"
+    copy.write_text(readme)
+    seeds_script["write_readme"]("| new table |", copy)
+    text = copy.read_text()
+    assert f"{begin}\n| new table |\n{end}" in text and text.replace(text[text.index(begin):text.index(end)], "") == \
+        readme.replace(readme[readme.index(begin):readme.index(end)], "")
 
 
 def test_training_and_evaluation_take_environment_options_beyond_the_paper(sb3, tmp_path, capsys):
