@@ -31,7 +31,7 @@ import numpy as np
 
 from formation_env.core import INVARIANT_FEATURES
 from formation_env.core.features import feature_columns
-from formation_env.config import EnvConfig, parse_env_options
+from formation_env.config import parse_env_options
 
 __all__ = ["TrainArgs", "train", "save_run", "write_run", "export_actor", "env_kwargs_of", "args_from_config",
            "EPISODE_METRICS", "BACKENDS"]
@@ -62,9 +62,6 @@ class TrainArgs:
     time_cost: float = field(default=0.25, metadata={
         "help": "reward: cost per unit of dimensionless time t * mean(d_k^2) outside tolerance (1/s on the paper's)"})
     divergence_penalty: float = field(default=5.0, metadata={"help": "reward: one-off cost of diverging"})
-    convergence_tol: float = field(default=EnvConfig.convergence_tol, metadata={
-        "help": "training episodes count as converged (and end) at max_k |e_k|/d_k^2 <= this (default: the "
-                "environment's, which evaluation uses); below it, it teaches the policy to keep firing past the evaluation's tolerance"})
     reward_mode: str = field(default="team", metadata={
         "help": "team: everyone pays the mean trigger cost; local: each agent pays for its own events"})
     max_cycles: int = field(default=500, metadata={"help": "steps per episode (it ends at convergence)"})
@@ -104,6 +101,8 @@ class TrainArgs:
 
     def __post_init__(self) -> None:
         """Check every field now (before any folder is made or any torch is imported)."""
+        from formation_env.engine import EnvConfig
+
         if isinstance(self.formations, str):
             self.formations = (self.formations,)
         self.formations = tuple(self.formations)
@@ -162,7 +161,7 @@ def env_kwargs_of(args: TrainArgs, formation: str) -> dict:
     """The environment arguments a training copy of ``formation`` runs with."""
     return dict(formation=formation, observation="invariant", init=args.init, init_noise=args.init_noise, dt=args.dt,
                 trigger_cost=args.trigger_cost, time_cost=args.time_cost, error_weight=0.0,
-                divergence_penalty=args.divergence_penalty, convergence_tol=args.convergence_tol, reward_mode=args.reward_mode, max_cycles=args.max_cycles,
+                divergence_penalty=args.divergence_penalty, reward_mode=args.reward_mode, max_cycles=args.max_cycles,
                 local_frames=args.local_frames, terminate_on_convergence=args.terminate_on_convergence,
                 **parse_env_options(args.env_options))
 

@@ -5,10 +5,10 @@ wrap the same steps with more options)::
 
     python examples/train_ppo.py --timesteps 600000 --out runs/example
 
-Needs the ``train`` extra. The settings are the README's SB3 block: at the
-default 600k timesteps, for each of training seeds 0-4, the policy converges on
-every held-out start with fewer events than the paper's trigger (the README's
-table, from ``examples/readme_seeds.py``); the shipped policy's recipe
+Needs the ``train`` extra. At the default 600k timesteps (20-40 s on 2 cores)
+the policy converged on every held-out start with about 0.75x the paper's
+events at its convergence time on the machine this was written on; the outcome
+depends on the training seed and the CPU (see the README). The shipped policy's recipe
 (``formation-env train``) gets 0.65x at 0.91x.
 """
 
@@ -31,18 +31,15 @@ cli = parser.parse_args()
 #    a fresh perturbed start per episode, the episode ends at convergence, so the return is
 #    -(trigger_cost * (events to convergence per agent - 1) + time_cost * 4 * seconds to converge)
 #    (the t = 0 event is free; 4 = mean d_k^2 on the double tetrahedron).
-#    Training episodes end at a tolerance ten times tighter than the evaluation's (1e-3), so the
-#    policy learns to keep firing past it (with 1e-3 its argmax can stall just short of it).
 env_kwargs = dict(formation="double_tetrahedron", observation="invariant", init="perturbed", local_frames=True,
-                  terminate_on_convergence=True, convergence_tol=1e-4, max_cycles=500, trigger_cost=0.01,
-                  time_cost=0.25, divergence_penalty=10.0)
+                  terminate_on_convergence=True, max_cycles=500, trigger_cost=0.01, time_cost=0.25,
+                  divergence_penalty=5.0)
 venv = SB3FormationVecEnv(16, **env_kwargs)  # 16 copies x 5 agents = 80 slots of one shared policy
 
 # 2. PPO, one torch thread (several times faster than two on a 2-core machine).
 torch.set_num_threads(1)
-#    A step size above PPO's default (3e-4) makes the policy decisive within the budget.
-model = PPO("MlpPolicy", venv, n_steps=128, batch_size=2048, n_epochs=5, gamma=0.995, learning_rate=1e-3, seed=0,
-            device="cpu", policy_kwargs=dict(net_arch=[64, 64]))
+model = PPO("MlpPolicy", venv, n_steps=128, batch_size=2048, n_epochs=5, gamma=0.995, seed=0, device="cpu",
+            policy_kwargs=dict(net_arch=[64, 64]))
 model.learn(cli.timesteps)
 run = save_run(model, cli.out, [env_kwargs], hidden=(64, 64))  # model.zip, policy.npz, config.json
 
