@@ -5,9 +5,10 @@ wrap the same steps with more options)::
 
     python examples/train_ppo.py --timesteps 600000 --out runs/example
 
-Needs the ``train`` extra. At the default 600k timesteps (about 20 s on 2
-cores) the policy converges on every held-out start with about 0.75x the
-paper's events at its convergence time; the shipped policy's recipe
+Needs the ``train`` extra. At the default 600k timesteps (20-40 s on 2 cores)
+the policy converged on every held-out start with about 0.75x the paper's
+events at its convergence time on the machine this was written on; the outcome
+depends on the training seed and the CPU (see the README). The shipped policy's recipe
 (``formation-env train``) gets 0.65x at 0.91x.
 """
 
