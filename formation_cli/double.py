@@ -30,7 +30,7 @@ def run(args) -> int:
     sweep_args = dataclass_from_args(SweepArgs, args)
     out = check_output_dir(args.out, "--out")
     written = []
-    runs = figure_runs(args.figure_horizon, sweep_args.seed)
+    runs = figure_runs(args.figure_horizon, sweep_args.seed, sweep_args.modes)
     for mode, r in runs.items():
         if r.status != "ok":
             raise ValueError(f"the figures' {mode}-damping run stopped at t = {r.end_time:.6g} ({r.status}: "

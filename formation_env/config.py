@@ -28,7 +28,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from .core import Formation, check_positions, distance_errors, normalized_errors, resolve_formation
-from .core.dynamics import DAMPING_MODES, DYNAMICS_MODES, default_damping
+from .core.dynamics import DAMPING_MODES, DYNAMICS_MODES, MAX_DAMPING, resolve_damping
 
 __all__ = ["EnvConfig", "INIT_MODES", "REWARD_MODES", "OBSERVATION_MODES", "RENDER_MODES", "MAX_STEP_REWARD",
            "MAX_CYCLES", "MAX_DIVERGENCE_BOUND", "MAX_INIT_NOISE", "MAX_DAMPING", "MAX_SENSING_NOISE",
@@ -68,9 +68,11 @@ MAX_DIVERGENCE_BOUND = 1e12
 #: says nothing about the shape, and its squared distances approach float64's
 #: precision limits relative to d_k^2.
 MAX_INIT_NOISE = 1e6
-#: Largest accepted dimensionless ``damping`` (``k_v = damping * sqrt(time_unit)``): far past critical
-#: damping (about 2 on the library's shapes), where the formation only crawls.
-MAX_DAMPING = 1e6
+# ``damping`` (``k_v = damping * sqrt(time_unit)``) is checked by :func:`.core.dynamics.resolve_damping`, the
+# one check the exact simulators use too: positive, at most MAX_DAMPING (re-exported here), and, sampled at
+# ``dt``, below the stability limit ``k_v * lambda * dt < 2`` (``lambda`` = 1 for absolute damping, the graph
+# Laplacian's largest eigenvalue for relative damping): damping 100 at dt = 0.01 on the paper's scenario
+# (20 relative) is the limit, past which even always-trigger diverges in a few steps.
 #: Largest accepted ``sensing_noise``, in mean desired distances (the argument itself is in length units):
 #: a measurement error this large against the shape says nothing about it (as for :data:`MAX_INIT_NOISE`).
 MAX_SENSING_NOISE = MAX_INIT_NOISE
@@ -333,8 +335,7 @@ class EnvConfig:
         else:
             self.damping_mode = "absolute" if self.damping_mode is None else self.damping_mode
             _choice("damping_mode", self.damping_mode, DAMPING_MODES)
-            self.damping = _positive("damping", default_damping(self.damping_mode) if self.damping is None
-                                     else self.damping, maximum=MAX_DAMPING)
+            self.damping, _ = resolve_damping(self.damping, self.damping_mode, formation=f, dt=self.dt)
         self.sensing_noise = _positive("sensing_noise", self.sensing_noise, allow_zero=True,
                                        maximum=MAX_SENSING_NOISE * f.scale)
         self.actuation_delay = _positive("actuation_delay", self.actuation_delay, integer=True, allow_zero=True,

@@ -20,7 +20,7 @@ import numpy as np
 
 from .config import perturbed_start
 from .core import make_formation, normalized_errors, simulate
-from .core.dynamics import DAMPING_MODES, default_damping, double_time_scale
+from .core.dynamics import DAMPING_MODES, default_damping, double_time_scale, resolve_damping
 
 __all__ = ["SweepArgs", "SweepRow", "run_sweep", "sweep_markdown", "initial_velocities", "figure_runs",
            "PAPER_A", "SWEEP_FORMATION"]
@@ -62,6 +62,15 @@ class SweepArgs:
             raise ValueError(f"gammas must lie in (0, 1) (the paper's rule), got {self.gammas!r}")
         if not self.modes or any(m not in DAMPING_MODES for m in self.modes):
             raise ValueError(f"modes must be among {DAMPING_MODES}, got {self.modes!r}")
+        for name in ("gammas", "dampings", "modes"):  # a repeated value would repeat a table's rows
+            values = list(getattr(self, name))
+            twice = sorted({x for x in values if values.count(x) > 1}, key=values.index)
+            if twice:
+                raise ValueError(f"{name} lists {', '.join(map(repr, twice))} more than once, got "
+                                 f"{getattr(self, name)!r}")
+        for damping in self.dampings:  # the exact simulator's bound (the environment's check, without dt)
+            for mode in self.modes:
+                resolve_damping(damping, mode)
         if isinstance(self.perturbed, bool) or not isinstance(self.perturbed, int) or self.perturbed < 0:
             raise ValueError(f"perturbed must be a non-negative int, got {self.perturbed!r}")
         for name in ("init_noise", "horizon", "period"):
@@ -189,11 +198,12 @@ def sweep_markdown(rows: list[SweepRow], args: SweepArgs) -> str:
     return "\n".join(out)
 
 
-def figure_runs(horizon: float = 30.0, seed: int = 0) -> dict:
-    """The two runs the reproduce-style figures show: the paper's start, the paper's distributed rule
-    (gamma 0.8, a 0.6) transferred, default damping, absolute damping from rest and relative damping
-    with a common initial velocity (``initial_velocities``, seeded): ``{mode: DoubleSimulationResult}``."""
+def figure_runs(horizon: float = 30.0, seed: int = 0, modes=DAMPING_MODES) -> dict:
+    """The runs the reproduce-style figures show, one per damping mode in ``modes``: the paper's start, the
+    paper's distributed rule (gamma 0.8, a 0.6) transferred, default damping, absolute damping from rest
+    and relative damping with a common initial velocity (``initial_velocities``, seeded; absolute damping
+    draws nothing, so a mode's run is the same whichever others are drawn): ``{mode: DoubleSimulationResult}``."""
     f = make_formation(SWEEP_FORMATION)
     rng = np.random.default_rng(seed)
     return {mode: simulate(f, "distributed", horizon, dynamics="double", damping=default_damping(mode), damping_mode=mode,
-                           v0=initial_velocities(f, mode, rng)) for mode in DAMPING_MODES}
+                           v0=initial_velocities(f, mode, rng)) for mode in DAMPING_MODES if mode in modes}

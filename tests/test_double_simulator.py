@@ -206,7 +206,7 @@ def test_guards_zeno_budget_underflow():
      (dict(damping=1.0), ValueError, "damping applies only to dynamics='double'"),
      (dict(v0=np.zeros((5, 3))), ValueError, "v0 applies only to dynamics='double'"),
      (dict(damping_mode="relative"), ValueError, "damping_mode applies only"),
-     (dict(dynamics="double", damping=-1.0), ValueError, "damping must be >= 0"),
+     (dict(dynamics="double", damping=-1.0), ValueError, "damping must be > 0"),
      (dict(dynamics="double", damping="2"), TypeError, "damping must be a number"),
      (dict(dynamics="double", damping_mode="viscous"), ValueError, "damping_mode must be one of"),
      (dict(dynamics="double", v0=np.zeros((4, 3))), ValueError, r"v0 must have shape \(5, 3\)"),

@@ -40,7 +40,8 @@ import numpy as np
 
 __all__ = ["DYNAMICS_MODES", "DAMPING_MODES", "DEFAULT_DAMPING", "DEFAULT_RELATIVE_DAMPING", "default_damping",
            "damping_gain", "double_time_scale", "damping_velocity", "damping_velocity_edges", "law_gradient",
-           "integrate", "resolve_damping"]
+           "integrate", "resolve_damping", "MAX_DAMPING", "SAMPLED_STABILITY_LIMIT", "damping_eigenvalue",
+           "max_sampled_damping"]
 
 #: ``dynamics=`` values: the paper's single integrator, or a double integrator.
 DYNAMICS_MODES = ("single", "double")
@@ -65,16 +66,68 @@ def default_damping(mode: str) -> float:
     return DEFAULT_RELATIVE_DAMPING if mode == "relative" else DEFAULT_DAMPING
 
 
-def resolve_damping(damping, damping_mode) -> tuple[float, str]:
+#: Largest accepted dimensionless ``damping``, for the environment and the exact simulators alike: far past
+#: critical damping (about 2 on the library's shapes), where the formation only crawls; below it the
+#: exact simulator's degree-12 event polynomials stay finite (their coefficients grow like ``k_v^12``:
+#: (1e6 * 2)^12 ~ 4e75 times the squared input on the paper's scenario, far inside float64's 1.8e308).
+MAX_DAMPING = 1e6
+#: Stability limit of the sampled law (the environment): an event holds ``u = -(g + k_v nu)`` for the whole
+#: step ``dt``, so always triggering updates ``nu`` by the explicit step ``nu += -k_v lambda nu dt``
+#: (``lambda`` an eigenvalue of the damping operator, :func:`damping_eigenvalue`), which grows once
+#: ``k_v lambda dt > 2`` (factor ``|1 - k_v lambda dt| > 1``). For absolute damping with the gradient's
+#: stiffness ``kappa`` the exact condition is the same: the step matrix ``[[1 - kappa dt^2/2, dt - k_v dt^2/2],
+#: [-kappa dt, 1 - k_v dt]]`` is stable only while ``k_v dt < 2`` (Jury's ``1 + trace + det = 4 - 2 k_v dt``).
+SAMPLED_STABILITY_LIMIT = 2.0
+
+
+def damping_eigenvalue(graph, mode: str) -> float:
+    """The largest eigenvalue of the damping operator ``v -> nu``: 1 for absolute damping (``nu = v``), the
+    graph Laplacian's largest (``nu = L v``, at most twice the largest degree) for relative damping."""
+    if mode == "absolute":
+        return 1.0
+    if mode != "relative":
+        raise ValueError(f"unknown damping mode {mode!r}; expected one of {DAMPING_MODES}")
+    H = np.asarray(graph.incidence, dtype=np.float64)
+    return float(np.linalg.eigvalsh(H.T @ H)[-1])
+
+
+def max_sampled_damping(time_unit: float, graph, mode: str, dt: float) -> float:
+    """The damping at which the sampled law turns unstable at step ``dt``: ``k_v lambda dt =``
+    :data:`SAMPLED_STABILITY_LIMIT` with ``k_v = damping sqrt(time_unit)``."""
+    return SAMPLED_STABILITY_LIMIT / (math.sqrt(float(time_unit)) * damping_eigenvalue(graph, mode) * float(dt))
+
+
+def resolve_damping(damping, damping_mode, *, formation=None, dt: float | None = None) -> tuple[float, str]:
     """``(damping, mode)`` checked, defaults filled in: the mode ``"absolute"`` when None, the damping
-    :func:`default_damping` of the mode when None, else a real ``>= 0``."""
+    :func:`default_damping` of the mode when None, else a real number in ``(0, MAX_DAMPING]``.
+
+    The one check of the damping, for the environment and both exact simulators. 0 is refused: the
+    undamped law does not converge (it conserves ``V + |v|^2 / 2`` under continuous updates), and sampled it
+    is unstable (the step matrix's determinant is ``1 + kappa dt^2 / 2 > 1``). With ``formation`` and ``dt``
+    (the sampled environment) it is also refused at or past the stability limit
+    :func:`max_sampled_damping`."""
     from .events import check_real
 
     mode = "absolute" if damping_mode is None else damping_mode
     if not isinstance(mode, str) or mode not in DAMPING_MODES:
         raise ValueError(f"damping_mode must be one of {DAMPING_MODES}, got {mode!r}")
-    return (default_damping(mode) if damping is None
-            else check_real("damping", damping, low=0.0, inclusive=True)), mode
+    if damping is None:
+        return default_damping(mode), mode
+    value = check_real("damping", damping, low=0.0)
+    if value > MAX_DAMPING:
+        raise ValueError(f"damping must be at most MAX_DAMPING = {MAX_DAMPING:g} (far past critical damping, "
+                         f"about 2), got {damping!r}")
+    if dt is not None:
+        limit = max_sampled_damping(formation.time_unit, formation.graph, mode, dt)
+        if not value < limit:
+            lam = damping_eigenvalue(formation.graph, mode)
+            where = "" if mode == "absolute" else f" times the graph Laplacian's largest eigenvalue {lam:.4g}"
+            raise ValueError(
+                f"damping={value:g} ({mode}) is unstable at dt={dt:g}: an event holds -k_v nu for the whole step, "
+                f"which diverges once k_v{where} * dt >= {SAMPLED_STABILITY_LIMIT:g} (k_v = damping * "
+                f"sqrt(time_unit) = {damping_gain(formation.time_unit, value):.4g}/s); at this dt damping must "
+                f"be below {limit:.4g} (or lower dt)")
+    return value, mode
 
 
 def damping_gain(time_unit: float, damping: float) -> float:

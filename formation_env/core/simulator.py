@@ -522,8 +522,10 @@ def simulate(
         on_zeno: ``"flag"`` (stop, set ``status`` and ``message``) or ``"raise"``
             (:class:`ZenoError`).
         divergence_bound: stop with ``status="diverged"`` once
-            ``max_k |e_k| / d_k^2`` exceeds this (or anything is non-finite);
-            a too-long periodic sampling does that.
+            ``max_k |e_k| / d_k^2`` exceeds this (positive and finite), or
+            once anything is non-finite, the segment's polynomials included
+            (a state too large for float64); a too-long periodic sampling
+            does that.
         **trigger_params: the trigger's parameters (``gamma``, ``a``, ``v``,
             ``theta``, ``c``, ``period``); the paper's are the defaults.
 
@@ -688,7 +690,17 @@ def _run_segments(dyn: _Dynamics, rule, horizon: float, max_events: int, min_int
                 status = "underflow"
                 break
         upper = horizon - t
-        e_coef, dd, gg = dyn.segment(fresh, polynomials=search is not None)
+        with np.errstate(over="ignore", invalid="ignore"):  # (an overflow is caught just below)
+            e_coef, dd, gg = dyn.segment(fresh, polynomials=search is not None)
+            F = None if search is None else rule.combine(dd, gg, axis=-2)
+        if not (np.isfinite(e_coef).all() and (F is None or np.isfinite(F).all())):
+            # A state so large that the segment's polynomials overflow float64: no event search (NaN would
+            # read as "no event") and no convergence test can run on them.
+            which = "error" if F is None or np.isfinite(F).all() else "event"
+            status, message = "diverged", (f"the segment's {which} polynomials overflow float64 at t = {t:.6g} "
+                                           f"(max |e_k|/d_k^2 = {dyn._worst():.3g}): the state is too large to "
+                                           "simulate on")
+            break
         fire = None
         if search is None:  # periodic
             s_star = rule.period * (periods_done + 1) - t
@@ -699,8 +711,7 @@ def _run_segments(dyn: _Dynamics, rule, horizon: float, max_events: int, min_int
             idle = ~dd.any(axis=1)  # staleness identically zero: an update would change nothing
             if rule.team:
                 idle = np.array([idle.all()])
-            s_star, fire = search.next_event(rule.combine(dd, gg, axis=-2), t, upper, dyn.first_window,
-                                             dyn.max_window, dyn.log_gain, idle)
+            s_star, fire = search.next_event(F, t, upper, dyn.first_window, dyn.max_window, dyn.log_gain, idle)
             if fire is not None and rule.team:
                 fire = np.ones(n, bool)
         quiet = fire is None and s_star < upper  # no event for max_window: split the segment there
@@ -817,7 +828,7 @@ def _check_arguments(formation, trigger, horizon, p0, convergence_tol, min_inter
     if min_inter_event_time is None:
         min_inter_event_time = default_floor(f)
     min_inter_event_time = check_real("min_inter_event_time", min_inter_event_time, low=0.0, inclusive=True)
-    divergence_bound = check_real("divergence_bound", divergence_bound, low=0.0, allow_inf=True)
+    divergence_bound = check_real("divergence_bound", divergence_bound, low=0.0)
     if not divergence_bound > convergence_tol:
         raise ValueError(f"divergence_bound must exceed convergence_tol, got {divergence_bound}")
     max_events = _check_max_events(max_events, f.n)

@@ -211,10 +211,11 @@ def simulate_double(
 
     Args:
         v0: ``(n, d)`` initial velocities; default zero (at rest).
-        damping: dimensionless damping, ``>= 0``: ``k_v = damping *
-            sqrt(time_unit)`` (default :func:`default_damping`: 2, relative 0.4; 0 is the
-            undamped law, which conserves ``V + |v|^2 / 2`` under continuous
-            updates and does not converge).
+        damping: dimensionless damping in ``(0, MAX_DAMPING]``: ``k_v = damping *
+            sqrt(time_unit)`` (default :func:`default_damping`: 2, relative 0.4), checked
+            by :func:`~formation_env.core.dynamics.resolve_damping` as the environment's is
+            (0, the undamped law, conserves ``V + |v|^2 / 2`` under continuous updates and
+            does not converge; it is refused).
         damping_mode: ``"absolute"`` (default; ``nu_i = v_i``) or ``"relative"``
             (``nu_i = sum_j (v_i - v_j)``: velocity consensus).
         min_inter_event_time: as for the single integrator, but the default is

@@ -1,0 +1,135 @@
+"""Hardening, second round (issue 16): the simulators, the environment, formations and the adapters.
+
+Each test is a hostile probe that found a defect; docs/hardening.md's last section lists them.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from formation_env import make_formation, parallel_env, simulate
+from formation_env.core import dynamics
+
+PAPER = make_formation("double_tetrahedron")
+#: Few examples: each builds an environment (or a simulation); the law is checked on the draws, not proven.
+FEW = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+# ------------------------------------------------------------ damping: one bound (items 1, 4, 12, 17)
+@pytest.mark.parametrize("kw", [dict(damping=1e200), dict(damping=1e300), dict(damping=1e6 * 1.5),
+                                dict(damping=0.0), dict(damping=-1.0), dict(damping=float("inf"))])
+def test_the_double_simulator_refuses_the_damping_the_env_refuses(kw):
+    with pytest.raises(ValueError, match="damping must be"):
+        simulate(PAPER, "distributed", 1.0, dynamics="double", **kw)
+    with pytest.raises(ValueError, match="damping"):
+        parallel_env(dynamics="double", **kw)
+
+
+def test_a_huge_initial_velocity_is_diverged_not_ok():
+    # v0 = 1e200: |G|^2 overflows, the event polynomial is NaN; it used to read as "no event" and "ok".
+    r = simulate(PAPER, "distributed", 1.0, dynamics="double", v0=np.full((5, 3), 1e200))
+    assert r.status == "diverged" and "event polynomials overflow" in r.message
+    # Velocities that differ by 1e200: the errors' quartic overflows too (the periodic rule has no event
+    # polynomial; it used to end in LinAlgError from the convergence test's roots).
+    v0 = np.random.default_rng(0).normal(size=(5, 3)) * 1e200
+    for trigger, params in (("distributed", {}), ("periodic", {"period": 0.01})):
+        r = simulate(PAPER, trigger, 1.0, dynamics="double", v0=v0, **params)
+        assert r.status == "diverged" and "polynomials overflow" in r.message
+    # A common velocity of 1e200 under the periodic rule is a rigid translation coming to rest: finite, "ok".
+    r = simulate(PAPER, "periodic", 1.0, dynamics="double", v0=np.full((5, 3), 1e200), period=0.01)
+    assert r.status == "ok" and np.all(np.isfinite(r.final_positions))
+
+
+@pytest.mark.parametrize("dynamics", ["single", "double"])
+def test_a_huge_divergence_bound_ends_as_diverged(dynamics):
+    # divergence_bound = 1e300 let the double integrator's errors overflow before the bound: LinAlgError.
+    r = simulate(PAPER, "periodic", 50.0, dynamics=dynamics, divergence_bound=1e300, period=1.0)
+    assert r.status == "diverged"
+    assert np.isfinite(r.end_time) and r.end_time < 50.0
+
+
+@pytest.mark.parametrize("bound", [np.inf, np.nan, 0.0, -1.0])
+def test_an_infinite_divergence_bound_is_refused(bound):
+    for dynamics in ("single", "double"):
+        with pytest.raises(ValueError, match="divergence_bound must be > 0, finite"):
+            simulate(PAPER, "distributed", 1.0, dynamics=dynamics, divergence_bound=bound)
+
+
+@pytest.mark.parametrize("mode, limit", [("absolute", 100.0), ("relative", 20.0)])
+def test_the_sampled_stability_limit_is_refused_naming_damping_dt_and_the_limit(mode, limit):
+    # Paper's scenario: k_v = 2 damping / s; lambda = 1 (absolute) or 5 (the Laplacian of K5 minus an edge).
+    assert dynamics.max_sampled_damping(PAPER.time_unit, PAPER.graph, mode, 0.01) == pytest.approx(limit)
+    with pytest.raises(ValueError, match=rf"damping=.*unstable at dt=0.01.*must be below {limit:g}"):
+        parallel_env(dynamics="double", damping_mode=mode, damping=limit * 1.01)
+    # Half the step doubles the limit.
+    parallel_env(dynamics="double", damping_mode=mode, damping=limit * 1.01, dt=0.005)
+
+
+def test_damping_past_the_limit_really_diverges_and_below_it_does_not():
+    # The limit is where always-trigger turns unstable: the exact simulator's periodic rule at period dt is
+    # the sampled env with every agent triggering every step (exactly), and it accepts any damping up to
+    # MAX_DAMPING. Just below the limit it crawls to rest (heavily overdamped), just past it it diverges.
+    for mode in ("absolute", "relative"):
+        limit = dynamics.max_sampled_damping(PAPER.time_unit, PAPER.graph, mode, 0.01)
+        below = simulate(PAPER, "periodic", 20.0, dynamics="double", damping_mode=mode, damping=0.95 * limit,
+                         period=0.01)
+        past = simulate(PAPER, "periodic", 20.0, dynamics="double", damping_mode=mode, damping=1.05 * limit,
+                        period=0.01)
+        assert below.status == "ok" and np.abs(below.final_velocities).max() < 0.1, (mode, below.message)
+        assert past.status == "diverged", (mode, past.status)
+
+
+@FEW
+@given(damping=st.floats(1e-3, 1e12), mode=st.sampled_from(["absolute", "relative"]),
+       dt=st.floats(1e-4, 0.1))
+def test_every_damping_is_refused_or_steps_finite(damping, mode, dt):
+    limit = dynamics.max_sampled_damping(PAPER.time_unit, PAPER.graph, mode, dt)
+    try:
+        env = parallel_env(dynamics="double", damping=damping, damping_mode=mode, dt=dt, max_cycles=50,
+                           time_cost=0.0)
+    except ValueError as exc:
+        assert damping >= limit or damping > dynamics.MAX_DAMPING, exc
+        assert "damping" in str(exc)
+        return
+    assert damping < limit
+    obs, _ = env.reset(seed=0)
+    for _ in range(50):
+        obs, rew, *_ = env.step({a: 1 for a in env.agents})
+        assert all(np.all(np.isfinite(o)) for o in obs.values()) and all(np.isfinite(list(rew.values())))
+        if not env.agents:
+            break
+
+
+def test_the_relative_damping_eigenvalue_is_the_laplacians():
+    assert dynamics.damping_eigenvalue(PAPER.graph, "absolute") == 1.0
+    assert dynamics.damping_eigenvalue(PAPER.graph, "relative") == pytest.approx(5.0)  # K5 minus an edge: 0, 3, 5, 5, 5
+
+
+def test_the_double_sweep_refuses_a_bad_damping_and_repeated_values():
+    from formation_env.double_sweep import SweepArgs
+
+    with pytest.raises(ValueError, match="damping must be at most"):
+        SweepArgs(dampings=(1e200,))
+    for name, values in (("modes", ("absolute", "absolute")), ("dampings", (1.0, 1.0)), ("gammas", (0.5, 0.5))):
+        with pytest.raises(ValueError, match=f"{name} lists .* more than once"):
+            SweepArgs(**{name: values})
+
+
+def test_double_cli_mistakes_are_one_line_and_modes_choose_the_figures(tmp_path, capsys):
+    from formation_cli import main
+
+    for argv in (["--dampings", "1e200"], ["--modes", "absolute", "absolute"]):
+        assert main(["double", "--out", str(tmp_path / "x"), *argv]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "error:" in err[0] and "Traceback" not in err[0]
+    from formation_env.double_sweep import figure_runs
+
+    assert set(figure_runs(0.5, modes=("absolute",))) == {"absolute"}
+    both = figure_runs(0.5)
+    only = figure_runs(0.5, modes=("relative",))
+    np.testing.assert_array_equal(only["relative"].times, both["relative"].times)  # the same run either way
