@@ -31,7 +31,7 @@ from .core import Formation, check_positions, distance_errors, normalized_errors
 from .core.dynamics import DAMPING_MODES, DYNAMICS_MODES, MAX_DAMPING, resolve_damping
 
 __all__ = ["EnvConfig", "INIT_MODES", "REWARD_MODES", "OBSERVATION_MODES", "RENDER_MODES", "MAX_STEP_REWARD",
-           "MAX_CYCLES", "MAX_DIVERGENCE_BOUND", "MAX_INIT_NOISE", "MAX_DAMPING", "MAX_SENSING_NOISE",
+           "MAX_CYCLES", "MAX_DIVERGENCE_BOUND", "MAX_INIT_NOISE", "MAX_DAMPING", "MIN_SCALE", "MAX_SCALE", "MAX_SENSING_NOISE",
            "MAX_ACTUATION_DELAY", "OPTION_FIELDS", "parse_env_options", "perturbed_start"]
 
 #: Initial-condition names accepted by ``init``.
@@ -73,6 +73,14 @@ MAX_INIT_NOISE = 1e6
 # ``dt``, below the stability limit ``k_v * lambda * dt < 2`` (``lambda`` = 1 for absolute damping, the graph
 # Laplacian's largest eigenvalue for relative damping): damping 100 at dt = 0.01 on the paper's scenario
 # (20 relative) is the limit, past which even always-trigger diverges in a few steps.
+#: Range of the desired distances the environment accepts (length units). Observations are float32
+#: (normal from 1.2e-38 to 3.4e38, 7 digits), and their largest-ranging entry, the held input
+#: ``|g_i| ~ |z| |e| ~ d^3 r^(3/2)`` (``r = |e_k| / d_k^2``; the double integrator's ``G_i`` scales the same
+#: way), must stay normal from ``r = 1e-20`` (far past convergence) up to ``MAX_DIVERGENCE_BOUND = 1e12``:
+#: ``d^3 * 1e18`` below 3.4e38 and ``d^3 * 1e-20`` above 1.2e-38 hold for d in [1e-6, 1e6]. Inside it a
+#: formation scaled by s (dt by 1/s^2, 1/s for "double") gives the same invariant features and the same
+#: decisions of the paper's rule (tested at both ends); measured, they first differ near s = 1e-15 and 1e13.
+MIN_SCALE, MAX_SCALE = 1e-6, 1e6
 #: Largest accepted ``sensing_noise``, in mean desired distances (the argument itself is in length units):
 #: a measurement error this large against the shape says nothing about it (as for :data:`MAX_INIT_NOISE`).
 MAX_SENSING_NOISE = MAX_INIT_NOISE
@@ -266,6 +274,12 @@ class EnvConfig:
                             f"(type {type(self.formation).__name__})")
         self.formation = resolve_formation(self.formation)
         f = self.formation
+        out = (f.distances < MIN_SCALE) | (f.distances > MAX_SCALE)
+        if out.any():
+            k = int(np.argmax(out))
+            raise ValueError(f"formation {f.name!r} has desired distance d[{k}] = {f.distances[k]:.3g}, outside the "
+                             f"environment's range [{MIN_SCALE:g}, {MAX_SCALE:g}] where float32 observations hold it "
+                             "faithfully (the exact simulator takes any); rescale its length unit")
         self.dt = _positive("dt", self.dt)
         self.max_cycles = _positive("max_cycles", self.max_cycles, integer=True, maximum=MAX_CYCLES)
         self.init_noise = _positive("init_noise", self.init_noise, allow_zero=True, maximum=MAX_INIT_NOISE)

@@ -5,6 +5,7 @@ Each test is a hostile probe that found a defect; docs/hardening.md's last secti
 
 from __future__ import annotations
 
+import re
 import warnings
 
 import numpy as np
@@ -133,3 +134,94 @@ def test_double_cli_mistakes_are_one_line_and_modes_choose_the_figures(tmp_path,
     both = figure_runs(0.5)
     only = figure_runs(0.5, modes=("relative",))
     np.testing.assert_array_equal(only["relative"].times, both["relative"].times)  # the same run either way
+
+
+# ------------------------------------------------------------ formations: copies, messages (items 7, 21)
+def _copies(f):
+    import copy
+    import pickle
+
+    return {"pickle": pickle.loads(pickle.dumps(f)), "deepcopy": copy.deepcopy(f), "copy": copy.copy(f)}
+
+
+def test_formation_copies_stay_read_only_and_work_like_the_original():
+    for how, g in _copies(PAPER).items():
+        for name in ("distances", "edges", "target_positions", "initial_positions", "realization"):
+            with pytest.raises(ValueError, match="read-only"):
+                getattr(g, name)[0] = 1.9
+        for name in ("incidence", "mask", "neighbours", "edge_slots"):
+            assert not getattr(g.graph, name).flags.writeable, (how, name)
+        a, b = simulate(PAPER, "distributed", 2.0), simulate(g, "distributed", 2.0)
+        np.testing.assert_array_equal(a.times, b.times)
+        env_a, env_b = parallel_env(formation=PAPER), parallel_env(formation=g)
+        oa, _ = env_a.reset(seed=3)
+        ob, _ = env_b.reset(seed=3)
+        np.testing.assert_array_equal(oa["agent_0"], ob["agent_0"])
+
+
+def test_huge_edge_indices_are_named_as_given():
+    from formation_env import Formation
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no cast warning on the way
+        with pytest.raises(ValueError, match=r"edge 0 = \(0.0, 1e\+20\) holds an agent index beyond"):
+            Formation(2, [(0, 1e20), (1, 2), (0, 2)], [1.0, 1.0, 1.0])
+        with pytest.raises(ValueError, match=r"edge 1 = \(1, 18446744073709551615\)"):
+            Formation(2, np.array([[0, 1], [1, 2**64 - 1], [0, 2]], dtype=np.uint64), [1.0, 1.0, 1.0])
+
+
+@pytest.mark.parametrize("s, shown", [(1e200, "1e+200"), (1e-200, "1e-200"), (1e160, "1e+160")])
+def test_finite_positions_too_large_or_small_name_their_real_distance(s, shown):
+    from formation_env import Formation
+
+    tri = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(ValueError, match=rf"must lie in \[1e-152, 1e\+152\].*got d\[0\] = {re.escape(shown)}"):
+            Formation.from_positions(tri * s, [(0, 1), (1, 2), (0, 2)])
+        with pytest.raises(ValueError, match=rf"got d\[0\] = {re.escape(shown)}"):
+            Formation(2, [(0, 1), (1, 2), (0, 2)], [s, s, s])
+
+
+# ------------------------------------------------------------ the environment's scale range (item 2)
+def _scaled(s):
+    from formation_env import Formation
+
+    return Formation(3, PAPER.edges, PAPER.distances * s, PAPER.target_positions * s, PAPER.initial_positions * s,
+                     name=f"paper x {s:g}")
+
+
+def _decisions(s, dynamics, steps=100):
+    """The paper's distributed rule on raw rows, and the invariant features, of the paper's start scaled by s
+    (time by 1/s^2, or 1/s for the double integrator): ``(actions, features)``."""
+    from baselines.policies import DistributedEventTrigger
+
+    dt = 0.01 / s**2 if dynamics == "single" else 0.01 / s
+    kw = dict(formation=_scaled(s), dt=dt, dynamics=dynamics, time_cost=0.0)
+    raw, inv = parallel_env(**kw), parallel_env(observation="invariant", **kw)
+    rule = DistributedEventTrigger().bind(raw)
+    o, _ = raw.reset(seed=0)
+    oi, _ = inv.reset(seed=0)
+    actions, features = [], []
+    for _ in range(steps):
+        a = rule.act(np.stack([o[k] for k in raw.possible_agents]))
+        actions.append(a)
+        features.append(np.stack([oi[k] for k in inv.possible_agents]))
+        act = {k: int(v) for k, v in zip(raw.possible_agents, a)}
+        o, *_ = raw.step(act)
+        oi, *_ = inv.step(act)
+    return np.array(actions), np.array(features)
+
+
+@pytest.mark.parametrize("dynamics", ["single", "double"])
+def test_the_scale_range_is_faithful_at_both_ends_and_refused_past_them(dynamics):
+    from formation_env.config import MAX_SCALE, MIN_SCALE
+
+    unit_actions, unit_features = _decisions(1.0, dynamics)
+    for s in (MIN_SCALE, MAX_SCALE):
+        actions, features = _decisions(s / PAPER.scale, dynamics)  # (paper's d = 2: its scale is 2 s)
+        np.testing.assert_array_equal(actions, unit_actions)
+        np.testing.assert_allclose(features, unit_features, atol=1e-4)
+    for s in (MIN_SCALE / 10, MAX_SCALE * 10):
+        with pytest.raises(ValueError, match=r"desired distance d\[0\] = .* outside the environment's range"):
+            parallel_env(formation=_scaled(s / PAPER.scale), dynamics=dynamics)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .geometry import Graph, edge_vectors
+from .geometry import Graph, edge_lengths, edge_vectors, read_only_state
 from .realization import REALIZATION_RTOL, SEARCH_MAX_UNKNOWNS, cayley_menger_violations, find_realization
 from .rigidity import (
     generic_rigidity_rank,
@@ -33,6 +33,10 @@ __all__ = ["UnrealisedDistancesWarning", "Formation", "make_formation", "resolve
 
 #: Relative tolerance when checking that target positions realize the distances.
 DISTANCE_RTOL = 1e-6
+#: Range of a desired distance: the law reads ``d_k^2`` (the time unit ``mean_k d_k^2``, the normalized
+#: errors ``e_k / d_k^2``), which stays a normal float64 (2.2e-308 .. 1.8e308) for every edge of the largest
+#: formation (6,000 edges: their sum of squares stays below 6e307) only inside this range.
+MIN_DISTANCE, MAX_DISTANCE = 1e-152, 1e152
 #: Neighbours closer than this times the largest coordinate magnitude coincide
 #: (p_i - p_j is then mostly roundoff: ~1e4 ulps of the coordinates).
 COINCIDENT_RTOL = 1e-12
@@ -48,6 +52,21 @@ VALIDATION_SEED = 0
 
 def _is_int(x) -> bool:
     return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
+
+
+def _check_index_range(edges: np.ndarray) -> None:
+    """Refuse edge indices that do not fit an int64 (a cast would wrap them to nonsense), naming the value."""
+    limit = np.iinfo(np.int64).max
+    if edges.dtype.kind == "u" and edges.max() <= limit:
+        return
+    if edges.dtype.kind == "i":
+        return
+    with np.errstate(invalid="ignore"):
+        bad = (edges > limit) | (edges < -limit)
+    if bad.any():
+        k = int(np.argwhere(bad.any(axis=1))[0, 0])
+        shown = tuple(float(x) if edges.dtype.kind == "f" else int(x) for x in edges[k])
+        raise ValueError(f"edge {k} = {shown} holds an agent index beyond any formation (at most {limit})")
 
 
 def _reject_non_numbers(value, what: str, allow_float: bool = True) -> None:
@@ -154,9 +173,11 @@ class Formation:
             _reject_non_numbers(self.edges, "edges")
         if edges.dtype.kind not in "iu":
             if edges.dtype.kind == "f" and np.all(edges == np.round(edges)):
+                _check_index_range(edges)
                 edges = edges.astype(np.int64)
             else:
                 raise TypeError(f"edges must be integer vertex indices, got dtype {edges.dtype}")
+        _check_index_range(edges)
         edges = edges.astype(np.int64)
         n = int(edges.max()) + 1 if self.n is None else int(self.n)
         if n < 2:
@@ -194,6 +215,11 @@ class Formation:
         if not np.all(np.isfinite(distances)) or np.any(distances <= 0):
             k = int(np.argmax(~np.isfinite(distances) | (distances <= 0)))
             raise ValueError(f"distances must be positive and finite, got d[{k}] = {distances[k]}")
+        out = (distances < MIN_DISTANCE) | (distances > MAX_DISTANCE)
+        if out.any():
+            k = int(np.argmax(out))
+            raise ValueError(f"distances must lie in [{MIN_DISTANCE:g}, {MAX_DISTANCE:g}] (their squares, which the "
+                             f"law reads, must stay normal float64 numbers), got d[{k}] = {distances[k]:.6g}")
         if not is_connected(n, edges):
             raise ValueError(f"the graph is disconnected (n={n}, edges={str(edges.tolist())[:200]})")
         graph = Graph.from_edges(n, edges)
@@ -271,6 +297,9 @@ class Formation:
             init.setflags(write=False)
             set_(self, "initial_positions", init)
 
+    def __setstate__(self, state: dict) -> None:
+        read_only_state(self, state)  # a copy stays read-only, as the original
+
     # ------------------------------------------------------------------ views
     @property
     def m(self) -> int:
@@ -312,7 +341,7 @@ class Formation:
             return cls(p.shape[1], edges, np.ones(max(len(e), 1)), target_positions=p, name=name, **kwargs)
         if e.min() < 0 or e.max() >= len(p):
             raise ValueError(f"edges index agents 0..{len(p) - 1}, got {e.min()}..{e.max()}")
-        d = np.linalg.norm(p[e[:, 0]] - p[e[:, 1]], axis=-1)
+        d = edge_lengths(p, e)  # (finite for finite positions: the constructor then names a bad distance)
         kwargs.setdefault("n", len(p))
         return cls(p.shape[1], e, d, target_positions=p, name=name, **kwargs)
 

@@ -113,6 +113,9 @@ class Graph:
                 a.setflags(write=False)
         return cls(n, edges, incidence, max_degree, neighbours, neighbour_edges, mask, offset_matrix, edge_slots)
 
+    def __setstate__(self, state: dict) -> None:
+        read_only_state(self, state)
+
     @property
     def m(self) -> int:
         return len(self.edges)
@@ -120,6 +123,31 @@ class Graph:
     def degrees(self) -> np.ndarray:
         """``(n,)`` degree of every vertex."""
         return self.mask.sum(axis=1)
+
+
+def read_only_state(obj, state: dict) -> None:
+    """Restore ``obj``'s ``__dict__`` from a copy (pickle, ``copy.deepcopy``) with its arrays read-only again:
+    numpy's copies come back writeable, and a writeable copy of a frozen object could be changed into an
+    inconsistent state (distances that its graph, target and cached time unit no longer match)."""
+    for value in state.values():
+        if isinstance(value, np.ndarray):
+            value.setflags(write=False)
+    obj.__dict__.update(state)
+
+
+def edge_lengths(positions: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """``(m,)`` lengths ``|p_i - p_j|`` of the edges ``(m, 2)`` of positions ``(n, d)``, without overflow or
+    underflow: the plain norm where it is a normal number (bit for bit), else the norm of the edge vector
+    divided by its largest component, times that component."""
+    z = positions[edges[:, 0]] - positions[edges[:, 1]]
+    with np.errstate(over="ignore", under="ignore"):
+        d = np.linalg.norm(z, axis=-1)
+    bad = ~(np.isfinite(d) & (d >= np.finfo(np.float64).tiny))
+    if bad.any():
+        big = np.abs(z[bad]).max(axis=-1, keepdims=True)
+        safe = np.where(big > 0, big, 1.0)
+        d[bad] = big[:, 0] * np.linalg.norm(z[bad] / safe, axis=-1)
+    return d
 
 
 def edge_vectors(positions: np.ndarray, graph: Graph) -> np.ndarray:
