@@ -23,6 +23,7 @@ import numbers
 import os
 import sys
 import warnings
+import dataclasses
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -32,7 +33,7 @@ from .core.dynamics import DAMPING_MODES, DYNAMICS_MODES, MAX_DAMPING, resolve_d
 
 __all__ = ["EnvConfig", "INIT_MODES", "REWARD_MODES", "OBSERVATION_MODES", "RENDER_MODES", "MAX_STEP_REWARD",
            "MAX_CYCLES", "MAX_DIVERGENCE_BOUND", "MAX_INIT_NOISE", "MAX_DAMPING", "MIN_SCALE", "MAX_SCALE", "MAX_SENSING_NOISE",
-           "MAX_ACTUATION_DELAY", "OPTION_FIELDS", "parse_env_options", "perturbed_start"]
+           "MAX_ACTUATION_DELAY", "OPTION_FIELDS", "SETTABLE_FIELDS", "parse_env_options", "perturbed_start"]
 
 #: Initial-condition names accepted by ``init``.
 INIT_MODES = ("formation", "paper", "perturbed")
@@ -94,6 +95,25 @@ _COINCIDENT_FRACTION = 1e-9
 #: :func:`perturbed_start`): 1100 halvings reach below float64's smallest
 #: positive number, 60 bisections resolve the factor to float64 precision.
 _SHRINK_HALVINGS, _SHRINK_BISECTIONS = 1100, 60
+
+
+#: The arguments that may change after construction (between episodes: they are read at every step and
+#: fix no array shape, cache or start): ``env.set_argument(name, value)`` (SB3: ``venv.set_attr``) validates
+#: the change as at construction. Every other argument is fixed: build a new environment to change it.
+SETTABLE_FIELDS = ("trigger_cost", "time_cost", "divergence_penalty", "error_weight", "reward_mode", "max_cycles",
+                   "convergence_tol", "terminate_on_convergence", "divergence_bound")
+
+
+def read_only_message(name: str, value, owner: str) -> str:
+    """Why ``owner.name = value`` is refused, and how to change the argument instead."""
+    shown = f"{value!r:.60}"
+    if name in SETTABLE_FIELDS:
+        how = (f"change it with env.set_argument({name!r}, {shown}) (validated as at construction; SB3: "
+               "venv.set_attr)")
+    else:
+        how = (f"it is fixed at construction (it sets the physics, array shapes or caches): build a new environment "
+               f"with {name}={shown}; settable after construction: {', '.join(SETTABLE_FIELDS)}")
+    return f"cannot assign {owner}.{name}: the environment's arguments are read-only after construction; {how}"
 
 
 #: The environment arguments beyond the paper that ``env_options`` (``formation-env train``, ``evaluate``,
@@ -254,6 +274,14 @@ class EnvConfig:
 
     def __post_init__(self) -> None:
         self.validate()
+        object.__setattr__(self, "_frozen", True)
+
+    def __setattr__(self, name: str, value) -> None:
+        # Read-only once validated: a field set afterwards would skip validation (config.dt = nan gave NaN
+        # rewards) or leave the engine's caches stale (config.event_dropout = 0.5: KeyError at the next step).
+        if self.__dict__.get("_frozen"):
+            raise AttributeError(read_only_message(name, value, "config"))
+        object.__setattr__(self, name, value)
 
     @classmethod
     def from_kwargs(cls, **kwargs) -> "EnvConfig":
@@ -268,7 +296,11 @@ class EnvConfig:
         return cls(**kwargs)
 
     def validate(self) -> None:
-        """Check and normalise every field (idempotent; run at construction)."""
+        """Check and normalise every field (run at construction; on a built, read-only config it checks a
+        copy)."""
+        if self.__dict__.get("_frozen"):
+            dataclasses.replace(self)
+            return
         if not isinstance(self.formation, (Formation, str, os.PathLike)):
             raise TypeError(f"formation must be a Formation, a library name or a JSON path, got {self.formation!r} "
                             f"(type {type(self.formation).__name__})")

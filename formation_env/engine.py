@@ -15,6 +15,7 @@ reward and episode flags are those at ``t + dt``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import numbers
 
@@ -29,14 +30,19 @@ from .config import (  # noqa: F401  (re-exported: ``from formation_env.engine i
     INIT_MODES,
     OBSERVATION_MODES,
     REWARD_MODES,
+    SETTABLE_FIELDS,
     EnvConfig,
     _positive,
     perturbed_start,
+    read_only_message,
 )
 
 from .observation import ObservationLayout, split_observation  # noqa: F401  (re-exported, as EnvConfig)
 
 __all__ = ["EnvConfig", "ObservationLayout", "FormationEngine", "EngineView", "split_observation"]
+
+#: The environment's argument names (``EnvConfig``'s fields): read-only attributes of every view.
+_ARGUMENTS = frozenset(f.name for f in dataclasses.fields(EnvConfig))
 
 
 class FormationEngine:
@@ -480,7 +486,13 @@ class FormationEngine:
 
 
 class EngineView:
-    """What every wrapper of the engine (parallel, Gymnasium, vector) sets up the same way."""
+    """What every wrapper of the engine (parallel, Gymnasium, vector) sets up the same way.
+
+    The environment's arguments are read-only after construction: assigning one (``env.dt = 0.02``) raises
+    ``AttributeError`` saying how to change it (:meth:`set_argument` for :data:`SETTABLE_FIELDS`, else a new
+    environment), where it used to make a new attribute that changed nothing. ``max_cycles`` stays
+    assignable (PettingZoo's API test sets it), through :meth:`set_argument`.
+    """
 
     def _bind_engine(self, num_envs: int, kwargs: dict) -> None:
         self.config = EnvConfig.from_kwargs(**kwargs)
@@ -489,6 +501,32 @@ class EngineView:
         self.layout = self._engine.layout
         self.obs_size = self._engine.obs_size
         self.render_mode = self.config.render_mode
+        self._arguments_fixed = True
+
+    def __setattr__(self, name: str, value) -> None:
+        if name in _ARGUMENTS and self.__dict__.get("_arguments_fixed") and \
+                not isinstance(getattr(type(self), name, None), property):
+            raise AttributeError(read_only_message(name, value, "env"))
+        super().__setattr__(name, value)
+
+    def set_argument(self, name: str, value) -> None:
+        """Change a settable argument (:data:`SETTABLE_FIELDS`: the reward's coefficients, ``max_cycles``,
+        the tolerances, ...), validated as at construction (a refused value changes nothing); it applies
+        from the next step. The others fix the physics, array shapes or caches: build a new environment."""
+        if name not in SETTABLE_FIELDS:
+            raise AttributeError(read_only_message(name, value, "env"))
+        config = dataclasses.replace(self.config, **{name: value})
+        self.config = config
+        self._engine.config = config
+
+    @property
+    def max_cycles(self) -> int:
+        """Steps per episode; assignable (validated): ``env.max_cycles = 100``."""
+        return self.config.max_cycles
+
+    @max_cycles.setter
+    def max_cycles(self, value: int) -> None:
+        self.set_argument("max_cycles", value)
 
     def _observation_box(self, lead: tuple[int, ...] = ()) -> spaces.Box:
         """One agent's observation space (``lead`` prepends axes): unbounded raw rows, or the features' clip ranges."""

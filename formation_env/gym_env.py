@@ -56,9 +56,9 @@ class FormationGymEnv(EngineView, gym.Env):
         return info
 
     def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        if seed is not None:
+        if seed is not None:  # (checked first: ValueError / TypeError naming the seed, not gymnasium.error.Error)
             self._engine.seed(0, seed)
+        super().reset(seed=seed)
         self._engine.reset([0])
         self._finished = False
         self._last_fired[:] = True

@@ -259,16 +259,7 @@ class FormationParallelEnv(EngineView, ParallelEnv):
         self._renderer = FormationRenderer(self.formation, self.render_mode) if self.render_mode else None
         self._last_fired = np.zeros(self.formation.n, dtype=bool)
 
-    # PettingZoo's parallel_api_test assigns ``env.max_cycles``; keep it live.
-    @property
-    def max_cycles(self) -> int:
-        return self.config.max_cycles
-
-    @max_cycles.setter
-    def max_cycles(self, value: int) -> None:
-        from .config import MAX_CYCLES, _positive
-
-        self.config.max_cycles = _positive("max_cycles", value, integer=True, maximum=MAX_CYCLES)
+    # (PettingZoo's parallel_api_test assigns ``env.max_cycles``: EngineView.max_cycles keeps it live.)
 
     # One space object per agent, the same on every call (PettingZoo's
     # convention), built on first use and kept by this env alone (a cache on

@@ -28,13 +28,13 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
+from .config import SETTABLE_FIELDS
 from .vector import FormationVecEnv
 
 __all__ = ["SB3FormationVecEnv", "SB3ConcatVecEnv", "SETTABLE"]
 
 #: Arguments that may change between episodes (the rest fix array shapes or the start).
-SETTABLE = ("trigger_cost", "time_cost", "divergence_penalty", "error_weight", "reward_mode", "max_cycles", "convergence_tol",
-            "terminate_on_convergence", "divergence_bound")
+SETTABLE = SETTABLE_FIELDS
 
 
 def _slot_actions(actions, num_slots: int) -> np.ndarray:
@@ -111,16 +111,7 @@ class SB3FormationVecEnv(VecEnv):
             raise ValueError("all slots share one configuration: set_attr applies to every slot (indices=None)")
         if attr_name not in SETTABLE:
             raise ValueError(f"cannot set {attr_name!r} after construction; settable: {', '.join(SETTABLE)}")
-        if hasattr(self.venv.config, attr_name):
-            current = getattr(self.venv.config, attr_name)
-            setattr(self.venv.config, attr_name, value)
-            try:
-                self.venv.config.validate()
-            except (TypeError, ValueError):
-                setattr(self.venv.config, attr_name, current)
-                raise
-        else:
-            setattr(self.venv, attr_name, value)
+        self.venv.set_argument(attr_name, value)  # (validated; a refused value changes nothing)
 
     def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
         """Call a method of the shared vector environment once; its result is given to each slot."""

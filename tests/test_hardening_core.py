@@ -225,3 +225,85 @@ def test_the_scale_range_is_faithful_at_both_ends_and_refused_past_them(dynamics
     for s in (MIN_SCALE / 10, MAX_SCALE * 10):
         with pytest.raises(ValueError, match=r"desired distance d\[0\] = .* outside the environment's range"):
             parallel_env(formation=_scaled(s / PAPER.scale), dynamics=dynamics)
+
+
+# ------------------------------------------------------------ read-only arguments, frozen config (item 6)
+def _views():
+    from formation_env import FormationGymEnv
+    from formation_env.vector import FormationVecEnv
+
+    return [parallel_env(), FormationVecEnv(2), FormationGymEnv()]
+
+
+@pytest.mark.parametrize("name, value", [("trigger_cost", 0.5), ("sensing_noise", 0.1), ("event_dropout", 0.5),
+                                         ("dt", 0.02), ("dynamics", "double"), ("observation", "invariant"),
+                                         ("local_frames", True), ("formation", "hexagon")])
+def test_assigning_an_argument_is_refused_saying_how_to_change_it(name, value):
+    for env in _views():
+        before = getattr(env.config, name)
+        with pytest.raises(AttributeError, match=rf"cannot assign env\.{name}: .*read-only after construction"):
+            setattr(env, name, value)
+        with pytest.raises(AttributeError, match=rf"cannot assign config\.{name}"):
+            setattr(env.config, name, value)
+        assert getattr(env.config, name) is before and (name == "formation" or name not in vars(env))
+
+
+def test_config_is_frozen_where_it_used_to_break_the_env():
+    env = parallel_env(event_dropout=0.2)
+    for name, value in (("dt", np.nan), ("event_dropout", 0.5), ("event_dropout", 0.0)):
+        with pytest.raises(AttributeError, match="build a new environment"):
+            setattr(env.config, name, value)
+    env.reset(seed=0)
+    _, rewards, *_ = env.step({a: 1 for a in env.agents})
+    assert np.all(np.isfinite(list(rewards.values())))
+
+
+def test_settable_arguments_change_through_set_argument_validated_in_every_view():
+    from formation_env.sb3 import SB3FormationVecEnv
+
+    for env in _views():
+        env.set_argument("trigger_cost", 0.5)
+        assert env.config.trigger_cost == 0.5 and env._engine.config is env.config
+        with pytest.raises(ValueError, match="MAX_STEP_REWARD"):
+            env.set_argument("trigger_cost", 1e9)
+        assert env.config.trigger_cost == 0.5  # refused: unchanged
+        with pytest.raises(AttributeError, match="build a new environment with dt=0.02"):
+            env.set_argument("dt", 0.02)
+        env.max_cycles = 7  # documented as assignable (PettingZoo's API test does it)
+        assert env.config.max_cycles == 7
+    env = parallel_env(trigger_cost=0.0, time_cost=0.0, max_cycles=3)
+    env.reset(seed=0)
+    env.set_argument("trigger_cost", 0.5)  # takes effect at the next step
+    _, rewards, *_ = env.step({a: 1 for a in env.agents})
+    assert rewards["agent_0"] == 0.0  # (a trigger at t = 0 is no event)
+    env.step({a: 0 for a in env.agents})
+    _, rewards, *_ = env.step({a: 1 for a in env.agents})
+    assert rewards["agent_0"] < -0.4
+    venv = SB3FormationVecEnv(2)
+    venv.set_attr("time_cost", 0.5)
+    assert venv.get_attr("time_cost") == [0.5] * venv.num_envs and venv.venv._engine.config.time_cost == 0.5
+
+
+def test_wrappers_still_work_with_read_only_arguments():
+    import gymnasium
+    from pettingzoo.test import parallel_api_test
+
+    parallel_api_test(parallel_env(max_cycles=20), num_cycles=20)
+    env = gymnasium.make("formation_env/Formation-v0", max_cycles=5)
+    env.reset(seed=0)
+    for _ in range(5):
+        *_, terminated, truncated, _ = env.step(env.action_space.sample())
+    assert truncated and env.unwrapped.config.max_cycles == 5
+
+
+# ------------------------------------------------------------ the gym view's seed (item 16)
+@pytest.mark.parametrize("seed, error", [(-1, ValueError), (1.5, TypeError), ("3", TypeError), (True, TypeError)])
+def test_the_gym_view_refuses_a_bad_seed_with_value_or_type_error(seed, error):
+    from formation_env import FormationGymEnv
+
+    env = FormationGymEnv()
+    with pytest.raises(error, match=r"seed must be None or a non-negative integer"):
+        env.reset(seed=seed)
+    env.reset(seed=3)  # a good seed still works, and replays
+    a = env.reset(seed=3)[0]
+    np.testing.assert_array_equal(a, env.reset(seed=3)[0])
