@@ -15,10 +15,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .core import Formation, gradient_from_errors, invariant_features, resolve_formation
+from .core import INVARIANT_FEATURES, Formation, gradient_from_errors, invariant_features, resolve_formation
 from .core.dynamics import damping_velocity, law_gradient
 
-__all__ = ["ObservationLayout", "split_observation"]
+__all__ = ["ObservationLayout", "split_observation", "observation_meaning", "check_same_observations"]
 
 
 @dataclass(frozen=True)
@@ -72,6 +72,24 @@ class ObservationLayout:
             out[name] = slice(start, start + width)
             start += width
         return out
+
+    def columns(self) -> tuple[str, ...]:
+        """Every column's meaning, in order: ``offsets[0].x``, ..., ``held_input.z``, ``time``, ...: two rows
+        of one width can still mean different things (hexagon's 2-D row and the double tetrahedron's 3-D row
+        are both 29 wide)."""
+        axes = "xyz"[: self.dim]
+        names: list[str] = []
+        for part, sl in self.slices().items():
+            width = sl.stop - sl.start
+            if part in ("offsets", "velocity_offsets"):
+                names += [f"{part}[{k}].{a}" for k in range(self.max_degree) for a in axes]
+            elif part in ("held_input", "velocity"):
+                names += [f"{part}.{a}" for a in axes]
+            elif width == 1:
+                names.append(part)
+            else:
+                names += [f"{part}[{k}]" for k in range(width)]
+        return tuple(names)
 
     def split(self, obs: np.ndarray) -> dict[str, np.ndarray]:
         """Named views of ``(..., obs_dim)`` observations.
@@ -145,3 +163,37 @@ def split_observation(obs: np.ndarray, formation: Formation | str = "double_tetr
     """Split observations of an environment on ``formation`` into named parts."""
     f = resolve_formation(formation)
     return ObservationLayout(f.dim, f.graph.max_degree).split(obs)  # (the paper's row; env.layout.split for others)
+
+
+def observation_meaning(env) -> tuple:
+    """What an environment's observation rows mean, for comparing two by meaning rather than width:
+    ``("invariant", feature names)`` (the same for every formation and dimension), or ``("raw", dim,
+    dynamics, column names)``."""
+    if env.config.observation == "invariant":
+        return ("invariant", tuple(INVARIANT_FEATURES))
+    return ("raw", env.layout.dim, env.layout.dynamics, env.layout.columns())
+
+
+def check_same_observations(envs, what: str = "parts") -> None:
+    """Refuse environments whose observation rows mean different things (``ValueError`` naming the first
+    difference): a policy shared by them would read one's columns as the other's."""
+    envs = list(envs)
+    first = observation_meaning(envs[0])
+    for k, env in enumerate(envs[1:], start=1):
+        other = observation_meaning(env)
+        if other == first:
+            continue
+        if other[0] != first[0]:
+            why = f"observation={first[0]!r} and {other[0]!r}"
+        elif first[1] != other[1]:
+            why = f"raw rows of {first[1]}-D and {other[1]}-D formations"
+        elif first[2] != other[2]:
+            why = f"raw rows of dynamics={first[2]!r} and {other[2]!r}"
+        else:
+            cols = [i for i, (a, b) in enumerate(zip(first[3], other[3])) if a != b]
+            at = cols[0] if cols else min(len(first[3]), len(other[3]))
+            why = (f"raw rows whose column {at} means {first[3][at] if at < len(first[3]) else 'nothing'!r} in one "
+                   f"and {other[3][at] if at < len(other[3]) else 'nothing'!r} in the other")
+        raise ValueError(f"all {what} must share one observation layout by meaning, not only by width: {what} 0 "
+                         f"({envs[0].formation.name}) and {k} ({env.formation.name}) have {why} (use "
+                         "observation='invariant' to mix formations)")

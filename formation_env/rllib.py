@@ -73,6 +73,7 @@ def _make_slot_class():
     from gymnasium.vector import AutoresetMode
 
     from .core.features import feature_columns
+    from .observation import check_same_observations
     from .vector import FormationVecEnv
 
     class FormationSlotVectorEnv(gym.vector.VectorEnv):
@@ -99,6 +100,7 @@ def _make_slot_class():
                 raise TypeError(f"parts must be a non-empty list of environment-argument dicts, got {parts!r}")
             self.parts = [FormationVecEnv(copies, autoreset="next_step", **dict(p)) for p in parts]
             first = self.parts[0]
+            check_same_observations(self.parts)
             for p in self.parts[1:]:
                 if p.observation_space != first.observation_space:
                     raise ValueError(f"all parts must share one observation space; got {first.observation_space} and "

@@ -29,6 +29,7 @@ import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from .config import SETTABLE_FIELDS
+from .observation import check_same_observations
 from .vector import FormationVecEnv
 
 __all__ = ["SB3FormationVecEnv", "SB3ConcatVecEnv", "SETTABLE"]
@@ -146,6 +147,7 @@ class SB3ConcatVecEnv(VecEnv):
         if not parts:
             raise ValueError("SB3ConcatVecEnv needs at least one part")
         first = parts[0]
+        check_same_observations([p.venv for p in parts])
         for p in parts[1:]:
             if p.observation_space != first.observation_space or p.action_space != first.action_space:
                 raise ValueError(

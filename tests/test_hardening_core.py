@@ -307,3 +307,42 @@ def test_the_gym_view_refuses_a_bad_seed_with_value_or_type_error(seed, error):
     env.reset(seed=3)  # a good seed still works, and replays
     a = env.reset(seed=3)[0]
     np.testing.assert_array_equal(a, env.reset(seed=3)[0])
+
+
+# ------------------------------------------------------------ layouts compared by meaning (item 3)
+def test_sb3_concat_refuses_raw_rows_of_equal_width_but_different_meaning():
+    from formation_env.sb3 import SB3ConcatVecEnv, SB3FormationVecEnv
+
+    hexagon, paper = SB3FormationVecEnv(1, formation="hexagon"), SB3FormationVecEnv(1)
+    assert hexagon.observation_space == paper.observation_space  # both 29 wide: the old check passed
+    with pytest.raises(ValueError, match=r"by meaning, not only by width: .*raw rows of 2-D and 3-D"):
+        SB3ConcatVecEnv([hexagon, paper])
+    invariant = [SB3FormationVecEnv(1, formation=f, observation="invariant") for f in ("hexagon",
+                                                                                       "double_tetrahedron")]
+    assert SB3ConcatVecEnv(invariant).num_envs == 6 + 5
+    same = [SB3FormationVecEnv(1, formation="triangle"), SB3FormationVecEnv(1, formation="triangle")]
+    assert SB3ConcatVecEnv(same).num_envs == 6
+
+
+def test_layouts_of_one_width_differ_by_their_column_names():
+    from formation_env.observation import check_same_observations, observation_meaning
+
+    hexagon, paper = parallel_env(formation="hexagon"), parallel_env()
+    assert hexagon.layout.size == paper.layout.size == len(paper.layout.columns())
+    assert paper.layout.columns()[:4] == ("offsets[0].x", "offsets[0].y", "offsets[0].z", "offsets[1].x")
+    assert observation_meaning(hexagon) != observation_meaning(paper)
+    with pytest.raises(ValueError, match="parts 0 \\(hexagon\\) and 1 \\(double_tetrahedron\\)"):
+        check_same_observations([hexagon, paper])
+    with pytest.raises(ValueError, match="dynamics='single' and 'double'"):
+        check_same_observations([parallel_env(formation="hexagon"), parallel_env(formation="hexagon",
+                                                                                 dynamics="double")])
+
+
+def test_the_rllib_slot_env_refuses_parts_of_different_meaning():
+    from formation_env.rllib import make_slot_vector_env  # (the slot env needs gymnasium only, not Ray)
+
+    with pytest.raises(ValueError, match="by meaning, not only by width"):
+        make_slot_vector_env({"parts": [{"formation": "hexagon"}, {"formation": "double_tetrahedron"}]},
+                             num_envs=11)
+    both = [{"formation": f, "observation": "invariant"} for f in ("hexagon", "double_tetrahedron")]
+    assert make_slot_vector_env({"parts": both}, num_envs=11).num_envs == 11
