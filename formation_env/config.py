@@ -32,7 +32,7 @@ from .core import Formation, check_positions, distance_errors, normalized_errors
 from .core.dynamics import DAMPING_MODES, DYNAMICS_MODES, MAX_DAMPING, resolve_damping
 
 __all__ = ["EnvConfig", "INIT_MODES", "REWARD_MODES", "OBSERVATION_MODES", "RENDER_MODES", "MAX_STEP_REWARD",
-           "MAX_CYCLES", "MAX_DIVERGENCE_BOUND", "MAX_INIT_NOISE", "MAX_DAMPING", "MIN_SCALE", "MAX_SCALE", "MAX_SENSING_NOISE",
+           "MAX_CYCLES", "MAX_DIVERGENCE_BOUND", "MAX_INIT_NOISE", "MAX_DAMPING", "MIN_SCALE", "MAX_SCALE", "MAX_STEP_UNITS", "MAX_SENSING_NOISE",
            "MAX_ACTUATION_DELAY", "OPTION_FIELDS", "SETTABLE_FIELDS", "parse_env_options", "perturbed_start"]
 
 #: Initial-condition names accepted by ``init``.
@@ -82,6 +82,12 @@ MAX_INIT_NOISE = 1e6
 #: formation scaled by s (dt by 1/s^2, 1/s for "double") gives the same invariant features and the same
 #: decisions of the paper's rule (tested at both ends); measured, they first differ near s = 1e-15 and 1e13.
 MIN_SCALE, MAX_SCALE = 1e-6, 1e6
+#: Longest accepted step ``dt``, in the dynamics' own time units (``1 / time_unit`` for the single
+#: integrator, ``1 / sqrt(time_unit)`` for the double; 0.25 s and 0.5 s on the paper's scenario, which
+#: converges in about 10 of them): a million. The input an agent holds is bounded while the episode lives
+#: (by the divergence bound), so over such a step the control effort ``|u|^2 dt`` and the distance the
+#: agents run off stay far inside float64 (dt = 1e300 with time_cost = 0 made them inf).
+MAX_STEP_UNITS = 1e6
 #: Largest accepted ``sensing_noise``, in mean desired distances (the argument itself is in length units):
 #: a measurement error this large against the shape says nothing about it (as for :data:`MAX_INIT_NOISE`).
 MAX_SENSING_NOISE = MAX_INIT_NOISE
@@ -313,6 +319,10 @@ class EnvConfig:
                              f"environment's range [{MIN_SCALE:g}, {MAX_SCALE:g}] where float32 observations hold it "
                              "faithfully (the exact simulator takes any); rescale its length unit")
         self.dt = _positive("dt", self.dt)
+        unit = 1.0 / math.sqrt(f.time_unit) if self.dynamics == "double" else 1.0 / f.time_unit
+        if self.dt > MAX_STEP_UNITS * unit:
+            raise ValueError(f"dt must be at most MAX_STEP_UNITS = {MAX_STEP_UNITS:g} time units of the dynamics "
+                             f"({unit:.3g} s each for {f.name!r}), i.e. {MAX_STEP_UNITS * unit:.3g} s, got {self.dt!r}")
         self.max_cycles = _positive("max_cycles", self.max_cycles, integer=True, maximum=MAX_CYCLES)
         self.init_noise = _positive("init_noise", self.init_noise, allow_zero=True, maximum=MAX_INIT_NOISE)
         for name in ("trigger_cost", "time_cost", "error_weight", "divergence_penalty"):

@@ -403,13 +403,15 @@ class FormationEngine:
                 voff = np.einsum("bnij,bnkj->bnki", frames, voff)
         obs = self._obs[sel]
         # Straight from the (n, ..., B) caches into the (B, n, ...) buffer:
-        # one strided cast-copy per part, no intermediate arrays.
-        np.copyto(obs[..., s["errors"]], self._mseT[..., sel].transpose(2, 0, 1), casting="same_kind")
-        np.copyto(obs[..., s["offsets"]].reshape(offsets.shape), offsets, casting="same_kind")
-        np.copyto(obs[..., s["held_input"]], held, casting="same_kind")
-        if self.double:
-            np.copyto(obs[..., s["velocity"]], vel, casting="same_kind")
-            np.copyto(obs[..., s["velocity_offsets"]].reshape(voff.shape), voff, casting="same_kind")
+        # one strided cast-copy per part, no intermediate arrays. (Positions running off before the
+        # divergence bound stops the episode can exceed float32: clamped below, without a warning.)
+        with np.errstate(over="ignore", invalid="ignore"):
+            np.copyto(obs[..., s["errors"]], self._mseT[..., sel].transpose(2, 0, 1), casting="same_kind")
+            np.copyto(obs[..., s["offsets"]].reshape(offsets.shape), offsets, casting="same_kind")
+            np.copyto(obs[..., s["held_input"]], held, casting="same_kind")
+            if self.double:
+                np.copyto(obs[..., s["velocity"]], vel, casting="same_kind")
+                np.copyto(obs[..., s["velocity_offsets"]].reshape(voff.shape), voff, casting="same_kind")
         if self.config.event_dropout:
             obs[..., s["trigger_ok"]] = self.last_ok[sel][..., None]
         dt = self.config.dt

@@ -346,3 +346,48 @@ def test_the_rllib_slot_env_refuses_parts_of_different_meaning():
                              num_envs=11)
     both = [{"formation": f, "observation": "invariant"} for f in ("hexagon", "double_tetrahedron")]
     assert make_slot_vector_env({"parts": both}, num_envs=11).num_envs == 11
+
+
+# ------------------------------------------------------------ huge steps and input bounds (item 18)
+def test_a_step_of_more_than_a_million_time_units_is_refused():
+    for dynamics, unit in (("single", 0.25), ("double", 0.5)):  # the paper's time units, 1/4 s and 1/2 s
+        with pytest.raises(ValueError, match=r"dt must be at most MAX_STEP_UNITS = 1e\+06 time units"):
+            parallel_env(dt=1e300, time_cost=0.0, dynamics=dynamics)
+        parallel_env(dt=0.99e6 * unit, time_cost=0.0, dynamics=dynamics)
+        with pytest.raises(ValueError, match="MAX_STEP_UNITS"):
+            parallel_env(dt=1.01e6 * unit, time_cost=0.0, dynamics=dynamics)
+
+
+@FEW
+@given(log_dt=st.floats(-4, 6), dynamics=st.sampled_from(["single", "double"]),
+       input_bound=st.sampled_from([None, 1e-3, 1.0, 1e308]), bound=st.sampled_from([10.0, 1e12]),
+       seed=st.integers(0, 2**16))
+def test_any_accepted_step_and_input_bound_give_finite_metrics_without_warnings(log_dt, dynamics, input_bound,
+                                                                                 bound, seed):
+    unit = 0.25 if dynamics == "single" else 0.5
+    kw = dict(dt=10.0**log_dt * unit * 0.99, dynamics=dynamics, input_bound=input_bound, divergence_bound=bound,
+              time_cost=0.0, init="perturbed", max_cycles=20)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # (the divergence-penalty advice)
+        env = parallel_env(**kw)
+    rng = np.random.default_rng(seed)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        env.reset(seed=seed)
+        while env.agents:
+            _, rewards, *_ = env.step({a: int(rng.integers(2)) for a in env.agents})
+            assert np.all(np.isfinite(list(rewards.values())))
+        m = env.metrics()
+    assert all(np.isfinite(m[k]) for k in ("control_effort", "final_error_norm", "centroid_drift")), m
+
+
+def test_an_input_bound_of_1e308_warns_nothing_as_the_inputs_shrink():
+    # bound / |u| overflowed (a RuntimeWarning every step) once |u| < 1e308 / float64 max, near convergence.
+    env = parallel_env(input_bound=1e308, max_cycles=300)
+    env.reset(seed=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        while env.agents:
+            env.step({a: 1 for a in env.agents})
+    m = env.metrics()
+    assert m["converged_at_end"] and np.isfinite(m["control_effort"])

@@ -68,7 +68,7 @@ def saturate(u: np.ndarray, bound: float | None, axis: int = -1) -> np.ndarray:
     if bound is None:
         return u
     norm = np.sqrt(np.sum(u * u, axis=axis, keepdims=True))
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # (bound / a tiny norm: not selected)
         scale = np.where(norm > bound, bound / norm, 1.0)
     return u * scale
 
