@@ -67,8 +67,9 @@ def default_damping(mode: str) -> float:
 
 
 #: Largest accepted dimensionless ``damping``, for the environment and the exact simulators alike: far past
-#: critical damping (about 2 on the library's shapes), where the formation only crawls; below it the
-#: exact simulator's degree-12 event polynomials stay finite (their coefficients grow like ``k_v^12``:
+#: critical damping (about 2 on the library's shapes), where the exact law only crawls (the sampled
+#: environment refuses far less: :data:`SAMPLED_STABILITY_LIMIT`); below it the exact simulator's
+#: degree-12 event polynomials stay finite (their coefficients grow like ``k_v^12``:
 #: (1e6 * 2)^12 ~ 4e75 times the squared input on the paper's scenario, far inside float64's 1.8e308).
 MAX_DAMPING = 1e6
 #: Stability limit of the sampled law (the environment): an event holds ``u = -(g + k_v nu)`` for the whole
