@@ -32,7 +32,8 @@ from .core import Formation, check_positions, distance_errors, normalized_errors
 from .core.dynamics import DAMPING_MODES, DYNAMICS_MODES, MAX_DAMPING, resolve_damping
 
 __all__ = ["EnvConfig", "INIT_MODES", "REWARD_MODES", "OBSERVATION_MODES", "RENDER_MODES", "MAX_STEP_REWARD",
-           "MAX_CYCLES", "MAX_DIVERGENCE_BOUND", "MAX_INIT_NOISE", "MAX_DAMPING", "MIN_SCALE", "MAX_SCALE", "MAX_STEP_UNITS", "MAX_SENSING_NOISE",
+           "MAX_CYCLES", "MAX_DIVERGENCE_BOUND", "MAX_INIT_NOISE", "MAX_DAMPING", "MIN_SCALE", "MAX_SCALE",
+           "MAX_STEP_UNITS", "MAX_SENSING_NOISE",
            "MAX_ACTUATION_DELAY", "OPTION_FIELDS", "SETTABLE_FIELDS", "parse_env_options", "perturbed_start"]
 
 #: Initial-condition names accepted by ``init``.
