@@ -116,7 +116,8 @@ def test_observations_stay_finite_as_positions_run_off_before_divergence(observa
 
 @pytest.mark.parametrize("kwargs, match", [
     (dict(trigger_cost=2e6), r"MAX_STEP_REWARD = 1e\+06 \(trigger_cost = 2e\+06"),
-    (dict(dt=1e300, time_cost=1e300), r"exceeds MAX_STEP_REWARD.*time_cost \* dt \* mean\(d_k\^2\) = inf"),
+    (dict(dt=1e5, time_cost=1e305), r"exceeds MAX_STEP_REWARD.*time_cost \* dt \* mean\(d_k\^2\) = inf"),
+    (dict(dt=1e300, time_cost=1e300), r"dt must be at most MAX_STEP_UNITS"),  # (the step is refused first)
     (dict(error_weight=1e5, divergence_bound=1e6, dt=1.0), r"error_weight \* divergence_bound \* dt = 1e\+11"),
     (dict(divergence_penalty=1e300), r"divergence_penalty = 1e\+300"),
     (dict(divergence_bound=1e13), r"divergence_bound must be at most 1e\+12, got 1e\+13|10000000000000\.0"),
