@@ -184,7 +184,7 @@ def test_no_events_are_invented_near_roundoff():
         (dict(min_inter_event_time=-1e-9), ValueError, "min_inter_event_time must be >= 0"),
         (dict(min_inter_event_time=np.inf), ValueError, "min_inter_event_time must be >= 0, finite, got inf"),
         (dict(min_inter_event_time=True), TypeError, "min_inter_event_time must be a number"),
-        (dict(divergence_bound=np.nan), ValueError, "divergence_bound must be > 0 .*got nan"),
+        (dict(divergence_bound=np.nan), ValueError, "divergence_bound must be > 0, finite, got nan"),
         (dict(divergence_bound="big"), TypeError, "divergence_bound must be a number"),
         (dict(on_zeno=1), ValueError, "on_zeno must be 'flag' or 'raise', got 1"),
     ],
