@@ -23,16 +23,18 @@ import numbers
 import os
 import sys
 import warnings
+import dataclasses
 from dataclasses import dataclass, fields
 
 import numpy as np
 
 from .core import Formation, check_positions, distance_errors, normalized_errors, resolve_formation
-from .core.dynamics import DAMPING_MODES, DYNAMICS_MODES, default_damping
+from .core.dynamics import DAMPING_MODES, DYNAMICS_MODES, MAX_DAMPING, resolve_damping
 
 __all__ = ["EnvConfig", "INIT_MODES", "REWARD_MODES", "OBSERVATION_MODES", "RENDER_MODES", "MAX_STEP_REWARD",
-           "MAX_CYCLES", "MAX_DIVERGENCE_BOUND", "MAX_INIT_NOISE", "MAX_DAMPING", "MAX_SENSING_NOISE",
-           "MAX_ACTUATION_DELAY", "OPTION_FIELDS", "parse_env_options", "perturbed_start"]
+           "MAX_CYCLES", "MAX_DIVERGENCE_BOUND", "MAX_INIT_NOISE", "MAX_DAMPING", "MIN_SCALE", "MAX_SCALE",
+           "MAX_STEP_UNITS", "MAX_SENSING_NOISE",
+           "MAX_ACTUATION_DELAY", "OPTION_FIELDS", "SETTABLE_FIELDS", "parse_env_options", "perturbed_start"]
 
 #: Initial-condition names accepted by ``init``.
 INIT_MODES = ("formation", "paper", "perturbed")
@@ -68,9 +70,25 @@ MAX_DIVERGENCE_BOUND = 1e12
 #: says nothing about the shape, and its squared distances approach float64's
 #: precision limits relative to d_k^2.
 MAX_INIT_NOISE = 1e6
-#: Largest accepted dimensionless ``damping`` (``k_v = damping * sqrt(time_unit)``): far past critical
-#: damping (about 2 on the library's shapes), where the formation only crawls.
-MAX_DAMPING = 1e6
+# ``damping`` (``k_v = damping * sqrt(time_unit)``) is checked by :func:`.core.dynamics.resolve_damping`, the
+# one check the exact simulators use too: positive, at most MAX_DAMPING (re-exported here), and, sampled at
+# ``dt``, below the stability limit ``k_v * lambda * dt < 2`` (``lambda`` = 1 for absolute damping, the graph
+# Laplacian's largest eigenvalue for relative damping): damping 100 at dt = 0.01 on the paper's scenario
+# (20 relative) is the limit, past which even always-trigger diverges in a few steps.
+#: Range of the desired distances the environment accepts (length units). Observations are float32
+#: (normal from 1.2e-38 to 3.4e38, 7 digits), and their largest-ranging entry, the held input
+#: ``|g_i| ~ |z| |e| ~ d^3 r^(3/2)`` (``r = |e_k| / d_k^2``; the double integrator's ``G_i`` scales the same
+#: way), must stay normal from ``r = 1e-20`` (far past convergence) up to ``MAX_DIVERGENCE_BOUND = 1e12``:
+#: ``d^3 * 1e18`` below 3.4e38 and ``d^3 * 1e-20`` above 1.2e-38 hold for d in [1e-6, 1e6]. Inside it a
+#: formation scaled by s (dt by 1/s^2, 1/s for "double") gives the same invariant features and the same
+#: decisions of the paper's rule (tested at both ends); measured, they first differ near s = 1e-15 and 1e13.
+MIN_SCALE, MAX_SCALE = 1e-6, 1e6
+#: Longest accepted step ``dt``, in the dynamics' own time units (``1 / time_unit`` for the single
+#: integrator, ``1 / sqrt(time_unit)`` for the double; 0.25 s and 0.5 s on the paper's scenario, which
+#: converges in about 10 of them): a million. The input an agent holds is bounded while the episode lives
+#: (by the divergence bound), so over such a step the control effort ``|u|^2 dt`` and the distance the
+#: agents run off stay far inside float64 (dt = 1e300 with time_cost = 0 made them inf).
+MAX_STEP_UNITS = 1e6
 #: Largest accepted ``sensing_noise``, in mean desired distances (the argument itself is in length units):
 #: a measurement error this large against the shape says nothing about it (as for :data:`MAX_INIT_NOISE`).
 MAX_SENSING_NOISE = MAX_INIT_NOISE
@@ -84,6 +102,25 @@ _COINCIDENT_FRACTION = 1e-9
 #: :func:`perturbed_start`): 1100 halvings reach below float64's smallest
 #: positive number, 60 bisections resolve the factor to float64 precision.
 _SHRINK_HALVINGS, _SHRINK_BISECTIONS = 1100, 60
+
+
+#: The arguments that may change after construction (between episodes: they are read at every step and
+#: fix no array shape, cache or start): ``env.set_argument(name, value)`` (SB3: ``venv.set_attr``) validates
+#: the change as at construction. Every other argument is fixed: build a new environment to change it.
+SETTABLE_FIELDS = ("trigger_cost", "time_cost", "divergence_penalty", "error_weight", "reward_mode", "max_cycles",
+                   "convergence_tol", "terminate_on_convergence", "divergence_bound")
+
+
+def read_only_message(name: str, value, owner: str) -> str:
+    """Why ``owner.name = value`` is refused, and how to change the argument instead."""
+    shown = f"{value!r:.60}"
+    if name in SETTABLE_FIELDS:
+        how = (f"change it with env.set_argument({name!r}, {shown}) (validated as at construction; SB3: "
+               "venv.set_attr)")
+    else:
+        how = (f"it is fixed at construction (it sets the physics, array shapes or caches): build a new environment "
+               f"with {name}={shown}; settable after construction: {', '.join(SETTABLE_FIELDS)}")
+    return f"cannot assign {owner}.{name}: the environment's arguments are read-only after construction; {how}"
 
 
 #: The environment arguments beyond the paper that ``env_options`` (``formation-env train``, ``evaluate``,
@@ -244,6 +281,14 @@ class EnvConfig:
 
     def __post_init__(self) -> None:
         self.validate()
+        object.__setattr__(self, "_frozen", True)
+
+    def __setattr__(self, name: str, value) -> None:
+        # Read-only once validated: a field set afterwards would skip validation (config.dt = nan gave NaN
+        # rewards) or leave the engine's caches stale (config.event_dropout = 0.5: KeyError at the next step).
+        if self.__dict__.get("_frozen"):
+            raise AttributeError(read_only_message(name, value, "config"))
+        object.__setattr__(self, name, value)
 
     @classmethod
     def from_kwargs(cls, **kwargs) -> "EnvConfig":
@@ -258,13 +303,27 @@ class EnvConfig:
         return cls(**kwargs)
 
     def validate(self) -> None:
-        """Check and normalise every field (idempotent; run at construction)."""
+        """Check and normalise every field (run at construction; on a built, read-only config it checks a
+        copy)."""
+        if self.__dict__.get("_frozen"):
+            dataclasses.replace(self)
+            return
         if not isinstance(self.formation, (Formation, str, os.PathLike)):
             raise TypeError(f"formation must be a Formation, a library name or a JSON path, got {self.formation!r} "
                             f"(type {type(self.formation).__name__})")
         self.formation = resolve_formation(self.formation)
         f = self.formation
+        out = (f.distances < MIN_SCALE) | (f.distances > MAX_SCALE)
+        if out.any():
+            k = int(np.argmax(out))
+            raise ValueError(f"formation {f.name!r} has desired distance d[{k}] = {f.distances[k]:.3g}, outside the "
+                             f"environment's range [{MIN_SCALE:g}, {MAX_SCALE:g}] where float32 observations hold it "
+                             "faithfully (the exact simulator takes any); rescale its length unit")
         self.dt = _positive("dt", self.dt)
+        unit = 1.0 / math.sqrt(f.time_unit) if self.dynamics == "double" else 1.0 / f.time_unit
+        if self.dt > MAX_STEP_UNITS * unit:
+            raise ValueError(f"dt must be at most MAX_STEP_UNITS = {MAX_STEP_UNITS:g} time units of the dynamics "
+                             f"({unit:.3g} s each for {f.name!r}), i.e. {MAX_STEP_UNITS * unit:.3g} s, got {self.dt!r}")
         self.max_cycles = _positive("max_cycles", self.max_cycles, integer=True, maximum=MAX_CYCLES)
         self.init_noise = _positive("init_noise", self.init_noise, allow_zero=True, maximum=MAX_INIT_NOISE)
         for name in ("trigger_cost", "time_cost", "error_weight", "divergence_penalty"):
@@ -333,8 +392,7 @@ class EnvConfig:
         else:
             self.damping_mode = "absolute" if self.damping_mode is None else self.damping_mode
             _choice("damping_mode", self.damping_mode, DAMPING_MODES)
-            self.damping = _positive("damping", default_damping(self.damping_mode) if self.damping is None
-                                     else self.damping, maximum=MAX_DAMPING)
+            self.damping, _ = resolve_damping(self.damping, self.damping_mode, formation=f, dt=self.dt)
         self.sensing_noise = _positive("sensing_noise", self.sensing_noise, allow_zero=True,
                                        maximum=MAX_SENSING_NOISE * f.scale)
         self.actuation_delay = _positive("actuation_delay", self.actuation_delay, integer=True, allow_zero=True,
