@@ -12,7 +12,8 @@ always-triggering ones (which converge): both ends of an episode get exercised.
 
 The number of copies is checked against memory before any is built
 (:func:`check_num_envs`: bytes per copy measured on two small probes, against
-:data:`MEMORY_FRACTION` of the available memory).
+:data:`MEMORY_FRACTION` of the available memory,
+:func:`formation_env._memory.available_memory`).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from typing import Callable
 
 import numpy as np
 
+from ._memory import available_memory
 from .vector import FormationVecEnv
 
 __all__ = ["rss_bytes", "soak", "soak_markdown", "available_memory", "bytes_per_copy", "check_num_envs"]
@@ -40,12 +42,7 @@ PROBE_COPIES = (2, 10)
 #: Share of the available memory a soak's copies may take: the rest is for the interpreter, the libraries,
 #: temporaries the one-step probe does not see (a longer episode's metrics, the renderer) and other programs.
 MEMORY_FRACTION = 0.5
-#: Memory assumed available where the system does not say (neither /proc/meminfo nor os.sysconf answers):
-#: 2 GiB, less than any machine the project's CI or a laptop runs on.
-FALLBACK_AVAILABLE_BYTES = 2 * 2**30
-#: cgroup (container) memory limit and usage files, v2 then v1, read when present.
-CGROUP_FILES = (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
-                ("/sys/fs/cgroup/memory/memory.limit_in_bytes", "/sys/fs/cgroup/memory/memory.usage_in_bytes"))
+
 
 
 def rss_bytes() -> int:
@@ -56,36 +53,6 @@ def rss_bytes() -> int:
     except (OSError, ValueError, IndexError):  # pragma: no cover - not Linux
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         return peak if sys.platform == "darwin" else peak * 1024
-
-
-def available_memory() -> tuple[int, str]:
-    """Bytes of memory available to this process now, and where the number comes from: /proc/meminfo's
-    MemAvailable (Linux), lowered to a cgroup's limit less its usage where one is set; else os.sysconf's
-    available pages; else FALLBACK_AVAILABLE_BYTES (assumed)."""
-    found = None
-    try:
-        with open("/proc/meminfo") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    found = (int(line.split()[1]) * 1024, "MemAvailable in /proc/meminfo")  # (kB)
-                    break
-    except (OSError, ValueError, IndexError):
-        pass
-    if found is None:
-        try:
-            found = (os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"), "os.sysconf's available pages")
-        except (AttributeError, OSError, ValueError):
-            return FALLBACK_AVAILABLE_BYTES, "assumed: the system does not say (FALLBACK_AVAILABLE_BYTES)"
-    for limit_file, usage_file in CGROUP_FILES:
-        try:
-            with open(limit_file) as lf, open(usage_file) as uf:
-                limit, usage = lf.read().strip(), int(uf.read().strip())
-        except (OSError, ValueError):
-            continue
-        if limit.isdigit() and int(limit) - usage < found[0]:  # ("max": no limit)
-            found = (max(int(limit) - usage, 0), f"the cgroup's limit less its usage ({limit_file})")
-        break
-    return found
 
 
 def bytes_per_copy(**env_kwargs) -> int:
