@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import itertools
 import math
-import os
 import re
 import warnings
 from dataclasses import dataclass, field
@@ -27,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from formation_env._memory import available_memory
 from formation_env.config import parse_env_options
 from formation_env.core import resolve_formation
 from formation_env.vector import FormationVecEnv
@@ -35,7 +35,7 @@ from .policies import POLICY_NAMES, Policy, make_policy
 
 __all__ = ["EvalArgs", "run_batch", "summarize", "evaluate", "check_disjoint_seeds", "policy_from_spec",
            "horizon_steps", "env_kwargs_for", "mean_ci", "seed_runs", "across_seeds", "bootstrap_ci", "check_eval_fields",
-           "plan_evaluation", "option_mismatch", "memory_estimate", "EVAL_SEED", "SELECTION_SEED", "REFERENCE",
+           "plan_evaluation", "option_mismatch", "memory_estimate", "check_memory", "EVAL_SEED", "SELECTION_SEED", "REFERENCE",
            "DEFAULT_POLICIES", "HORIZON_UNITS", "ACROSS_SEED_METRICS", "BOOTSTRAP_SEED", "BOOTSTRAP_RESAMPLES"]
 
 #: First evaluation seed. Training seeds are ``seed + k`` for a few hundred k
@@ -70,10 +70,10 @@ _SEED_DIR = re.compile(r"seed_([0-9]+)")  # (ASCII digits, as train writes: \d m
 #: each finished episode's metrics about 1 KB, kept for every policy run and formation (2 KB: a margin).
 _BYTES_IN_FLIGHT_PER_AGENT = 4_000
 _BYTES_KEPT_PER_EPISODE = 2_000
+#: A float64 recorded per episode and step, twice at the peak (the per-step arrays and their concatenation).
+_BYTES_PER_RECORDED_STEP = 16
 #: Share of the available memory an evaluation may plan to use (the rest: Python, numpy, plots, other programs).
 _MEMORY_SHARE = 0.5
-#: Memory assumed available where the OS does not say (a small laptop's free memory).
-_ASSUMED_MEMORY = 4 * 10**9
 
 
 @dataclass
@@ -102,28 +102,24 @@ class EvalArgs:
         check_eval_fields(self)
 
 
-def _name(field_name: str) -> str:
-    return field_name
-
-
-def check_eval_fields(args, flag=_name) -> None:
-    """``episodes``, ``seed``, ``dt``, ``max_cycles`` of ``args`` (an :class:`EvalArgs` or the command line's
-    namespace: same names), each refused with ``flag(name)`` (e.g. ``--dt``), its value and what is expected."""
+def check_eval_fields(args) -> None:
+    """``episodes``, ``seed``, ``dt``, ``max_cycles`` of ``args``, each refused naming the field, its value and
+    what is expected (the command line names its flags instead: ``formation_cli.common.flags_in_errors``)."""
     from formation_env.config import MAX_CYCLES
 
     def integer(v) -> bool:
         return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
 
     if not integer(args.episodes) or args.episodes < 1:
-        raise ValueError(f"{flag('episodes')} must be a positive integer, got {args.episodes!r}")
+        raise ValueError(f"episodes must be a positive integer, got {args.episodes!r}")
     if not integer(args.seed) or args.seed < 0:
-        raise ValueError(f"{flag('seed')} must be a non-negative integer, got {args.seed!r}")
+        raise ValueError(f"seed must be a non-negative integer, got {args.seed!r}")
     if isinstance(args.dt, bool) or not isinstance(args.dt, (int, float, np.floating, np.integer)):
-        raise TypeError(f"{flag('dt')} must be a number, got {args.dt!r}")
+        raise TypeError(f"dt must be a number, got {args.dt!r}")
     if not (math.isfinite(args.dt) and args.dt > 0):
-        raise ValueError(f"{flag('dt')} must be positive and finite, got {args.dt!r}")
+        raise ValueError(f"dt must be positive and finite, got {args.dt!r}")
     if args.max_cycles is not None and (not integer(args.max_cycles) or not 1 <= args.max_cycles <= MAX_CYCLES):
-        raise ValueError(f"{flag('max_cycles')} must be an integer from 1 to the environment's MAX_CYCLES = "
+        raise ValueError(f"max_cycles must be an integer from 1 to the environment's MAX_CYCLES = "
                          f"{MAX_CYCLES:.0e}, got {args.max_cycles!r}")
 
 
@@ -276,7 +272,7 @@ def horizon_steps(args: EvalArgs, formation) -> int:
     return _horizon_steps(args, formation)
 
 
-def _horizon_steps(args: EvalArgs, formation, flag=_name) -> int:
+def _horizon_steps(args: EvalArgs, formation) -> int:
     from formation_env.config import MAX_CYCLES
 
     if args.max_cycles is not None:
@@ -284,20 +280,20 @@ def _horizon_steps(args: EvalArgs, formation, flag=_name) -> int:
     f = resolve_formation(formation)
     steps = HORIZON_UNITS / (f.time_unit * args.dt)
     if not steps <= MAX_CYCLES:  # (also NaN; ceil would overflow or fail there)
-        raise ValueError(f"{flag('dt')} {args.dt:g} makes the default horizon ({HORIZON_UNITS:g} units of "
+        raise ValueError(f"dt {args.dt:g} makes the default horizon ({HORIZON_UNITS:g} units of "
                          f"dimensionless time on {f.name}) {steps:.3g} steps, more than the environment's "
-                         f"MAX_CYCLES = {MAX_CYCLES:.0e}; use a larger {flag('dt')} or set {flag('max_cycles')}")
+                         f"MAX_CYCLES = {MAX_CYCLES:.0e}; use a larger dt or set max_cycles")
     # (the 1e-9: a horizon that is a whole number of steps up to roundoff is that number, not one more)
     return max(1, int(math.ceil(steps - 1e-9)))
 
 
-def env_kwargs_for(args: EvalArgs, formation, flag=_name) -> dict:
+def env_kwargs_for(args: EvalArgs, formation) -> dict:
     """The evaluation environment: the env's default reward, except a divergence penalty at least the time cost of
     the whole horizon (so that ``return`` never ranks a diverging episode above one that never converges)."""
     from formation_env.engine import EnvConfig
 
     f = resolve_formation(formation)
-    steps = _horizon_steps(args, f, flag)
+    steps = _horizon_steps(args, f)
     base = EnvConfig()
     penalty = max(base.divergence_penalty, base.time_cost * f.time_unit * args.dt * steps)
     return dict(formation=f, init=args.init, init_noise=args.init_noise, dt=args.dt, max_cycles=steps,
@@ -326,8 +322,8 @@ def seed_runs(path) -> list[tuple[int, Path]]:
                    if d.is_dir() and (m := _SEED_DIR.fullmatch(d.name)))
     for (s, a), (t, b) in itertools.pairwise(found):  # (the across-seed table is keyed by seed: one run would be lost)
         if s == t:
-            raise ValueError(f"{folder} holds two runs of seed {s}, {a.name} and {b.name} (both name seed {s}); "
-                             "keep one (train writes seed_<s>)")
+            raise ValueError(f"{folder} holds {a.name} and {b.name}, both the run of seed_{s}: keep one "
+                             "(train writes seed_<s>)")
     return found
 
 
@@ -365,33 +361,31 @@ def json_key(value) -> str:
     return json.dumps(value)
 
 
-def _available_memory() -> int | None:
-    """Bytes of memory available now (Linux ``MemAvailable``; else the free pages where the OS tells; else None)."""
-    try:
-        with open("/proc/meminfo") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):
-        return None
-
-
-def memory_estimate(episodes: int, agents: int, runs: int, formations: int) -> int:
+def memory_estimate(episodes: int, agents: int, runs: int, formations: int, recorded_steps: int = 0) -> int:
     """Bytes an evaluation keeps at its peak: one batch of ``episodes`` starts of the largest formation
-    (``agents``) in flight, and the metrics of every episode of ``runs`` policy runs on ``formations``."""
-    return episodes * agents * _BYTES_IN_FLIGHT_PER_AGENT + episodes * runs * formations * _BYTES_KEPT_PER_EPISODE
+    (``agents``) in flight, the metrics of every episode of ``runs`` policy runs on ``formations``, and
+    ``recorded_steps`` steps of one float per episode recorded during a run (robustness' steady error)."""
+    return (episodes * agents * _BYTES_IN_FLIGHT_PER_AGENT + episodes * runs * formations * _BYTES_KEPT_PER_EPISODE
+            + episodes * recorded_steps * _BYTES_PER_RECORDED_STEP)
 
 
-def plan_evaluation(args: EvalArgs, flag=_name) -> dict:
+def check_memory(episodes: int, need: int, what: str) -> None:
+    """Refuse ``episodes`` whose :func:`memory_estimate` ``need`` exceeds :data:`_MEMORY_SHARE` of the memory
+    available now (:func:`formation_env._memory.available_memory`), naming ``what`` the estimate counts and the
+    largest count that fits; before anything of the size of ``episodes`` is built."""
+    have, source = available_memory()
+    if need > _MEMORY_SHARE * have:
+        raise ValueError(f"episodes {episodes} would need about {need / 1e9:.3g} GB of memory ({what}), more than "
+                         f"{_MEMORY_SHARE:.0%} of the {have / 1e9:.3g} GB available ({source}); at most "
+                         f"{int(_MEMORY_SHARE * have / (need / episodes))} fit at once")
+
+
+def plan_evaluation(args: EvalArgs) -> dict:
     """Everything :func:`evaluate` checks before it runs anything: every policy spec built (a folder of seed
     runs expanded into one ``learned:PATH/seed_<s>`` per seed), the seeds disjoint from training, every
     formation's environment, the memory the run needs against what is available, and the env-option mismatches
-    of learned policies. ``flag(name)`` names an argument in messages (``--dt`` on the command line)."""
-    check_eval_fields(args, flag)
+    of learned policies. Messages name the fields (``dt``; the command line names its flags: ``--dt``)."""
+    check_eval_fields(args)
     seeds = range(args.seed, args.seed + args.episodes)  # (listed after the memory check: 10**9 of them is 36 GB)
     options = parse_env_options(args.env_options)  # (names checked before any run; EnvConfig checks values)
     from formation_env.engine import EnvConfig
@@ -399,7 +393,7 @@ def plan_evaluation(args: EvalArgs, flag=_name) -> dict:
     formations = [resolve_formation(spec) for spec in args.formations]
     kwargs = {}
     for f in formations:
-        kwargs[f.name] = env_kwargs_for(args, f, flag)
+        kwargs[f.name] = env_kwargs_for(args, f)
         EnvConfig.from_kwargs(**kwargs[f.name])
     specs, groups = [], {}
     for spec in dict.fromkeys(args.policies):
@@ -410,15 +404,9 @@ def plan_evaluation(args: EvalArgs, flag=_name) -> dict:
             specs += [x for x in groups[spec] if x not in specs]
         elif spec not in specs:
             specs.append(spec)
-    need = memory_estimate(args.episodes, max(f.n for f in formations), len(specs) + 1, len(formations))
-    have = _available_memory() or _ASSUMED_MEMORY
-    if need > _MEMORY_SHARE * have:
-        per = need / args.episodes
-        raise ValueError(f"{flag('episodes')} {args.episodes} would need about {need / 1e9:.3g} GB of memory "
-                         f"({len(specs) + 1} policy runs on {len(formations)} formation(s), up to "
-                         f"{max(f.n for f in formations)} agents), more than {_MEMORY_SHARE:.0%} of the "
-                         f"{have / 1e9:.3g} GB available; evaluate at most {int(_MEMORY_SHARE * have / per)} "
-                         "episodes at once")
+    agents = max(f.n for f in formations)
+    check_memory(args.episodes, memory_estimate(args.episodes, agents, len(specs) + 1, len(formations)),
+                 f"{len(specs) + 1} policy runs on {len(formations)} formation(s), up to {agents} agents")
     seeds = list(seeds)
     policies = {spec: policy_from_spec(spec) for spec in specs}  # (every spec checked before any run)
     for pol in policies.values():
@@ -429,11 +417,11 @@ def plan_evaluation(args: EvalArgs, flag=_name) -> dict:
             note = option_mismatch(policies[spec], kwargs[f.name])
             if note and note not in mismatches:
                 mismatches.append(note)
-    return {"seeds": seeds, "options": options, "formations": formations, "env_kwargs": kwargs, "specs": specs,
+    return {"args": args, "seeds": seeds, "options": options, "formations": formations, "env_kwargs": kwargs, "specs": specs,
             "policies": policies, "groups": groups, "mismatches": mismatches}
 
 
-def evaluate(args: EvalArgs, progress=None, references: dict | None = None) -> dict:
+def evaluate(args: EvalArgs, progress=None, references: dict | None = None, plan: dict | None = None) -> dict:
     """Every policy on every formation; ``{"protocol": ..., "results": [one object per policy and formation]}``,
     and ``"across_seeds"`` (one object per folder of seed runs and formation, :func:`across_seeds`) when a
     ``learned:PATH`` names such a folder.
@@ -442,8 +430,13 @@ def evaluate(args: EvalArgs, progress=None, references: dict | None = None) -> d
     a dict, receives the paper's episodes per formation name (for plots). A learned policy trained with other
     env options or ``dt`` than the evaluation's is run, with a ``UserWarning`` and a note in the protocol
     (a policy off its training conditions is a fair question, e.g. under noise, but never a silent one).
+    ``plan``: :func:`plan_evaluation` of these ``args``, when the caller has made it already (every policy is
+    then loaded once, not twice); None: made here.
     """
-    plan = plan_evaluation(args)
+    if plan is None:
+        plan = plan_evaluation(args)
+    elif plan.get("args") is not args:
+        raise ValueError("plan must be plan_evaluation(args) of these args (pass plan=None to plan here)")
     seeds, specs, policies = plan["seeds"], plan["specs"], plan["policies"]
     for note in plan["mismatches"]:
         warnings.warn(note, UserWarning, stacklevel=2)

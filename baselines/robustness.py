@@ -46,10 +46,10 @@ import numpy as np
 
 from formation_env.core import distance_errors, local_gradients, normalized_errors, resolve_formation
 
-from .evaluate import (EVAL_SEED, HORIZON_UNITS, EvalArgs, check_disjoint_seeds, env_kwargs_for, mean_ci,
-                       policy_from_spec, run_batch, summarize)
+from .evaluate import (EVAL_SEED, HORIZON_UNITS, EvalArgs, check_disjoint_seeds, check_memory, env_kwargs_for,
+                       mean_ci, memory_estimate, policy_from_spec, run_batch, summarize)
 
-__all__ = ["RobustnessArgs", "sweep", "run_recorded", "noise_floor", "tolerance", "effect_kwargs", "reference_input",
+__all__ = ["RobustnessArgs", "sweep", "plan_sweep", "run_recorded", "noise_floor", "tolerance", "effect_kwargs", "reference_input",
            "post_convergence", "parse_levels", "markdown", "plot", "EFFECTS", "OFF_LEVEL", "DEFAULT_LEVELS",
            "DEFAULT_POLICIES", "FLOOR_POLICY", "TOL_FACTOR", "FLOOR_START_FRACTION"]
 
@@ -339,17 +339,22 @@ def _summary(episodes: list[dict], dt: float, errors: np.ndarray) -> dict:
     return out
 
 
-def _plan(args: RobustnessArgs) -> SimpleNamespace:
+def plan_sweep(args: RobustnessArgs) -> SimpleNamespace:
     """Everything :func:`sweep` needs before its first run, with every argument combination checked: the fields,
-    the policies (and their training seeds), the environment of every (effect, level) setting (EnvConfig's own
-    checks), the horizon's room for a noise floor and a ``tol_factor`` that can fit under the divergence bound.
-    Only the tolerances under noise wait for the floors (sweep checks them before any policy runs)."""
+    the memory the episodes need (evaluate's estimate and check, before the seeds are listed), the policies (and
+    their training seeds), the environment of every (effect, level) setting (EnvConfig's own checks), the
+    horizon's room for a noise floor and a ``tol_factor`` that can fit under the divergence bound. Only the
+    tolerances under noise wait for the floors (sweep checks them before any policy runs)."""
     from formation_env.engine import EnvConfig
 
-    args = replace(args)
+    given, args = args, replace(args)
     args.validate()
     f = resolve_formation(args.formation)
     base = _base_kwargs(args, f)
+    start_step = int(math.ceil(FLOOR_START_FRACTION * base["max_cycles"]))
+    # (one run's episodes at a time: each run is summarized before the next; every step from start_step recorded)
+    check_memory(args.episodes, memory_estimate(args.episodes, f.n, 1, 1, base["max_cycles"] - start_step),
+                 f"one run at a time of {f.n} agents, {base['max_cycles'] - start_step} recorded steps")
     seeds = list(range(args.seed, args.seed + args.episodes))
     specs = list(dict.fromkeys(args.policies))
     policies = {spec: policy_from_spec(spec) for spec in specs}
@@ -361,7 +366,6 @@ def _plan(args: RobustnessArgs) -> SimpleNamespace:
     configs = [EnvConfig.from_kwargs(**base, convergence_tol=args.convergence_tol, **dict(kw)) for kw in distinct]
     bound = configs[0].divergence_bound  # (the same in every setting: no effect sets it)
     noisy = sorted({lv for e, lv in settings if e == "noise" and lv > 0})
-    start_step = int(math.ceil(FLOOR_START_FRACTION * base["max_cycles"]))
     if noisy:
         if start_step > base["max_cycles"] - 1:  # (the last step is not recorded: its copies are already reset)
             raise ValueError(f"max_cycles = {base['max_cycles']} leaves no step to measure the noise floor on (from "
@@ -373,20 +377,24 @@ def _plan(args: RobustnessArgs) -> SimpleNamespace:
                 f"stay below divergence_bound = {bound:g}, and from tol_factor = divergence_bound / convergence_tol "
                 f"= {bound / args.convergence_tol:g} on it can only for floors below convergence_tol = "
                 f"{args.convergence_tol:g}, where noise changes nothing (the default is {TOL_FACTOR:g})")
-    return SimpleNamespace(args=args, formation=f, base=base, seeds=seeds, specs=specs, policies=policies, u_ref=u_ref,
+    return SimpleNamespace(given=given, args=args, formation=f, base=base, seeds=seeds, specs=specs, policies=policies, u_ref=u_ref,
                            u_ref_from=u_ref_from, settings=settings, distinct=distinct, noisy=noisy,
                            start_step=start_step, divergence_bound=bound)
 
 
-def sweep(args: RobustnessArgs, progress=None) -> dict:
+def sweep(args: RobustnessArgs, progress=None, plan: SimpleNamespace | None = None) -> dict:
     """Every policy at every level of every effect; ``{"protocol", "tolerances", "results"}``.
 
     ``results``: one object per (effect, level, policy) with ``effect``, ``level``, ``env`` (the effect's
     environment arguments), ``convergence_tol``, ``policy`` and the summary (evaluate's, plus
     ``events_per_second_after_convergence`` and ``fire_fraction_after_convergence``). The off level's runs
-    are made once and listed under every effect. ``progress(text)`` is called before each run.
+    are made once and listed under every effect. ``progress(text)`` is called before each run. ``plan``:
+    :func:`plan_sweep` of these ``args``, when the caller has made it already (None: made here).
     """
-    plan = _plan(args)
+    if plan is None:
+        plan = plan_sweep(args)
+    elif plan.given is not args:
+        raise ValueError("plan must be plan_sweep(args) of these args (pass plan=None to plan here)")
     args, f, base, seeds, specs, u_ref = plan.args, plan.formation, plan.base, plan.seeds, plan.specs, plan.u_ref
     noisy, start_step = plan.noisy, plan.start_step
     start_u = _start_input_median(seeds, base) if u_ref is not None else None

@@ -76,6 +76,10 @@ class TrainArgs:
 
     The defaults are the recipe of the shipped policy (``baselines/models/ppo_trigger``):
     ``formation-env train --out baselines/models/ppo_trigger`` retrains it.
+
+    ``seed`` or ``seeds``, not both: with ``seeds`` (one run per seed, each at its own seed), leave ``seed`` at
+    its default 0. A ``seed`` other than 0 beside ``seeds`` is refused; an explicit ``seed=0`` cannot be told
+    from the default here and is ignored (the command line tells them apart and refuses ``--seed 0 --seeds``).
     """
 
     formations: tuple[str, ...] = field(default=("double_tetrahedron",), metadata={
@@ -163,7 +167,7 @@ class TrainArgs:
                 raise ValueError(f"seeds must be integers in [0, 2**32), got {s!r} in {list(self.seeds)}")
         self.seeds = tuple(int(s) for s in self.seeds)
         if len(set(self.seeds)) != len(self.seeds):
-            raise ValueError(f"seeds must not repeat a seed, got {list(self.seeds)}")
+            raise ValueError(f"seeds must all differ, got {list(self.seeds)}")
         if self.seeds and self.seed != 0:
             raise ValueError(f"give seed ({self.seed}) or seeds ({list(self.seeds)}), not both")
         cores = available_cores()

@@ -31,13 +31,16 @@ COMMANDS = {
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="formation-env", description="Event-triggered rigid formation control.")
     sub = parser.add_subparsers(dest="command", required=True)
+    from .common import flags_of, remove_created_dirs
+
     modules = {}
     for name, module in COMMANDS.items():
         mod = importlib.import_module(module)
         modules[name] = mod
-        mod.add_arguments(sub.add_parser(name, help=mod.HELP, description=mod.HELP))
+        command = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
+        mod.add_arguments(command)
+        command.set_defaults(_flags=flags_of(command))  # (messages name flags, not fields: common.flags_in_errors)
     args = parser.parse_args(argv)
-    from .common import remove_created_dirs
 
     try:
         return modules[args.command].run(args)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 import math
 import os
 import tempfile
@@ -114,13 +116,50 @@ def check_output_file(path, flag: str, suffixes: tuple[str, ...] | None = None) 
     return out
 
 
+def flags_of(parser: argparse.ArgumentParser) -> dict[str, str]:
+    """Each option's destination -> its long flag (``tol_factor`` -> ``--tol-factor``, ``policies`` ->
+    ``--policy``); ``formation_cli.main`` stores it on the parsed arguments as ``_flags``."""
+    # (argparse has no public list of a parser's actions; _actions is the one every version keeps)
+    return {a.dest: next(o for o in a.option_strings if o.startswith("--"))
+            for a in parser._actions if any(o.startswith("--") for o in a.option_strings) and a.dest != "help"}
+
+
+@contextlib.contextmanager
+def flags_in_errors(args: argparse.Namespace, cls):
+    """Inside, a ``ValueError``/``TypeError`` whose message names a field of the dataclass ``cls`` that is a flag
+    of this command is re-raised naming the flag instead (``tol_factor = 1e+300 is too large`` -> ``--tol-factor
+    = 1e+300 is too large``). The Python API's messages name fields; the command line's, from the same text,
+    name flags. A field is replaced where it stands as a word of its own: not inside another identifier, a
+    quoted key or a flag (``seed_<s>``, ``'seed'``, ``--seed`` stay as they are)."""
+    try:
+        yield
+    except (ValueError, TypeError) as exc:
+        if type(exc) not in (ValueError, TypeError):
+            raise  # (a subclass: numpy's LinAlgError, JSONDecodeError, ... are not about a field)
+        text = name_flags(str(exc), args, cls)
+        if text == str(exc):
+            raise
+        raise type(exc)(text) from exc
+
+
+def name_flags(text: str, args: argparse.Namespace, cls) -> str:
+    """``text`` with every field of ``cls`` that is a flag of this command (``args._flags``) replaced by the flag."""
+    import re
+
+    flags = getattr(args, "_flags", {})
+    names = sorted((f.name for f in dataclasses.fields(cls) if f.name in flags), key=len, reverse=True)
+    if not names:
+        return text
+    word = re.compile(r"(?<![\w\-.'\"`])(" + "|".join(map(re.escape, names)) + r")(?![\w\-'\"`])")
+    return word.sub(lambda m: flags[m.group(1)], text)
+
+
 def add_dataclass_arguments(parser: argparse.ArgumentParser, cls) -> None:
     """One flag per field of a dataclass (``--snake-case``), typed from its default, help from ``metadata``.
 
     Tuples take one or more values (of the type of their first default, or ``metadata["type"]`` when the
     default is empty); booleans take ``--flag`` / ``--no-flag``.
     """
-    import dataclasses
 
     for f in dataclasses.fields(cls):
         flag = "--" + f.name.replace("_", "-")
@@ -138,7 +177,7 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls) -> None:
 
 
 def dataclass_from_args(cls, args: argparse.Namespace):
-    """The dataclass ``cls`` built from the parsed flags of :func:`add_dataclass_arguments`."""
-    import dataclasses
-
-    return cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(cls)})
+    """The dataclass ``cls`` built from the parsed flags of :func:`add_dataclass_arguments` (its messages name
+    the flags: :func:`flags_in_errors`)."""
+    with flags_in_errors(args, cls):
+        return cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(cls)})

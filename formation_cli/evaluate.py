@@ -48,35 +48,31 @@ def add_arguments(p) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
 
 
-def _flag(name: str) -> str:
-    """The command-line flag of an :class:`~baselines.evaluate.EvalArgs` field (``max_cycles``: ``--max-cycles``)."""
-    return "--" + name.replace("_", "-")
-
-
 def run(args) -> int:
     import warnings
 
-    from baselines.evaluate import DEFAULT_POLICIES, EvalArgs, check_eval_fields, evaluate, plan_evaluation
+    from baselines.evaluate import DEFAULT_POLICIES, EvalArgs, evaluate, plan_evaluation
 
-    check_eval_fields(args, _flag)  # (--episodes, --seed, --dt, --max-cycles: named, before anything else)
-    from .common import check_output_dir, check_output_file
+    from .common import check_output_dir, check_output_file, flags_in_errors
 
+    with flags_in_errors(args, EvalArgs):  # (--episodes, --seed, --dt, --max-cycles: before anything else)
+        ev = EvalArgs(policies=tuple(args.policies or DEFAULT_POLICIES),
+                      formations=tuple(args.formations or ("double_tetrahedron",)), init=args.init,
+                      init_noise=args.init_noise, episodes=args.episodes, seed=args.seed, dt=args.dt,
+                      max_cycles=args.max_cycles, env_options=tuple(args.env_options))
     for flag in ("json", "csv", "markdown"):  # (checked before the evaluation, not after)
         check_output_file(getattr(args, flag), f"--{flag}")
     if args.plot:
         check_output_dir(args.plot, "--plot")
-    ev = EvalArgs(policies=tuple(args.policies or DEFAULT_POLICIES),
-                  formations=tuple(args.formations or ("double_tetrahedron",)), init=args.init,
-                  init_noise=args.init_noise, episodes=args.episodes, seed=args.seed, dt=args.dt,
-                  max_cycles=args.max_cycles, env_options=tuple(args.env_options))
-    plan = plan_evaluation(ev, _flag)  # (horizon steps, memory, policies: named flags, before any work)
+    with flags_in_errors(args, EvalArgs):
+        plan = plan_evaluation(ev)  # (horizon steps, environments, memory, policies: before any work)
     for note in plan["mismatches"]:  # (always shown, even with --quiet: the numbers depend on it)
         print(f"formation-env evaluate: warning: {note}", file=sys.stderr, flush=True)
     say = (lambda text: None) if args.quiet else (lambda text: print(f"evaluate: {text}", file=sys.stderr, flush=True))
     references: dict = {}
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*off its training conditions", category=UserWarning)
-        report = evaluate(ev, progress=say, references=references)
+        report = evaluate(ev, progress=say, references=references, plan=plan)  # (planned once: policies loaded once)
     _write(args, report, say)  # (the tables first: a plotting failure must not lose them)
     if args.plot:
         report["plots"] = [str(p) for p in _plots(ev, report, references, Path(args.plot), say)]

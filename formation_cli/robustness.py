@@ -96,17 +96,22 @@ def command_line(ra, outputs: dict) -> str:
 def run(args) -> int:
     from pathlib import Path
 
-    from baselines.robustness import markdown, plot, sweep
+    from baselines.robustness import RobustnessArgs, markdown, plan_sweep, plot, sweep
+
+    from .common import flags_in_errors
 
     if args.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
-    ra = _robustness_args(args)
+    with flags_in_errors(args, RobustnessArgs):  # (messages name --tol-factor, not tol_factor)
+        ra = _robustness_args(args)
+        plan = plan_sweep(ra)  # (every setting, the memory, the policies: before any output file or run)
     for flag in ("json", "markdown"):  # (checked before the sweep, not after)
         check_output_file(getattr(args, flag), f"--{flag}")
     check_output_file(args.plot, "--plot", (".png",))
     say = (lambda text: None) if args.quiet else (
         lambda text: print(f"robustness: {text}", file=sys.stderr, flush=True))
-    report = sweep(ra, progress=say)
+    with flags_in_errors(args, RobustnessArgs):  # (the tolerances, checked once the floors are measured)
+        report = sweep(ra, progress=say, plan=plan)
     outputs = {"markdown": args.markdown, "plot": args.plot, "json": args.json}
     report["protocol"]["command"] = command_line(ra, outputs)
     image = None

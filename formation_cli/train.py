@@ -12,6 +12,8 @@ def add_arguments(p) -> None:
     from .common import add_dataclass_arguments
 
     add_dataclass_arguments(p, TrainArgs)
+    # (a sentinel, not TrainArgs' 0: run tells "--seed 0 --seeds 1 2", refused, from "--seeds 1 2")
+    p.set_defaults(seed=None)
 
 
 def run(args) -> int:
@@ -19,7 +21,12 @@ def run(args) -> int:
 
     from .common import check_output_dir, dataclass_from_args
 
-    targs = dataclass_from_args(TrainArgs, args)  # (every field checked)
+    if args.seed is not None and args.seeds:
+        raise ValueError(f"give --seed ({args.seed}) or --seeds ({' '.join(map(str, args.seeds))}), not both: "
+                         "--seeds trains one run per seed, each at its own seed")
+    if args.seed is None:
+        args.seed = TrainArgs.seed  # (the dataclass default)
+    targs = dataclass_from_args(TrainArgs, args)  # (every field checked; messages name the flags)
     if targs.backend == "rllib":
         try:
             import ray.rllib  # noqa: F401

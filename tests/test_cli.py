@@ -108,7 +108,7 @@ def _mistakes(tmp):
         (["evaluate", "--policy", "never", "--episodes", "1", "--json", f + "/x.json"], "is a file, not a directory"),
         (["evaluate", "--policy", "never", "--episodes", "1", "--csv", d], f"--csv {d!r} is a directory"),
         (["evaluate", "--policy", "never", "--episodes", "1", "--plot", f], f"--plot {f!r}"),
-        (["evaluate", "--policy", "never", "--episodes", "1", "--init-noise", "nan"], "init_noise must be"),
+        (["evaluate", "--policy", "never", "--episodes", "1", "--init-noise", "nan"], "--init-noise must be"),
         (["rollout", "--dt", "nan", "--out", png], "dt must be positive and finite, got nan"),
         (["train", "--out", f + "/run", "--timesteps", "10"], "is not writable"),
         (["train", "--dt", "0", "--out", str(tmp / "run")], "dt must be positive"),

@@ -59,13 +59,13 @@ def test_robustness_refuses_levels_of_an_effect_it_does_not_sweep(tmp_path, caps
 
 # ------------------------------------------------------------------ robustness: every combination before any run (19)
 @pytest.mark.parametrize("extra, excerpts", [
-    (["--effect", "noise", "--tol-factor", "1e300", *SHORT], ("tol_factor",)),
+    (["--effect", "noise", "--tol-factor", "1e300", *SHORT], ("--tol-factor = 1e+300",)),
     (["--effect", "noise", "--levels", "noise=0,1e300", *SHORT], ("sensing_noise",)),
     (["--effect", "delay", "--levels", "delay=0,1000000000", *SHORT], ("actuation_delay",)),
-    (["--effect", "dropout", "--init-noise", "1e300", *SHORT], ("init_noise",)),
+    (["--effect", "dropout", "--init-noise", "1e300", *SHORT], ("--init-noise",)),
     (["--effect", "dropout", "--dt", "1e300", *SHORT], ("dt", "MAX_STEP_REWARD")),
-    (["--effect", "dropout", "--dt", "1e-9"], ("dt", "max_cycles")),  # (the default horizon: 1.2e10 steps)
-    (["--effect", "noise", "--levels", "noise=0,0.01", "--max-cycles", "1"], ("noise floor",)),
+    (["--effect", "dropout", "--dt", "1e-9"], ("--dt 1e-09", "--max-cycles")),  # (the default horizon: 1.2e10 steps)
+    (["--effect", "noise", "--levels", "noise=0,0.01", "--max-cycles", "1"], ("--max-cycles = 1 leaves no step",)),
 ])
 def test_robustness_checks_every_setting_before_any_run(extra, excerpts, tmp_path, capsys, no_runs):
     """Each of these was refused only when its run came (after the runs before it)."""
@@ -90,7 +90,7 @@ def test_robustness_checks_the_tolerances_before_any_policy_runs(monkeypatch, ca
     assert main(["robustness", *TINY, "--effect", "noise", "--levels", "noise=0,0.03", "--tol-factor", "5000",
                  "--json", "-"]) == 2
     err = _one_line_error(capsys, "robustness")
-    assert "tol_factor" in err and "noise 0.03" in err and "divergence_bound" in err
+    assert "--tol-factor = 5000" in err and "noise 0.03" in err and "divergence_bound" in err
     assert ran == ["always"]  # the floor's run only
 
 
@@ -328,3 +328,105 @@ def test_the_soak_cap_follows_the_available_memory(monkeypatch):
     soak_module.check_num_envs(10, formation="triangle")  # (well within: accepted)
     with pytest.raises(ValueError, match=r"num_envs=1000 .* bytes per copy"):
         soak_module.check_num_envs(1000, formation="triangle")
+
+
+# ------------------------------------------------------------------ one available_memory for every size check (review)
+def _memory_files(tmp_path: Path, available_kb: int, limit: int | None = None, usage: int = 0):
+    meminfo = tmp_path / "meminfo"
+    meminfo.write_text(f"MemTotal: {2 * available_kb} kB\nMemAvailable: {available_kb} kB\n")
+    files = tmp_path / "memory.max", tmp_path / "memory.current"
+    files[0].write_text("max" if limit is None else str(limit))
+    files[1].write_text(str(usage))
+    return str(meminfo), ((str(files[0]), str(files[1])),)
+
+
+def test_soak_evaluate_and_robustness_read_one_available_memory_with_its_cgroup_limit(tmp_path, monkeypatch):
+    """evaluate had its own copy of soak's available_memory, without the cgroup (container) limit and with
+    another fallback (4e9 bytes against 2 GiB): a container's evaluation planned for the host's memory."""
+    import baselines.evaluate as be
+    from formation_env import _memory
+    from formation_env import soak as soak_module
+
+    assert be.available_memory is _memory.available_memory is soak_module.available_memory
+    meminfo, cgroup = _memory_files(tmp_path, available_kb=8_000_000, limit=2 * 10**9, usage=10**9)
+    monkeypatch.setattr(_memory, "MEMINFO", meminfo)
+    monkeypatch.setattr(_memory, "CGROUP_FILES", cgroup)
+    assert _memory.available_memory() == (10**9, f"the cgroup's limit less its usage ({cgroup[0][0]})")
+    episodes = 100_000  # (needs about 2.4 GB: within half of the 8.2 GB MemAvailable, not of the cgroup's 1 GB)
+    assert 0.5 * 10**9 < be.memory_estimate(episodes, 5, 2, 1) < 0.5 * 8_000_000 * 1024
+    with pytest.raises(ValueError, match=r"episodes 100000 would need .* of the 1 GB available \(the cgroup"):
+        be.plan_evaluation(be.EvalArgs(policies=("paper",), episodes=episodes))
+    with pytest.raises(ValueError, match=r"episodes 100000 would need .* \(the cgroup"):
+        robustness.plan_sweep(RobustnessArgs(policies=("paper",), effects=("delay",), episodes=episodes))
+    with pytest.raises(ValueError, match=r"num_envs=10000000 .* \(the cgroup"):
+        soak_module.check_num_envs(10**7, formation="triangle")
+    monkeypatch.setattr(_memory, "CGROUP_FILES", _memory_files(tmp_path, 8_000_000)[1])  # ("max": no limit)
+    be.plan_evaluation(be.EvalArgs(policies=("paper",), episodes=100))
+
+
+def test_without_meminfo_or_sysconf_every_check_assumes_the_same_2_gib(tmp_path, monkeypatch):
+    """Windows has neither /proc/meminfo nor os.sysconf: one fallback for all (evaluate assumed 4e9 bytes)."""
+    import baselines.evaluate as be
+    from formation_env import _memory
+
+    monkeypatch.setattr(_memory, "MEMINFO", str(tmp_path / "absent"))
+    monkeypatch.delattr(_memory.os, "sysconf", raising=False)
+    assert _memory.available_memory()[0] == _memory.FALLBACK_AVAILABLE_BYTES == 2 * 2**30
+    with pytest.raises(ValueError, match=r"of the 2.15 GB available \(assumed"):
+        be.plan_evaluation(be.EvalArgs(policies=("paper",), episodes=10**6))
+
+
+def test_the_shared_memory_module_needs_nothing_unix_only():
+    """soak.py imports resource (Unix only) at the top; the memory check evaluate and robustness share must not."""
+    import subprocess
+    import sys
+
+    code = ("import sys; sys.modules['resource'] = None\n"  # (as on Windows: importing it fails)
+            "from formation_env._memory import available_memory\n"
+            "import baselines.evaluate, baselines.robustness\n"
+            "n, source = available_memory(); assert n > 0 and source, (n, source)\n"
+            "assert 'formation_env.soak' not in sys.modules\n")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])
+
+
+# ------------------------------------------------------------------ robustness: a cap on episodes (review)
+@pytest.mark.parametrize("episodes", [10**12, 10**20])
+def test_robustness_refuses_a_huge_episode_count_before_listing_its_seeds(episodes, capsys, no_runs):
+    """robustness had no episode cap: 10**12 seeds listed in its plan were a MemoryError traceback, 10**20 an
+    OverflowError one. Now evaluate's memory check, before any list is built."""
+    assert main(["robustness", "--effect", "delay", "--policy", "paper", "--quiet", "--episodes", str(episodes)]) == 2
+    err = _one_line_error(capsys, "robustness")
+    assert f"--episodes {episodes} would need about" in err and "recorded steps" in err and "fit at once" in err
+
+
+# ------------------------------------------------------------------ CLI messages name flags, not fields (review)
+@pytest.mark.parametrize("argv, excerpt", [
+    (["robustness", *QUICK, "--effect", "noise", "--tol-factor", "1e300"], "--tol-factor = 1e+300 is too large"),
+    (["robustness", *QUICK, "--effect", "noise", "--max-cycles", "1"], "--max-cycles = 1 leaves no step"),
+    (["train", "--seeds", "1", "1"], "--seeds must all differ, got [1, 1]"),
+    (["train", "--seeds", "1", "2", "--workers", "1000000"], "--workers must be at most this machine's"),
+    (["evaluate", "--policy", "paper", "--dt", "1e10"], "time_cost * --dt * mean(d_k^2)"),
+])
+def test_cli_messages_name_the_flag_not_the_dataclass_field(argv, excerpt, capsys, no_runs):
+    assert main(argv) == 2
+    err = _one_line_error(capsys, argv[0])
+    assert excerpt in err, err
+
+
+def test_flags_replace_fields_only_where_they_stand_alone():
+    """The one mechanism (formation_cli.common.name_flags) leaves identifiers, quoted keys and flags alone; the
+    Python API keeps the field names."""
+    import argparse
+
+    from baselines.train import TrainArgs
+    from formation_cli.common import name_flags
+
+    args = argparse.Namespace(_flags={"seed": "--seed", "seeds": "--seeds", "max_cycles": "--max-cycles"})
+    text = "seed 3, seeds (1 2), max_cycles = 4; seed_<s>, 'seed', --seed, config.seed, the formation's seeds."
+    assert name_flags(text, args, TrainArgs) == ("--seed 3, --seeds (1 2), --max-cycles = 4; seed_<s>, 'seed', "
+                                                  "--seed, config.seed, the formation's --seeds.")
+    with pytest.raises(ValueError, match=r"^seeds must all differ"):
+        TrainArgs(seeds=(1, 1))
+    with pytest.raises(ValueError, match=r"^tol_factor = 1e\+300 is too large"):
+        robustness.plan_sweep(RobustnessArgs(policies=("paper",), effects=("noise",), episodes=2, max_cycles=20,
+                                             tol_factor=1e300))

@@ -73,7 +73,7 @@ def test_train_cli_seeds_prints_one_progress_line_per_seed_and_tenth(sb3, tmp_pa
 
 
 @pytest.mark.parametrize("kwargs,match", [
-    (dict(seeds=(1, 1)), r"seeds must not repeat a seed, got \[1, 1\]"),
+    (dict(seeds=(1, 1)), r"seeds must all differ, got \[1, 1\]"),
     (dict(seeds=(-1,)), r"seeds must be integers in \[0, 2\*\*32\), got -1"),
     (dict(seeds=(1.5,)), r"seeds must be integers"),
     (dict(seeds=(1, 2), seed=4), r"give seed \(4\) or seeds \(\[1, 2\]\), not both"),
@@ -295,18 +295,16 @@ def test_evaluate_flag_mistakes_are_one_line_naming_the_flag_before_any_work(arg
 def test_evaluate_refuses_more_episodes_than_memory_holds_before_any_work(capsys, monkeypatch):
     import baselines.evaluate as be
 
-    monkeypatch.setattr(be, "_available_memory", lambda: 8 * 10**9)
+    monkeypatch.setattr(be, "available_memory", lambda: (8 * 10**9, "test"))
     assert main(["evaluate", "--episodes", "10000000"]) == 2
     err = capsys.readouterr().err
-    assert "--episodes 10000000 would need about" in err and "of the 8 GB available" in err and "Traceback" not in err
-    ok = int(err.split("evaluate at most ")[1].split()[0])
+    assert "--episodes 10000000 would need about" in err and "of the 8 GB available (test)" in err
+    assert "Traceback" not in err
+    ok = int(err.split("; at most ")[1].split()[0])
     assert 10_000 <= ok < 10_000_000  # (the default 100 and thousands fit easily in 4 GB)
     be.plan_evaluation(be.EvalArgs(episodes=ok))
     with pytest.raises(ValueError, match="episodes 400000 would need"):
         be.plan_evaluation(be.EvalArgs(episodes=400_000))
-    monkeypatch.setattr(be, "_available_memory", lambda: None)  # (an OS that does not say: 4 GB assumed)
-    with pytest.raises(ValueError, match="of the 4 GB available"):
-        be.plan_evaluation(be.EvalArgs(episodes=10_000_000))
 
 
 def test_two_folders_of_one_seed_are_refused_not_merged(tmp_path):
@@ -360,3 +358,50 @@ def test_an_integer_option_at_training_matches_the_same_number_as_a_float(tmp_pa
     assert note("dynamics=double", "damping=1.0") is None and note("dynamics=double", "damping=1") is None
     assert "damping=1.0 (here 2.0)" in note("dynamics=double", "damping=2")
     assert "dynamics" in note("damping=1")
+
+
+# ------------------------------------------------------------------ review of the hardening
+def test_train_refuses_seed_and_seeds_also_at_seed_0(tmp_path, capsys, monkeypatch):
+    """`--seed 0 --seeds 1 2` was accepted silently: the check compared seed with its default, 0."""
+    import baselines.train as bt
+
+    trained = []
+    monkeypatch.setattr(bt, "train", trained.append)  # (no training: what it would train is recorded)
+    assert main(["train", "--seed", "0", "--seeds", "1", "2", "--out", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("formation-env train: error: give --seed (0) or --seeds (1 2), not both") and \
+        err.count("\n") == 1, err
+    pytest.importorskip("stable_baselines3")  # (the CLI checks it before training)
+    assert main(["train", "--seeds", "1", "2", "--out", str(tmp_path / "b")]) == 0
+    assert main(["train", "--seed", "7", "--out", str(tmp_path / "c")]) == 0
+    assert main(["train", "--out", str(tmp_path / "d")]) == 0
+    assert [(t.seed, t.seeds) for t in trained] == [(0, (1, 2)), (7, ()), (TrainArgs.seed, ())]
+
+
+def test_evaluate_plans_once_and_loads_each_policy_once(capsys, monkeypatch):
+    """The command line planned (every policy loaded) and then evaluate() planned again."""
+    import baselines.evaluate as be
+    import baselines.learned as bl
+
+    plans, loads = [], []
+    real_plan = be.plan_evaluation
+
+    def plan(args):
+        plans.append(args)
+        return real_plan(args)
+
+    class Counted(bl.LearnedPolicy):
+        def __init__(self, *a, **k):
+            loads.append(a)
+            super().__init__(*a, **k)
+
+    monkeypatch.setattr(be, "plan_evaluation", plan)
+    monkeypatch.setattr(bl, "LearnedPolicy", Counted)
+    assert main(["evaluate", "--policy", "paper", "--policy", f"learned:{bl.SHIPPED_MODEL}", "--episodes", "2",
+                 "--max-cycles", "20", "--quiet", "--json", "-"]) == 0
+    assert len(plans) == 1 and len(loads) == 1
+    assert [r["policy"] for r in json.loads(capsys.readouterr().out)["results"]] == [
+        "paper", f"learned:{bl.SHIPPED_MODEL}"]
+    ev = be.EvalArgs(policies=("paper",), episodes=1, max_cycles=5)
+    with pytest.raises(ValueError, match="plan must be plan_evaluation"):
+        be.evaluate(ev, plan=real_plan(be.EvalArgs(policies=("paper",), episodes=1, max_cycles=5)))
