@@ -3,13 +3,13 @@
 One readable flow on the public API (``formation-env train`` / ``evaluate``
 wrap the same steps with more options)::
 
-    python examples/train_ppo.py --timesteps 600000 --out runs/example
+    python examples/train_ppo.py --timesteps 2000000 --out runs/example
 
-Needs the ``train`` extra. At the default 600k timesteps (20-40 s on 2 cores)
-the policy converged on every held-out start with about 0.75x the paper's
-events at its convergence time on the machine this was written on; the outcome
-depends on the training seed and the CPU (see the README). The shipped policy's recipe
-(``formation-env train``) gets 0.65x at 0.91x.
+Needs the ``train`` extra. The settings are the README's SB3 block (the shipped
+recipe's reward and network at 2 M steps); how they do across training seeds is
+the README's table written by ``examples/readme_seeds.py``. The shipped policy's
+recipe (``formation-env train``, 15 M steps) is reported across five seeds in
+the README's results.
 """
 
 import argparse
@@ -23,7 +23,7 @@ from baselines.train import save_run
 from formation_env.sb3 import SB3FormationVecEnv
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-parser.add_argument("--timesteps", type=int, default=600_000)
+parser.add_argument("--timesteps", type=int, default=2_000_000)
 parser.add_argument("--out", default="runs/example")
 cli = parser.parse_args()
 
@@ -32,18 +32,18 @@ cli = parser.parse_args()
 #    -(trigger_cost * (events to convergence per agent - 1) + time_cost * 4 * seconds to converge)
 #    (the t = 0 event is free; 4 = mean d_k^2 on the double tetrahedron).
 env_kwargs = dict(formation="double_tetrahedron", observation="invariant", init="perturbed", local_frames=True,
-                  terminate_on_convergence=True, max_cycles=500, trigger_cost=0.01, time_cost=0.25,
+                  terminate_on_convergence=True, max_cycles=500, trigger_cost=0.15, time_cost=0.25,
                   divergence_penalty=5.0)
 venv = SB3FormationVecEnv(16, **env_kwargs)  # 16 copies x 5 agents = 80 slots of one shared policy
 
 # 2. PPO, one torch thread (several times faster than two on a 2-core machine).
 torch.set_num_threads(1)
 model = PPO("MlpPolicy", venv, n_steps=128, batch_size=2048, n_epochs=5, gamma=0.995, seed=0, device="cpu",
-            policy_kwargs=dict(net_arch=[64, 64]))
+            policy_kwargs=dict(net_arch=[128, 128]))
 model.learn(cli.timesteps)
-run = save_run(model, cli.out, [env_kwargs], hidden=(64, 64))  # model.zip, policy.npz, config.json
+run = save_run(model, cli.out, [env_kwargs])  # model.zip, policy.npz, config.json
 
-# 3. Evaluate on held-out perturbed starts by DESIGN.md's protocol: no termination at
+# 3. Evaluate on held-out perturbed starts by the evaluation protocol: no termination at
 #    convergence, the same seeds for both policies, seeds disjoint from training.
 seeds = range(EVAL_SEED, EVAL_SEED + 50)
 eval_kwargs = env_kwargs_for(EvalArgs(), "double_tetrahedron")  # the protocol's env: 12 s, no termination

@@ -28,8 +28,8 @@ ROOT = Path(__file__).resolve().parents[1]
 #: First held-out start of the training tests (and of examples/readme_seeds.py): disjoint from training seeds and
 #: from the README's evaluation seeds (10,000,000 on).
 HELD_OUT_SEED = 3_000_000
-#: The README's quick recipe, `formation-env train --timesteps 600000 ...` (TrainArgs fields).
-QUICK_RECIPE = dict(timesteps=600_000, trigger_cost=0.01, net_arch=(64, 64))
+#: The README's quick `formation-env train` line: the shipped recipe (TrainArgs' defaults) at 2 M steps.
+QUICK_RECIPE = dict(timesteps=2_000_000)
 
 
 def _obs_after(env, steps, seed=0):
@@ -297,7 +297,7 @@ def _learned_against_paper(run, starts=20) -> dict:
 
 
 def _assert_learned_the_recipe(s: dict) -> None:
-    """The README's promise for its 600k-step recipes, not one seed's exact outcome: converged on all but at most
+    """The README's promise for its 2 M-step recipes, not one seed's exact outcome: converged on all but at most
     one start in 20 (so one start near a roundoff-sensitive edge cannot fail it), with fewer events to convergence
     than the paper's trigger (paired per start). (A tighter events margin needs the recipe's 5-seed numbers,
     docs/learning/experiments.md; the recipe does not yet hold for every seed on every CPU, see the README.)"""
@@ -307,14 +307,14 @@ def _assert_learned_the_recipe(s: dict) -> None:
 
 def test_training_learns_to_trigger_less_than_it_started(sb3, tmp_path):
     """Something is learned: at initialisation the policy mostly fails to converge; after the quick recipe (the README's
-    `formation-env train --timesteps 600000 ...` line) it converges, with fewer events to convergence than the
+    `formation-env train --timesteps 2000000 ...` line) it converges, with fewer events to convergence than the
     paper's trigger (see _assert_learned_the_recipe for the margins)."""
     from stable_baselines3 import PPO
 
-    from baselines.train import export_actor, train
+    from baselines.train import TrainArgs, export_actor, train
     from formation_env.sb3 import SB3FormationVecEnv
 
-    args = _tiny_args(tmp_path / "t", **QUICK_RECIPE, copies=16, n_steps=128, batch_size=2048, n_epochs=5)
+    args = TrainArgs(**QUICK_RECIPE, out=str(tmp_path / "t"), progress=False, verbose=0)
     run = train(args)
     untrained = PPO("MlpPolicy", SB3FormationVecEnv(2, observation="invariant"), seed=0,
                     policy_kwargs=dict(net_arch=[64, 64]), device="cpu")
@@ -348,8 +348,11 @@ def test_shipped_model_is_small_and_documented():
     assert {f.name for f in shipped} == {"config.json", "policy.npz", "model.zip", "README.md"}
     assert sum(f.stat().st_size for f in shipped) < 1_000_000
     cfg = json.loads((SHIPPED_MODEL / "config.json").read_text())
-    assert cfg["wall_time_s"] <= 600 and cfg["features"] == list(INVARIANT_FEATURES)
+    # (its wall time is recorded, not bounded: it depends on the machine and its load, which a test cannot know)
+    assert cfg["wall_time_s"] > 0 and cfg["features"] == list(INVARIANT_FEATURES)
     assert cfg["training_seeds"]["last"] < 1_000_000  # disjoint from the evaluation seeds
+    # the shipped run is the median of the README's five training seeds (see its README.md)
+    assert cfg["args"]["seed"] == 3 and cfg["args"]["timesteps"] == 15_000_000
 
 
 def test_train_cli_builds_its_flags_from_the_dataclass(sb3, tmp_path, capsys):
