@@ -405,7 +405,7 @@ def test_robustness_refuses_a_huge_episode_count_before_listing_its_seeds(episod
     (["robustness", *QUICK, "--effect", "noise", "--max-cycles", "1"], "--max-cycles = 1 leaves no step"),
     (["train", "--seeds", "1", "1"], "--seeds must all differ, got [1, 1]"),
     (["train", "--seeds", "1", "2", "--workers", "1000000"], "--workers must be at most this machine's"),
-    (["evaluate", "--policy", "paper", "--dt", "1e10"], "time_cost * --dt * mean(d_k^2)"),
+    (["evaluate", "--policy", "paper", "--dt", "1e10"], "--dt must be at most MAX_STEP_UNITS"),
 ])
 def test_cli_messages_name_the_flag_not_the_dataclass_field(argv, excerpt, capsys, no_runs):
     assert main(argv) == 2

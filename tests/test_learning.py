@@ -298,11 +298,11 @@ def _learned_against_paper(run, starts=20) -> dict:
 
 def _assert_learned_the_recipe(s: dict) -> None:
     """The README's promise for its 2 M-step recipes, not one seed's exact outcome: converged on all but at most
-    one start in 20 (so one start near a roundoff-sensitive edge cannot fail it), with fewer events to convergence
-    than the paper's trigger (paired per start). (A tighter events margin needs the recipe's 5-seed numbers,
-    docs/learning/experiments.md; the recipe does not yet hold for every seed on every CPU, see the README.)"""
+    one start in 20 (so one start near a roundoff-sensitive edge cannot fail it; the worst of five seeds converged
+    on 97 of 100), with at most 0.9x the paper's events to convergence (paired per start; five seeds gave
+    0.707-0.752x on 100 starts, docs/learning/experiments.md, so 0.9 leaves room for another CPU's seed)."""
     assert s["converged_fraction"] >= 0.95, s["converged_fraction"]
-    assert s["ratio_events_to_convergence"]["mean"] < 1.0, s
+    assert s["ratio_events_to_convergence"]["mean"] <= 0.9, s
 
 
 def test_training_learns_to_trigger_less_than_it_started(sb3, tmp_path):

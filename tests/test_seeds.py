@@ -178,7 +178,8 @@ def test_evaluate_a_folder_of_seed_runs_reports_numbers_across_seeds(tmp_path, c
     ratio = {s: r["ratio_events_to_convergence"]["mean"] for s, r in seed_rows.items()}
     m = g["metrics"]["ratio_events_to_convergence"]
     assert m["n"] == 3 and m["mean"] == pytest.approx(np.mean(list(ratio.values())), rel=1e-12)
-    assert m["ci95"][0] <= m["mean"] <= m["ci95"][1] and min(ratio.values()) <= m["ci95"][0]
+    # (a resample of the smallest seed three times has a mean one ulp off that seed's value: compare to 1e-12)
+    assert m["ci95"][0] <= m["mean"] <= m["ci95"][1] and min(ratio.values()) <= m["ci95"][0] + 1e-12
     assert m["ci95"][1] <= max(ratio.values()) and min(ratio.values()) <= m["iqm"] <= max(ratio.values())
     assert m["worst_seed"] == max(ratio, key=ratio.get) and m["worst"] == max(ratio.values())
     assert m["per_start_ci95"] == pytest.approx(np.mean([r["ratio_events_to_convergence"]["ci95"]
