@@ -305,25 +305,56 @@ def _assert_learned_the_recipe(s: dict) -> None:
     assert s["ratio_events_to_convergence"]["mean"] <= 0.9, s
 
 
-def test_training_learns_to_trigger_less_than_it_started(sb3, tmp_path):
+@pytest.fixture(scope="module")
+def readme_block_run(tmp_path_factory):
+    """The README's SB3 block, run verbatim (as examples/readme_seeds.py runs it) for the seed it names: one 2 M-step
+    training shared by the tests below. The quick recipe (`formation-env train --timesteps 2000000`) trains the
+    same weights bit for bit (test_the_quick_recipe_trains_the_readme_blocks_policy_bit_for_bit), so this one run
+    stands for both."""
+    pytest.importorskip("stable_baselines3")
+    seeds_script = runpy.run_path(str(ROOT / "examples" / "readme_seeds.py"))
+    block = seeds_script["readme_block"]()
+    seed = int(re.search(r"\bseed=(\d+)", block).group(1))
+    out = tmp_path_factory.mktemp("readme") / "run"
+    seeds_script["train_seed"](block, seed, out)
+    return out
+
+
+def test_training_learns_to_trigger_less_than_it_started(sb3, tmp_path, readme_block_run):
     """Something is learned: at initialisation the policy mostly fails to converge; after the quick recipe (the README's
-    `formation-env train --timesteps 2000000 ...` line) it converges, with fewer events to convergence than the
-    paper's trigger (see _assert_learned_the_recipe for the margins)."""
+    `formation-env train --timesteps 2000000 ...` line, the same training as the README's block) it converges, with
+    fewer events to convergence than the paper's trigger (see _assert_learned_the_recipe for the margins)."""
     from stable_baselines3 import PPO
 
-    from baselines.train import TrainArgs, export_actor, train
+    from baselines.train import export_actor
     from formation_env.sb3 import SB3FormationVecEnv
 
-    args = TrainArgs(**QUICK_RECIPE, out=str(tmp_path / "t"), progress=False, verbose=0)
-    run = train(args)
     untrained = PPO("MlpPolicy", SB3FormationVecEnv(2, observation="invariant"), seed=0,
-                    policy_kwargs=dict(net_arch=[64, 64]), device="cpu")
+                    policy_kwargs=dict(net_arch=[128, 128]), device="cpu")
     u = tmp_path / "u"
     u.mkdir()
     np.savez(u / "policy.npz", **export_actor(untrained))
     (u / "config.json").write_text(json.dumps({"features": list(INVARIANT_FEATURES)}))
     assert _learned_against_paper(u)["converged_fraction"] < 0.5  # at initialisation it mostly fails
-    _assert_learned_the_recipe(_learned_against_paper(run))
+    _assert_learned_the_recipe(_learned_against_paper(readme_block_run))
+
+
+def test_the_quick_recipe_trains_the_readme_blocks_policy_bit_for_bit(sb3, tmp_path):
+    """`formation-env train`'s quick recipe and the README's SB3 block are one training: on two PPO iterations
+    (20,480 agent-steps) they give the same weights bit for bit, so the 2 M-step check of the block covers both."""
+    from baselines.train import TrainArgs, train
+
+    seeds_script = runpy.run_path(str(ROOT / "examples" / "readme_seeds.py"))
+    block = seeds_script["readme_block"]()
+    budget = re.search(r"\.learn\(([\d_]+)\)", block)
+    assert budget and int(budget.group(1)) == QUICK_RECIPE["timesteps"]
+    seed = int(re.search(r"\bseed=(\d+)", block).group(1))
+    short = 2 * 128 * 80  # two rollouts of n_steps 128 over 80 slots
+    seeds_script["train_seed"](block.replace(budget.group(0), f".learn({short})"), seed, tmp_path / "block")
+    train(TrainArgs(**{**QUICK_RECIPE, "timesteps": short}, seed=seed, out=str(tmp_path / "cli"), progress=False,
+                    verbose=0))
+    with np.load(tmp_path / "block" / "policy.npz") as a, np.load(tmp_path / "cli" / "policy.npz") as b:
+        assert sorted(a.files) == sorted(b.files) and all(np.array_equal(a[k], b[k]) for k in a.files)
 
 
 def test_the_quick_recipe_is_the_readmes():
@@ -368,14 +399,10 @@ def test_train_cli_builds_its_flags_from_the_dataclass(sb3, tmp_path, capsys):
     assert "timesteps must be a positive integer, got 0" in capsys.readouterr().err
 
 
-def test_readme_sb3_snippet_trains_a_policy_that_converges(sb3, tmp_path):
+def test_readme_sb3_snippet_trains_a_policy_that_converges(sb3, readme_block_run):
     """The README's SB3 block, run verbatim (as examples/readme_seeds.py runs it), gives a policy that converges and
     beats the paper on events, for whichever seed the block names."""
-    seeds_script = runpy.run_path(str(ROOT / "examples" / "readme_seeds.py"))
-    block = seeds_script["readme_block"]()
-    seed = int(re.search(r"\bseed=(\d+)", block).group(1))
-    seeds_script["train_seed"](block, seed, tmp_path / "readme")
-    _assert_learned_the_recipe(_learned_against_paper(tmp_path / "readme"))
+    _assert_learned_the_recipe(_learned_against_paper(readme_block_run))
 
 
 def test_readme_seeds_script_runs_the_block_with_each_seed_and_fills_the_readme(tmp_path):

@@ -161,7 +161,7 @@ def test_slot_env_refuses_slot_counts_that_are_not_whole_copies(num_envs, match)
 
 
 def test_slot_env_refuses_mixed_observation_spaces():
-    with pytest.raises(ValueError, match="share one observation space"):
+    with pytest.raises(ValueError, match="share one observation layout by meaning"):
         make_slot_vector_env({"parts": [{"formation": "triangle"}, {"formation": "hexagon"}], "copies": 1})
 
 
