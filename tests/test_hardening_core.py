@@ -213,6 +213,7 @@ def _decisions(s, dynamics, steps=100):
     return np.array(actions), np.array(features)
 
 
+@pytest.mark.numerics  # (equal decisions at both ends of the range, compared within the run: rerun under other kernels)
 @pytest.mark.parametrize("dynamics", ["single", "double"])
 def test_the_scale_range_is_faithful_at_both_ends_and_refused_past_them(dynamics):
     from formation_env.config import MAX_SCALE, MIN_SCALE
