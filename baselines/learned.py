@@ -1,7 +1,7 @@
 """A trained policy as a baseline :class:`~baselines.policies.Policy`, acting in numpy.
 
 ``LearnedPolicy(run_folder)`` reads ``config.json`` and ``policy.npz`` (written
-by :func:`baselines.train.train`, either backend; for an RLlib run the
+by :func:`experiments.training.train`, either backend; for an RLlib run the
 checkpoint folder inside it, ``RUN/checkpoint``, names the run too) and acts for each agent from that agent's own
 observation row only: the row's invariant features (the very call the
 environment's ``observation="invariant"`` makes) through the actor network,
@@ -31,14 +31,21 @@ from formation_env.core import INVARIANT_FEATURES
 
 from .policies import Policy
 
-__all__ = ["LearnedPolicy", "SHIPPED_MODEL", "read_config", "check_run_config", "RUN_FORMAT", "MAX_PARAMETERS"]
+__all__ = ["LearnedPolicy", "SHIPPED_MODEL", "read_config", "check_run_config", "write_run", "RUN_FORMAT", "RUN_FILES",
+           "RUN_GLOBS", "RUN_DIRS", "MAX_PARAMETERS"]
 
 #: The model shipped with the project (``formation-env evaluate --policy learned``).
 SHIPPED_MODEL = Path(__file__).parent / "models" / "ppo_trigger"
 
 
-#: The run-folder layout this module reads: config.json's ``format`` (baselines.train.write_run writes it).
+#: The run-folder layout this module reads and writes (:func:`write_run`): config.json's ``format``.
 RUN_FORMAT = "formation_env.learned_policy/1"
+#: What a run folder's layout owns (either backend): ``--overwrite`` removes these and nothing else.
+RUN_FILES = ("model.zip", "policy.npz", "config.json", "progress.csv")
+#: ... and these patterns (SB3's TensorBoard files) and folders (RLlib's checkpoint).
+RUN_GLOBS = ("events.out.tfevents.*",)
+RUN_DIRS = ("checkpoint",)
+
 #: The only activation and action the numpy actor implements (config.json's ``policy``).
 ACTIVATION, ACTION = "tanh", "argmax of the logits"
 #: Largest config.json read (the shipped one is 2 KB; a run's config holds arguments and versions, never data).
@@ -59,6 +66,37 @@ NPY_VERSIONS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.form
 #: What reading a damaged zip or .npy member can raise (beside ValueError): truncated data, a bad CRC or
 #: deflate stream, an encrypted or unsupported member.
 _READ_ERRORS = (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, RuntimeError, NotImplementedError)
+
+
+def write_run(out, weights: dict[str, np.ndarray], env_kwargs: list[dict], features, timesteps: int, libraries: dict,
+              **extra) -> dict:
+    """``policy.npz`` and ``config.json`` of a run folder, for either backend (the model itself is the caller's)."""
+    import formation_env
+
+    if weights["W0"].shape[1] != len(features):
+        raise ValueError(f"the model reads {weights['W0'].shape[1]} inputs, but features lists {len(features)}")
+    hidden = [weights[f"W{k}"].shape[0] for k in range(len(weights) // 2 - 1)]
+    out = Path(out)
+    np.savez(out / "policy.npz", **weights)
+    config = {
+        "format": RUN_FORMAT,
+        "env_kwargs": env_kwargs,
+        "observation": "invariant",
+        "features": list(features),
+        "policy": {"hidden": list(hidden), "activation": ACTIVATION, "action": ACTION},
+        "normalization": None,
+        "timesteps": int(timesteps),
+        **extra,
+        "versions": _versions(formation_env.__version__, libraries),
+    }
+    (out / "config.json").write_text(json.dumps(config, indent=2) + "\n")
+    return config
+
+
+def _versions(own: str, libraries: dict) -> dict:
+    import platform
+
+    return {"formation_env": own, **libraries, "numpy": np.__version__, "python": platform.python_version()}
 
 
 def _show(value, limit: int = 80) -> str:

@@ -10,7 +10,7 @@ is how that claim (and the README's table of it) is produced::
 
 For each seed it executes the README block verbatim except for ``seed=<s>``
 (taken from README.md the way ``tests/test_learning.py`` takes it), saves the
-model as a run folder ``runs/readme/seed_<s>`` (``baselines.train.save_run``),
+model as a run folder ``runs/readme/seed_<s>`` (``experiments.training.save_run``),
 and evaluates every seed's policy and the paper's distributed trigger on the
 same held-out perturbed starts (seeds from 3,000,000, disjoint from training;
 the evaluation protocol's 12 s horizon, no termination at convergence). Needs
@@ -30,7 +30,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 #: First held-out start (the README-verbatim test draws its starts from here too; the README's results use
-#: baselines.evaluate.EVAL_SEED = 10,000,000, which this leaves untouched).
+#: experiments.evaluation.protocol.EVAL_SEED = 10,000,000, which this leaves untouched).
 HELD_OUT_SEED = 3_000_000
 #: Markers around the generated table in README.md.
 BEGIN, END = "<!-- readme_seeds: begin -->", "<!-- readme_seeds: end -->"
@@ -62,7 +62,7 @@ def block_env_kwargs(block: str) -> dict:
 
 def train_seed(block: str, seed: int, out: Path) -> float:
     """Execute the block with ``seed``, save its model as the run folder ``out``; returns the training seconds."""
-    from baselines.train import save_run
+    from experiments.training import save_run
 
     scope: dict = {}
     start = time.perf_counter()
@@ -120,7 +120,7 @@ def main(argv=None) -> int:
         parser.error(f"--seeds must be non-negative integers, got {cli.seeds}")
 
     from baselines import DistributedEventTrigger, LearnedPolicy
-    from baselines.evaluate import EvalArgs, env_kwargs_for, run_batch, summarize
+    from experiments.evaluation.protocol import EvalArgs, env_kwargs_for, run_batch, summarize
 
     block = readme_block()
     eval_kwargs = env_kwargs_for(EvalArgs(), "double_tetrahedron")  # the protocol's env: 12 s, no termination

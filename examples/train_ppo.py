@@ -18,8 +18,8 @@ import torch
 from stable_baselines3 import PPO
 
 from baselines import DistributedEventTrigger, LearnedPolicy
-from baselines.evaluate import EVAL_SEED, EvalArgs, env_kwargs_for, run_batch, summarize
-from baselines.train import save_run
+from experiments.evaluation.protocol import EVAL_SEED, EvalArgs, env_kwargs_for, run_batch, summarize
+from experiments.training import save_run
 from formation_env.sb3 import SB3FormationVecEnv
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

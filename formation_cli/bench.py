@@ -22,14 +22,14 @@ def add_arguments(p) -> None:
     p.add_argument("--sizes", default=None,
                    help="scale: comma-separated formation sizes (default 10,100,1000)")
     p.add_argument("--timesteps", type=int, default=None,
-                   help="rllib: agent-steps of training per row (default: baselines.bench_rllib.BENCH_ARGS)")
+                   help="rllib: agent-steps of training per row (default: experiments.bench.training.BENCH_ARGS)")
     p.add_argument("--runners", type=int, nargs="+", default=None,
                    help="rllib: env-runner counts to measure (default: 0 2)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
 def _sizes(text: str | None) -> tuple[int, ...]:
-    from formation_env.bench import SCALE_SIZES
+    from experiments.bench.envs import SCALE_SIZES
 
     if text is None:
         return SCALE_SIZES
@@ -50,7 +50,7 @@ def run(args) -> int:
         raise ValueError(f"{stray[0]} does not apply to --section {args.section}")
     if args.section == "rllib":
         return _run_rllib(args)
-    from formation_env.bench import format_options, format_report, format_scale, run_benchmarks, run_options, run_scale
+    from experiments.bench.envs import format_options, format_report, format_scale, run_benchmarks, run_options, run_scale
 
     if not args.seconds > 0:
         raise ValueError(f"--seconds must be positive, got {args.seconds}")
@@ -74,7 +74,7 @@ def _run_rllib(args) -> int:
     except ImportError:
         raise ValueError("--section rllib needs Ray RLlib: pip install -e '.[rllib,train]' in its own virtual "
                          "environment (RLlib pins gymnasium)") from None
-    from baselines.bench_rllib import BENCH_ARGS, format_training_report, run_training_benchmarks
+    from experiments.bench.training import BENCH_ARGS, format_training_report, run_training_benchmarks
 
     timesteps = BENCH_ARGS.timesteps if args.timesteps is None else args.timesteps
     if isinstance(timesteps, bool) or timesteps <= 0:

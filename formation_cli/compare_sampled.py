@@ -15,7 +15,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from baselines.compare import compare_sampled, sampled_markdown
+    from experiments.paper.sampled import compare_sampled, sampled_markdown
 
     from .common import check_positive
 

@@ -9,7 +9,7 @@ HELP = ("sweep the paper's distributed rule transferred to the double integrator
 
 
 def add_arguments(p) -> None:
-    from formation_env.double_sweep import SweepArgs
+    from experiments.double_integrator import SweepArgs
 
     from .common import add_dataclass_arguments
 
@@ -21,8 +21,8 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     import numpy as np
 
-    from formation_env import plots
-    from formation_env.double_sweep import SweepArgs, figure_runs, run_sweep, sweep_markdown
+    from experiments.paper import figures as plots
+    from experiments.double_integrator import SweepArgs, figure_runs, run_sweep, sweep_markdown
 
     from .common import check_output_dir, check_positive, dataclass_from_args
 

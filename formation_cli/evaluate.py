@@ -21,7 +21,7 @@ EXACT_EPISODES = 20
 
 
 def add_arguments(p) -> None:
-    from baselines.evaluate import DEFAULT_POLICIES, EVAL_SEED
+    from experiments.evaluation.protocol import DEFAULT_POLICIES, EVAL_SEED
 
     p.add_argument("--policy", action="append", dest="policies", metavar="SPEC",
                    help="repeatable: paper, modified, centralized, distributed:GAMMA, threshold:C, descent, "
@@ -51,7 +51,7 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     import warnings
 
-    from baselines.evaluate import DEFAULT_POLICIES, EvalArgs, evaluate, plan_evaluation
+    from experiments.evaluation.protocol import DEFAULT_POLICIES, EvalArgs, evaluate, plan_evaluation
 
     from .common import check_output_dir, check_output_file, flags_in_errors
 
@@ -206,8 +206,8 @@ def _plots(ev, report: dict, references: dict, out: Path, say) -> list[Path]:
     """Per formation: the Pareto plot (sweeps, exact gamma-front, the report's policies) and learned episodes."""
     import numpy as np
 
-    from baselines.evaluate import env_kwargs_for, mean_ci, policy_from_spec, run_batch, summarize
-    from baselines.plots import plot_episode, plot_pareto, record_episode
+    from experiments.evaluation.protocol import env_kwargs_for, mean_ci, policy_from_spec, run_batch, summarize
+    from experiments.evaluation.figures import plot_episode, plot_pareto, record_episode
     from formation_env.core import resolve_formation, simulate
     from formation_env.vector import FormationVecEnv
 

@@ -20,9 +20,9 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from baselines.compare import compare_sampled, sampled_markdown
-    from formation_env import plots
-    from formation_env.claims import PAPER_TRIGGERS, check_claims, claims_markdown
+    from experiments.paper.sampled import compare_sampled, sampled_markdown
+    from experiments.paper import figures as plots
+    from experiments.paper.claims import PAPER_TRIGGERS, check_claims, claims_markdown
     from formation_env.core import simulate
 
     from .common import check_output_dir, check_positive

@@ -17,7 +17,7 @@ HELP = ("the paper's distributed and modified triggers and a periodic one under 
 
 
 def add_arguments(p) -> None:
-    from baselines.robustness import DEFAULT_LEVELS, DEFAULT_POLICIES, EFFECTS, EVAL_SEED, TOL_FACTOR
+    from experiments.robustness import DEFAULT_LEVELS, DEFAULT_POLICIES, EFFECTS, EVAL_SEED, TOL_FACTOR
 
     p.add_argument("--policy", action="append", dest="policies", metavar="SPEC",
                    help="repeatable: any spec of `formation-env evaluate --policy` "
@@ -46,7 +46,7 @@ def add_arguments(p) -> None:
 
 
 def _robustness_args(args):
-    from baselines.robustness import DEFAULT_POLICIES, EFFECTS, RobustnessArgs, parse_levels
+    from experiments.robustness import DEFAULT_POLICIES, EFFECTS, RobustnessArgs, parse_levels
 
     levels = {}
     effects = tuple(dict.fromkeys(args.effects)) if args.effects else EFFECTS
@@ -70,7 +70,7 @@ def _robustness_args(args):
 def command_line(ra, outputs: dict) -> str:
     """The ``formation-env robustness`` command that reproduces ``ra`` (flags only where not the default) and
     writes ``outputs`` (``{"markdown": path, "plot": path, "json": path}``)."""
-    from baselines.robustness import EFFECTS, RobustnessArgs
+    from experiments.robustness import EFFECTS, RobustnessArgs
 
     default = RobustnessArgs()
     words = ["formation-env", "robustness"]
@@ -96,7 +96,7 @@ def command_line(ra, outputs: dict) -> str:
 def run(args) -> int:
     from pathlib import Path
 
-    from baselines.robustness import RobustnessArgs, markdown, plan_sweep, plot, sweep
+    from experiments.robustness import RobustnessArgs, markdown, plan_sweep, plot, sweep
 
     from .common import flags_in_errors
 

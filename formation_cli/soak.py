@@ -22,7 +22,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from formation_env.soak import check_num_envs, soak, soak_markdown
+    from experiments.bench.soak import check_num_envs, soak, soak_markdown
 
     formation = load_formation(args)
     kwargs = {"formation": formation, "observation": args.observation, "init_noise": args.init_noise}

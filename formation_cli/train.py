@@ -7,7 +7,7 @@ HELP = ("train a shared trigger policy with PPO (needs the train extra, or the r
 
 
 def add_arguments(p) -> None:
-    from baselines.train import TrainArgs
+    from experiments.training import TrainArgs
 
     from .common import add_dataclass_arguments
 
@@ -17,7 +17,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from baselines.train import TrainArgs, check_folders, train
+    from experiments.training import TrainArgs, check_folders, train
 
     from .common import check_output_dir, dataclass_from_args
 

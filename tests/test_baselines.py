@@ -15,7 +15,7 @@ from baselines import (
     make_policy,
     run_episode,
 )
-from baselines.compare import compare_sampled
+from experiments.paper.sampled import compare_sampled
 from formation_env import parallel_env
 from formation_env.core import local_gradients, make_trigger
 

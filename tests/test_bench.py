@@ -5,8 +5,8 @@ import sys
 import types
 
 from formation_cli import main
-from formation_env import bench
-from formation_env.bench import find_versioned_module, format_report, format_scale, run_benchmarks, run_scale
+from experiments.bench import envs as bench
+from experiments.bench.envs import find_versioned_module, format_report, format_scale, run_benchmarks, run_scale
 
 
 def test_run_benchmarks_reports_every_figure():
@@ -85,7 +85,7 @@ def test_bench_cli_scale_refuses_bad_sizes(capsys):
 
 
 def test_options_section_measures_every_option_against_the_paper(capsys):
-    from formation_env.bench import OPTION_CONFIGS
+    from experiments.bench.envs import OPTION_CONFIGS
 
     assert main(["bench", "--section", "options", "--seconds", "0.01", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)

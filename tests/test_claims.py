@@ -8,7 +8,7 @@ It now compares over the window where one-ulp perturbations leave the event set 
 import numpy as np
 import pytest
 
-from formation_env.claims import (
+from experiments.paper.claims import (
     TRUSTED_FRACTION,
     check_claims,
     event_set_change_time,
@@ -38,7 +38,7 @@ def test_se_d_invariance_holds_past_where_roundoff_changes_the_event_set():
 def test_se_d_invariance_fails_when_the_motion_is_not_rigid(monkeypatch):
     """The check can fail: a "rotation" that stretches one axis by 1e-6 changes the shape, and the event
     times move by far more than the one-ulp spread (about 1e-12 s at this horizon)."""
-    from formation_env import claims
+    from experiments.paper import claims
 
     monkeypatch.setattr(claims, "random_rotations", lambda rng, shape, dim: np.diag([1.0] * (dim - 1) + [1 + 1e-6]))
     r = simulate("double_tetrahedron", "distributed", 1.5)

@@ -11,14 +11,14 @@ from hypothesis import strategies as st
 from formation_env import simulate
 from formation_env.core import distance_errors, local_gradients, make_formation, potential, random_rotations
 from formation_env.core.dynamics import damping_gain, damping_velocity_edges, default_damping
-from formation_env.core.simulator_double import (
+from formation_env.core.simulator.double import (
     DoubleSimulationResult,
     error_coefficients,
     segment_polynomials_double,
 )
 from formation_env.core.geometry import edge_vectors
 
-scipy_reference = pytest.importorskip("formation_env.scipy_reference")
+scipy_reference = pytest.importorskip("experiments.paper.scipy_reference")
 
 #: A horizon off the periodic rule's grid (an update exactly at the horizon is in or out by roundoff).
 CROSS_HORIZON = 2.005

@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import baselines.robustness as robustness
+import experiments.robustness as robustness
 from baselines.learned import SHIPPED_MODEL, LearnedPolicy
-from baselines.robustness import RobustnessArgs
+from experiments.robustness import RobustnessArgs
 from formation_cli import main
 from formation_env.core import INVARIANT_FEATURES
 
@@ -310,7 +310,7 @@ def test_the_shipped_model_still_loads_and_acts_as_before():
 
 # ------------------------------------------------------------------ soak: a cap on copies tied to memory (item 13)
 def test_soak_refuses_more_copies_than_memory_holds(capsys):
-    from formation_env.soak import soak
+    from experiments.bench.soak import soak
 
     assert main(["soak", "--seconds", "1", "--num-envs", "1000000000"]) == 2
     err = _one_line_error(capsys, "soak")
@@ -320,7 +320,7 @@ def test_soak_refuses_more_copies_than_memory_holds(capsys):
 
 
 def test_the_soak_cap_follows_the_available_memory(monkeypatch):
-    from formation_env import soak as soak_module
+    from experiments.bench import soak as soak_module
 
     per_copy = soak_module.bytes_per_copy(formation="triangle", init="perturbed", local_frames=True)
     assert per_copy > 0
@@ -343,9 +343,9 @@ def _memory_files(tmp_path: Path, available_kb: int, limit: int | None = None, u
 def test_soak_evaluate_and_robustness_read_one_available_memory_with_its_cgroup_limit(tmp_path, monkeypatch):
     """evaluate had its own copy of soak's available_memory, without the cgroup (container) limit and with
     another fallback (4e9 bytes against 2 GiB): a container's evaluation planned for the host's memory."""
-    import baselines.evaluate as be
+    import experiments.evaluation.protocol as be
     from formation_env import _memory
-    from formation_env import soak as soak_module
+    from experiments.bench import soak as soak_module
 
     assert be.available_memory is _memory.available_memory is soak_module.available_memory
     meminfo, cgroup = _memory_files(tmp_path, available_kb=8_000_000, limit=2 * 10**9, usage=10**9)
@@ -366,7 +366,7 @@ def test_soak_evaluate_and_robustness_read_one_available_memory_with_its_cgroup_
 
 def test_without_meminfo_or_sysconf_every_check_assumes_the_same_2_gib(tmp_path, monkeypatch):
     """Windows has neither /proc/meminfo nor os.sysconf: one fallback for all (evaluate assumed 4e9 bytes)."""
-    import baselines.evaluate as be
+    import experiments.evaluation.protocol as be
     from formation_env import _memory
 
     monkeypatch.setattr(_memory, "MEMINFO", str(tmp_path / "absent"))
@@ -383,9 +383,9 @@ def test_the_shared_memory_module_needs_nothing_unix_only():
 
     code = ("import sys; sys.modules['resource'] = None\n"  # (as on Windows: importing it fails)
             "from formation_env._memory import available_memory\n"
-            "import baselines.evaluate, baselines.robustness\n"
+            "import experiments.evaluation.protocol, experiments.robustness\n"
             "n, source = available_memory(); assert n > 0 and source, (n, source)\n"
-            "assert 'formation_env.soak' not in sys.modules\n")
+            "assert 'experiments.bench.soak' not in sys.modules\n")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])
 
 
@@ -418,7 +418,7 @@ def test_flags_replace_fields_only_where_they_stand_alone():
     Python API keeps the field names."""
     import argparse
 
-    from baselines.train import TrainArgs
+    from experiments.training import TrainArgs
     from formation_cli.common import name_flags
 
     args = argparse.Namespace(_flags={"seed": "--seed", "seeds": "--seeds", "max_cycles": "--max-cycles"})

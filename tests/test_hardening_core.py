@@ -112,7 +112,7 @@ def test_the_relative_damping_eigenvalue_is_the_laplacians():
 
 
 def test_the_double_sweep_refuses_a_bad_damping_and_repeated_values():
-    from formation_env.double_sweep import SweepArgs
+    from experiments.double_integrator import SweepArgs
 
     with pytest.raises(ValueError, match="damping must be at most"):
         SweepArgs(dampings=(1e200,))
@@ -128,7 +128,7 @@ def test_double_cli_mistakes_are_one_line_and_modes_choose_the_figures(tmp_path,
         assert main(["double", "--out", str(tmp_path / "x"), *argv]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "error:" in err[0] and "Traceback" not in err[0]
-    from formation_env.double_sweep import figure_runs
+    from experiments.double_integrator import figure_runs
 
     assert set(figure_runs(0.5, modes=("absolute",))) == {"absolute"}
     both = figure_runs(0.5)

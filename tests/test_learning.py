@@ -19,7 +19,7 @@ from baselines import (
     LearnedPolicy,
     ThresholdTrigger,
 )
-from baselines.evaluate import EvalArgs, env_kwargs_for, evaluate, policy_from_spec, run_batch, summarize
+from experiments.evaluation.protocol import EvalArgs, env_kwargs_for, evaluate, policy_from_spec, run_batch, summarize
 from formation_env import parallel_env
 from formation_env.core import INVARIANT_FEATURES
 from formation_cli import main
@@ -215,7 +215,7 @@ def test_evaluate_markdown_csv_and_plot(tmp_path, capsys):
 
 
 def test_evaluate_default_horizon_lets_the_paper_converge():
-    from baselines.evaluate import horizon_steps
+    from experiments.evaluation.protocol import horizon_steps
 
     assert horizon_steps(EvalArgs(), "double_tetrahedron") == 1200  # 12 s: the paper's slowest start needs ~2.9 s
     assert horizon_steps(EvalArgs(), "hexagon") == 2700  # mean d_k^2 = 1.78 (unit sides): a slower shape, longer
@@ -229,7 +229,7 @@ def sb3():
 
 
 def _tiny_args(out, **kw):
-    from baselines.train import TrainArgs
+    from experiments.training import TrainArgs
 
     base = dict(timesteps=6000, copies=4, n_steps=64, batch_size=640, n_epochs=2, net_arch=(16, 16), out=str(out),
                 progress=False, verbose=0)
@@ -238,7 +238,7 @@ def _tiny_args(out, **kw):
 
 
 def test_training_is_reproducible_and_writes_a_run_folder_evaluate_accepts(sb3, tmp_path, capsys):
-    from baselines.train import train
+    from experiments.training import train
 
     a = train(_tiny_args(tmp_path / "a", formations=("double_tetrahedron", "hexagon")))
     b = train(_tiny_args(tmp_path / "b", formations=("double_tetrahedron", "hexagon")))
@@ -264,7 +264,7 @@ def test_training_is_reproducible_and_writes_a_run_folder_evaluate_accepts(sb3, 
 def test_numpy_actor_equals_sb3_deterministic_predict(sb3, tmp_path):
     from stable_baselines3 import PPO
 
-    from baselines.train import train
+    from experiments.training import train
 
     run = train(_tiny_args(tmp_path / "r"))
     model = PPO.load(run / "model.zip", device="cpu")
@@ -278,7 +278,7 @@ def test_numpy_actor_equals_sb3_deterministic_predict(sb3, tmp_path):
     # what numpy does not compute is refused, not exported wrong
     import torch
 
-    from baselines.train import export_actor
+    from experiments.training import export_actor
     from formation_env.sb3 import SB3FormationVecEnv
 
     relu = PPO("MlpPolicy", SB3FormationVecEnv(1, observation="invariant"), device="cpu",
@@ -326,7 +326,7 @@ def test_training_learns_to_trigger_less_than_it_started(sb3, tmp_path, readme_b
     fewer events to convergence than the paper's trigger (see _assert_learned_the_recipe for the margins)."""
     from stable_baselines3 import PPO
 
-    from baselines.train import export_actor
+    from experiments.training import export_actor
     from formation_env.sb3 import SB3FormationVecEnv
 
     untrained = PPO("MlpPolicy", SB3FormationVecEnv(2, observation="invariant"), seed=0,
@@ -342,7 +342,7 @@ def test_training_learns_to_trigger_less_than_it_started(sb3, tmp_path, readme_b
 def test_the_quick_recipe_trains_the_readme_blocks_policy_bit_for_bit(sb3, tmp_path):
     """`formation-env train`'s quick recipe and the README's SB3 block are one training: on two PPO iterations
     (20,480 agent-steps) they give the same weights bit for bit, so the 2 M-step check of the block covers both."""
-    from baselines.train import TrainArgs, train
+    from experiments.training import TrainArgs, train
 
     seeds_script = runpy.run_path(str(ROOT / "examples" / "readme_seeds.py"))
     block = seeds_script["readme_block"]()
@@ -426,7 +426,7 @@ def test_readme_seeds_script_runs_the_block_with_each_seed_and_fills_the_readme(
 def test_training_and_evaluation_take_environment_options_beyond_the_paper(sb3, tmp_path, capsys):
     """--env-options reach the training copies (same seed, different weights than without them), are recorded
     in config.json, and evaluate runs every policy under the same options."""
-    from baselines.train import TrainArgs, env_kwargs_of
+    from experiments.training import TrainArgs, env_kwargs_of
 
     out = tmp_path / "double"
     flags = ["train", "--formations", "square", "--timesteps", "3000", "--copies", "2", "--n-steps", "32",

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 from formation_env.core import make_formation, random_rotations, simulate
 from formation_env.core.geometry import distance_errors
-from formation_env.core.simulator import RESCALE_EXPONENT, _roundoff_floor
+from formation_env.core.simulator.loop import RESCALE_EXPONENT, roundoff_floor
 
 PAPER = ("centralized", "distributed", "modified", "threshold")
 #: Past the first rescale (max |e_k| / d_k^2 < 2^-400 from about t = 45 s on)
@@ -86,7 +86,7 @@ def test_a_start_at_the_target_is_at_rest_for_any_horizon(name, trigger, moved):
         # the start's errors are within the simulator's roundoff bound with room to spare (the largest
         # |e_k| / bound_k was 0.074 over 2000 rotation seeds of these formations under the OpenBLAS
         # Haswell and SandyBridge kernels; 0.016-0.036 for seed 7). Past the bound the start is not at rest.
-        ratio = np.abs(distance_errors(p0, f.graph, f.distances)) / _roundoff_floor(p0, f.graph, f.distances)
+        ratio = np.abs(distance_errors(p0, f.graph, f.distances)) / roundoff_floor(p0, f.graph, f.distances)
         assert ratio.max() < 0.5, f"the rotated start's roundoff is {ratio.max():.2f} of the at-rest bound"
     r = simulate(f, trigger, 1000.0, p0)
     assert r.status == "ok" and r.end_time == 1000.0 and r.at_rest_from == 0.0
@@ -235,7 +235,7 @@ def test_a_stretch_without_events_longer_than_the_longest_window_is_split_not_lo
     """Past MAX_WINDOW_UNITS without an event the segment is carried on from there (no event
     recorded, one event of the budget): the same events as without the cap, up to roundoff of
     re-expanding the polynomials at the split."""
-    from formation_env.core import simulator
+    from formation_env.core.simulator import single as simulator
 
     plain = simulate("double_tetrahedron", trigger, 1.0)
     # 0.02 time units (5 ms on the paper's scenario): most gaps between events are longer

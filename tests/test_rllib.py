@@ -170,7 +170,7 @@ def _ppo_config(env: str, runners: int):
     from ray.rllib.algorithms.ppo import PPOConfig
     from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
 
-    from baselines.train_rllib import episode_callback_class
+    from experiments.training.rllib import episode_callback_class
 
     n, copies, fragment = 5, 2, 32
     config = PPOConfig().environment(env, env_config=dict(FIXED)).callbacks(episode_callback_class(1))
@@ -224,9 +224,9 @@ def _trigger_probability(weights: dict, features: np.ndarray) -> float:
 def test_rllib_run_folder_learns_and_loads_in_evaluate(local_ray, tmp_path):
     from ray.rllib.core.rl_module import RLModule
 
-    from baselines.evaluate import EvalArgs, evaluate, policy_from_spec
-    from baselines.train import EPISODE_METRICS, TrainArgs, args_from_config, train
-    from baselines.train_rllib import build_config, export_rl_module
+    from experiments.evaluation.protocol import EvalArgs, evaluate, policy_from_spec
+    from experiments.training import EPISODE_METRICS, TrainArgs, args_from_config, train
+    from experiments.training.rllib import build_config, export_rl_module
 
     # Events are expensive here: PPO must learn to trigger less than the untrained policy's ~50%.
     args = TrainArgs(formations=("triangle",), backend="rllib", timesteps=12_000, copies=8, n_steps=50,
@@ -312,7 +312,7 @@ def test_one_ppo_iteration_with_one_module_per_agent(local_ray):
     from ray.rllib.algorithms.ppo import PPOConfig
     from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
 
-    from baselines.train_rllib import episode_callback_class
+    from experiments.training.rllib import episode_callback_class
 
     agents = make_multi_agent_env(dict(FIXED)).possible_agents
     fragment = 32

@@ -1,4 +1,4 @@
-"""The robustness sweep (baselines.robustness, ``formation-env robustness``) on tiny budgets."""
+"""The robustness sweep (experiments.robustness, ``formation-env robustness``) on tiny budgets."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from baselines.evaluate import EvalArgs, env_kwargs_for, evaluate, policy_from_spec, run_batch, summarize
-from baselines.robustness import (OFF_LEVEL, RobustnessArgs, check_levels, effect_kwargs, noise_floor, parse_levels,
+from experiments.evaluation.protocol import EvalArgs, env_kwargs_for, evaluate, policy_from_spec, run_batch, summarize
+from experiments.robustness import (OFF_LEVEL, RobustnessArgs, check_levels, effect_kwargs, noise_floor, parse_levels,
                                   post_convergence, reference_input, sweep)
 from formation_cli import main
 

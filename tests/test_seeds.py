@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from baselines.train import TrainArgs, available_cores
+from experiments.training import TrainArgs, available_cores
 from formation_cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,7 +44,7 @@ def _assert_same_run(a: Path, b: Path) -> None:
 
 # ------------------------------------------------------------------ train --seeds
 def test_each_seed_folder_is_the_run_train_seed_writes_in_workers_and_in_sequence(sb3, tmp_path, capsys):
-    from baselines.train import train
+    from experiments.training import train
 
     root = train(_tiny(tmp_path / "seeds", seeds=(3, 5), workers=min(2, available_cores())))
     assert root == tmp_path / "seeds" and sorted(p.name for p in root.iterdir()) == ["seed_3", "seed_5"]
@@ -90,7 +90,7 @@ def test_seed_worker_and_runner_fields_are_refused_at_construction(kwargs, match
 
 
 def test_runner_and_worker_caps_follow_the_cores(monkeypatch):
-    import baselines.train as bt
+    import experiments.training.args as bt
 
     monkeypatch.setattr(bt, "available_cores", lambda: 4)
     TrainArgs(backend="rllib", num_env_runners=4)
@@ -102,7 +102,7 @@ def test_runner_and_worker_caps_follow_the_cores(monkeypatch):
 
 # ------------------------------------------------------------------ train --out over a run (issue 16, item 8)
 def test_train_refuses_a_non_empty_out_unless_overwrite_which_clears_only_the_runs_files(sb3, tmp_path, capsys):
-    from baselines.train import train
+    from experiments.training import train
 
     out = tmp_path / "run"
     out.mkdir()
@@ -137,7 +137,7 @@ def test_train_seeds_checks_every_seed_folder_before_any_training(sb3, tmp_path,
     single.mkdir()
     (single / "policy.npz").write_bytes(b"")
     with pytest.raises(ValueError, match="holds a run .*policy.npz.* would hide them from evaluate"):
-        from baselines.train import check_folders
+        from experiments.training import check_folders
 
         check_folders(_tiny(single, seeds=(0,)))
     (root / "seed_2" / "config.json").write_text("{}")
@@ -216,7 +216,7 @@ def test_a_single_run_folder_keeps_the_per_policy_table_alone(tmp_path, capsys):
 
 
 def test_bootstrap_interval_over_seeds_is_seeded_and_handles_few_or_equal_values():
-    from baselines.evaluate import bootstrap_ci
+    from experiments.evaluation.protocol import bootstrap_ci
 
     vals = [0.62, 0.70, 0.65, 0.74, 0.64]
     a = bootstrap_ci(vals, np.random.default_rng(0))
@@ -227,7 +227,7 @@ def test_bootstrap_interval_over_seeds_is_seeded_and_handles_few_or_equal_values
 
 
 def test_median_seed_ranks_a_seed_that_never_converged_last():
-    from baselines.evaluate import across_seeds
+    from experiments.evaluation.protocol import across_seeds
 
     def row(ratio, conv):
         stat = None if ratio is None else {"mean": ratio, "ci95": 0.01, "n": 10}
@@ -263,7 +263,7 @@ def test_evaluate_warns_when_a_run_was_trained_with_other_env_options(tmp_path, 
     assert main([*flags, "--env-option", "sensing_noise=0.002", "--json", "-"]) == 0
     captured = capsys.readouterr()
     assert "warning" not in captured.err and "warnings" not in json.loads(captured.out)["protocol"]
-    from baselines.evaluate import EvalArgs, evaluate
+    from experiments.evaluation.protocol import EvalArgs, evaluate
 
     with pytest.warns(UserWarning, match="off its training conditions"):
         evaluate(EvalArgs(policies=(f"learned:{run}",), episodes=1, max_cycles=20, dt=0.02))
@@ -281,7 +281,7 @@ def test_evaluate_warns_when_a_run_was_trained_with_other_env_options(tmp_path, 
     (["--episodes", "0"], "--episodes must be a positive integer, got 0"),
 ])
 def test_evaluate_flag_mistakes_are_one_line_naming_the_flag_before_any_work(argv, excerpt, capsys, monkeypatch):
-    import baselines.evaluate as be
+    import experiments.evaluation.protocol as be
 
     def no_work(*a, **k):
         raise AssertionError("an episode ran")
@@ -294,7 +294,7 @@ def test_evaluate_flag_mistakes_are_one_line_naming_the_flag_before_any_work(arg
 
 
 def test_evaluate_refuses_more_episodes_than_memory_holds_before_any_work(capsys, monkeypatch):
-    import baselines.evaluate as be
+    import experiments.evaluation.protocol as be
 
     monkeypatch.setattr(be, "available_memory", lambda: (8 * 10**9, "test"))
     assert main(["evaluate", "--episodes", "10000000"]) == 2
@@ -311,7 +311,7 @@ def test_evaluate_refuses_more_episodes_than_memory_holds_before_any_work(capsys
 def test_two_folders_of_one_seed_are_refused_not_merged(tmp_path):
     """seed_1 and seed_01 both parse as seed 1: the across-seed table (keyed by seed) would keep one of the two
     runs and drop the other without a word."""
-    from baselines.evaluate import seed_runs
+    from experiments.evaluation.protocol import seed_runs
 
     root = _seed_runs(tmp_path / "runs", seeds=(0, 1))
     (root / "seed_1").rename(root / "seed_01")
@@ -322,7 +322,7 @@ def test_two_folders_of_one_seed_are_refused_not_merged(tmp_path):
 
 
 def test_only_ascii_digits_name_a_seed_folder(tmp_path):
-    from baselines.evaluate import seed_runs
+    from experiments.evaluation.protocol import seed_runs
 
     root = _seed_runs(tmp_path / "runs", seeds=(0,))
     (root / "seed_\u0661").mkdir()  # (ARABIC-INDIC DIGIT ONE: \d matches it, train never writes it)
@@ -342,7 +342,7 @@ def test_an_integer_option_at_training_matches_the_same_number_as_a_float(tmp_pa
     """damping=1 in config.json and --env-option damping=1.0 are one setting: no 'off its training conditions'."""
     import shutil
 
-    from baselines.evaluate import EvalArgs, env_kwargs_for, option_mismatch
+    from experiments.evaluation.protocol import EvalArgs, env_kwargs_for, option_mismatch
     from baselines.learned import SHIPPED_MODEL, LearnedPolicy
 
     run = tmp_path / "double"
@@ -364,7 +364,7 @@ def test_an_integer_option_at_training_matches_the_same_number_as_a_float(tmp_pa
 # ------------------------------------------------------------------ review of the hardening
 def test_train_refuses_seed_and_seeds_also_at_seed_0(tmp_path, capsys, monkeypatch):
     """`--seed 0 --seeds 1 2` was accepted silently: the check compared seed with its default, 0."""
-    import baselines.train as bt
+    import experiments.training as bt
 
     trained = []
     monkeypatch.setattr(bt, "train", trained.append)  # (no training: what it would train is recorded)
@@ -381,7 +381,7 @@ def test_train_refuses_seed_and_seeds_also_at_seed_0(tmp_path, capsys, monkeypat
 
 def test_evaluate_plans_once_and_loads_each_policy_once(capsys, monkeypatch):
     """The command line planned (every policy loaded) and then evaluate() planned again."""
-    import baselines.evaluate as be
+    import experiments.evaluation.protocol as be
     import baselines.learned as bl
 
     plans, loads = [], []

@@ -13,9 +13,9 @@ from formation_env.core import (
     random_rotations,
     simulate,
 )
-from formation_env.core.simulator import _segment_polynomials
+from formation_env.core.simulator.single import segment_polynomials
 
-scipy_reference = pytest.importorskip("formation_env.scipy_reference")
+scipy_reference = pytest.importorskip("experiments.paper.scipy_reference")
 
 
 def _hexagon_start():
@@ -62,7 +62,7 @@ def test_segment_polynomials_match_direct_evaluation():
     z0 = p[f.edges[:, 0]] - p[f.edges[:, 1]]
     w = held[f.edges[:, 0]] - held[f.edges[:, 1]]
     e0 = (z0**2).sum(-1) - f.distances**2
-    dd, gg, _ = _segment_polynomials(z0, w, e0, held, f.graph)
+    dd, gg, _ = segment_polynomials(z0, w, e0, held, f.graph)
     for s in (0.0, 0.013, 0.4):
         g = local_gradients(p + held * s, f.graph, f.distances)
         delta = -held - g

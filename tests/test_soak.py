@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from formation_cli import main
-from formation_env import soak as soak_module
-from formation_env.soak import soak
+from experiments.bench import soak as soak_module
+from experiments.bench.soak import soak
 
 
 def test_soak_counts_steps_episodes_and_memory():

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from baselines.learned import SHIPPED_MODEL, LearnedPolicy
-from baselines.train import TrainArgs
+from experiments.training import TrainArgs
 from formation_cli import main
 
 HAS_RAY = importlib.util.find_spec("ray") is not None

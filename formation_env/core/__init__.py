@@ -46,4 +46,4 @@ from .events import (  # noqa: F401  (re-exported)
 )
 from .features import FEATURE_HIGH, FEATURE_LOW, FEATURE_RANGES, INVARIANT_FEATURES, invariant_features  # noqa: F401
 from .simulator import SimulationResult, ZenoError, simulate  # noqa: F401
-from .simulator_double import DoubleSimulationResult, simulate_double  # noqa: F401
+from .simulator import DoubleSimulationResult, simulate_double  # noqa: F401

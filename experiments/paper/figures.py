@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .core import SimulationResult, local_gradients
+from formation_env.core import SimulationResult, local_gradients
 
 __all__ = ["plot_trajectories", "plot_errors", "plot_centralized_staleness", "plot_events_and_errors",
            "plot_velocities", "plot_grid_heatmaps"]

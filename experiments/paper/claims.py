@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .core import SimulationResult, random_rotations, resolve_formation, simulate
+from formation_env.core import SimulationResult, random_rotations, resolve_formation, simulate
 
 __all__ = ["exponential_rate", "check_claims", "claims_markdown", "PAPER_TRIGGERS", "event_set_change_time",
            "matched_time_difference"]

@@ -2,7 +2,7 @@
 
 ``formation-env bench --section rllib`` (the ``rllib`` extra, plus
 stable-baselines3 for the SB3 row). Every row trains PPO with the same
-:class:`~baselines.train.TrainArgs` (the double tetrahedron, invariant
+:class:`~experiments.training.TrainArgs` (the double tetrahedron, invariant
 observation, ``copies`` copies per sampler, ``n_steps`` per slot, the same
 network and epochs) for ``timesteps`` agent-steps, and reports agent-steps
 per second of the training loop (sampling and PPO updates; building the
@@ -28,7 +28,7 @@ import platform
 import time
 from dataclasses import replace
 
-from .train import TrainArgs, env_kwargs_of
+from experiments.training import TrainArgs, env_kwargs_of
 
 __all__ = ["run_training_benchmarks", "format_training_report", "BENCH_ARGS"]
 
@@ -47,7 +47,7 @@ def _multi_agent_rate(args: TrainArgs, env_name: str, runners: int, envs_per_run
 
     from formation_env.core import resolve_formation
 
-    from .train_rllib import episode_callback_class
+    from experiments.training.rllib import episode_callback_class
 
     (spec,) = args.formations
     n = resolve_formation(spec).n
@@ -81,7 +81,7 @@ def _train_rate(args: TrainArgs, out: str) -> float:
     import json
     from pathlib import Path
 
-    from .train import train
+    from experiments.training import train
 
     run = train(replace(args, out=out))
     return json.loads((Path(run) / "config.json").read_text())["fps"]

@@ -31,7 +31,7 @@ from formation_env.config import parse_env_options
 from formation_env.core import resolve_formation
 from formation_env.vector import FormationVecEnv
 
-from .policies import POLICY_NAMES, Policy, make_policy
+from baselines.policies import POLICY_NAMES, Policy, make_policy
 
 __all__ = ["EvalArgs", "run_batch", "summarize", "evaluate", "check_disjoint_seeds", "policy_from_spec",
            "horizon_steps", "env_kwargs_for", "mean_ci", "seed_runs", "across_seeds", "bootstrap_ci", "check_eval_fields",
@@ -131,7 +131,7 @@ def policy_from_spec(spec: str) -> Policy:
     ``periodic:PERIOD``, ``always``, ``never``, ``learned`` (the shipped model)
     and ``learned:PATH`` (a run folder).
     """
-    from .learned import LearnedPolicy
+    from baselines.learned import LearnedPolicy
 
     if not isinstance(spec, str):
         raise TypeError(f"a policy spec is a string such as 'paper' or 'threshold:1.2', got {spec!r}")

@@ -1,4 +1,4 @@
-"""``train`` on Ray RLlib (new API stack): the same :class:`~baselines.train.TrainArgs`, the same run folder.
+"""``train`` on Ray RLlib (new API stack): the same :class:`~experiments.training.TrainArgs`, the same run folder.
 
 The flow: arguments -> Ray (``ray_address``, or a local one) -> PPO with one
 RLModule shared by every agent, sampling the batched adapter
@@ -33,7 +33,10 @@ import numpy as np
 
 from formation_env.core import INVARIANT_FEATURES
 
-from .train import EPISODE_METRICS, TrainArgs, env_kwargs_of, recorded_args, tanh_mlp_weights, write_run
+from baselines.learned import write_run
+
+from .args import EPISODE_METRICS, TrainArgs, env_kwargs_of, recorded_args
+from .export import tanh_mlp_weights
 
 __all__ = ["train_rllib", "build_config", "export_rl_module", "episode_callback_class", "CSV_FIELDS",
            "training_seed_range"]
@@ -216,7 +219,7 @@ def train_rllib(args: TrainArgs, label: str = "") -> Path:
     """Train PPO on RLlib as ``args`` says; returns the run folder (see the module docstring).
 
     ``label`` (e.g. ``seed 3`` in a seeds run) prefixes every line it prints. The folder is not checked here
-    (:func:`baselines.train.train` refuses a non-empty one first)."""
+    (:func:`experiments.training.train` refuses a non-empty one first)."""
     import ray
     import torch
 

@@ -27,8 +27,8 @@ from typing import Callable
 
 import numpy as np
 
-from ._memory import available_memory
-from .vector import FormationVecEnv
+from formation_env._memory import available_memory
+from formation_env.vector import FormationVecEnv
 
 __all__ = ["rss_bytes", "soak", "soak_markdown", "available_memory", "bytes_per_copy", "check_num_envs"]
 

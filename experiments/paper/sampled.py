@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from formation_env.core import resolve_formation, simulate
 
-from .policies import make_policy
-from .rollout import run_episode
+from baselines.policies import make_policy
+from baselines.rollout import run_episode
 
 __all__ = ["compare_sampled", "sampled_markdown"]
 

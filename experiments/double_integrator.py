@@ -2,7 +2,7 @@
 
 No proof covers the paper's distributed rule applied to the held input of the
 damped double-integrator law (``|delta_i|^2 >= gamma a (2 - a) |G_i|^2``,
-:mod:`formation_env.core.simulator_double`), so this measures it: the exact
+:mod:`formation_env.core.simulator.double`), so this measures it: the exact
 simulator over a grid of ``gamma`` (``a`` = 0.6 as the paper) by the
 dimensionless ``damping``, for both damping modes, from the paper's start and
 perturbed starts (one seeded Generator), with the periodic rule beside it.
@@ -18,9 +18,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .config import perturbed_start
-from .core import make_formation, normalized_errors, simulate
-from .core.dynamics import DAMPING_MODES, default_damping, double_time_scale, resolve_damping
+from formation_env.config import perturbed_start
+from formation_env.core import make_formation, normalized_errors, simulate
+from formation_env.core.dynamics import DAMPING_MODES, default_damping, double_time_scale, resolve_damping
 
 __all__ = ["SweepArgs", "SweepRow", "run_sweep", "sweep_markdown", "initial_velocities", "figure_runs",
            "PAPER_A", "SWEEP_FORMATION"]

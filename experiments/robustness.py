@@ -5,8 +5,8 @@ paper's setting, shared by every effect), to the paper's distributed trigger,
 its modified form and a periodic trigger, by DESIGN.md's evaluation protocol:
 the same sampled environment and seeds for every policy and level (paired),
 perturbed starts, local frames, no termination at convergence and
-:data:`baselines.evaluate.HORIZON_UNITS` of dimensionless time. Episodes run
-through :func:`baselines.evaluate.run_batch`, as ``formation-env evaluate``
+:data:`experiments.evaluation.protocol.HORIZON_UNITS` of dimensionless time. Episodes run
+through :func:`experiments.evaluation.protocol.run_batch`, as ``formation-env evaluate``
 runs them.
 
 **Converged under noise.** With sensing noise of std ``sigma`` on every
@@ -46,7 +46,7 @@ import numpy as np
 
 from formation_env.core import distance_errors, local_gradients, normalized_errors, resolve_formation
 
-from .evaluate import (EVAL_SEED, HORIZON_UNITS, EvalArgs, check_disjoint_seeds, check_memory, env_kwargs_for,
+from experiments.evaluation.protocol import (EVAL_SEED, HORIZON_UNITS, EvalArgs, check_disjoint_seeds, check_memory, env_kwargs_for,
                        mean_ci, memory_estimate, policy_from_spec, run_batch, summarize)
 
 __all__ = ["RobustnessArgs", "sweep", "plan_sweep", "run_recorded", "noise_floor", "tolerance", "effect_kwargs", "reference_input",
@@ -94,7 +94,7 @@ class RobustnessArgs:
     """Arguments of ``formation-env robustness`` (CleanRL style: one field per flag)."""
 
     policies: tuple[str, ...] = DEFAULT_POLICIES
-    """policy specs (``baselines.evaluate.policy_from_spec``), each run at every level of every effect"""
+    """policy specs (``experiments.evaluation.protocol.policy_from_spec``), each run at every level of every effect"""
     effects: tuple[str, ...] = EFFECTS
     """effects to sweep, each alone (a subset of EFFECTS)"""
     noise_levels: tuple[float, ...] = DEFAULT_LEVELS["noise"]

@@ -1,59 +1,49 @@
-"""The exact event-driven simulator: no time grid.
+"""The event loop and the exact event search that both exact simulators share.
 
-Between events every input is constant, so positions are linear in the time
-``s`` since the last event, ``e_k`` is quadratic, ``g_i`` cubic and each event
-function ``f_i(s) = |delta_i|^2 - c |g_i|^2 - b exp(-theta (t + s))`` is a
-degree-6 polynomial (plus, for the modified rule, the decaying exponential).
-The next event is the first upward zero crossing of any ``f_i``, found exactly:
-
-1. ``q_i(s) = (f_i(s) + b e^{-theta (t+s)}) e^{theta s} - b e^{-theta t}``
-   has the sign of ``f_i`` and ``q_i' = (F_i' + theta F_i) e^{theta s}`` with
-   ``F_i`` the polynomial part; so ``f_i`` changes sign at most once between
-   consecutive real roots of the polynomial ``F_i' + theta F_i``
-   (``F_i'`` when there is no decay term). Those roots (all eigenvalues'
-   real parts, which can only add break points) cut the search window into
-   pieces on which the sign changes at most once. The windows are the
-   formation's time scale (``WINDOW_UNITS / time_unit``, growing by
-   ``WINDOW_GROWTH`` while empty), never the time left to the horizon: the
-   events up to any ``T`` are the same bits for every horizon ``>= T``, and no
-   polynomial is evaluated at a huge ``s``.
-2. The first piece whose right end has ``f_i >= 0`` brackets the crossing;
-   safeguarded Newton (bisection whenever Newton leaves the bracket) refines
-   it to a few ulps.
-
-The squared-distance errors are carried from segment to segment through their
-exact quadratic rather than recomputed as ``|z|^2 - d^2``, which would lose
-everything to cancellation once ``e`` nears roundoff; tolerances (which agents
-fire together, whether an agent is already at its threshold) are relative to
-the size of the terms in ``f``, never absolute.
+:func:`run_segments` runs a :class:`Dynamics` (the single integrator's, :mod:`.single`; the double
+integrator's, :mod:`.double`) from ``t = 0`` to the horizon; :class:`EventSearch` finds the next event of an
+event rule on a segment, whatever the degree of its polynomials. How the search works is in the package
+docstring (:mod:`formation_env.core.simulator`).
 """
 
 from __future__ import annotations
 
+import abc
 import math
 from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
 
-from .dynamics import DYNAMICS_MODES
-from .events import EventRule, PeriodicRule, check_real, make_trigger
-from .formation import Formation, check_positions, resolve_formation
-from .geometry import distance_errors, edge_vectors, gradient_from_edge_errors, normalized_errors
+from ..events import EventRule, PeriodicRule, check_real, make_trigger
+from ..formation import Formation, check_positions, resolve_formation
+from ..geometry import distance_errors, edge_vectors, normalized_errors
 
-__all__ = ["simulate", "SimulationResult", "ZenoError"]
+__all__ = ["SimulationResult", "ZenoError", "Dynamics", "EventSearch", "SimulationArguments", "run_segments",
+           "check_arguments", "check_max_events", "roundoff_floor", "root_real_parts", "staleness_polynomials",
+           "error_quadratic", "conv_matrix", "horner", "at_threshold", "zeno_message", "DEFAULT_MAX_EVENTS",
+           "RESCALE_EXPONENT", "WINDOW_UNITS", "WINDOW_GROWTH", "ZENO_FLOOR_UNITS", "SIMULTANEOUS_RTOL",
+           "THRESHOLD_RTOL"]
+
 
 #: Events of different agents closer than this (relative to the time since the
 #: segment began) are one simultaneous event.
 SIMULTANEOUS_RTOL = 1e-10
+
+
 #: An agent whose event function is within this fraction of the size of its
 #: terms from zero at an event instant is at its threshold and fires too.
 THRESHOLD_RTOL = 1e-12
+
+
 #: Stop refining an event time when the bracket is this many ulps wide, or
 #: when a Newton step is below this relative size (f's own roundoff limits
 #: how far Newton can go; 1e-12 is far inside the 1e-9 accuracy promised).
 _ULPS = 4.0
+
+
 _STEP_RTOL = 1e-12
+
 
 def conv_matrix(a: int, b: int) -> np.ndarray:
     """``(a b, a + b - 1)`` anti-diagonal sums: the flattened ``(a, b)`` outer product of two
@@ -64,14 +54,11 @@ def conv_matrix(a: int, b: int) -> np.ndarray:
             out[i * b + j, i + j] = 1.0
     return out
 
-
-# (4 x 4) outer products of cubic coefficients -> degree 6.
-_CONV44 = conv_matrix(4, 4)
-
-
 #: Extra break points, geometric in (0, 1] times the search window: they only
 #: narrow the monotone pieces, so Newton starts within a factor ~1.8 of the root.
 _GRID = np.geomspace(1e-12, 1.0, 48)
+
+
 #: The next event is searched for in windows of the formation's own time scale,
 #: never of the time left to the horizon, so the events up to any T are the same
 #: for every horizon >= T (and no polynomial is evaluated at a huge s). The first
@@ -80,18 +67,15 @@ _GRID = np.geomspace(1e-12, 1.0, 48)
 #: each next one, searched only while the last held no event, is WINDOW_GROWTH
 #: times longer.
 WINDOW_UNITS = 4.0
+
+
 WINDOW_GROWTH = 16.0
-#: The longest window, in time units (2^64, ~5e18 s on the paper's scenario):
-#: f's coefficients scale as d^6 time_unit^j, so on it |F(s)| stays below
-#: d^6 2^384, far from overflow. A stretch this long without any event is split
-#: there (no event recorded) and counts one against ``max_events``.
-MAX_WINDOW_UNITS = 2.0**64
+
+
 #: Default Zeno floor, in time units (t * time_unit): 1e-9 s on the paper's
 #: scenario (time_unit = 4 / s) as before, and the same floor relative to the
 #: dynamics for a formation of any size.
 ZENO_FLOOR_UNITS = 4e-9
-#: Degree of the single integrator's event polynomials (|delta|^2, |g|^2: g is cubic in s).
-SINGLE_DEGREE = 6
 
 
 #: Carry errors and inputs in units of 2^-k once max_k |e_k| / d_k^2 falls below
@@ -100,12 +84,17 @@ SINGLE_DEGREE = 6
 #: scenario gets there only after ~45 s, so every earlier instant is bit for bit
 #: what it was before rescaling existed (the rescale itself is exact anyway).
 RESCALE_EXPONENT = 400
+
+
 _RESCALE_BELOW = 2.0**-RESCALE_EXPONENT
-_LN2 = math.log(2.0)
+
+
 #: Roundings in |z_k|^2 - d_k^2 from positions (d + 1 for the squared norm, one
 #: for the subtraction, doubled for margin): the start is "at the target" when
 #: every |e_k| is within this many eps of the terms' size.
 _ROUNDOFF_ROUNDINGS = 8.0
+
+
 #: Default budget of agent events: about 100k * (2nd + n + m) * 8 bytes (~30 MB for
 #: the paper's scenario) and tens of seconds, so that a huge horizon stops clearly.
 DEFAULT_MAX_EVENTS = 100_000
@@ -116,6 +105,8 @@ class ZenoError(RuntimeError):
 
 
 @dataclass
+
+
 class SimulationResult:
     """What :func:`simulate` returns.
 
@@ -154,7 +145,7 @@ class SimulationResult:
     message: str = ""
     at_rest_from: float | None = None
     _metrics: dict = field(default=None, repr=False)
-    #: ``"single"`` here; ``"double"`` for :class:`~formation_env.core.simulator_double.DoubleSimulationResult`.
+    #: ``"single"`` here; ``"double"`` for :class:`~formation_env.core.simulator.double.DoubleSimulationResult`.
     dynamics: ClassVar[str] = "single"
 
     @property
@@ -184,8 +175,8 @@ class SimulationResult:
         """
         k, s = self._segments(t)
         g = self.formation.graph
-        coef = _error_quadratic(edge_vectors(self.positions[k], g), edge_vectors(self.inputs[k], g), self.errors[k])
-        return _horner(coef, s[..., None, None])[..., 0]
+        coef = error_quadratic(edge_vectors(self.positions[k], g), edge_vectors(self.inputs[k], g), self.errors[k])
+        return horner(coef, s[..., None, None])[..., 0]
 
     @property
     def metrics(self) -> dict:
@@ -207,37 +198,15 @@ class SimulationResult:
             }
         return self._metrics
 
-
 # ------------------------------------------------------------ polynomials
-def _horner(coef: np.ndarray, s: np.ndarray) -> np.ndarray:
+
+
+def horner(coef: np.ndarray, s: np.ndarray) -> np.ndarray:
     """Evaluate ascending coefficients ``(..., R, K)`` at points ``(..., R, P)`` (broadcast): ``(..., R, P)``."""
     out = np.zeros(s.shape)
     for k in range(coef.shape[-1] - 1, -1, -1):
         out = out * s + coef[..., k : k + 1]
     return out
-
-
-def _segment_polynomials(z0, w, e0, held, graph, fresh=None, scale_exp: int = 0):
-    """Coefficients (ascending in s) of ``|delta_i|^2`` and ``|g_i|^2``: two ``(n, 7)``.
-
-    ``z_k(s) = z0 + w s``, ``e_k(s) = e0 + 2 (z0.w) s + |w|^2 s^2`` (e0 carried
-    exactly from the previous segment), ``g_i(s) = sum_k H_ki z_k(s) e_k(s)``,
-    ``delta_i(s) = -u_i - g_i(s)``. Agents in ``fresh`` fired at ``s = 0``:
-    their ``delta_i(0)`` is exactly zero by definition (not ``-u_i - g_i(0)``
-    left to roundoff, which near convergence would fire them again at once).
-
-    With ``scale_exp = k``, ``w``, ``e0`` and ``held`` are given times ``2^k``
-    (see :func:`simulate`); the results are then the same polynomials times
-    ``2^k`` (errors) and ``4^k`` (squared norms), bit for bit what unscaled
-    arithmetic would give wherever that does not underflow.
-    """
-    wz = np.ldexp(w, -scale_exp) if scale_exp else w  # the true relative velocity, for z(s)
-    e_coef = _error_quadratic(z0, w, e0, scale_exp)
-    e1, e2 = e_coef[:, 1], e_coef[:, 2]
-    ze = np.stack([z0 * e0[:, None], z0 * e1[:, None] + wz * e0[:, None],
-                   z0 * e2[:, None] + wz * e1[:, None], wz * e2[:, None]], axis=-1)  # (m, d, 4)
-    g = np.einsum("kn,kdc->ndc", graph.incidence, ze)  # (n, d, 4)
-    return (*staleness_polynomials(g, held, fresh, _CONV44), e_coef)
 
 
 def staleness_polynomials(G: np.ndarray, held: np.ndarray, fresh, conv: np.ndarray):
@@ -254,7 +223,7 @@ def staleness_polynomials(G: np.ndarray, held: np.ndarray, fresh, conv: np.ndarr
     return dd, GG
 
 
-def _error_quadratic(z0: np.ndarray, w: np.ndarray, e0: np.ndarray, scale_exp: int = 0) -> np.ndarray:
+def error_quadratic(z0: np.ndarray, w: np.ndarray, e0: np.ndarray, scale_exp: int = 0) -> np.ndarray:
     """``(..., m, 3)`` ascending coefficients of ``e_k(s) = e0 + 2 (z0.w) s + |w|^2 s^2`` from the edge vectors
     ``(..., m, d)`` of the positions and held inputs and the carried errors ``e0`` ``(..., m)``; with
     ``scale_exp = k``, ``w`` and ``e0`` are given times ``2^k`` and so is the result."""
@@ -295,16 +264,16 @@ def root_real_parts(Q: np.ndarray, upper: float, comp: np.ndarray | None = None)
     return np.linalg.eigvals(comp).real * upper
 
 
-class _EventSearch:
+class EventSearch:
     """Finds the next upward zero crossing of a rule's event functions on a segment.
 
     Everything that depends only on the rule (per-row parameters, the
     companion-matrix template) is built once per simulation. ``degree`` is the
     event polynomials' degree: 6 for the single integrator, 12 for the double
-    integrator (:mod:`formation_env.core.simulator_double`).
+    integrator (:mod:`formation_env.core.simulator.double`).
     """
 
-    def __init__(self, rule: EventRule, n: int, degree: int = SINGLE_DEGREE):
+    def __init__(self, rule: EventRule, n: int, degree: int):
         self.rule = rule
         self.rows = rows = 1 if rule.team else n
         self.decay = rule.has_decay and not rule.team
@@ -396,7 +365,7 @@ class _EventSearch:
         pts[:, 1 : 1 + self.grid] = np.minimum(grid, T)
         pts[:, 1 + self.grid :] = roots
         pts.sort(axis=1)
-        pv = _horner(Fc, pts)
+        pv = horner(Fc, pts)
         if self.decay:
             pv -= self.b[cand, None] * np.exp(-self.theta[cand, None] * (t0 + pts) + log_gain)
         above = pv[:, 1:] >= 0
@@ -472,119 +441,19 @@ def _refine(c: list, b: float, theta: float, t0: float, lo: float, hi: float, f_
     return hi
 
 
-# -------------------------------------------------------------- simulate
-def simulate(
-    formation,
-    trigger="distributed",
-    horizon: float = 3.0,
-    p0=None,
-    *,
-    convergence_tol: float = 1e-3,
-    min_inter_event_time: float | None = None,
-    max_events: int = DEFAULT_MAX_EVENTS,
-    on_zeno: str = "flag",
-    divergence_bound: float = 1e3,
-    dynamics: str = "single",
-    damping: float | None = None,
-    damping_mode: str | None = None,
-    v0=None,
-    **trigger_params,
-) -> SimulationResult:
-    """Simulate the event-triggered formation exactly on ``[0, horizon]``.
-
-    ``dynamics="double"`` simulates the double integrator ``p'' = u`` under the
-    damped-gradient law of :mod:`formation_env.core.dynamics` instead, exactly
-    too (:func:`formation_env.core.simulator_double.simulate_double`, which
-    documents ``damping`` (default ``DEFAULT_DAMPING``), ``damping_mode``
-    (default ``"absolute"``) and ``v0`` (default at rest); the three apply only
-    to it).
-
-    Args:
-        formation: a :class:`Formation`, library name or JSON path.
-        trigger: ``"centralized"``, ``"distributed"``, ``"modified"``,
-            ``"threshold"``, ``"periodic"`` or a rule from
-            :mod:`formation_env.core.events`.
-        horizon: end time (s), positive and finite.
-        p0: ``(n, d)`` initial positions; default the formation's
-            ``initial_positions``.
-        convergence_tol: converged when ``max_k |e_k| / d_k^2 <= tol``.
-        min_inter_event_time: Zeno floor (s): two events of one agent closer
-            than this stop the run. Default ``ZENO_FLOOR_UNITS / time_unit``
-            (``time_unit = mean d_k^2``, :attr:`Formation.time_unit`): 1e-9 s on
-            the paper's scenario, and relative to the dynamics' speed for any
-            size (a formation 1e4 times larger runs 1e8 times faster).
-        max_events: budget on the total number of agent events (an int, at
-            least ``n``: the update at t = 0 is n events). It bounds time and
-            memory: every event instant stores about ``(2 n d + n + m) * 8``
-            bytes, and after convergence the paper's triggers fire at a
-            constant rate for ever, so a long horizon ends with
-            ``status="event_budget"`` rather than running on.
-        on_zeno: ``"flag"`` (stop, set ``status`` and ``message``) or ``"raise"``
-            (:class:`ZenoError`).
-        divergence_bound: stop with ``status="diverged"`` once
-            ``max_k |e_k| / d_k^2`` exceeds this (positive and finite), or
-            once anything is non-finite, the segment's polynomials included
-            (a state too large for float64); a too-long periodic sampling
-            does that.
-        **trigger_params: the trigger's parameters (``gamma``, ``a``, ``v``,
-            ``theta``, ``c``, ``period``); the paper's are the defaults.
-
-    After convergence (docs/simulator.md):
-
-    - The paper's triggers are homogeneous: ``|delta|^2`` and ``c |g|^2``
-      both scale as ``e^2``, so once the formation is near its target the
-      events keep coming at a constant rate, at any size of the errors (the
-      convention of DESIGN.md). The errors are carried exactly, so that rate
-      holds far below roundoff of the positions; to keep it below float64's
-      range too (``|g|^2`` underflows near ``e ~ 1e-154``, once a false
-      "zeno"), errors and inputs are carried in units of ``2^-k``: whenever
-      ``max_k |e_k| / d_k^2`` falls below ``2^-RESCALE_EXPONENT`` they are
-      multiplied by a power of two, which is exact, so every result is what
-      arithmetic without an exponent range would give (and, before the first
-      rescale, bit for bit what it was). Returned errors and inputs are in true
-      units (they underflow to 0 in the end; event times do not).
-    - No event is needed where an update would change nothing: an agent whose
-      staleness ``delta_i`` is identically zero on a segment does not fire,
-      even though ``0 >= c * 0``. This differs from the paper's ``f >= 0`` only
-      where ``delta_i = g_i = 0``, i.e. at an equilibrium.
-    - A start that the positions cannot tell from the target (every
-      ``|e_k|`` within the roundoff of computing ``|z_k|^2 - d_k^2`` from
-      them, a bound relative to ``|z_k|^2``, ``d_k^2`` and ``|p|``) is the
-      target: errors and inputs are exactly zero, nothing moves, no agent
-      fires after ``t = 0``, and the run reaches the horizon with
-      ``status="ok"``, ``at_rest_from = 0`` and a message saying so.
-    """
-    if not isinstance(dynamics, str) or dynamics not in DYNAMICS_MODES:
-        raise ValueError(f"dynamics must be one of {DYNAMICS_MODES}, got {dynamics!r}")
-    if dynamics == "double":
-        from .simulator_double import simulate_double
-
-        return simulate_double(formation, trigger, horizon, p0, v0=v0, damping=damping, damping_mode=damping_mode,
-                               convergence_tol=convergence_tol, min_inter_event_time=min_inter_event_time,
-                               max_events=max_events, on_zeno=on_zeno, divergence_bound=divergence_bound,
-                               **trigger_params)
-    for name, value in (("damping", damping), ("damping_mode", damping_mode), ("v0", v0)):
-        if value is not None:
-            raise ValueError(f"{name} applies only to dynamics='double' (the single integrator has no velocity "
-                             f"state), got {name}={value!r:.60}")
-    f, rule, horizon, convergence_tol, min_inter_event_time, divergence_bound, max_events, p = _check_arguments(
-        formation, trigger, horizon, p0, convergence_tol, min_inter_event_time, max_events, on_zeno,
-        divergence_bound, trigger_params, lambda f: ZENO_FLOOR_UNITS / f.time_unit)
-    return SimulationResult(formation=f, trigger=rule, horizon=horizon, convergence_tol=convergence_tol,
-                            **_run_segments(_SingleIntegrator(f, p, convergence_tol), rule, horizon, max_events,
-                                            min_inter_event_time, divergence_bound, on_zeno))
-
-
-class _Dynamics:
-    """One dynamics' side of :func:`_run_segments`: the state carried between segments, and the law.
+class Dynamics(abc.ABC):
+    """One dynamics' side of :func:`run_segments`: the state carried between segments, and the law.
 
     Subclasses hold the state (at least errors ``e`` ``(m,)`` and held inputs ``held`` ``(n, d)``, carried
     times ``2^k``), set ``degree``, ``first_window`` and ``max_window`` (s), ``window_units`` and
-    ``at_rest_message``, and give ``tiny_errors(worst, t)`` ("" to go on, else why to stop: "underflow"),
-    ``segment(fresh, polynomials)`` -> ``(e_coef, |delta|^2, |G|^2)`` (None, None unless ``polynomials``),
-    ``first_converged(e_coef, length, t0)``, ``advance(e_coef, s)`` -> ``(max_k |e_k| / d_k^2, finite)``,
-    ``law()`` (``G`` ``(n, d)`` now) and ``snapshot()`` (this instant's state by result field).
+    ``at_rest_message``, and implement the abstract methods below.
     """
+
+    degree: ClassVar[int]  # of the event polynomials in s
+    at_rest_message: ClassVar[str]  # the result's message for a start at the target
+    first_window: float  # (s) the first search window
+    max_window: float  # (s) the longest search window (a quiet stretch this long is split there)
+    window_units: float  # max_window in the dynamics' time units
 
     k = 0  # the carried errors and inputs are 2^k times the true ones (the single integrator rescales)
     log_gain = 0.0  # the decay term's log factor (the single integrator's rescaling sets it)
@@ -594,7 +463,7 @@ class _Dynamics:
         self.graph, self.distances, self.d_sq = f.graph, f.distances, f.distances**2
         self.tol_sq = convergence_tol * self.d_sq
         self.e = distance_errors(p, f.graph, f.distances)
-        self.at_rest = bool(np.all(np.abs(self.e) <= _roundoff_floor(p, f.graph, f.distances)) and still)
+        self.at_rest = bool(np.all(np.abs(self.e) <= roundoff_floor(p, f.graph, f.distances)) and still)
         if self.at_rest:
             self.e = np.zeros_like(self.e)
         self.records = {}
@@ -616,61 +485,44 @@ class _Dynamics:
         return {**{name: np.asarray(rows) for name, rows in self.records.items()},
                 **{f"final_{name}": x for name, x in self.snapshot().items() if name != "inputs"}}
 
-
-class _SingleIntegrator(_Dynamics):
-    """``p' = u``: on a segment ``p`` is linear in ``s``, ``e`` quadratic, the event polynomials of degree 6;
-    errors and inputs are rescaled by powers of two once they get tiny (see :func:`simulate`)."""
-
-    degree = SINGLE_DEGREE
-    at_rest_message = ("the start is the target up to roundoff of the positions (every |e_k| within it): "
-                       "at rest, no event after t = 0")
-
-    def __init__(self, f: Formation, p: np.ndarray, convergence_tol: float):
-        super().__init__(f, p, convergence_tol)
-        # The windows in the formation's time scale, MAX_WINDOW_UNITS read per call (a test shrinks it).
-        self.window_units = MAX_WINDOW_UNITS
-        self.first_window, self.max_window = WINDOW_UNITS / f.time_unit, MAX_WINDOW_UNITS / f.time_unit
-        self.p = p
-        self.held = -self.law()
-
+    @abc.abstractmethod
     def tiny_errors(self, worst: float, t: float) -> str:
-        j = -math.frexp(worst)[1]  # brings max |e_k| / d_k^2 into [1/2, 1), exactly
-        self.k += j
-        self.e, self.held = np.ldexp(self.e, j), np.ldexp(self.held, j)
-        self.log_gain = 2 * self.k * _LN2  # the decay term in the units of |g|^2 (times 4^k)
-        return ""
+        """Called once ``max_k |e_k| / d_k^2`` (``worst``) falls below ``2^-RESCALE_EXPONENT``: rescale and
+        return "", or return why the run stops there (its status becomes ``"underflow"``)."""
 
+    @abc.abstractmethod
     def segment(self, fresh: np.ndarray, polynomials: bool):
-        z0, w = edge_vectors(self.p, self.graph), edge_vectors(self.held, self.graph)
-        if not polynomials:
-            return _error_quadratic(z0, w, self.e, self.k), None, None
-        dd, gg, e_coef = _segment_polynomials(z0, w, self.e, self.held, self.graph, fresh, self.k)
-        return e_coef, dd, gg
+        """``(e_coef, |delta|^2, |G|^2)`` of the segment from now: the errors' polynomials ``(m, K_e)`` and, if
+        ``polynomials``, the event rule's two terms ``(n, K)`` (else None, None); ``fresh`` ``(n,)`` marks
+        the agents whose staleness is zero at ``s = 0``."""
 
+    @abc.abstractmethod
     def first_converged(self, e_coef: np.ndarray, length: float, t0: float) -> float | None:
-        return _first_converged(e_coef, np.ldexp(self.tol_sq, self.k) if self.k else self.tol_sq, length, t0)
+        """The first time in ``[t0, t0 + length]`` at which every edge is within tolerance, or None."""
 
-    def advance(self, e_coef: np.ndarray, s: float):
-        self.e = e_coef[:, 0] + s * (e_coef[:, 1] + s * e_coef[:, 2])
-        self.p = self.p + self._true(self.held) * s
-        return self._worst(), np.all(np.isfinite(self.p))
+    @abc.abstractmethod
+    def advance(self, e_coef: np.ndarray, s: float) -> tuple[float, bool]:
+        """Move the state ``s`` seconds along the segment: ``(max_k |e_k| / d_k^2, all finite)``."""
 
+    @abc.abstractmethod
     def law(self) -> np.ndarray:
-        return gradient_from_edge_errors(edge_vectors(self.p, self.graph), self.e, self.graph)
+        """``(n, d)`` the law's ``G`` now (``g`` for the single integrator): what an event sets ``-u`` to."""
 
+    @abc.abstractmethod
     def snapshot(self) -> dict:
-        return {"positions": self.p.copy(), "inputs": self._true(self.held), "errors": self._true(self.e)}
+        """This instant's state, by result field (``positions``, ``inputs``, ``errors``, ...)."""
 
 
-def _run_segments(dyn: _Dynamics, rule, horizon: float, max_events: int, min_inter_event_time: float,
-                  divergence_bound: float, on_zeno: str) -> dict:
-    """The event loop of both exact simulators, from ``t = 0`` (every agent's first event) to ``horizon``.
+def run_segments(dyn: Dynamics, args: SimulationArguments) -> dict:
+    """The event loop of both exact simulators, from ``t = 0`` (every agent's first event) to ``args.horizon``.
 
     A segment ends at the next event (the periodic rule's sampling instant, or the first upward crossing
     of the rule's event functions), at the horizon, or after ``max_window`` without one (a quiet split:
     nothing recorded, one event of the budget). At an event the agents at their threshold fire too, the
     Zeno floor and the budget are checked, and the firing agents take ``-G``. Returns the result's fields.
     """
+    rule, horizon, max_events, on_zeno = args.rule, args.horizon, args.max_events, args.on_zeno
+    min_inter_event_time, divergence_bound = args.min_inter_event_time, args.divergence_bound
     n = len(dyn.held)
     fresh = np.ones(n, bool)
     t = 0.0
@@ -681,7 +533,7 @@ def _run_segments(dyn: _Dynamics, rule, horizon: float, max_events: int, min_int
     conv_time = 0.0 if np.all(np.abs(dyn.e) <= dyn.tol_sq) else None
     status, message = "ok", ""
     periods_done = 0
-    search = _EventSearch(rule, n, dyn.degree) if isinstance(rule, EventRule) else None
+    search = EventSearch(rule, n, dyn.degree) if isinstance(rule, EventRule) else None
     while t < horizon:
         worst_now = float(np.max(np.abs(dyn.e) / dyn.d_sq)) if len(dyn.e) else 0.0
         if 0.0 < worst_now < _RESCALE_BELOW:
@@ -803,11 +655,25 @@ def zeno_message(fire: np.ndarray, gaps: np.ndarray, t: float, floor: float, hel
     return message
 
 
-def _check_arguments(formation, trigger, horizon, p0, convergence_tol, min_inter_event_time, max_events, on_zeno,
-                     divergence_bound, trigger_params, default_floor):
-    """The arguments every exact simulator shares, checked: ``(formation, rule, horizon, convergence_tol,
-    min_inter_event_time, divergence_bound, max_events, p0)``; ``default_floor(formation)`` is the Zeno
-    floor (s) used when ``min_inter_event_time`` is None."""
+@dataclass(frozen=True)
+class SimulationArguments:
+    """The arguments every exact simulator shares, checked (:func:`check_arguments`)."""
+
+    formation: Formation
+    rule: EventRule | PeriodicRule
+    horizon: float  # (s)
+    convergence_tol: float
+    min_inter_event_time: float  # the Zeno floor (s)
+    divergence_bound: float
+    max_events: int
+    p0: np.ndarray  # (n, d) initial positions
+    on_zeno: str
+
+
+def check_arguments(formation, trigger, horizon, p0, convergence_tol, min_inter_event_time, max_events, on_zeno,
+                    divergence_bound, trigger_params, default_floor) -> SimulationArguments:
+    """The arguments every exact simulator shares, checked; ``default_floor(formation)`` is the Zeno floor (s)
+    used when ``min_inter_event_time`` is None."""
     f = resolve_formation(formation)
     rule = make_trigger(trigger, **trigger_params) if isinstance(trigger, str) else trigger
     if not isinstance(rule, (EventRule, PeriodicRule)):
@@ -831,7 +697,7 @@ def _check_arguments(formation, trigger, horizon, p0, convergence_tol, min_inter
     divergence_bound = check_real("divergence_bound", divergence_bound, low=0.0)
     if not divergence_bound > convergence_tol:
         raise ValueError(f"divergence_bound must exceed convergence_tol, got {divergence_bound}")
-    max_events = _check_max_events(max_events, f.n)
+    max_events = check_max_events(max_events, f.n)
     if not isinstance(on_zeno, str) or on_zeno not in ("flag", "raise"):
         raise ValueError(f"on_zeno must be 'flag' or 'raise', got {on_zeno!r}")
     if p0 is None:
@@ -839,10 +705,11 @@ def _check_arguments(formation, trigger, horizon, p0, convergence_tol, min_inter
             raise ValueError(f"formation {f.name!r} has no initial_positions; pass p0 as an (n, d) array")
         p0 = f.initial_positions
     p = check_positions(p0, f.n, f.dim, "p0", f.graph)
-    return f, rule, float(horizon), convergence_tol, min_inter_event_time, divergence_bound, max_events, p
+    return SimulationArguments(f, rule, float(horizon), convergence_tol, min_inter_event_time, divergence_bound,
+                               max_events, p, on_zeno)
 
 
-def _roundoff_floor(p: np.ndarray, graph, distances: np.ndarray) -> np.ndarray:
+def roundoff_floor(p: np.ndarray, graph, distances: np.ndarray) -> np.ndarray:
     """``(m,)`` how far ``|z_k|^2 - d_k^2`` computed from ``p`` can be from the true value.
 
     Relative, so scale- and translation-aware: each coordinate of ``z_k``
@@ -858,7 +725,7 @@ def _roundoff_floor(p: np.ndarray, graph, distances: np.ndarray) -> np.ndarray:
     return _ROUNDOFF_ROUNDINGS * eps * (zn**2 + distances**2 + 2 * zn * reach)
 
 
-def _check_max_events(value, n: int) -> int:
+def check_max_events(value, n: int) -> int:
     """``max_events`` as an int >= n (the t = 0 update is n events); refuses bools, floats, strings."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
         raise TypeError(f"max_events must be an int (a number of agent events), got {value!r}"
@@ -866,33 +733,3 @@ def _check_max_events(value, n: int) -> int:
     if value < n:
         raise ValueError(f"max_events must be at least n = {n} (the update at t = 0 is n events), got {value}")
     return int(value)
-
-
-def _first_converged(e_coef: np.ndarray, tol_sq: np.ndarray, length: float, t0: float) -> float | None:
-    """First ``s`` in ``[0, length]`` with every ``|e_k(s)| <= tol_k``, as ``t0 + s``; None if none.
-
-    The candidates are 0, ``length`` and every root of ``e_k(s) = +-tol_k``
-    (quadratics), checked all at once.
-    """
-    c0, c1, c2 = e_coef.T
-    # Quick exit: an edge whose |e_k| stays above its tolerance on the whole
-    # segment (check both ends and the quadratic's vertex) rules it out.
-    with np.errstate(divide="ignore", invalid="ignore"):
-        vertex = np.clip(np.where(c2 != 0, -c1 / (2 * c2), 0.0), 0.0, length)
-    ends = np.stack([c0, c0 + length * (c1 + length * c2), c0 + vertex * (c1 + vertex * c2)])
-    if np.any(np.all(ends > tol_sq, axis=0) | np.all(ends < -tol_sq, axis=0)):
-        return None
-    cands = [np.array([0.0, length])]
-    for sign in (1.0, -1.0):
-        c = c0 - sign * tol_sq
-        with np.errstate(divide="ignore", invalid="ignore"):
-            disc = c1**2 - 4 * c2 * c
-            sq = np.sqrt(np.where(disc >= 0, disc, np.nan))
-            quad = np.concatenate([(-c1 + sq) / (2 * c2), (-c1 - sq) / (2 * c2)])
-            lin = np.where(c2 == 0, -c / c1, np.nan)
-        cands += [quad, lin]
-    s = np.concatenate(cands)
-    s = np.unique(s[np.isfinite(s) & (s >= 0) & (s <= length)])
-    ek = c0[None] + s[:, None] * (c1[None] + s[:, None] * c2[None])
-    ok = np.all(np.abs(ek) <= tol_sq * (1 + 1e-9), axis=1)
-    return float(t0 + s[np.argmax(ok)]) if ok.any() else None

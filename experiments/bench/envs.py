@@ -63,14 +63,14 @@ def _dict_env_stepper(env, agents, seed=0):
 
 
 def bench_parallel_env(formation="double_tetrahedron", seconds=1.0, **kwargs) -> float:
-    from . import parallel_env
+    from formation_env import parallel_env
 
     env = parallel_env(formation=formation, max_cycles=_DICT_MAX_CYCLES, **kwargs)
     return _rate(_dict_env_stepper(env, env.possible_agents), env.formation.n, seconds)
 
 
 def bench_vector_env(num_envs: int, formation="double_tetrahedron", seconds=1.0, **kwargs) -> float:
-    from .vector import FormationVecEnv
+    from formation_env.vector import FormationVecEnv
 
     venv = FormationVecEnv(num_envs, formation=formation, **kwargs)
     venv.reset(seed=0)
@@ -81,7 +81,7 @@ def bench_vector_env(num_envs: int, formation="double_tetrahedron", seconds=1.0,
 
 def bench_sb3_adapter(num_envs: int = 256, seconds=1.0) -> float | None:
     try:
-        from .sb3 import SB3FormationVecEnv
+        from formation_env.sb3 import SB3FormationVecEnv
     except ModuleNotFoundError:
         return "not installed (stable-baselines3)"
     venv = SB3FormationVecEnv(num_envs)
@@ -155,7 +155,7 @@ def bench_vmas(num_envs: int = 1024, n_agents: int = 5, seconds=1.0) -> float | 
 
 def bench_simulate(horizon: float = 3.0, repeats: int = 5) -> dict:
     """The paper's distributed run: exact simulator against the solve_ivp reference."""
-    from .core import simulate
+    from formation_env.core import simulate
 
     simulate("double_tetrahedron", "distributed", horizon)  # warm-up
     times = []
@@ -165,7 +165,7 @@ def bench_simulate(horizon: float = 3.0, repeats: int = 5) -> dict:
         times.append(time.perf_counter() - t0)
     out = {"simulate_s": statistics.median(times), "simulate_events": int(sum(r.metrics["events_per_agent"]))}
     try:
-        from .scipy_reference import simulate_scipy
+        from experiments.paper.scipy_reference import simulate_scipy
 
         t0 = time.perf_counter()
         ev, _ = simulate_scipy("double_tetrahedron", "distributed", horizon)
@@ -178,8 +178,8 @@ def bench_simulate(horizon: float = 3.0, repeats: int = 5) -> dict:
 
 def bench_memory(num_envs: int = 1024) -> dict:
     """Peak traced bytes per copy: the vector env at ``num_envs`` and one parallel env."""
-    from . import parallel_env
-    from .vector import FormationVecEnv
+    from formation_env import parallel_env
+    from formation_env.vector import FormationVecEnv
 
     tracemalloc.start()
     venv = FormationVecEnv(num_envs)
@@ -259,7 +259,7 @@ def run_benchmarks(seconds: float = 1.0, progress: Callable[[str], None] | None 
 
 
 def _random_3d_20():
-    from .core import make_formation
+    from formation_env.core import make_formation
 
     return make_formation("random_3d", n=20, seed=0)
 
@@ -309,9 +309,9 @@ def _median_time(fn: Callable[[], object], repeats: int) -> float:
 
 def bench_scale_one(dim: int, n: int, seed: int = 0) -> dict:
     """Build and validate ``random_{dim}d`` at n agents, then time one step of each environment kind."""
-    from . import parallel_env
-    from .core import make_formation
-    from .vector import FormationVecEnv
+    from formation_env import parallel_env
+    from formation_env.core import make_formation
+    from formation_env.vector import FormationVecEnv
 
     name = f"random_{dim}d"
     t0 = time.perf_counter()

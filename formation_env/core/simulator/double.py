@@ -8,11 +8,11 @@ events every input is constant, so with ``s`` the time since the segment began
     v(s) = v + u s,    p(s) = p + v s + u s^2 / 2,
 
 ``z_k`` is quadratic in ``s``, ``e_k`` quartic (carried exactly from segment to
-segment through its polynomial, as :mod:`.simulator` carries the quadratic),
+segment through its polynomial, as :mod:`.single` carries the quadratic),
 ``g_i`` of degree 6, ``nu_i`` linear, ``G_i`` of degree 6, and every event
 function ``f_i = |delta_i|^2 - c |G_i|^2 - b exp(-theta t)`` with the staleness
 ``delta_i = -u_i - G_i`` is a degree-12 polynomial plus the decay term. The next
-event is found by the single integrator's search (:class:`.simulator._EventSearch`
+event is found by the single integrator's search (:class:`.loop.EventSearch`
 at degree 12: break points at the real parts of the roots of ``F' + theta F``,
 a bracket, safeguarded Newton), on windows of the double integrator's own time
 scale ``1 / sqrt(time_unit)`` (:func:`.dynamics.double_time_scale`).
@@ -23,7 +23,7 @@ distributed rule transferred to the held input of the damped law. No proof of
 the paper (nor of the continuous-time laws' sources) covers that transfer:
 ``docs/double_integrator.md`` measures where it converges.
 
-The event loop is the single integrator's (:func:`.simulator._run_segments`),
+The event loop is the single integrator's (:func:`.loop.run_segments`),
 without its power-of-two rescaling: ``status="underflow"`` stops it instead.
 """
 
@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .dynamics import (
+from ..dynamics import (
     DEFAULT_DAMPING,
     damping_gain,
     damping_velocity_edges,
@@ -42,18 +42,18 @@ from .dynamics import (
     law_gradient,
     resolve_damping,
 )
-from .formation import check_positions
-from .geometry import edge_vectors, gradient_from_edge_errors
-from .simulator import (
+from ..formation import check_positions
+from ..geometry import edge_vectors, gradient_from_edge_errors
+from .loop import (
     DEFAULT_MAX_EVENTS,
     RESCALE_EXPONENT,
     WINDOW_UNITS,
     ZENO_FLOOR_UNITS,
     SimulationResult,
-    _check_arguments,
-    _Dynamics,
-    _horner,
-    _run_segments,
+    check_arguments,
+    Dynamics,
+    horner,
+    run_segments,
     conv_matrix,
     root_real_parts,
     staleness_polynomials,
@@ -110,7 +110,7 @@ class DoubleSimulationResult(SimulationResult):
         g = self.formation.graph
         coef = error_coefficients(edge_vectors(self.positions[k], g), edge_vectors(self.velocities[k], g),
                                   edge_vectors(self.inputs[k], g), self.errors[k])
-        return _horner(coef, s[..., None, None])[..., 0]
+        return horner(coef, s[..., None, None])[..., 0]
 
     @property
     def metrics(self) -> dict:
@@ -183,7 +183,7 @@ def _first_converged(e_coef: np.ndarray, tol_sq: np.ndarray, length: float, t0: 
         roots = root_real_parts(shifted, length) if length > 0 else np.zeros((1, 1))
     s = np.concatenate([[0.0, length], roots.ravel()])
     s = np.unique(s[np.isfinite(s) & (s >= 0) & (s <= length)])
-    ek = _horner(e_coef, np.broadcast_to(s, (len(e_coef), len(s))))
+    ek = horner(e_coef, np.broadcast_to(s, (len(e_coef), len(s))))
     ok = np.all(np.abs(ek) <= tol_sq[:, None] * (1 + 1e-9), axis=0)
     return float(t0 + s[np.argmax(ok)]) if ok.any() else None
 
@@ -240,19 +240,18 @@ def simulate_double(
         k = damping_gain(f.time_unit, damping)
         return ZENO_FLOOR_UNITS * min(double_time_scale(f.time_unit), 1.0 / k if k > 0 else np.inf)
 
-    f, rule, horizon, convergence_tol, min_inter_event_time, divergence_bound, max_events, p = _check_arguments(
-        formation, trigger, horizon, p0, convergence_tol, min_inter_event_time, max_events, on_zeno,
-        divergence_bound, trigger_params, zeno_floor)
+    args = check_arguments(formation, trigger, horizon, p0, convergence_tol, min_inter_event_time, max_events,
+                           on_zeno, divergence_bound, trigger_params, zeno_floor)
+    f = args.formation
     v = np.zeros((f.n, f.dim)) if v0 is None else check_positions(v0, f.n, f.dim, "v0")
     k_v = damping_gain(f.time_unit, damping)
-    return DoubleSimulationResult(formation=f, trigger=rule, horizon=horizon, convergence_tol=convergence_tol,
-                                  damping=damping, damping_mode=damping_mode, k_v=k_v,
-                                  **_run_segments(_DoubleIntegrator(f, p, v, convergence_tol, damping_mode, k_v),
-                                                  rule, horizon, max_events, min_inter_event_time,
-                                                  divergence_bound, on_zeno))
+    return DoubleSimulationResult(formation=f, trigger=args.rule, horizon=args.horizon,
+                                  convergence_tol=args.convergence_tol, damping=damping, damping_mode=damping_mode,
+                                  k_v=k_v, **run_segments(DoubleIntegrator(f, args.p0, v, args.convergence_tol,
+                                                                           damping_mode, k_v), args))
 
 
-class _DoubleIntegrator(_Dynamics):
+class DoubleIntegrator(Dynamics):
     """``p'' = u``: on a segment ``p`` is quadratic in ``s``, ``e`` quartic, the event polynomials of degree 12;
     no rescaling (tiny errors stop the run), windows in units of ``1 / sqrt(time_unit)``."""
 
@@ -263,7 +262,7 @@ class _DoubleIntegrator(_Dynamics):
     def __init__(self, f, p: np.ndarray, v: np.ndarray, convergence_tol: float, mode: str, k_v: float):
         super().__init__(f, p, convergence_tol, still=not damping_velocity_edges(v, f.graph, mode).any())
         tau = double_time_scale(f.time_unit)
-        self.window_units = MAX_WINDOW_UNITS  # read per call (a test shrinks it)
+        self.window_units = MAX_WINDOW_UNITS  # (read at construction: the module's value applies to the next run)
         self.first_window, self.max_window = WINDOW_UNITS * tau, MAX_WINDOW_UNITS * tau
         self.mode, self.k_v = mode, k_v
         # Relative damping sees only velocity differences, so the state is carried in the frame moving at the
@@ -291,7 +290,7 @@ class _DoubleIntegrator(_Dynamics):
         return _first_converged(e_coef, self.tol_sq, length, t0)
 
     def advance(self, e_coef: np.ndarray, s: float):
-        self.e = _horner(e_coef, np.full((len(self.e), 1), s))[:, 0]
+        self.e = horner(e_coef, np.full((len(self.e), 1), s))[:, 0]
         self.p, self.v = integrate(self.p, self.v, self.held, s)  # (q and w: the moving frame's)
         self.time = self.time + s
         return self._worst(), np.all(np.isfinite(self.p)) and np.all(np.isfinite(self.v))

@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from .core import EventRule, PeriodicRule, local_gradients, make_trigger, neighbour_offsets, resolve_formation
-from .core.dynamics import damping_gain, damping_velocity, law_gradient, resolve_damping
-from .core.events import check_real
-from .core.formation import check_positions
-from .core.simulator import _check_max_events
+from formation_env.core import EventRule, PeriodicRule, local_gradients, make_trigger, neighbour_offsets, resolve_formation
+from formation_env.core.dynamics import damping_gain, damping_velocity, law_gradient, resolve_damping
+from formation_env.core.events import check_real
+from formation_env.core.formation import check_positions
+from formation_env.core.simulator.loop import check_max_events
 
 __all__ = ["simulate_scipy"]
 
@@ -91,7 +91,7 @@ def _check_run(f, rule, horizon, p0, max_step, rtol, atol, max_events):
     max_step = check_real("max_step", max_step, low=0.0)
     rtol = check_real("rtol", rtol, low=0.0)
     atol = check_real("atol", atol, low=0.0)
-    max_events = _check_max_events(max_events, f.n)
+    max_events = check_max_events(max_events, f.n)
     if p0 is None and f.initial_positions is None:
         raise ValueError(f"formation {f.name!r} has no initial_positions; pass p0 as an (n, d) array")
     p = check_positions(f.initial_positions if p0 is None else p0, f.n, f.dim, "p0", f.graph)

@@ -1,0 +1,1 @@
+"""Benchmarks of the environments and of training, and the soak test."""

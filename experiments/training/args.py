@@ -1,0 +1,213 @@
+"""The arguments of a training run (:class:`TrainArgs`; the command line is generated from it) and what
+follows from them alone: each formation's environment, each seed's run folder, what ``config.json`` records."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+from formation_env.config import parse_env_options
+from formation_env.core import INVARIANT_FEATURES
+from formation_env.core.features import feature_columns
+
+__all__ = ["TrainArgs", "env_kwargs_of", "args_from_config", "recorded_args", "seed_folder", "available_cores",
+           "EPISODE_METRICS", "BACKENDS", "RUN_CONTROL_FIELDS"]
+
+#: The episode metrics logged during training, as ``trigger/<name>``.
+EPISODE_METRICS = ("events_to_convergence", "convergence_time", "converged_fraction", "diverged_fraction")
+
+#: Training libraries ``train`` can run on.
+BACKENDS = ("sb3", "rllib")
+
+#: Fields that say how to run the training, not what is trained: not recorded in ``config.json``'s ``args``
+#: (so a seed folder's config is the one ``--seed s`` writes, and a retrain from it never overwrites by itself).
+RUN_CONTROL_FIELDS = ("seeds", "workers", "overwrite")
+
+
+def available_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the OS tells it, else ``os.cpu_count()``)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # (macOS and Windows have no sched_getaffinity)
+        return max(1, os.cpu_count() or 1)
+
+
+def seed_folder(root, seed: int) -> Path:
+    """The run folder of training seed ``seed`` inside a folder of seed runs: ``ROOT/seed_<seed>``."""
+    return Path(root) / f"seed_{int(seed)}"
+
+
+@dataclass
+class TrainArgs:
+    """Arguments of ``formation-env train`` (each field is a flag: ``--timesteps``, ``--formations``, ...).
+
+    The defaults are the recipe of the shipped policy (``baselines/models/ppo_trigger``):
+    ``formation-env train --out baselines/models/ppo_trigger`` retrains it.
+
+    ``seed`` or ``seeds``, not both: with ``seeds`` (one run per seed, each at its own seed), leave ``seed`` at
+    its default 0. A ``seed`` other than 0 beside ``seeds`` is refused; an explicit ``seed=0`` cannot be told
+    from the default here and is ignored (the command line tells them apart and refuses ``--seed 0 --seeds``).
+    """
+
+    formations: tuple[str, ...] = field(default=("double_tetrahedron",), metadata={
+        "help": "formations trained on together, 2-D and 3-D mixed (library names, random_3d:N[:SEED], or JSON)"})
+    features: tuple[str, ...] = field(default=INVARIANT_FEATURES, metadata={
+        "help": "invariant features the policy reads (a subset of formation_env.core.INVARIANT_FEATURES)"})
+    init: str = field(default="perturbed", metadata={"help": "starting state: perturbed (fresh each episode) or formation"})
+    init_noise: float = field(default=0.3, metadata={"help": "perturbation, fraction of the mean desired distance"})
+    dt: float = field(default=0.01, metadata={"help": "sampling period (s)"})
+    trigger_cost: float = field(default=0.15, metadata={"help": "reward: cost of one event (team mean per step)"})
+    time_cost: float = field(default=0.25, metadata={
+        "help": "reward: cost per unit of dimensionless time t * mean(d_k^2) outside tolerance (1/s on the paper's)"})
+    divergence_penalty: float = field(default=5.0, metadata={"help": "reward: one-off cost of diverging"})
+    reward_mode: str = field(default="team", metadata={
+        "help": "team: everyone pays the mean trigger cost; local: each agent pays for its own events"})
+    max_cycles: int = field(default=500, metadata={"help": "steps per episode (it ends at convergence)"})
+    local_frames: bool = field(default=True, metadata={"help": "each agent observes in its own random frame"})
+    terminate_on_convergence: bool = field(default=True, metadata={
+        "help": "end a training episode at convergence (the shipped recipe); --no-terminate-on-convergence keeps "
+                "it running, so events after convergence cost too (what sensing noise needs: a policy that "
+                "fires rarely once converged; raise --divergence-penalty with it)"})
+    env_options: tuple[str, ...] = field(default=(), metadata={
+        "help": "KEY=VALUE environment options beyond the paper: dynamics, damping, damping_mode, "
+                "init_velocity_noise, sensing_noise, actuation_delay, event_dropout, input_bound"})
+    timesteps: int = field(default=15_000_000, metadata={"help": "agent-steps of experience (SB3 timesteps)"})
+    copies: int = field(default=16, metadata={"help": "environment copies per formation (slots: copies x n)"})
+    n_steps: int = field(default=128, metadata={"help": "PPO rollout length per slot"})
+    batch_size: int = field(default=2048, metadata={"help": "PPO minibatch size (agent-steps)"})
+    n_epochs: int = field(default=5, metadata={"help": "PPO epochs per rollout"})
+    learning_rate: float = field(default=3e-4, metadata={"help": "Adam step size (at the start)"})
+    lr_schedule: str = field(default="constant", metadata={"help": "constant, or linear (decays to 0 at the end)"})
+    gamma: float = field(default=0.995, metadata={"help": "discount per step"})
+    gae_lambda: float = field(default=0.95, metadata={"help": "GAE lambda"})
+    clip_range: float = field(default=0.2, metadata={"help": "PPO clip range"})
+    ent_coef: float = field(default=0.0, metadata={"help": "entropy bonus"})
+    net_arch: tuple[int, ...] = field(default=(128, 128), metadata={"help": "hidden layer sizes (actor and critic)"})
+    seed: int = field(default=0, metadata={"help": "seed of PPO and of the training copies (seed + k)"})
+    seeds: tuple[int, ...] = field(default=(), metadata={
+        "type": int, "help": "train one run per seed, OUT/seed_<s> for each (instead of --seed: one run at OUT)"})
+    workers: int = field(default=1, metadata={
+        "help": "with --seeds: seeds trained at once in worker processes, each with --torch-threads threads "
+                "(at most this machine's cores)"})
+    overwrite: bool = field(default=False, metadata={
+        "help": "train into a run folder that is not empty: first remove the run's own files there (model.zip, "
+                "policy.npz, config.json, progress.csv, events.out.tfevents.*, checkpoint/), keep anything else"})
+    torch_threads: int = field(default=1, metadata={"help": "torch threads (1 is fastest on 2 cores)"})
+    out: str = field(default="runs/ppo", metadata={"help": "run folder (created)"})
+    backend: str = field(default="sb3", metadata={
+        "help": "sb3 (Stable-Baselines3, the train extra) or rllib (Ray RLlib, the rllib extra)"})
+    num_env_runners: int = field(default=0, metadata={
+        "help": "rllib: Ray actors sampling in parallel (0: sample in the driver)"})
+    envs_per_runner: int = field(default=0, metadata={
+        "help": "rllib: environment copies per formation in each env runner (0: --copies)"})
+    ray_address: str = field(default="", metadata={
+        "help": "rllib: address of a running Ray cluster (e.g. auto or HOST:6379; empty: start a local Ray)"})
+    progress: bool = field(default=True, metadata={"help": "show a progress bar"})
+    verbose: int = field(default=1, metadata={"help": "SB3 verbosity (0: quiet)"})
+
+    def __post_init__(self) -> None:
+        """Check every field now (before any folder is made or any torch is imported)."""
+        from formation_env.engine import EnvConfig
+
+        if isinstance(self.formations, str):
+            self.formations = (self.formations,)
+        self.formations = tuple(self.formations)
+        if not self.formations:
+            raise ValueError("formations must name at least one formation")
+        self.features = (self.features,) if isinstance(self.features, str) else tuple(self.features)
+        feature_columns(self.features)  # checks the names
+        if isinstance(self.net_arch, (int, np.integer)):
+            self.net_arch = (self.net_arch,)
+        arch = tuple(self.net_arch)
+        if not arch or not all(isinstance(h, (int, np.integer)) and not isinstance(h, bool) and h > 0 for h in arch):
+            raise ValueError(f"net_arch must be positive integer layer sizes, got {self.net_arch!r}")
+        self.net_arch = tuple(int(h) for h in arch)
+        for name in ("timesteps", "copies", "n_steps", "batch_size", "n_epochs", "torch_threads", "max_cycles"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or not 0 <= self.seed < 2**32:
+            raise ValueError(f"seed must be an integer in [0, 2**32), got {self.seed!r}")
+        self.seeds = (self.seeds,) if isinstance(self.seeds, (int, np.integer)) else tuple(self.seeds)
+        for s in self.seeds:
+            if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or not 0 <= s < 2**32:
+                raise ValueError(f"seeds must be integers in [0, 2**32), got {s!r} in {list(self.seeds)}")
+        self.seeds = tuple(int(s) for s in self.seeds)
+        if len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"seeds must all differ, got {list(self.seeds)}")
+        if self.seeds and self.seed != 0:
+            raise ValueError(f"give seed ({self.seed}) or seeds ({list(self.seeds)}), not both")
+        cores = available_cores()
+        if isinstance(self.workers, bool) or not isinstance(self.workers, (int, np.integer)) or self.workers < 1:
+            raise ValueError(f"workers must be a positive integer, got {self.workers!r}")
+        if self.workers > 1 and not self.seeds:
+            raise ValueError(f"workers ({self.workers}) trains several seeds at once: give seeds too")
+        if self.workers > cores:  # (more processes than cores only slows every seed down)
+            raise ValueError(f"workers must be at most this machine's {cores} cores, got {self.workers}")
+        if not isinstance(self.overwrite, bool):
+            raise TypeError(f"overwrite must be True or False, got {self.overwrite!r}")
+        if isinstance(self.verbose, bool) or self.verbose not in (0, 1, 2):
+            raise ValueError(f"verbose must be 0, 1 or 2, got {self.verbose!r}")
+        for name in ("progress", "local_frames", "terminate_on_convergence"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        for name, ok, want in (("learning_rate", self.learning_rate > 0, "positive"),
+                               ("gamma", 0 < self.gamma <= 1, "in (0, 1]"),
+                               ("gae_lambda", 0 <= self.gae_lambda <= 1, "in [0, 1]"),
+                               ("clip_range", self.clip_range > 0, "positive"),
+                               ("ent_coef", self.ent_coef >= 0, "non-negative")):
+            if not ok or not np.isfinite(getattr(self, name)):
+                raise ValueError(f"{name} must be {want}, got {getattr(self, name)!r}")
+        if self.lr_schedule not in ("constant", "linear"):
+            raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {self.lr_schedule!r}")
+        if not isinstance(self.backend, str) or self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
+        for name in ("num_env_runners", "envs_per_runner"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+                raise ValueError(f"{name} must be a non-negative integer, got {v!r}")
+        if not isinstance(self.ray_address, str):
+            raise TypeError(f"ray_address must be a string (empty: a local Ray), got {self.ray_address!r}")
+        if self.backend == "rllib" and not self.ray_address and self.num_env_runners > cores:
+            # (a local Ray queues the runners it has no CPU for: with 1,000,000 it started over 100 and hung)
+            raise ValueError(f"num_env_runners must be at most this machine's {cores} cores for a local Ray, got "
+                             f"{self.num_env_runners} (a cluster: --ray-address)")
+        if self.backend == "rllib" and self.workers > 1:
+            raise ValueError(f"workers applies to backend='sb3' only (RLlib samples in parallel itself: "
+                             f"num_env_runners), got {self.workers}")
+        if self.backend != "rllib":
+            for name, default in (("num_env_runners", 0), ("envs_per_runner", 0), ("ray_address", "")):
+                if getattr(self, name) != default:
+                    raise ValueError(f"{name} applies to backend='rllib' only, got {getattr(self, name)!r} with "
+                                     f"backend={self.backend!r}")
+        self.env_options = (self.env_options,) if isinstance(self.env_options, str) else tuple(self.env_options)
+        parse_env_options(self.env_options)  # (names and syntax; EnvConfig below checks the values)
+        if self.init not in ("perturbed", "formation"):
+            raise ValueError(f"init must be 'perturbed' or 'formation', got {self.init!r}")
+        for spec in self.formations:  # the environment's own checks, now rather than after a minute of setup
+            EnvConfig.from_kwargs(**env_kwargs_of(self, spec))
+
+
+def env_kwargs_of(args: TrainArgs, formation: str) -> dict:
+    """The environment arguments a training copy of ``formation`` runs with."""
+    return dict(formation=formation, observation="invariant", init=args.init, init_noise=args.init_noise, dt=args.dt,
+                trigger_cost=args.trigger_cost, time_cost=args.time_cost, error_weight=0.0,
+                divergence_penalty=args.divergence_penalty, reward_mode=args.reward_mode, max_cycles=args.max_cycles,
+                local_frames=args.local_frames, terminate_on_convergence=args.terminate_on_convergence,
+                **parse_env_options(args.env_options))
+
+
+def recorded_args(args: TrainArgs) -> dict:
+    """``args`` as ``config.json`` records them: every field but :data:`RUN_CONTROL_FIELDS`."""
+    return {k: v for k, v in asdict(args).items() if k not in RUN_CONTROL_FIELDS}
+
+
+def args_from_config(path: str | os.PathLike) -> TrainArgs:
+    """The :class:`TrainArgs` a run folder was trained with (to retrain it)."""
+    data = json.loads((Path(path) / "config.json").read_text())["args"]
+    known = {f.name for f in fields(TrainArgs)}
+    return TrainArgs(**{k: v for k, v in data.items() if k in known})

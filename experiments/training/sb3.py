@@ -1,0 +1,210 @@
+"""Train a trigger policy with PPO (Stable-Baselines3): one policy shared by every agent.
+
+The flow, top to bottom (CleanRL style): arguments (:class:`TrainArgs`) ->
+one :class:`~formation_env.sb3.SB3FormationVecEnv` per formation, side by side
+-> PPO on torch with the threads this machine wants -> logs (stdout, CSV,
+TensorBoard) with the episode metrics of DESIGN.md under ``trigger/`` -> a run
+folder::
+
+    RUN/model.zip      the SB3 model (PPO.load)
+    RUN/policy.npz     the actor's weights, for numpy inference (baselines.LearnedPolicy)
+    RUN/config.json    everything to rebuild env and policy: arguments, env kwargs,
+                       feature names, network, normalisation (none), versions, fps
+    RUN/progress.csv   SB3's logger (and RUN/events.out.tfevents.* for TensorBoard)
+
+Needs the ``train`` extra (stable-baselines3, torch). ``train(TrainArgs(...))``
+is the same as ``formation-env train ...``. With ``backend="rllib"`` the same
+arguments train on Ray RLlib instead (:mod:`experiments.training.rllib`, the
+``rllib`` extra), writing the same layout with ``RUN/checkpoint/`` (RLlib's)
+in place of ``model.zip``.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from baselines.learned import write_run
+from formation_env.core import INVARIANT_FEATURES
+from formation_env.core.features import feature_columns
+
+from .args import TrainArgs, env_kwargs_of, recorded_args
+from .export import tanh_mlp_weights
+
+__all__ = ["train_sb3", "save_run", "export_actor"]
+
+#: Progress lines per seed when several seeds train (one at each tenth of the budget).
+_PROGRESS_LINES = 10
+
+
+def _episode_callback():
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class EpisodeMetrics(BaseCallback):
+        """Logs DESIGN.md's metrics of the episodes that ended since the last dump, as ``trigger/...``."""
+
+        def _on_training_start(self) -> None:
+            self._episodes: list[dict] = []
+
+        def _on_step(self) -> bool:
+            seen = {}
+            for info in self.locals["infos"]:
+                m = info.get("episode_metrics")
+                if m is not None:
+                    seen[id(m)] = m  # every agent slot of a copy carries the same dict
+            self._episodes.extend(seen.values())
+            return True
+
+        def _on_rollout_end(self) -> None:
+            eps = self._episodes
+            if not eps:
+                return
+            conv = [m for m in eps if m["convergence_time"] is not None]
+            self.logger.record("trigger/converged_fraction", len(conv) / len(eps))
+            self.logger.record("trigger/diverged_fraction", float(np.mean([m["diverged"] for m in eps])))
+            if conv:
+                self.logger.record("trigger/events_to_convergence",
+                                   float(np.mean([np.mean(m["events_to_convergence"]) for m in conv])))
+                self.logger.record("trigger/convergence_time", float(np.mean([m["convergence_time"] for m in conv])))
+            self.logger.record("trigger/episodes", len(eps))
+            self._episodes = []
+
+    return EpisodeMetrics()
+
+
+def _select_features(venv, columns: list[int]):
+    """``venv`` showing the policy only the invariant observation's ``columns``."""
+    from gymnasium import spaces
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    class SelectFeatures(VecEnvWrapper):
+        def __init__(self):
+            box = venv.observation_space
+            super().__init__(venv, spaces.Box(box.low[columns], box.high[columns], dtype=box.dtype))
+
+        def reset(self):
+            return self.venv.reset()[:, columns]
+
+        def step_wait(self):
+            obs, rewards, dones, infos = self.venv.step_wait()
+            for info in infos:
+                if "terminal_observation" in info:
+                    info["terminal_observation"] = info["terminal_observation"][columns]
+            return obs[:, columns], rewards, dones, infos
+
+    return SelectFeatures()
+
+
+def export_actor(model) -> dict[str, np.ndarray]:
+    """The deterministic actor of an SB3 ``MlpPolicy`` as numpy weights ``W0, b0, ..., W_out, b_out``.
+
+    Only what :class:`baselines.LearnedPolicy` computes can be exported: a
+    flatten feature extractor, Linear layers with tanh between them (SB3's
+    default), a categorical action head. Anything else is a ``TypeError``.
+    """
+    import torch
+    from stable_baselines3.common.torch_layers import FlattenExtractor
+
+    pol = model.policy
+    extractors = [pol.features_extractor] if pol.share_features_extractor else [pol.pi_features_extractor]
+    if not all(isinstance(e, FlattenExtractor) for e in extractors):
+        raise TypeError(f"only SB3's FlattenExtractor can be exported, got {type(extractors[0]).__name__}")
+    return tanh_mlp_weights(pol.mlp_extractor.policy_net, pol.action_net, "use activation_fn=torch.nn.Tanh, SB3's default")
+
+
+def _progress_callback(label: str, total: int):
+    """Plain progress lines ``LABEL: 40% (N/TOTAL timesteps, F agent-steps/s)``, one per tenth of ``total``
+    (several seeds share one terminal: progress bars and SB3's tables would overwrite or interleave there)."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class ProgressLines(BaseCallback):
+        def _on_training_start(self) -> None:
+            self._next, self._start = 1, time.perf_counter()
+
+        def _on_step(self) -> bool:
+            while self.num_timesteps >= self._next * total / _PROGRESS_LINES and self._next <= _PROGRESS_LINES:
+                fps = self.num_timesteps / max(time.perf_counter() - self._start, 1e-9)
+                print(f"train [{label}]: {self._next * 100 // _PROGRESS_LINES}% ({self.num_timesteps}/{total} "
+                      f"timesteps, {fps:.0f} agent-steps/s)", flush=True)
+                self._next += 1
+            return True
+
+    return ProgressLines()
+
+
+def train_sb3(args: TrainArgs, label: str = "") -> Path:
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import configure
+
+    from formation_env.core import resolve_formation
+    from formation_env.sb3 import SB3ConcatVecEnv, SB3FormationVecEnv
+
+    torch.set_num_threads(args.torch_threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    formations = [resolve_formation(f) for f in args.formations]
+    kwargs = [env_kwargs_of(args, spec) for spec in args.formations]
+    parts = [SB3FormationVecEnv(args.copies, **kw) for kw in kwargs]
+    venv = parts[0] if len(parts) == 1 else SB3ConcatVecEnv(parts)
+    if args.features != INVARIANT_FEATURES:
+        venv = _select_features(venv, feature_columns(args.features))
+    # (SB3's rollout is n_steps per slot: say so, since slots = copies x agents)
+    rollout = args.n_steps * venv.num_envs
+    prefix = f"train [{label}]" if label else "train"
+    if args.verbose:
+        names = ", ".join(f"{f.name} (n={f.n}, {f.dim}-D)" for f in formations)
+        print(f"{prefix}: {names}; {venv.num_envs} slots, rollout {rollout} agent-steps, {args.timesteps} timesteps",
+              flush=True)
+
+    model = PPO(
+        "MlpPolicy", venv, n_steps=args.n_steps,
+        learning_rate=args.learning_rate if args.lr_schedule == "constant" else
+        (lambda remaining, lr=args.learning_rate: lr * remaining),
+        batch_size=min(args.batch_size, rollout), n_epochs=args.n_epochs, gamma=args.gamma,
+        gae_lambda=args.gae_lambda, clip_range=args.clip_range, ent_coef=args.ent_coef,
+        policy_kwargs=dict(net_arch=list(args.net_arch)), seed=args.seed, device="cpu", verbose=0,
+    )
+    formats = ["csv"] + (["stdout"] if args.verbose and not label else [])
+    try:
+        import tensorboard  # noqa: F401
+
+        formats.append("tensorboard")
+    except ImportError:  # pragma: no cover - tensorboard comes with the train extra
+        print("train: tensorboard is not installed; logging to stdout and CSV only")
+    model.set_logger(configure(str(out), formats))
+    start = time.perf_counter()
+    callbacks = [_episode_callback()] + ([_progress_callback(label, args.timesteps)] if label and args.progress else [])
+    model.learn(args.timesteps, callback=callbacks, progress_bar=args.progress and not label)
+    wall = time.perf_counter() - start
+    venv.close()
+
+    config = save_run(model, out, kwargs, features=args.features, args=recorded_args(args),
+                      training_seeds={"first": args.seed, "last": args.seed + args.copies * len(parts) - 1},
+                      wall_time_s=round(wall, 1), fps=round(model.num_timesteps / wall))
+    if args.verbose:
+        print(f"{prefix}: {model.num_timesteps} timesteps in {wall:.0f} s ({config['fps']} agent-steps/s) -> {out}",
+              flush=True)
+    return out
+
+
+def save_run(model, out, env_kwargs: list[dict], features=INVARIANT_FEATURES, **extra) -> dict:
+    """Write a run folder for an SB3 PPO ``MlpPolicy`` trained on ``observation="invariant"``.
+
+    ``model.zip``, ``policy.npz`` (the actor for :class:`baselines.LearnedPolicy`) and
+    ``config.json`` (``env_kwargs``, the features, the network, anything in ``extra``).
+    Returns the config.
+    """
+    import stable_baselines3
+    import torch
+
+    weights = export_actor(model)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    model.save(out / "model.zip")
+    return write_run(out, weights, env_kwargs, features, int(model.num_timesteps),
+                     {"stable_baselines3": stable_baselines3.__version__, "torch": torch.__version__}, **extra)
+
+
