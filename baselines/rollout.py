@@ -1,14 +1,16 @@
-"""Running a policy in the sampled environment."""
+"""Running a policy in the sampled environment: one episode (:func:`run_episode`, the PettingZoo env) or one
+episode per seed at once (:func:`run_batch`, the vector env)."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from formation_env import parallel_env
+from formation_env.vector import FormationVecEnv
 
 from .policies import Policy
 
-__all__ = ["run_episode"]
+__all__ = ["run_episode", "run_batch"]
 
 
 def run_episode(policy: Policy, seed: int = 0, **env_kwargs) -> dict:
@@ -31,3 +33,33 @@ def run_episode(policy: Policy, seed: int = 0, **env_kwargs) -> dict:
     metrics.update({"return": total, "steps": steps})
     env.close()
     return metrics
+
+
+def run_batch(policy: Policy, seeds, *, on_step=None, **env_kwargs) -> list[dict]:
+    """One episode per seed, all at once in a :class:`FormationVecEnv`; DESIGN.md's metrics of each, plus ``return``.
+
+    An episode ends at divergence or after ``max_cycles`` steps (no
+    termination at convergence unless ``env_kwargs`` ask for it).
+    ``on_step(env, actions, infos, live)``, if given, is called after every
+    step, before the ended copies leave ``live`` (``(B,)`` bool: the copies
+    whose episode that step belonged to; a copy that ended is already reset,
+    so read its ``env`` arrays only where ``live & ~infos["done"]``).
+    """
+    seeds = [int(s) for s in seeds]
+    env = FormationVecEnv(len(seeds), **env_kwargs)
+    policy.bind(env).reset()
+    obs, _ = env.reset(seed=seeds)
+    results: list[dict | None] = [None] * len(seeds)
+    returns = np.zeros(len(seeds))
+    live = np.ones(len(seeds), dtype=bool)
+    while live.any():
+        actions = policy.act(obs, env.state() if policy.needs_state else None)
+        obs, rewards, _, _, infos = env.step(actions)
+        returns[live] += rewards[live, 0]
+        if on_step is not None:
+            on_step(env, actions, infos, live)
+        for b in np.flatnonzero(infos["done"] & live):
+            results[b] = {**infos["episode_metrics"][b], "return": float(returns[b]), "seed": seeds[b]}
+        live &= ~infos["done"]
+    env.close()
+    return results

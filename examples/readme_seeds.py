@@ -12,7 +12,8 @@ For each seed it executes the README block verbatim except for ``seed=<s>``
 (taken from README.md the way ``tests/test_learning.py`` takes it), saves the
 model as a run folder ``runs/readme/seed_<s>`` (``experiments.training.save_run``),
 and evaluates every seed's policy and the paper's distributed trigger on the
-same held-out perturbed starts (seeds from 3,000,000, disjoint from training;
+same held-out perturbed starts (seeds from 4,000,000, disjoint from training and from the starts that chose
+the block's settings;
 the evaluation protocol's 12 s horizon, no termination at convergence). Needs
 the ``train`` extra. Seeds run one after another, each with one torch thread
 (what the block sets).
@@ -29,9 +30,10 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-#: First held-out start (the README-verbatim test draws its starts from here too; the README's results use
-#: experiments.evaluation.protocol.EVAL_SEED = 10,000,000, which this leaves untouched).
-HELD_OUT_SEED = 3_000_000
+#: First held-out start of the table: starts used for nothing before it. (Starts from 3,000,000 chose the
+#: block's settings among the candidates of docs/learning/experiments.md, and the README-verbatim test draws its
+#: starts there; the README's headline results use experiments.evaluation.protocol.EVAL_SEED = 10,000,000.)
+HELD_OUT_SEED = 4_000_000
 #: Markers around the generated table in README.md.
 BEGIN, END = "<!-- readme_seeds: begin -->", "<!-- readme_seeds: end -->"
 
@@ -109,6 +111,7 @@ def main(argv=None) -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], help="training seeds")
     parser.add_argument("--out", default="runs/readme", help="run folders go to OUT/seed_<s>")
     parser.add_argument("--episodes", type=int, default=100, help="held-out starts per seed")
+    parser.add_argument("--first-start", type=int, default=HELD_OUT_SEED, help="seed of the first held-out start")
     parser.add_argument("--reuse", action="store_true",
                         help="evaluate run folders that already exist instead of retraining them (the table then "
                              "reports the training seconds in their config.json)")
@@ -116,15 +119,18 @@ def main(argv=None) -> int:
     cli = parser.parse_args(argv)
     if cli.episodes <= 0:
         parser.error(f"--episodes must be a positive integer, got {cli.episodes}")
+    if cli.first_start < 0:
+        parser.error(f"--first-start must be a non-negative integer, got {cli.first_start}")
     if any(s < 0 for s in cli.seeds):
         parser.error(f"--seeds must be non-negative integers, got {cli.seeds}")
 
     from baselines import DistributedEventTrigger, LearnedPolicy
-    from experiments.evaluation.protocol import EvalArgs, env_kwargs_for, run_batch, summarize
+    from baselines.rollout import run_batch
+    from experiments.evaluation.protocol import EvalArgs, env_kwargs_for, summarize
 
     block = readme_block()
     eval_kwargs = env_kwargs_for(EvalArgs(), "double_tetrahedron")  # the protocol's env: 12 s, no termination
-    starts = range(HELD_OUT_SEED, HELD_OUT_SEED + cli.episodes)
+    starts = range(cli.first_start, cli.first_start + cli.episodes)
     paper = run_batch(DistributedEventTrigger(), starts, **eval_kwargs)
     rows = []
     for k, seed in enumerate(cli.seeds):

@@ -18,7 +18,8 @@ import torch
 from stable_baselines3 import PPO
 
 from baselines import DistributedEventTrigger, LearnedPolicy
-from experiments.evaluation.protocol import EVAL_SEED, EvalArgs, env_kwargs_for, run_batch, summarize
+from baselines.rollout import run_batch
+from experiments.evaluation.protocol import EVAL_SEED, EvalArgs, env_kwargs_for, summarize
 from experiments.training import save_run
 from formation_env.sb3 import SB3FormationVecEnv
 
@@ -33,7 +34,7 @@ cli = parser.parse_args()
 #    (the t = 0 event is free; 4 = mean d_k^2 on the double tetrahedron).
 env_kwargs = dict(formation="double_tetrahedron", observation="invariant", init="perturbed", local_frames=True,
                   terminate_on_convergence=True, max_cycles=500, trigger_cost=0.15, time_cost=0.25,
-                  divergence_penalty=5.0)
+                  divergence_penalty=20.0)
 venv = SB3FormationVecEnv(16, **env_kwargs)  # 16 copies x 5 agents = 80 slots of one shared policy
 
 # 2. PPO, one torch thread (several times faster than two on a 2-core machine).

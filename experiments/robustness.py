@@ -6,7 +6,7 @@ its modified form and a periodic trigger, by DESIGN.md's evaluation protocol:
 the same sampled environment and seeds for every policy and level (paired),
 perturbed starts, local frames, no termination at convergence and
 :data:`experiments.evaluation.protocol.HORIZON_UNITS` of dimensionless time. Episodes run
-through :func:`experiments.evaluation.protocol.run_batch`, as ``formation-env evaluate``
+through :func:`baselines.rollout.run_batch`, as ``formation-env evaluate``
 runs them.
 
 **Converged under noise.** With sensing noise of std ``sigma`` on every
@@ -40,14 +40,20 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, replace
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 
 from formation_env.core import distance_errors, local_gradients, normalized_errors, resolve_formation
 
-from experiments.evaluation.protocol import (EVAL_SEED, HORIZON_UNITS, EvalArgs, check_disjoint_seeds, check_memory, env_kwargs_for,
-                       mean_ci, memory_estimate, policy_from_spec, run_batch, summarize)
+from baselines.rollout import run_batch
+from baselines.specs import policy_from_spec
+from experiments.evaluation.protocol import (EVAL_SEED, HORIZON_UNITS, EvalArgs, check_disjoint_seeds, check_memory,
+                                             env_kwargs_for, memory_estimate, summarize)
+from experiments.evaluation.stats import mean_ci
+
+from .figures import figure, require_matplotlib, save
 
 __all__ = ["RobustnessArgs", "sweep", "plan_sweep", "run_recorded", "noise_floor", "tolerance", "effect_kwargs", "reference_input",
            "post_convergence", "parse_levels", "markdown", "plot", "EFFECTS", "OFF_LEVEL", "DEFAULT_LEVELS",
@@ -94,7 +100,7 @@ class RobustnessArgs:
     """Arguments of ``formation-env robustness`` (CleanRL style: one field per flag)."""
 
     policies: tuple[str, ...] = DEFAULT_POLICIES
-    """policy specs (``experiments.evaluation.protocol.policy_from_spec``), each run at every level of every effect"""
+    """policy specs (``baselines.specs.policy_from_spec``), each run at every level of every effect"""
     effects: tuple[str, ...] = EFFECTS
     """effects to sweep, each alone (a subset of EFFECTS)"""
     noise_levels: tuple[float, ...] = DEFAULT_LEVELS["noise"]
@@ -602,22 +608,17 @@ def _stat(r: dict, key: str):
     return (np.nan if v["mean"] is None else v["mean"]), (0.0 if v["ci95"] is None else v["ci95"])
 
 
-def plot(report: dict, path) -> "Path":  # noqa: F821
+def plot(report: dict, path) -> Path:
     """One column of panels per effect (rows: converged fraction, events to convergence, events per second
     after convergence, steady error) against the level, one line per policy; hollow markers where some
     episode did not converge (the means cover the converged ones); dashed grey: the tolerance at each level."""
-    from pathlib import Path
-
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    require_matplotlib()
     from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
     p = report["protocol"]
     effects, specs = p["effects"], p["policies"]
-    fig, axes = plt.subplots(len(_ROWS), len(effects), figsize=(3.6 * len(effects) + 1.0, 10.5), dpi=110,
-                             squeeze=False, sharey="row")
+    fig = figure(figsize=(3.6 * len(effects) + 1.0, 10.5), dpi=110)
+    axes = fig.subplots(len(_ROWS), len(effects), squeeze=False, sharey="row")
     markers, styles = "osD^vP", ("-", "--", "-.", ":")
     for c, effect in enumerate(effects):
         levels = p["levels"][effect]
@@ -672,7 +673,4 @@ def plot(report: dict, path) -> "Path":  # noqa: F821
                  "converged (means over the converged ones); each effect alone", fontsize=9, x=0.01, ha="left",
                  y=0.995)
     fig.tight_layout(rect=(0, 0, 1, 0.975))
-    path = Path(path)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save(fig, path)

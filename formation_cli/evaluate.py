@@ -206,7 +206,10 @@ def _plots(ev, report: dict, references: dict, out: Path, say) -> list[Path]:
     """Per formation: the Pareto plot (sweeps, exact gamma-front, the report's policies) and learned episodes."""
     import numpy as np
 
-    from experiments.evaluation.protocol import env_kwargs_for, mean_ci, policy_from_spec, run_batch, summarize
+    from baselines.rollout import run_batch
+    from baselines.specs import policy_from_spec
+    from experiments.evaluation.protocol import env_kwargs_for, summarize
+    from experiments.evaluation.stats import mean_ci
     from experiments.evaluation.figures import plot_episode, plot_pareto, record_episode
     from formation_env.core import resolve_formation, simulate
     from formation_env.vector import FormationVecEnv

@@ -28,6 +28,9 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
+    from experiments.figures import require_matplotlib
+
+    require_matplotlib()
     import matplotlib.image
 
     from formation_env import parallel_env

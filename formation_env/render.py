@@ -45,6 +45,7 @@ class FormationRenderer:
 
     def _figure(self):
         if self._fig is None:
+            _require_matplotlib()
             if self.mode == "human":
                 import matplotlib.pyplot as plt
 
@@ -110,3 +111,12 @@ class FormationRenderer:
 
             plt.close(self._fig)
         self._fig = None
+
+
+def _require_matplotlib() -> None:
+    """Rendering needs matplotlib, the ``plot`` extra; say so instead of a bare ``ModuleNotFoundError``."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise ImportError("rendering needs matplotlib: pip install \"formation-env[plot]\" (or pip install "
+                          "matplotlib)") from None

@@ -19,7 +19,9 @@ from baselines import (
     LearnedPolicy,
     ThresholdTrigger,
 )
-from experiments.evaluation.protocol import EvalArgs, env_kwargs_for, evaluate, policy_from_spec, run_batch, summarize
+from baselines.rollout import run_batch
+from baselines.specs import policy_from_spec
+from experiments.evaluation.protocol import EvalArgs, env_kwargs_for, evaluate, summarize
 from formation_env import parallel_env
 from formation_env.core import INVARIANT_FEATURES
 from formation_cli import main
@@ -28,8 +30,9 @@ ROOT = Path(__file__).resolve().parents[1]
 #: First held-out start of the training tests (and of examples/readme_seeds.py): disjoint from training seeds and
 #: from the README's evaluation seeds (10,000,000 on).
 HELD_OUT_SEED = 3_000_000
-#: The README's quick `formation-env train` line: the shipped recipe (TrainArgs' defaults) at 2 M steps.
-QUICK_RECIPE = dict(timesteps=2_000_000)
+#: The README's quick `formation-env train` line: the shipped recipe (TrainArgs' defaults) at 2 M steps, with a
+#: larger divergence penalty (at the default 5 one seed in five diverged on a few starts; at 20 none did).
+QUICK_RECIPE = dict(timesteps=2_000_000, divergence_penalty=20.0)
 
 
 def _obs_after(env, steps, seed=0):

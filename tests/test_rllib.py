@@ -224,7 +224,8 @@ def _trigger_probability(weights: dict, features: np.ndarray) -> float:
 def test_rllib_run_folder_learns_and_loads_in_evaluate(local_ray, tmp_path):
     from ray.rllib.core.rl_module import RLModule
 
-    from experiments.evaluation.protocol import EvalArgs, evaluate, policy_from_spec
+    from baselines.specs import policy_from_spec
+    from experiments.evaluation.protocol import EvalArgs, evaluate
     from experiments.training import EPISODE_METRICS, TrainArgs, args_from_config, train
     from experiments.training.rllib import build_config, export_rl_module
 

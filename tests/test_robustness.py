@@ -10,7 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from experiments.evaluation.protocol import EvalArgs, env_kwargs_for, evaluate, policy_from_spec, run_batch, summarize
+from baselines.rollout import run_batch
+from baselines.specs import policy_from_spec
+from experiments.evaluation.protocol import EvalArgs, env_kwargs_for, evaluate, summarize
 from experiments.robustness import (OFF_LEVEL, RobustnessArgs, check_levels, effect_kwargs, noise_floor, parse_levels,
                                   post_convergence, reference_input, sweep)
 from formation_cli import main

@@ -216,7 +216,7 @@ def test_a_single_run_folder_keeps_the_per_policy_table_alone(tmp_path, capsys):
 
 
 def test_bootstrap_interval_over_seeds_is_seeded_and_handles_few_or_equal_values():
-    from experiments.evaluation.protocol import bootstrap_ci
+    from experiments.evaluation.stats import bootstrap_ci
 
     vals = [0.62, 0.70, 0.65, 0.74, 0.64]
     a = bootstrap_ci(vals, np.random.default_rng(0))

@@ -1,6 +1,6 @@
 """Figures of an evaluation: the Pareto plot of events against convergence time, and one episode.
 
-matplotlib is imported inside each function (``import baselines`` stays light).
+matplotlib (the ``plot`` extra) is imported only when a figure is drawn (:mod:`experiments.figures`).
 """
 
 from __future__ import annotations
@@ -8,6 +8,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
+from ..figures import figure, save
 
 __all__ = ["plot_pareto", "plot_episode", "record_episode"]
 
@@ -30,12 +32,8 @@ def plot_pareto(fronts: dict, points: list[dict], path, title: str = "") -> Path
     some episode did not converge are drawn hollow (their means cover the
     converged episodes only).
     """
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(10.5, 5.6), dpi=110)
+    fig = figure(figsize=(10.5, 5.6), dpi=110)
+    ax = fig.subplots()
     for kind, rows in fronts.items():
         rows = [r for r in rows if r["events_to_convergence"]["mean"] is not None]
         if not rows:
@@ -66,10 +64,7 @@ def plot_pareto(fronts: dict, points: list[dict], path, title: str = "") -> Path
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def record_episode(policy, seed: int, **env_kwargs) -> dict:
@@ -98,17 +93,12 @@ def record_episode(policy, seed: int, **env_kwargs) -> dict:
 
 def plot_episode(ep: dict, path, title: str = "") -> Path:
     """Trajectories, event raster and distance errors of a :func:`record_episode` recording."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
     from formation_env.core import align_shape
 
     f = ep["formation"]
     p, fired, e, dt = ep["positions"], ep["fired"], ep["errors"], ep["dt"]
     t = np.arange(len(p)) * dt
-    fig = plt.figure(figsize=(12, 4.6), dpi=100)
+    fig = figure(figsize=(12, 4.6), dpi=100)
     ax = fig.add_subplot(1, 3, 1, projection="3d" if f.dim == 3 else None)
     for i in range(f.n):
         ax.plot(*p[:, i].T, lw=1)
@@ -144,7 +134,4 @@ def plot_episode(ep: dict, path, title: str = "") -> Path:
     ax3.set_title("distance errors (dotted: tolerance)", fontsize=8)
     fig.suptitle(title or f"{ep['policy']} on {f.name}, dt = {dt} s", fontsize=10)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save(fig, path)

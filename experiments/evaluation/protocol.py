@@ -29,14 +29,17 @@ import numpy as np
 from formation_env._memory import available_memory
 from formation_env.config import parse_env_options
 from formation_env.core import resolve_formation
-from formation_env.vector import FormationVecEnv
 
-from baselines.policies import POLICY_NAMES, Policy, make_policy
+from baselines.policies import Policy
+from baselines.rollout import run_batch
+from baselines.specs import policy_from_spec
 
-__all__ = ["EvalArgs", "run_batch", "summarize", "evaluate", "check_disjoint_seeds", "policy_from_spec",
-           "horizon_steps", "env_kwargs_for", "mean_ci", "seed_runs", "across_seeds", "bootstrap_ci", "check_eval_fields",
+from .stats import BOOTSTRAP_RESAMPLES, bootstrap_ci, mean_ci, scipy_stats
+
+__all__ = ["EvalArgs", "summarize", "evaluate", "check_disjoint_seeds", "horizon_steps", "env_kwargs_for",
+           "seed_runs", "across_seeds", "check_eval_fields",
            "plan_evaluation", "option_mismatch", "memory_estimate", "check_memory", "EVAL_SEED", "SELECTION_SEED", "REFERENCE",
-           "DEFAULT_POLICIES", "HORIZON_UNITS", "ACROSS_SEED_METRICS", "BOOTSTRAP_SEED", "BOOTSTRAP_RESAMPLES"]
+           "DEFAULT_POLICIES", "HORIZON_UNITS", "ACROSS_SEED_METRICS", "BOOTSTRAP_SEED"]
 
 #: First evaluation seed. Training seeds are ``seed + k`` for a few hundred k
 #: at most (``config.json`` records the range), far below this. (Seeds
@@ -60,9 +63,8 @@ ACROSS_SEED_METRICS = {
     "converged_fraction": "min", "stays_converged_fraction": "min", "diverged_fraction": "max",
     "events_to_convergence": "max", "convergence_time": "max", "ratio_events_to_convergence": "max",
     "ratio_convergence_time": "max", "events_per_agent": "max", "return": "min", "control_effort": "max"}
-#: The bootstrap over seeds: a fixed seed (the report is reproducible) and scipy's default resample count.
+#: The seed of the bootstrap over seeds (the report is reproducible; the resample count: stats.BOOTSTRAP_RESAMPLES).
 BOOTSTRAP_SEED = 0
-BOOTSTRAP_RESAMPLES = 9999
 #: A seed-runs folder's subfolders: ``seed_<s>``.
 _SEED_DIR = re.compile(r"seed_([0-9]+)")  # (ASCII digits, as train writes: \d matches other scripts' too)
 #: Memory per episode, measured with tracemalloc on this project's policies (the shipped 128x128 network is the
@@ -121,104 +123,6 @@ def check_eval_fields(args) -> None:
     if args.max_cycles is not None and (not integer(args.max_cycles) or not 1 <= args.max_cycles <= MAX_CYCLES):
         raise ValueError(f"max_cycles must be an integer from 1 to the environment's MAX_CYCLES = "
                          f"{MAX_CYCLES:.0e}, got {args.max_cycles!r}")
-
-
-def policy_from_spec(spec: str) -> Policy:
-    """A policy from ``name`` or ``name:PARAM``.
-
-    ``paper`` (= ``distributed``, the paper's defaults), ``modified``,
-    ``centralized``, ``distributed:GAMMA``, ``threshold:C``, ``descent``,
-    ``periodic:PERIOD``, ``always``, ``never``, ``learned`` (the shipped model)
-    and ``learned:PATH`` (a run folder).
-    """
-    from baselines.learned import LearnedPolicy
-
-    if not isinstance(spec, str):
-        raise TypeError(f"a policy spec is a string such as 'paper' or 'threshold:1.2', got {spec!r}")
-    name, colon, arg = spec.partition(":")
-    if colon and not arg:
-        raise ValueError(f"policy spec {spec!r} ends with ':'; give a parameter or drop the colon")
-    known = ("paper", "learned", *POLICY_NAMES)
-    if name not in known:
-        raise ValueError(f"unknown policy {spec!r}; expected one of {', '.join(known)} (some take ':PARAM', e.g. "
-                         "threshold:1.2, learned:PATH)")
-    if name == "learned":
-        return LearnedPolicy(arg, name=f"learned:{arg}") if arg else LearnedPolicy()
-    params = {"distributed": "gamma", "threshold": "c", "periodic": "period", "centralized": "gamma"}
-    if name == "paper":
-        if arg:
-            raise ValueError("'paper' takes no parameter; use distributed:GAMMA")
-        policy = make_policy("distributed")
-    elif arg:
-        if name not in params:
-            raise ValueError(f"policy {name!r} takes no parameter, got {spec!r}")
-        try:
-            value = float(arg)
-        except ValueError:
-            raise ValueError(f"bad parameter in policy spec {spec!r}: {arg!r} is not a number") from None
-        if not math.isfinite(value):
-            raise ValueError(f"bad parameter in policy spec {spec!r}: {arg!r} is not finite")
-        policy = make_policy(name, **{params[name]: value})
-    else:
-        policy = make_policy(name)
-    policy.name = spec
-    return policy
-
-
-def run_batch(policy: Policy, seeds, *, on_step=None, **env_kwargs) -> list[dict]:
-    """One episode per seed, all at once in a :class:`FormationVecEnv`; DESIGN.md's metrics of each, plus ``return``.
-
-    An episode ends at divergence or after ``max_cycles`` steps (no
-    termination at convergence unless ``env_kwargs`` ask for it).
-    ``on_step(env, actions, infos, live)``, if given, is called after every
-    step, before the ended copies leave ``live`` (``(B,)`` bool: the copies
-    whose episode that step belonged to; a copy that ended is already reset,
-    so read its ``env`` arrays only where ``live & ~infos["done"]``).
-    """
-    seeds = [int(s) for s in seeds]
-    env = FormationVecEnv(len(seeds), **env_kwargs)
-    policy.bind(env).reset()
-    obs, _ = env.reset(seed=seeds)
-    results: list[dict | None] = [None] * len(seeds)
-    returns = np.zeros(len(seeds))
-    live = np.ones(len(seeds), dtype=bool)
-    while live.any():
-        actions = policy.act(obs, env.state() if policy.needs_state else None)
-        obs, rewards, _, _, infos = env.step(actions)
-        returns[live] += rewards[live, 0]
-        if on_step is not None:
-            on_step(env, actions, infos, live)
-        for b in np.flatnonzero(infos["done"] & live):
-            results[b] = {**infos["episode_metrics"][b], "return": float(returns[b]), "seed": seeds[b]}
-        live &= ~infos["done"]
-    env.close()
-    return results
-
-
-#: Student's t 0.975 quantiles for 1..30 degrees of freedom (beyond, the normal-approximation series below).
-_T975 = (12.7062, 4.3027, 3.1824, 2.7764, 2.5706, 2.4469, 2.3646, 2.3060, 2.2622, 2.2281, 2.2010, 2.1788, 2.1604,
-         2.1448, 2.1314, 2.1199, 2.1098, 2.1009, 2.0930, 2.0860, 2.0796, 2.0739, 2.0687, 2.0639, 2.0595, 2.0555,
-         2.0518, 2.0484, 2.0452, 2.0423)
-
-
-def _t975(df: int) -> float:
-    """The 0.975 quantile of Student's t: tabulated to df = 30, then Cornish-Fisher (< 0.01% off there)."""
-    if df <= 0:
-        return math.nan
-    if df <= len(_T975):
-        return _T975[df - 1]
-    z = 1.959963984540054
-    return (z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
-            + (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / (384 * df**3))
-
-
-def mean_ci(values) -> dict:
-    """``{"mean", "ci95", "n"}`` of the finite values (``ci95``: half-width of a t interval; None if n < 2)."""
-    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=np.float64)
-    if v.size == 0:
-        return {"mean": None, "ci95": None, "n": 0}
-    half = _t975(v.size - 1) * v.std(ddof=1) / math.sqrt(v.size) if v.size > 1 else None
-    return {"mean": float(v.mean()), "ci95": None if half is None else float(half), "n": int(v.size)}
 
 
 def _events_to_convergence(episodes: list[dict]) -> list[float | None]:
@@ -479,35 +383,6 @@ def evaluate(args: EvalArgs, progress=None, references: dict | None = None, plan
     return report
 
 
-def _scipy_stats():
-    """``scipy.stats``, which only the across-seed statistics need (the ``train`` extra installs it)."""
-    try:
-        from scipy import stats
-    except ImportError:
-        raise ImportError("evaluating a folder of training-seed runs needs scipy (its bootstrap intervals): "
-                          "pip install scipy, or the train extra: pip install -e \".[train]\"") from None
-    return stats
-
-
-def bootstrap_ci(values, rng: np.random.Generator, resamples: int = BOOTSTRAP_RESAMPLES) -> list[float] | None:
-    """``[low, high]``: the 95% percentile bootstrap interval of the mean of ``values`` (None below 2 values;
-    ``[v, v]`` when they are all equal, where the bootstrap has nothing to resample)."""
-    import inspect
-
-    stats = _scipy_stats()
-
-    v = np.asarray(values, dtype=np.float64)
-    if v.size < 2:
-        return None
-    if np.all(v == v[0]):
-        return [float(v[0]), float(v[0])]
-    # (scipy >= 1.15 takes rng=, older versions random_state=; both accept a Generator)
-    key = "rng" if "rng" in inspect.signature(stats.bootstrap).parameters else "random_state"
-    res = stats.bootstrap((v,), np.mean, n_resamples=resamples, confidence_level=0.95, method="percentile",
-                          **{key: rng})
-    return [float(res.confidence_interval.low), float(res.confidence_interval.high)]
-
-
 def across_seeds(rows: dict[int, dict]) -> dict:
     """One formation's summaries of the runs of several training seeds (``{seed: summarize(...)}``) as numbers
     across seeds: per metric of :data:`ACROSS_SEED_METRICS` the mean over seeds, its 95% bootstrap interval over
@@ -515,7 +390,7 @@ def across_seeds(rows: dict[int, dict]) -> dict:
     report), the interquartile mean, the worst seed and its value, the mean per-start half-width, and over how
     many seeds (a seed whose metric is undefined, e.g. that never converged, is left out and counted apart);
     then the fraction of seeds converging on every start and the median seed by events-to-convergence ratio."""
-    stats = _scipy_stats()
+    stats = scipy_stats()
 
     seeds = sorted(rows)
     out: dict = {"seeds": seeds, "metrics": {}}

@@ -14,28 +14,14 @@ import numpy as np
 
 from formation_env.core import SimulationResult, local_gradients
 
+from ..figures import figure, require_matplotlib, save
+
 __all__ = ["plot_trajectories", "plot_errors", "plot_centralized_staleness", "plot_events_and_errors",
            "plot_velocities", "plot_grid_heatmaps"]
 
 #: Points of dense output per figure (positions are exact at every one).
 DENSE_POINTS = 3000
 DPI = 120
-
-
-def _figure(*args, **kwargs):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(*args, **kwargs)
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def _save(fig, path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=DPI, bbox_inches="tight")
-    return path
 
 
 def _dense_times(result: SimulationResult) -> np.ndarray:
@@ -48,7 +34,7 @@ def plot_trajectories(result: SimulationResult, path, title: str = "") -> Path:
     t = _dense_times(result)
     p = result.positions_at(t)  # (T, n, d)
     three_d = f.dim == 3
-    fig = _figure(figsize=(6, 5.5))
+    fig = figure(figsize=(6, 5.5))
     ax = fig.add_subplot(projection="3d") if three_d else fig.add_subplot()
     for i in range(f.n):
         ax.plot(*p[:, i].T, color=f"C{i}", lw=1.2, label=f"agent {i + 1}")
@@ -70,7 +56,7 @@ def plot_trajectories(result: SimulationResult, path, title: str = "") -> Path:
     drift = np.linalg.norm(c1 - c0)
     ax.set_title(title or f"{result.trigger.name} trigger: trajectories (centroid drift {drift:.2e})", fontsize=10)
     ax.legend(fontsize=7, loc="upper left")
-    return _save(fig, path)
+    return save(fig, path, dpi=DPI, bbox_inches="tight")
 
 
 def _plot_errors_on(ax, result: SimulationResult) -> None:
@@ -88,11 +74,11 @@ def _plot_errors_on(ax, result: SimulationResult) -> None:
 
 def plot_errors(result: SimulationResult, path, title: str = "") -> Path:
     """Distance errors on a log scale (Fig. 3)."""
-    fig = _figure(figsize=(6, 4))
+    fig = figure(figsize=(6, 4))
     ax = fig.add_subplot()
     _plot_errors_on(ax, result)
     ax.set_title(title or f"{result.trigger.name} trigger: distance errors", fontsize=10)
-    return _save(fig, path)
+    return save(fig, path, dpi=DPI, bbox_inches="tight")
 
 
 def plot_centralized_staleness(result: SimulationResult, path) -> Path:
@@ -106,7 +92,7 @@ def plot_centralized_staleness(result: SimulationResult, path) -> Path:
     p = result.positions_at(t)
     g = local_gradients(p, f.graph, f.distances)
     delta = -result.inputs[k] - g
-    fig = _figure(figsize=(6, 5))
+    fig = figure(figsize=(6, 5))
     ax1, ax2 = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [3, 1]})
     threshold = gamma * np.linalg.norm(g.reshape(len(t), -1), axis=1)
     ax1.semilogy(t, np.linalg.norm(delta.reshape(len(t), -1), axis=1), lw=0.8, label="‖δ‖ (resets to 0 at events)")
@@ -120,12 +106,12 @@ def plot_centralized_staleness(result: SimulationResult, path) -> Path:
     ax2.set_yticks([])
     ax2.set_xlabel("t (s)")
     ax2.set_ylabel("events")
-    return _save(fig, path)
+    return save(fig, path, dpi=DPI, bbox_inches="tight")
 
 
 def plot_events_and_errors(result: SimulationResult, path, title: str = "") -> Path:
     """Per-agent event raster (left) and distance errors (right) (Figs. 6, 7)."""
-    fig = _figure(figsize=(11, 4))
+    fig = figure(figsize=(11, 4))
     ax1, ax2 = fig.subplots(1, 2)
     for i, times in enumerate(result.event_times):
         ax1.vlines(times, i + 0.6, i + 1.4, color=f"C{i}", lw=0.8)
@@ -137,7 +123,7 @@ def plot_events_and_errors(result: SimulationResult, path, title: str = "") -> P
     _plot_errors_on(ax2, result)
     ax2.set_title("distance errors", fontsize=9)
     fig.suptitle(title or f"{result.trigger.name} trigger", fontsize=10)
-    return _save(fig, path)
+    return save(fig, path, dpi=DPI, bbox_inches="tight")
 
 
 def plot_velocities(result, path, title: str = "") -> Path:
@@ -146,7 +132,7 @@ def plot_velocities(result, path, title: str = "") -> Path:
     t = _dense_times(result)
     v = result.velocities_at(t)  # (T, n, d)
     vbar = v.mean(axis=1)
-    fig = _figure(figsize=(11, 4))
+    fig = figure(figsize=(11, 4))
     ax1, ax2 = fig.subplots(1, 2)
     for i in range(result.formation.n):
         ax1.semilogy(t, np.linalg.norm(v[:, i] - vbar, axis=-1) + 1e-300, color=f"C{i}", lw=1,
@@ -163,7 +149,7 @@ def plot_velocities(result, path, title: str = "") -> Path:
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=7)
     fig.suptitle(title or f"{result.trigger.name} trigger: velocities", fontsize=10)
-    return _save(fig, path)
+    return save(fig, path, dpi=DPI, bbox_inches="tight")
 
 
 def _tick(x) -> str:
@@ -178,12 +164,13 @@ def plot_grid_heatmaps(panels: list, row_values, col_values, path, row_label: st
     Each panel is a dict with ``values`` ``(R, C)`` (NaN: no value, drawn grey), ``labels`` ``(R, C)``
     strings written in the cells, ``title`` and optional ``log`` (log colour scale) and ``cbar`` label.
     """
+    require_matplotlib()
     from matplotlib.colors import LogNorm, Normalize
     from matplotlib.ticker import FormatStrFormatter, NullFormatter
 
     cols = min(len(panels), 2)
     rows = -(-len(panels) // cols)
-    fig = _figure(figsize=(6.2 * cols, 4.4 * rows), layout="constrained")
+    fig = figure(figsize=(6.2 * cols, 4.4 * rows), layout="constrained")
     axes = np.atleast_1d(fig.subplots(rows, cols)).ravel()
     for ax, panel in zip(axes, panels):
         values = np.asarray(panel["values"], dtype=np.float64)
@@ -209,4 +196,4 @@ def plot_grid_heatmaps(panels: list, row_values, col_values, path, row_label: st
         ax.set_visible(False)
     if title:
         fig.suptitle(title, fontsize=10)
-    return _save(fig, path)
+    return save(fig, path, dpi=DPI, bbox_inches="tight")

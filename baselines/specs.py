@@ -1,0 +1,50 @@
+"""Policies named by a string, as the command line takes them: ``paper``, ``threshold:1.2``, ``learned:PATH``."""
+
+from __future__ import annotations
+
+import math
+
+from .learned import LearnedPolicy
+from .policies import POLICY_NAMES, Policy, make_policy
+
+__all__ = ["policy_from_spec"]
+
+
+def policy_from_spec(spec: str) -> Policy:
+    """A policy from ``name`` or ``name:PARAM``.
+
+    ``paper`` (= ``distributed``, the paper's defaults), ``modified``,
+    ``centralized``, ``distributed:GAMMA``, ``threshold:C``, ``descent``,
+    ``periodic:PERIOD``, ``always``, ``never``, ``learned`` (the shipped model)
+    and ``learned:PATH`` (a run folder).
+    """
+    if not isinstance(spec, str):
+        raise TypeError(f"a policy spec is a string such as 'paper' or 'threshold:1.2', got {spec!r}")
+    name, colon, arg = spec.partition(":")
+    if colon and not arg:
+        raise ValueError(f"policy spec {spec!r} ends with ':'; give a parameter or drop the colon")
+    known = ("paper", "learned", *POLICY_NAMES)
+    if name not in known:
+        raise ValueError(f"unknown policy {spec!r}; expected one of {', '.join(known)} (some take ':PARAM', e.g. "
+                         "threshold:1.2, learned:PATH)")
+    if name == "learned":
+        return LearnedPolicy(arg, name=f"learned:{arg}") if arg else LearnedPolicy()
+    params = {"distributed": "gamma", "threshold": "c", "periodic": "period", "centralized": "gamma"}
+    if name == "paper":
+        if arg:
+            raise ValueError("'paper' takes no parameter; use distributed:GAMMA")
+        policy = make_policy("distributed")
+    elif arg:
+        if name not in params:
+            raise ValueError(f"policy {name!r} takes no parameter, got {spec!r}")
+        try:
+            value = float(arg)
+        except ValueError:
+            raise ValueError(f"bad parameter in policy spec {spec!r}: {arg!r} is not a number") from None
+        if not math.isfinite(value):
+            raise ValueError(f"bad parameter in policy spec {spec!r}: {arg!r} is not finite")
+        policy = make_policy(name, **{params[name]: value})
+    else:
+        policy = make_policy(name)
+    policy.name = spec
+    return policy
