@@ -145,8 +145,8 @@ def check_run_config(config: dict, path) -> list[int] | None:
     """
     from dataclasses import fields
 
+    from formation_env.config import EnvConfig
     from formation_env.core.features import feature_columns
-    from formation_env.engine import EnvConfig
 
     def bad(field: str, expected: str, value) -> ValueError:
         return ValueError(f"{path}: field {field!r} must be {expected}, got {_show(value)}")

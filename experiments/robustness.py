@@ -351,7 +351,7 @@ def plan_sweep(args: RobustnessArgs) -> SimpleNamespace:
     their training seeds), the environment of every (effect, level) setting (EnvConfig's own checks), the
     horizon's room for a noise floor and a ``tol_factor`` that can fit under the divergence bound. Only the
     tolerances under noise wait for the floors (sweep checks them before any policy runs)."""
-    from formation_env.engine import EnvConfig
+    from formation_env.config import EnvConfig
 
     given, args = args, replace(args)
     args.validate()

@@ -5,6 +5,7 @@ Layers (each calls only the ones above it in this list):
 - :mod:`formation_env.core`: numpy only; geometry, rigidity, the formation
   library, event functions and the exact event-driven simulator.
 - :mod:`formation_env.engine`: the sampled environment's batched logic.
+- :mod:`formation_env.view`: what every wrapper shares over the engine.
 - :mod:`formation_env.parallel` (PettingZoo; :mod:`formation_env.aec` is its
   AEC form), :mod:`formation_env.gym_env` (Gymnasium), :mod:`formation_env.vector`
   (batched) wrap the engine.

@@ -15,34 +15,18 @@ reward and episode flags are those at ``t + dt``.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import numbers
 
 import numpy as np
-from gymnasium import spaces
 
-from .core import FEATURE_HIGH, FEATURE_LOW, INVARIANT_FEATURES, gradient_from_errors, neighbour_offsets, random_rotations
+from .config import EnvConfig, _positive, perturbed_start
+from .core import INVARIANT_FEATURES, gradient_from_errors, neighbour_offsets, random_rotations
 from .core.dynamics import damping_gain, damping_velocity, integrate, law_gradient
 from .core.effects import DelayLine, saturate, sensing_noise, trigger_outcomes
-from .config import (  # noqa: F401  (re-exported: ``from formation_env.engine import EnvConfig`` keeps working)
-    _MAX_REDRAWS,
-    INIT_MODES,
-    OBSERVATION_MODES,
-    REWARD_MODES,
-    SETTABLE_FIELDS,
-    EnvConfig,
-    _positive,
-    perturbed_start,
-    read_only_message,
-)
+from .observation import ObservationLayout
 
-from .observation import ObservationLayout, split_observation  # noqa: F401  (re-exported, as EnvConfig)
-
-__all__ = ["EnvConfig", "ObservationLayout", "FormationEngine", "EngineView", "split_observation"]
-
-#: The environment's argument names (``EnvConfig``'s fields): read-only attributes of every view.
-_ARGUMENTS = frozenset(f.name for f in dataclasses.fields(EnvConfig))
+__all__ = ["FormationEngine"]
 
 
 class FormationEngine:
@@ -485,65 +469,3 @@ class FormationEngine:
             "diverged": bool(not np.isfinite(self.worst[b]) or self.worst[b] > self.config.divergence_bound),
             **({"dropped_events": self.dropped[b].tolist()} if self.config.event_dropout else {}),
         }
-
-
-class EngineView:
-    """What every wrapper of the engine (parallel, Gymnasium, vector) sets up the same way.
-
-    The environment's arguments are read-only after construction: assigning one (``env.dt = 0.02``) raises
-    ``AttributeError`` saying how to change it (:meth:`set_argument` for :data:`SETTABLE_FIELDS`, else a new
-    environment), where it used to make a new attribute that changed nothing. ``max_cycles`` stays
-    assignable (PettingZoo's API test sets it), through :meth:`set_argument`.
-    """
-
-    def _bind_engine(self, num_envs: int, kwargs: dict) -> None:
-        self.config = EnvConfig.from_kwargs(**kwargs)
-        self._engine = FormationEngine(self.config, num_envs)
-        self.formation = self.config.formation
-        self.layout = self._engine.layout
-        self.obs_size = self._engine.obs_size
-        self.render_mode = self.config.render_mode
-        self._arguments_fixed = True
-
-    def __setattr__(self, name: str, value) -> None:
-        if name in _ARGUMENTS and self.__dict__.get("_arguments_fixed") and \
-                not isinstance(getattr(type(self), name, None), property):
-            raise AttributeError(read_only_message(name, value, "env"))
-        super().__setattr__(name, value)
-
-    def set_argument(self, name: str, value) -> None:
-        """Change a settable argument (:data:`SETTABLE_FIELDS`: the reward's coefficients, ``max_cycles``,
-        the tolerances, ...), validated as at construction (a refused value changes nothing); it applies
-        from the next step. The others fix the physics, array shapes or caches: build a new environment."""
-        if name not in SETTABLE_FIELDS:
-            raise AttributeError(read_only_message(name, value, "env"))
-        config = dataclasses.replace(self.config, **{name: value})
-        self.config = config
-        self._engine.config = config
-
-    @property
-    def max_cycles(self) -> int:
-        """Steps per episode; assignable (validated): ``env.max_cycles = 100``."""
-        return self.config.max_cycles
-
-    @max_cycles.setter
-    def max_cycles(self, value: int) -> None:
-        self.set_argument("max_cycles", value)
-
-    def _observation_box(self, lead: tuple[int, ...] = ()) -> spaces.Box:
-        """One agent's observation space (``lead`` prepends axes): unbounded raw rows, or the features' clip ranges."""
-        if self.config.observation == "raw":
-            return spaces.Box(-np.inf, np.inf, (*lead, self.obs_size), np.float32)
-        shape = (*lead, self.obs_size)
-        return spaces.Box(np.broadcast_to(FEATURE_LOW, shape).astype(np.float32),
-                          np.broadcast_to(FEATURE_HIGH, shape).astype(np.float32), dtype=np.float32)
-
-    def _trail_restart(self) -> None:
-        """A new episode: the renderer's trail (of copy 0) starts again."""
-        if self._renderer is not None:
-            self._renderer.reset()
-            self._renderer.record(self._engine.positions[0])
-
-    def _trail_record(self) -> None:
-        if self._renderer is not None:
-            self._renderer.record(self._engine.positions[0])

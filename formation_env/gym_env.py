@@ -6,8 +6,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .engine import EngineView
 from .render import FormationRenderer
+from .view import EngineView
 
 __all__ = ["FormationGymEnv"]
 

@@ -6,8 +6,8 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from .engine import EngineView
 from .render import FormationRenderer
+from .view import EngineView
 
 __all__ = ["FormationParallelEnv", "parallel_env", "validate_action_value"]
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from gymnasium import spaces
 
-from .engine import EngineView
+from .view import EngineView
 
 __all__ = ["FormationVecEnv", "AUTORESET_MODES"]
 

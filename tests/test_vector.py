@@ -96,7 +96,8 @@ def test_render_copy_zero():
 def test_batched_arithmetic_does_not_depend_on_batch_size(B, formation):
     """The physics of copy b is bitwise the same in a batch of B as alone (numpy may pick other
     summation orders for other shapes; the engine must not let it)."""
-    from formation_env.engine import EnvConfig, FormationEngine
+    from formation_env.config import EnvConfig
+    from formation_env.engine import FormationEngine
 
     kw = dict(dt=0.002) if formation == "double_tetrahedron" else dict(
         formation=make_formation("random_3d", n=30, seed=0), init="perturbed", init_noise=0.1, dt=0.002)

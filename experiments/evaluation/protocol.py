@@ -194,7 +194,7 @@ def _horizon_steps(args: EvalArgs, formation) -> int:
 def env_kwargs_for(args: EvalArgs, formation) -> dict:
     """The evaluation environment: the env's default reward, except a divergence penalty at least the time cost of
     the whole horizon (so that ``return`` never ranks a diverging episode above one that never converges)."""
-    from formation_env.engine import EnvConfig
+    from formation_env.config import EnvConfig
 
     f = resolve_formation(formation)
     steps = _horizon_steps(args, f)
@@ -235,8 +235,7 @@ def option_mismatch(policy: Policy, env_kwargs: dict) -> str | None:
     """How the environment a learned policy was trained in (its ``config.json``'s ``env_kwargs``) differs from
     ``env_kwargs`` in ``dt`` and the options beyond the paper (:data:`~formation_env.config.OPTION_FIELDS`), or
     None. The defaults fill what either side leaves out (a run trained without options trained at them)."""
-    from formation_env.config import OPTION_FIELDS
-    from formation_env.engine import EnvConfig
+    from formation_env.config import OPTION_FIELDS, EnvConfig
 
     trained = getattr(policy, "config", {}).get("env_kwargs")
     if not isinstance(trained, list) or not trained:
@@ -292,7 +291,7 @@ def plan_evaluation(args: EvalArgs) -> dict:
     check_eval_fields(args)
     seeds = range(args.seed, args.seed + args.episodes)  # (listed after the memory check: 10**9 of them is 36 GB)
     options = parse_env_options(args.env_options)  # (names checked before any run; EnvConfig checks values)
-    from formation_env.engine import EnvConfig
+    from formation_env.config import EnvConfig
 
     formations = [resolve_formation(spec) for spec in args.formations]
     kwargs = {}

@@ -111,7 +111,7 @@ class TrainArgs:
 
     def __post_init__(self) -> None:
         """Check every field now (before any folder is made or any torch is imported)."""
-        from formation_env.engine import EnvConfig
+        from formation_env.config import EnvConfig
 
         if isinstance(self.formations, str):
             self.formations = (self.formations,)
