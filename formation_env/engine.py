@@ -61,12 +61,13 @@ class FormationEngine:
         B, n, d = self.num_envs, self.n, self.dim
         self._desired_slots = np.where(self.graph.mask, f.distances[self.graph.neighbour_edges], 0.0)
         self._degree = self.graph.degrees().astype(np.float64)
-        # Physics is stored agent-major with the batch last, (n, d, B), so the
-        # offsets are one dense product and every later operation runs on long
-        # contiguous rows; ``positions`` / ``held`` are (B, n, d) views of it.
-        self._pT = np.zeros((n, d, B))
-        self._hT = np.zeros((n, d, B))  # the commanded (held) inputs
-        self._vT = np.zeros((n, d, B)) if self.double else None
+        # Physics is stored agent-major with the batch last, so the offsets are one dense product and every
+        # later operation runs on long contiguous rows. The state carries the paper's symbols: p the positions,
+        # u the commanded (held) inputs, v the velocities (double integrator only, else None), each (n, d, B);
+        # ``positions`` / ``held`` / ``velocities`` are their (B, n, d) views.
+        self._p = np.zeros((n, d, B))
+        self._u = np.zeros((n, d, B))
+        self._v = np.zeros((n, d, B)) if self.double else None
         # Actuation: the plant applies the commanded input, saturated, `actuation_delay` steps late.
         self._delay = DelayLine(config.actuation_delay, (n, d, B))
         self.dropped = np.zeros((B, n), dtype=np.int64)  # triggers that did not go through (event dropout)
@@ -80,23 +81,27 @@ class FormationEngine:
         self.min_gap_steps = np.full((B, n), np.iinfo(np.int64).max)
         self.convergence_step = np.full(B, -1, dtype=np.int64)
         self.control_effort = np.zeros(B)
-        self._errT = np.zeros((f.m, B))
-        self._desired_sq = self._desired_slots**2
+        self._e = np.zeros((f.m, B))  # e: the squared-distance error of each edge, (m, B); ``errors`` is (B, m)
         self._all = np.arange(B)
         self._inv_d2 = 1.0 / f.distances**2
         self.time_unit = f.time_unit  # t * time_unit is dimensionless time
         self.worst = np.zeros(B)  # max_k |e_k| / d_k^2 of each copy, kept current by step and reset
         D = self.graph.neighbours.shape[1]
-        self._offT = np.zeros((n, D, d, B))
-        self._seT = np.zeros((n, D, B))
-        # What the agents measure: the true offsets and errors, or noisy ones (sensing noise).
+        # The geometry at the current positions per neighbour slot (0 on padding), kept by _refresh: the
+        # offsets p_j - p_i (n, D, d, B) and their squared-distance errors (n, D, B).
+        self._offsets = np.zeros((n, D, d, B))
+        self._slot_errors = np.zeros((n, D, B))
+        # What the agents measure, same shapes: the true offsets and errors, or noisy ones (sensing noise).
         if config.sensing_noise:
-            self._moffT, self._mseT = np.zeros_like(self._offT), np.zeros_like(self._seT)
+            self._measured_offsets = np.zeros_like(self._offsets)
+            self._measured_slot_errors = np.zeros_like(self._slot_errors)
         else:
-            self._moffT, self._mseT = self._offT, self._seT
-        self._voffT = np.zeros((n, D, d, B)) if self.double else None  # relative velocities, kept by _refresh
-        self._desired_sqT = self._desired_sq[:, :, None]
-        self._maskT = self.graph.mask[:, :, None]
+            self._measured_offsets, self._measured_slot_errors = self._offsets, self._slot_errors
+        # The relative velocities v_j - v_i per slot (n, D, d, B), kept by _refresh (double integrator only).
+        self._velocity_offsets = np.zeros((n, D, d, B)) if self.double else None
+        # Per-slot constants shaped (n, D, 1) to broadcast over the batch: d_ij^2, and 1 for a real neighbour.
+        self._slot_desired_sq = (self._desired_slots**2)[:, :, None]
+        self._slot_mask = self.graph.mask[:, :, None]
         self.rngs = [np.random.default_rng() for _ in range(B)]
         # Copies reset at least once; stepping before every copy has a start
         # would move agents sitting at the origin (``_ready``: all have one).
@@ -112,22 +117,22 @@ class FormationEngine:
     @property
     def positions(self) -> np.ndarray:
         """``(B, n, d)`` world positions (a view: writes go to the physics)."""
-        return self._pT.transpose(2, 0, 1)
+        return self._p.transpose(2, 0, 1)
 
     @property
     def held(self) -> np.ndarray:
         """``(B, n, d)`` held inputs, world frame (a view)."""
-        return self._hT.transpose(2, 0, 1)
+        return self._u.transpose(2, 0, 1)
 
     @property
     def velocities(self) -> np.ndarray | None:
         """``(B, n, d)`` world velocities (a view), or None for the single integrator."""
-        return None if self._vT is None else self._vT.transpose(2, 0, 1)
+        return None if self._v is None else self._v.transpose(2, 0, 1)
 
     @property
     def errors(self) -> np.ndarray:
         """``(B, m)`` squared-distance errors (a view)."""
-        return self._errT.T
+        return self._e.T
 
     # ------------------------------------------------------------ episodes
     def require_reset(self, call: str) -> None:
@@ -186,7 +191,7 @@ class FormationEngine:
         self._refresh(idx)
         self._measure(idx)
         # The t = 0 update is every agent's first event (for these copies only; it never drops).
-        self._hT[..., idx] = -self._law_gradientT(idx)
+        self._u[..., idx] = -self._law_gradients(idx)
         self.last_event_step[idx] = 0
         self.events[idx] = 1
         self._note_convergence(idx)
@@ -200,29 +205,29 @@ class FormationEngine:
         Observations, gradients and rewards all read this cache.
         """
         if idx is None:
-            offT = neighbour_offsets(self._pT, self.graph, batch_last=True)
+            offsets = neighbour_offsets(self._p, self.graph, batch_last=True)
         else:
             idx = np.atleast_1d(idx)
-            offT = neighbour_offsets(self._pT[:, :, idx], self.graph, batch_last=True)
-        seT = self._slot_errorsT(offT)
-        errT = seT.reshape(-1, seT.shape[-1])[self.graph.edge_slots]
+            offsets = neighbour_offsets(self._p[:, :, idx], self.graph, batch_last=True)
+        slot_errors = self._slot_errors_of(offsets)
+        edge_errors = slot_errors.reshape(-1, slot_errors.shape[-1])[self.graph.edge_slots]
         if idx is None:
-            self._offT, self._seT, self._errT[:] = offT, seT, errT
+            self._offsets, self._slot_errors, self._e[:] = offsets, slot_errors, edge_errors
         else:
-            self._offT[..., idx] = offT
-            self._seT[..., idx] = seT
-            self._errT[:, idx] = errT
+            self._offsets[..., idx] = offsets
+            self._slot_errors[..., idx] = slot_errors
+            self._e[:, idx] = edge_errors
         if self.double:  # relative velocities v_j - v_i: the observation's and the relative-damping law's
             sel = slice(None) if idx is None else idx
-            self._voffT[..., sel] = neighbour_offsets(self._vT[..., sel], self.graph, batch_last=True)
+            self._velocity_offsets[..., sel] = neighbour_offsets(self._v[..., sel], self.graph, batch_last=True)
 
-    def _slot_errorsT(self, offT: np.ndarray) -> np.ndarray:
+    def _slot_errors_of(self, offsets: np.ndarray) -> np.ndarray:
         """``(n, D, b)`` squared-distance errors ``|o|^2 - d^2`` of slot offsets ``(n, D, d, b)`` (0 on padding),
         ``|o|^2`` one component at a time over contiguous rows."""
-        sq = offT[:, :, 0] * offT[:, :, 0]
+        sq = offsets[:, :, 0] * offsets[:, :, 0]
         for c in range(1, self.dim):
-            sq += offT[:, :, c] * offT[:, :, c]
-        return (sq - self._desired_sqT) * self._maskT
+            sq += offsets[:, :, c] * offsets[:, :, c]
+        return (sq - self._slot_desired_sq) * self._slot_mask
 
     def _measure(self, idx=None) -> None:
         """What the agents sense at the current positions: the true offsets, or with ``sensing_noise`` fresh
@@ -230,32 +235,34 @@ class FormationEngine:
         generator."""
         std = self.config.sensing_noise
         if not std:
-            self._moffT, self._mseT = self._offT, self._seT  # (the refresh may have replaced the caches)
+            # (re-pointed every time: a refresh of all copies rebinds the true caches)
+            self._measured_offsets, self._measured_slot_errors = self._offsets, self._slot_errors
             return
         sel = slice(None) if idx is None else np.atleast_1d(idx)
         rngs = self.rngs if idx is None else [self.rngs[b] for b in sel]
-        offT = self._offT[..., sel] + sensing_noise(rngs, self._offT.shape[:3], std, self.graph.mask)
-        self._moffT[..., sel] = offT
-        self._mseT[..., sel] = self._slot_errorsT(offT)
+        offsets = self._offsets[..., sel] + sensing_noise(rngs, self._offsets.shape[:3], std, self.graph.mask)
+        self._measured_offsets[..., sel] = offsets
+        self._measured_slot_errors[..., sel] = self._slot_errors_of(offsets)
 
-    def _law_gradientT(self, idx=None) -> np.ndarray:
+    def _law_gradients(self, idx=None) -> np.ndarray:
         """``(n, d, b)`` the law's ``G`` (world frame) from what the agents measure, for all copies or ``idx``:
         the local gradient ``g`` (single integrator) or ``g + k_v nu`` (double; velocities are sensed exactly)."""
         sel = slice(None) if idx is None else np.atleast_1d(idx)
-        g = gradient_from_errors(self._moffT[..., sel], self._mseT[..., sel], batch_last=True)
+        g = gradient_from_errors(self._measured_offsets[..., sel], self._measured_slot_errors[..., sel],
+                                 batch_last=True)
         if not self.double:
             return g
-        nu = damping_velocity(self._vT[..., sel], self._voffT[..., sel], self._maskT[..., 0], self.config.damping_mode,
-                              batch_last=True)
+        nu = damping_velocity(self._v[..., sel], self._velocity_offsets[..., sel], self._slot_mask[..., 0],
+                              self.config.damping_mode, batch_last=True)
         return law_gradient(g, nu, self.k_v)
 
-    def _gradientsT(self) -> np.ndarray:
+    def _local_gradients(self) -> np.ndarray:
         """``(n, d, B)`` local gradients at the current positions (world frame)."""
-        return gradient_from_errors(self._offT, self._seT, batch_last=True)
+        return gradient_from_errors(self._offsets, self._slot_errors, batch_last=True)
 
     def gradients(self) -> np.ndarray:
         """``(B, n, d)`` local gradients at the current positions (world frame)."""
-        return self._gradientsT().transpose(2, 0, 1)
+        return self._local_gradients().transpose(2, 0, 1)
 
     def _fire(self, fire: np.ndarray, went: np.ndarray) -> None:
         """Events for the agents in ``fire`` ``(B, n)``; those in ``went`` (all of them, without dropout) set
@@ -266,10 +273,10 @@ class FormationEngine:
         if not fire.any():
             return
         if went.any():
-            g = self._law_gradientT()
+            g = self._law_gradients()
             np.negative(g, out=g)
             # (np.where then one plain copy is several times faster than copyto(where=))
-            self._hT[...] = np.where(np.ascontiguousarray(went.T)[:, None, :], g, self._hT)
+            self._u[...] = np.where(np.ascontiguousarray(went.T)[:, None, :], g, self._u)
         now = self.steps[:, None]
         gap = now - self.last_event_step
         np.minimum(self.min_gap_steps, gap, out=self.min_gap_steps, where=fire & (self.events > 0))
@@ -305,8 +312,8 @@ class FormationEngine:
         self._fire(fire, went)
         dt = cfg.dt
         # The plant: the commanded inputs, saturated, then delayed; exact motion under them for dt.
-        applied = self._delay.push(saturate(self._hT, cfg.input_bound, axis=1))
-        integrate(self._pT, self._vT, applied, dt, out_p=self._pT, out_v=self._vT)
+        applied = self._delay.push(saturate(self._u, cfg.input_bound, axis=1))
+        integrate(self._p, self._v, applied, dt, out_p=self._p, out_v=self._v)
         # Reductions over a copy's own entries run on (B, k) rows, so every
         # copy is summed in the same order whatever B is (bitwise equal to a
         # batch of one).
@@ -315,7 +322,7 @@ class FormationEngine:
         self.steps += 1
         self._refresh()
         self._measure()
-        normT = self._errT * self._inv_d2[:, None]  # (m, B)
+        normT = self._e * self._inv_d2[:, None]  # (m, B)
         with np.errstate(invalid="ignore", over="ignore"):
             worst = np.abs(normT).max(axis=0)  # a max is exact in any order: use the fast layout
         away = self.worst > cfg.convergence_tol  # outside tolerance at the step's start: its dt is charged
@@ -373,11 +380,11 @@ class FormationEngine:
     def _observe_raw(self, idx=None) -> np.ndarray:
         s = self.layout.slices()
         sel = slice(None) if idx is None else np.atleast_1d(idx)
-        offsets = self._moffT[..., sel].transpose(3, 0, 1, 2)  # (b, n, D, d) views
-        held = self._hT[..., sel].transpose(2, 0, 1)
+        offsets = self._measured_offsets[..., sel].transpose(3, 0, 1, 2)  # (b, n, D, d) views
+        held = self._u[..., sel].transpose(2, 0, 1)
         if self.double:
-            vel = self._vT[..., sel].transpose(2, 0, 1)
-            voff = self._voffT[..., sel].transpose(3, 0, 1, 2)
+            vel = self._v[..., sel].transpose(2, 0, 1)
+            voff = self._velocity_offsets[..., sel].transpose(3, 0, 1, 2)
         if self.config.local_frames:
             frames = self.frames[sel]
             offsets = np.einsum("bnij,bnkj->bnki", frames, offsets)
@@ -390,7 +397,8 @@ class FormationEngine:
         # one strided cast-copy per part, no intermediate arrays. (Positions running off before the
         # divergence bound stops the episode can exceed float32: clamped below, without a warning.)
         with np.errstate(over="ignore", invalid="ignore"):
-            np.copyto(obs[..., s["errors"]], self._mseT[..., sel].transpose(2, 0, 1), casting="same_kind")
+            errors = self._measured_slot_errors[..., sel].transpose(2, 0, 1)
+            np.copyto(obs[..., s["errors"]], errors, casting="same_kind")
             np.copyto(obs[..., s["offsets"]].reshape(offsets.shape), offsets, casting="same_kind")
             np.copyto(obs[..., s["held_input"]], held, casting="same_kind")
             if self.double:
@@ -440,7 +448,7 @@ class FormationEngine:
 
     def _error_norm(self, b: int) -> float:
         """``||e||`` of copy b, summed over a contiguous copy (the same for any B)."""
-        e = np.ascontiguousarray(self._errT[:, b])
+        e = np.ascontiguousarray(self._e[:, b])
         return math.sqrt(float((e * e).sum()))
 
     def error_norms(self) -> np.ndarray:
@@ -461,7 +469,7 @@ class FormationEngine:
             "min_inter_event_time": float(gaps[has_gap].min() * dt) if has_gap.any() else None,
             "final_error_norm": self._error_norm(b),
             "centroid_drift": math.sqrt(float(np.square(
-                np.ascontiguousarray(self._pT[:, :, b]).mean(axis=0) - self.initial_centroid[b]).sum())),
+                np.ascontiguousarray(self._p[:, :, b]).mean(axis=0) - self.initial_centroid[b]).sum())),
             "control_effort": float(self.control_effort[b]),
             "time": float(self.steps[b] * dt),
             "steps": int(self.steps[b]),

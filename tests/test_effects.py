@@ -133,12 +133,13 @@ def test_sensing_noise_is_gaussian_of_the_given_std_on_each_measurement():
     eng = env._engine
     for _ in range(3):
         env.step(np.zeros((64, 6), np.int64))
-        noise = (eng._moffT - eng._offT)[eng.graph.mask]  # (slots, d, B): real slots only
+        noise = (eng._measured_offsets - eng._offsets)[eng.graph.mask]  # (slots, d, B): real slots only
         assert abs(noise.std() / std - 1) < 0.03 and abs(noise.mean()) < 3 * std / np.sqrt(noise.size)
-        assert np.all((eng._moffT - eng._offT)[~eng.graph.mask] == 0)  # padding is not measured
+        assert np.all((eng._measured_offsets - eng._offsets)[~eng.graph.mask] == 0)  # padding is not measured
         # The observation's errors are those of the noisy offsets (computed in float64).
-        sq = np.einsum("nkdb,nkdb->nkb", eng._moffT, eng._moffT)
-        np.testing.assert_allclose(eng._mseT, (sq - eng._desired_sqT) * eng._maskT, rtol=1e-12, atol=1e-12)
+        sq = np.einsum("nkdb,nkdb->nkb", eng._measured_offsets, eng._measured_offsets)
+        np.testing.assert_allclose(eng._measured_slot_errors, (sq - eng._slot_desired_sq) * eng._slot_mask,
+                                   rtol=1e-12, atol=1e-12)
     # The true errors (reward, convergence) are those of the true positions, untouched by the noise.
     f = env.formation
     np.testing.assert_allclose(eng.errors, distance_errors(eng.positions, f.graph, f.distances), rtol=1e-12,
