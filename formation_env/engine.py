@@ -264,24 +264,55 @@ class FormationEngine:
         """``(B, n, d)`` local gradients at the current positions (world frame)."""
         return self._local_gradients().transpose(2, 0, 1)
 
-    def _fire(self, fire: np.ndarray, went: np.ndarray) -> None:
-        """Events for the agents in ``fire`` ``(B, n)``; those in ``went`` (all of them, without dropout) set
-        ``u_i := -G_i`` from what they measure (masked writes, no fancy indexing)."""
+    def _triggers(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Which agents fire an event now, ``(B, n)`` bool, and which of those go through (all of them without
+        event dropout; with it, every copy draws its outcomes here, first in the step)."""
+        # An agent that already fired at this instant (every agent at t = 0,
+        # by reset) has u = -g(p(t)) already: a trigger adds no event.
+        fire = actions.astype(bool) & (self.last_event_step != self.steps[:, None])
+        dropout = self.config.event_dropout
+        went = trigger_outcomes(self.rngs, fire, dropout) if dropout else fire
+        return fire, went
+
+    def _set_held_inputs(self, went: np.ndarray) -> None:
+        """The agents in ``went`` ``(B, n)`` set ``u_i := -G_i`` from what they measure (a masked write, no
+        fancy indexing)."""
+        if not went.any():
+            return
+        g = self._law_gradients()
+        np.negative(g, out=g)
+        # (np.where then one plain copy is several times faster than copyto(where=))
+        self._u[...] = np.where(np.ascontiguousarray(went.T)[:, None, :], g, self._u)
+
+    def _record_events(self, fire: np.ndarray, went: np.ndarray) -> None:
+        """The event counters for the agents in ``fire`` ``(B, n)`` (``went``: the triggers that went through):
+        counts, last event step, shortest gap, and with event dropout the failed triggers."""
         if self.config.event_dropout:
             self.dropped += fire & ~went
             self.last_ok[...] = np.where(fire, went, self.last_ok)
         if not fire.any():
             return
-        if went.any():
-            g = self._law_gradients()
-            np.negative(g, out=g)
-            # (np.where then one plain copy is several times faster than copyto(where=))
-            self._u[...] = np.where(np.ascontiguousarray(went.T)[:, None, :], g, self._u)
         now = self.steps[:, None]
         gap = now - self.last_event_step
         np.minimum(self.min_gap_steps, gap, out=self.min_gap_steps, where=fire & (self.events > 0))
         self.last_event_step[...] = np.where(fire, now, self.last_event_step)
         self.events += fire
+
+    def _advance_plant(self) -> np.ndarray:
+        """Move every copy exactly for ``dt`` under the inputs the plant applies: the commanded ones,
+        saturated, then delayed. Returns those applied inputs ``(n, d, B)``."""
+        cfg = self.config
+        applied = self._delay.push(saturate(self._u, cfg.input_bound, axis=1))
+        integrate(self._p, self._v, applied, cfg.dt, out_p=self._p, out_v=self._v)
+        return applied
+
+    def _charge_control_effort(self, applied: np.ndarray) -> None:
+        """Add ``|u|^2 dt`` of the applied inputs ``(n, d, B)`` to each copy's control effort."""
+        # Reductions over a copy's own entries run on (B, k) rows, so every
+        # copy is summed in the same order whatever B is (bitwise equal to a
+        # batch of one).
+        held = np.ascontiguousarray(applied.transpose(2, 0, 1)).reshape(self.num_envs, -1)
+        self.control_effort += (held * held).sum(axis=-1) * self.config.dt
 
     def _note_convergence(self, idx, worst=None) -> None:
         if worst is None:
@@ -294,6 +325,67 @@ class FormationEngine:
         self.convergence_step[hit] = self.steps[hit]
         self.events_to_convergence[hit] = self.events[hit]
 
+    def _update_convergence(self) -> tuple[np.ndarray, np.ndarray]:
+        """Bring ``worst`` and the convergence records up to the new positions.
+
+        Returns:
+            the normalized errors ``e_k / d_k^2`` ``(m, B)``, and ``(B,)`` whether each copy was outside
+            tolerance at the step's start (its ``dt`` is charged time).
+        """
+        normalized = self._e * self._inv_d2[:, None]
+        with np.errstate(invalid="ignore", over="ignore"):
+            worst = np.abs(normalized).max(axis=0)  # a max is exact in any order: use the fast layout
+        away = self.worst > self.config.convergence_tol  # (read before _note_convergence replaces it)
+        self._note_convergence(self._all, worst)
+        return normalized, away
+
+    def _diverged(self) -> np.ndarray:
+        """``(B,)`` whether each copy's worst normalized error is non-finite or beyond the divergence bound."""
+        return ~np.isfinite(self.worst) | (self.worst > self.config.divergence_bound)
+
+    def _error_sizes(self, normalized: np.ndarray) -> np.ndarray:
+        """The reward's error term from the normalized errors ``(m, B)``: their rms over all edges ``(B, 1)``
+        (team reward) or over each agent's edges ``(B, n)`` (local), summed over contiguous rows."""
+        per_copy = np.ascontiguousarray(normalized.T)  # (B, m)
+        if self.config.reward_mode == "team":
+            return np.sqrt((per_copy * per_copy).sum(axis=-1) / self.formation.m)[:, None]
+        # (fancy indexing may return a non-C-ordered array; make rows contiguous)
+        sq = np.ascontiguousarray(np.where(self.graph.mask, per_copy[:, self.graph.neighbour_edges] ** 2, 0.0))
+        return np.sqrt(sq.sum(axis=-1) / self._degree)
+
+    def _rewards(self, fire: np.ndarray, normalized: np.ndarray, away: np.ndarray,
+                 diverged: np.ndarray) -> np.ndarray:
+        """``(B, n)`` float64 rewards of the step: minus the events' ``fire`` ``(B, n)`` cost, the time outside
+        tolerance (``away`` ``(B,)``), the error term (from ``normalized`` ``(m, B)``), and the divergence
+        penalty of the copies in ``diverged`` ``(B,)``."""
+        cfg = self.config
+        dt = cfg.dt
+        if cfg.reward_mode == "team":
+            triggers = fire.sum(axis=-1, keepdims=True) / self.n
+        else:
+            triggers = fire.astype(np.float64)
+        # Each unit of dimensionless time (t * mean_k d_k^2) outside tolerance costs time_cost; each event trigger_cost.
+        cost = cfg.trigger_cost * triggers + (cfg.time_cost * dt * self.time_unit) * away[:, None]
+        if cfg.error_weight:
+            eps = self._error_sizes(normalized)
+            with np.errstate(invalid="ignore", over="ignore"):  # (fmin: a NaN error counts as the bound)
+                cost = cost + cfg.error_weight * np.fmin(eps, cfg.divergence_bound) * dt
+        rewards = np.empty(fire.shape)
+        rewards[...] = -cost
+        if diverged.any():
+            # A lump cost, the same whatever the horizon or the step it happens at.
+            rewards[diverged] -= cfg.divergence_penalty
+        return rewards
+
+    def _episode_ends(self, diverged: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(B,)`` terminated (diverged, or converged where that ends the episode) and ``(B,)`` truncated
+        (out of steps and not terminated)."""
+        cfg = self.config
+        converged = self.worst <= cfg.convergence_tol
+        terminated = diverged | (converged & cfg.terminate_on_convergence)
+        truncated = (self.steps >= cfg.max_cycles) & ~terminated
+        return terminated, truncated
+
     def step(self, actions: np.ndarray):
         """Advance every copy by ``dt``.
 
@@ -304,56 +396,20 @@ class FormationEngine:
             rewards ``(B, n)`` float64, terminated ``(B,)`` bool, truncated ``(B,)`` bool.
         """
         self.require_reset("step()")
-        cfg = self.config
-        # An agent that already fired at this instant (every agent at t = 0,
-        # by reset) has u = -g(p(t)) already: a trigger adds no event.
-        fire = actions.astype(bool) & (self.last_event_step != self.steps[:, None])
-        went = trigger_outcomes(self.rngs, fire, cfg.event_dropout) if cfg.event_dropout else fire
-        self._fire(fire, went)
-        dt = cfg.dt
-        # The plant: the commanded inputs, saturated, then delayed; exact motion under them for dt.
-        applied = self._delay.push(saturate(self._u, cfg.input_bound, axis=1))
-        integrate(self._p, self._v, applied, dt, out_p=self._p, out_v=self._v)
-        # Reductions over a copy's own entries run on (B, k) rows, so every
-        # copy is summed in the same order whatever B is (bitwise equal to a
-        # batch of one).
-        held = np.ascontiguousarray(applied.transpose(2, 0, 1)).reshape(self.num_envs, -1)
-        self.control_effort += (held * held).sum(axis=-1) * dt
+        # At t: the events (their inputs from what the agents measured at t), then the motion to t + dt.
+        fire, went = self._triggers(actions)
+        self._set_held_inputs(went)
+        self._record_events(fire, went)
+        applied = self._advance_plant()
+        self._charge_control_effort(applied)
+        # At t + dt: the clock, the geometry, what the agents measure (sensing noise draws here), convergence.
         self.steps += 1
         self._refresh()
         self._measure()
-        normT = self._e * self._inv_d2[:, None]  # (m, B)
-        with np.errstate(invalid="ignore", over="ignore"):
-            worst = np.abs(normT).max(axis=0)  # a max is exact in any order: use the fast layout
-        away = self.worst > cfg.convergence_tol  # outside tolerance at the step's start: its dt is charged
-        self._note_convergence(self._all, worst)
-        diverged = ~np.isfinite(worst) | (worst > cfg.divergence_bound)
-        converged = worst <= cfg.convergence_tol
-
-        if cfg.reward_mode == "team":
-            triggers = fire.sum(axis=-1, keepdims=True) / self.n
-        else:
-            triggers = fire.astype(np.float64)
-        # Each unit of dimensionless time (t * mean_k d_k^2) outside tolerance costs time_cost; each event trigger_cost.
-        cost = cfg.trigger_cost * triggers + (cfg.time_cost * dt * self.time_unit) * away[:, None]
-        if cfg.error_weight:
-            normalized = np.ascontiguousarray(normT.T)  # (B, m)
-            if cfg.reward_mode == "team":
-                eps = np.sqrt((normalized * normalized).sum(axis=-1) / self.formation.m)[:, None]
-            else:
-                # (fancy indexing may return a non-C-ordered array; make rows contiguous)
-                sq = np.ascontiguousarray(np.where(self.graph.mask, normalized[:, self.graph.neighbour_edges] ** 2,
-                                                   0.0))
-                eps = np.sqrt(sq.sum(axis=-1) / self._degree)
-            with np.errstate(invalid="ignore", over="ignore"):  # (fmin: a NaN error counts as the bound)
-                cost = cost + cfg.error_weight * np.fmin(eps, cfg.divergence_bound) * dt
-        rewards = np.empty(fire.shape)
-        rewards[...] = -cost
-        if diverged.any():
-            # A lump cost, the same whatever the horizon or the step it happens at.
-            rewards[diverged] -= cfg.divergence_penalty
-        terminated = diverged | (converged & cfg.terminate_on_convergence)
-        truncated = (self.steps >= cfg.max_cycles) & ~terminated
+        normalized, away = self._update_convergence()
+        diverged = self._diverged()
+        rewards = self._rewards(fire, normalized, away, diverged)
+        terminated, truncated = self._episode_ends(diverged)
         return rewards, terminated, truncated
 
     # ---------------------------------------------------------- observations
