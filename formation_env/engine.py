@@ -15,34 +15,18 @@ reward and episode flags are those at ``t + dt``.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import numbers
 
 import numpy as np
-from gymnasium import spaces
 
-from .core import FEATURE_HIGH, FEATURE_LOW, INVARIANT_FEATURES, gradient_from_errors, neighbour_offsets, random_rotations
+from .config import EnvConfig, _positive, perturbed_start
+from .core import INVARIANT_FEATURES, gradient_from_errors, neighbour_offsets, random_rotations
 from .core.dynamics import damping_gain, damping_velocity, integrate, law_gradient
 from .core.effects import DelayLine, saturate, sensing_noise, trigger_outcomes
-from .config import (  # noqa: F401  (re-exported: ``from formation_env.engine import EnvConfig`` keeps working)
-    _MAX_REDRAWS,
-    INIT_MODES,
-    OBSERVATION_MODES,
-    REWARD_MODES,
-    SETTABLE_FIELDS,
-    EnvConfig,
-    _positive,
-    perturbed_start,
-    read_only_message,
-)
+from .observation import ObservationLayout
 
-from .observation import ObservationLayout, split_observation  # noqa: F401  (re-exported, as EnvConfig)
-
-__all__ = ["EnvConfig", "ObservationLayout", "FormationEngine", "EngineView", "split_observation"]
-
-#: The environment's argument names (``EnvConfig``'s fields): read-only attributes of every view.
-_ARGUMENTS = frozenset(f.name for f in dataclasses.fields(EnvConfig))
+__all__ = ["FormationEngine"]
 
 
 class FormationEngine:
@@ -77,12 +61,13 @@ class FormationEngine:
         B, n, d = self.num_envs, self.n, self.dim
         self._desired_slots = np.where(self.graph.mask, f.distances[self.graph.neighbour_edges], 0.0)
         self._degree = self.graph.degrees().astype(np.float64)
-        # Physics is stored agent-major with the batch last, (n, d, B), so the
-        # offsets are one dense product and every later operation runs on long
-        # contiguous rows; ``positions`` / ``held`` are (B, n, d) views of it.
-        self._pT = np.zeros((n, d, B))
-        self._hT = np.zeros((n, d, B))  # the commanded (held) inputs
-        self._vT = np.zeros((n, d, B)) if self.double else None
+        # Physics is stored agent-major with the batch last, so the offsets are one dense product and every
+        # later operation runs on long contiguous rows. The state carries the paper's symbols: p the positions,
+        # u the commanded (held) inputs, v the velocities (double integrator only, else None), each (n, d, B);
+        # ``positions`` / ``held`` / ``velocities`` are their (B, n, d) views.
+        self._p = np.zeros((n, d, B))
+        self._u = np.zeros((n, d, B))
+        self._v = np.zeros((n, d, B)) if self.double else None
         # Actuation: the plant applies the commanded input, saturated, `actuation_delay` steps late.
         self._delay = DelayLine(config.actuation_delay, (n, d, B))
         self.dropped = np.zeros((B, n), dtype=np.int64)  # triggers that did not go through (event dropout)
@@ -96,23 +81,27 @@ class FormationEngine:
         self.min_gap_steps = np.full((B, n), np.iinfo(np.int64).max)
         self.convergence_step = np.full(B, -1, dtype=np.int64)
         self.control_effort = np.zeros(B)
-        self._errT = np.zeros((f.m, B))
-        self._desired_sq = self._desired_slots**2
+        self._e = np.zeros((f.m, B))  # e: the squared-distance error of each edge, (m, B); ``errors`` is (B, m)
         self._all = np.arange(B)
         self._inv_d2 = 1.0 / f.distances**2
         self.time_unit = f.time_unit  # t * time_unit is dimensionless time
         self.worst = np.zeros(B)  # max_k |e_k| / d_k^2 of each copy, kept current by step and reset
         D = self.graph.neighbours.shape[1]
-        self._offT = np.zeros((n, D, d, B))
-        self._seT = np.zeros((n, D, B))
-        # What the agents measure: the true offsets and errors, or noisy ones (sensing noise).
+        # The geometry at the current positions per neighbour slot (0 on padding), kept by _refresh: the
+        # offsets p_j - p_i (n, D, d, B) and their squared-distance errors (n, D, B).
+        self._offsets = np.zeros((n, D, d, B))
+        self._slot_errors = np.zeros((n, D, B))
+        # What the agents measure, same shapes: the true offsets and errors, or noisy ones (sensing noise).
         if config.sensing_noise:
-            self._moffT, self._mseT = np.zeros_like(self._offT), np.zeros_like(self._seT)
+            self._measured_offsets = np.zeros_like(self._offsets)
+            self._measured_slot_errors = np.zeros_like(self._slot_errors)
         else:
-            self._moffT, self._mseT = self._offT, self._seT
-        self._voffT = np.zeros((n, D, d, B)) if self.double else None  # relative velocities, kept by _refresh
-        self._desired_sqT = self._desired_sq[:, :, None]
-        self._maskT = self.graph.mask[:, :, None]
+            self._measured_offsets, self._measured_slot_errors = self._offsets, self._slot_errors
+        # The relative velocities v_j - v_i per slot (n, D, d, B), kept by _refresh (double integrator only).
+        self._velocity_offsets = np.zeros((n, D, d, B)) if self.double else None
+        # Per-slot constants shaped (n, D, 1) to broadcast over the batch: d_ij^2, and 1 for a real neighbour.
+        self._slot_desired_sq = (self._desired_slots**2)[:, :, None]
+        self._slot_mask = self.graph.mask[:, :, None]
         self.rngs = [np.random.default_rng() for _ in range(B)]
         # Copies reset at least once; stepping before every copy has a start
         # would move agents sitting at the origin (``_ready``: all have one).
@@ -128,22 +117,22 @@ class FormationEngine:
     @property
     def positions(self) -> np.ndarray:
         """``(B, n, d)`` world positions (a view: writes go to the physics)."""
-        return self._pT.transpose(2, 0, 1)
+        return self._p.transpose(2, 0, 1)
 
     @property
     def held(self) -> np.ndarray:
         """``(B, n, d)`` held inputs, world frame (a view)."""
-        return self._hT.transpose(2, 0, 1)
+        return self._u.transpose(2, 0, 1)
 
     @property
     def velocities(self) -> np.ndarray | None:
         """``(B, n, d)`` world velocities (a view), or None for the single integrator."""
-        return None if self._vT is None else self._vT.transpose(2, 0, 1)
+        return None if self._v is None else self._v.transpose(2, 0, 1)
 
     @property
     def errors(self) -> np.ndarray:
         """``(B, m)`` squared-distance errors (a view)."""
-        return self._errT.T
+        return self._e.T
 
     # ------------------------------------------------------------ episodes
     def require_reset(self, call: str) -> None:
@@ -202,7 +191,7 @@ class FormationEngine:
         self._refresh(idx)
         self._measure(idx)
         # The t = 0 update is every agent's first event (for these copies only; it never drops).
-        self._hT[..., idx] = -self._law_gradientT(idx)
+        self._u[..., idx] = -self._law_gradients(idx)
         self.last_event_step[idx] = 0
         self.events[idx] = 1
         self._note_convergence(idx)
@@ -216,29 +205,29 @@ class FormationEngine:
         Observations, gradients and rewards all read this cache.
         """
         if idx is None:
-            offT = neighbour_offsets(self._pT, self.graph, batch_last=True)
+            offsets = neighbour_offsets(self._p, self.graph, batch_last=True)
         else:
             idx = np.atleast_1d(idx)
-            offT = neighbour_offsets(self._pT[:, :, idx], self.graph, batch_last=True)
-        seT = self._slot_errorsT(offT)
-        errT = seT.reshape(-1, seT.shape[-1])[self.graph.edge_slots]
+            offsets = neighbour_offsets(self._p[:, :, idx], self.graph, batch_last=True)
+        slot_errors = self._slot_errors_of(offsets)
+        edge_errors = slot_errors.reshape(-1, slot_errors.shape[-1])[self.graph.edge_slots]
         if idx is None:
-            self._offT, self._seT, self._errT[:] = offT, seT, errT
+            self._offsets, self._slot_errors, self._e[:] = offsets, slot_errors, edge_errors
         else:
-            self._offT[..., idx] = offT
-            self._seT[..., idx] = seT
-            self._errT[:, idx] = errT
+            self._offsets[..., idx] = offsets
+            self._slot_errors[..., idx] = slot_errors
+            self._e[:, idx] = edge_errors
         if self.double:  # relative velocities v_j - v_i: the observation's and the relative-damping law's
             sel = slice(None) if idx is None else idx
-            self._voffT[..., sel] = neighbour_offsets(self._vT[..., sel], self.graph, batch_last=True)
+            self._velocity_offsets[..., sel] = neighbour_offsets(self._v[..., sel], self.graph, batch_last=True)
 
-    def _slot_errorsT(self, offT: np.ndarray) -> np.ndarray:
+    def _slot_errors_of(self, offsets: np.ndarray) -> np.ndarray:
         """``(n, D, b)`` squared-distance errors ``|o|^2 - d^2`` of slot offsets ``(n, D, d, b)`` (0 on padding),
         ``|o|^2`` one component at a time over contiguous rows."""
-        sq = offT[:, :, 0] * offT[:, :, 0]
+        sq = offsets[:, :, 0] * offsets[:, :, 0]
         for c in range(1, self.dim):
-            sq += offT[:, :, c] * offT[:, :, c]
-        return (sq - self._desired_sqT) * self._maskT
+            sq += offsets[:, :, c] * offsets[:, :, c]
+        return (sq - self._slot_desired_sq) * self._slot_mask
 
     def _measure(self, idx=None) -> None:
         """What the agents sense at the current positions: the true offsets, or with ``sensing_noise`` fresh
@@ -246,51 +235,84 @@ class FormationEngine:
         generator."""
         std = self.config.sensing_noise
         if not std:
-            self._moffT, self._mseT = self._offT, self._seT  # (the refresh may have replaced the caches)
+            # (re-pointed every time: a refresh of all copies rebinds the true caches)
+            self._measured_offsets, self._measured_slot_errors = self._offsets, self._slot_errors
             return
         sel = slice(None) if idx is None else np.atleast_1d(idx)
         rngs = self.rngs if idx is None else [self.rngs[b] for b in sel]
-        offT = self._offT[..., sel] + sensing_noise(rngs, self._offT.shape[:3], std, self.graph.mask)
-        self._moffT[..., sel] = offT
-        self._mseT[..., sel] = self._slot_errorsT(offT)
+        offsets = self._offsets[..., sel] + sensing_noise(rngs, self._offsets.shape[:3], std, self.graph.mask)
+        self._measured_offsets[..., sel] = offsets
+        self._measured_slot_errors[..., sel] = self._slot_errors_of(offsets)
 
-    def _law_gradientT(self, idx=None) -> np.ndarray:
+    def _law_gradients(self, idx=None) -> np.ndarray:
         """``(n, d, b)`` the law's ``G`` (world frame) from what the agents measure, for all copies or ``idx``:
         the local gradient ``g`` (single integrator) or ``g + k_v nu`` (double; velocities are sensed exactly)."""
         sel = slice(None) if idx is None else np.atleast_1d(idx)
-        g = gradient_from_errors(self._moffT[..., sel], self._mseT[..., sel], batch_last=True)
+        g = gradient_from_errors(self._measured_offsets[..., sel], self._measured_slot_errors[..., sel],
+                                 batch_last=True)
         if not self.double:
             return g
-        nu = damping_velocity(self._vT[..., sel], self._voffT[..., sel], self._maskT[..., 0], self.config.damping_mode,
-                              batch_last=True)
+        nu = damping_velocity(self._v[..., sel], self._velocity_offsets[..., sel], self._slot_mask[..., 0],
+                              self.config.damping_mode, batch_last=True)
         return law_gradient(g, nu, self.k_v)
 
-    def _gradientsT(self) -> np.ndarray:
+    def _local_gradients(self) -> np.ndarray:
         """``(n, d, B)`` local gradients at the current positions (world frame)."""
-        return gradient_from_errors(self._offT, self._seT, batch_last=True)
+        return gradient_from_errors(self._offsets, self._slot_errors, batch_last=True)
 
     def gradients(self) -> np.ndarray:
         """``(B, n, d)`` local gradients at the current positions (world frame)."""
-        return self._gradientsT().transpose(2, 0, 1)
+        return self._local_gradients().transpose(2, 0, 1)
 
-    def _fire(self, fire: np.ndarray, went: np.ndarray) -> None:
-        """Events for the agents in ``fire`` ``(B, n)``; those in ``went`` (all of them, without dropout) set
-        ``u_i := -G_i`` from what they measure (masked writes, no fancy indexing)."""
+    def _triggers(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Which agents fire an event now, ``(B, n)`` bool, and which of those go through (all of them without
+        event dropout; with it, every copy draws its outcomes here, first in the step)."""
+        # An agent that already fired at this instant (every agent at t = 0,
+        # by reset) has u = -g(p(t)) already: a trigger adds no event.
+        fire = actions.astype(bool) & (self.last_event_step != self.steps[:, None])
+        dropout = self.config.event_dropout
+        went = trigger_outcomes(self.rngs, fire, dropout) if dropout else fire
+        return fire, went
+
+    def _set_held_inputs(self, went: np.ndarray) -> None:
+        """The agents in ``went`` ``(B, n)`` set ``u_i := -G_i`` from what they measure (a masked write, no
+        fancy indexing)."""
+        if not went.any():
+            return
+        g = self._law_gradients()
+        np.negative(g, out=g)
+        # (np.where then one plain copy is several times faster than copyto(where=))
+        self._u[...] = np.where(np.ascontiguousarray(went.T)[:, None, :], g, self._u)
+
+    def _record_events(self, fire: np.ndarray, went: np.ndarray) -> None:
+        """The event counters for the agents in ``fire`` ``(B, n)`` (``went``: the triggers that went through):
+        counts, last event step, shortest gap, and with event dropout the failed triggers."""
         if self.config.event_dropout:
             self.dropped += fire & ~went
             self.last_ok[...] = np.where(fire, went, self.last_ok)
         if not fire.any():
             return
-        if went.any():
-            g = self._law_gradientT()
-            np.negative(g, out=g)
-            # (np.where then one plain copy is several times faster than copyto(where=))
-            self._hT[...] = np.where(np.ascontiguousarray(went.T)[:, None, :], g, self._hT)
         now = self.steps[:, None]
         gap = now - self.last_event_step
         np.minimum(self.min_gap_steps, gap, out=self.min_gap_steps, where=fire & (self.events > 0))
         self.last_event_step[...] = np.where(fire, now, self.last_event_step)
         self.events += fire
+
+    def _advance_plant(self) -> np.ndarray:
+        """Move every copy exactly for ``dt`` under the inputs the plant applies: the commanded ones,
+        saturated, then delayed. Returns those applied inputs ``(n, d, B)``."""
+        cfg = self.config
+        applied = self._delay.push(saturate(self._u, cfg.input_bound, axis=1))
+        integrate(self._p, self._v, applied, cfg.dt, out_p=self._p, out_v=self._v)
+        return applied
+
+    def _charge_control_effort(self, applied: np.ndarray) -> None:
+        """Add ``|u|^2 dt`` of the applied inputs ``(n, d, B)`` to each copy's control effort."""
+        # Reductions over a copy's own entries run on (B, k) rows, so every
+        # copy is summed in the same order whatever B is (bitwise equal to a
+        # batch of one).
+        held = np.ascontiguousarray(applied.transpose(2, 0, 1)).reshape(self.num_envs, -1)
+        self.control_effort += (held * held).sum(axis=-1) * self.config.dt
 
     def _note_convergence(self, idx, worst=None) -> None:
         if worst is None:
@@ -303,6 +325,67 @@ class FormationEngine:
         self.convergence_step[hit] = self.steps[hit]
         self.events_to_convergence[hit] = self.events[hit]
 
+    def _update_convergence(self) -> tuple[np.ndarray, np.ndarray]:
+        """Bring ``worst`` and the convergence records up to the new positions.
+
+        Returns:
+            the normalized errors ``e_k / d_k^2`` ``(m, B)``, and ``(B,)`` whether each copy was outside
+            tolerance at the step's start (its ``dt`` is charged time).
+        """
+        normalized = self._e * self._inv_d2[:, None]
+        with np.errstate(invalid="ignore", over="ignore"):
+            worst = np.abs(normalized).max(axis=0)  # a max is exact in any order: use the fast layout
+        away = self.worst > self.config.convergence_tol  # (read before _note_convergence replaces it)
+        self._note_convergence(self._all, worst)
+        return normalized, away
+
+    def _diverged(self) -> np.ndarray:
+        """``(B,)`` whether each copy's worst normalized error is non-finite or beyond the divergence bound."""
+        return ~np.isfinite(self.worst) | (self.worst > self.config.divergence_bound)
+
+    def _error_sizes(self, normalized: np.ndarray) -> np.ndarray:
+        """The reward's error term from the normalized errors ``(m, B)``: their rms over all edges ``(B, 1)``
+        (team reward) or over each agent's edges ``(B, n)`` (local), summed over contiguous rows."""
+        per_copy = np.ascontiguousarray(normalized.T)  # (B, m)
+        if self.config.reward_mode == "team":
+            return np.sqrt((per_copy * per_copy).sum(axis=-1) / self.formation.m)[:, None]
+        # (fancy indexing may return a non-C-ordered array; make rows contiguous)
+        sq = np.ascontiguousarray(np.where(self.graph.mask, per_copy[:, self.graph.neighbour_edges] ** 2, 0.0))
+        return np.sqrt(sq.sum(axis=-1) / self._degree)
+
+    def _rewards(self, fire: np.ndarray, normalized: np.ndarray, away: np.ndarray,
+                 diverged: np.ndarray) -> np.ndarray:
+        """``(B, n)`` float64 rewards of the step: minus the events' ``fire`` ``(B, n)`` cost, the time outside
+        tolerance (``away`` ``(B,)``), the error term (from ``normalized`` ``(m, B)``), and the divergence
+        penalty of the copies in ``diverged`` ``(B,)``."""
+        cfg = self.config
+        dt = cfg.dt
+        if cfg.reward_mode == "team":
+            triggers = fire.sum(axis=-1, keepdims=True) / self.n
+        else:
+            triggers = fire.astype(np.float64)
+        # Each unit of dimensionless time (t * mean_k d_k^2) outside tolerance costs time_cost; each event trigger_cost.
+        cost = cfg.trigger_cost * triggers + (cfg.time_cost * dt * self.time_unit) * away[:, None]
+        if cfg.error_weight:
+            eps = self._error_sizes(normalized)
+            with np.errstate(invalid="ignore", over="ignore"):  # (fmin: a NaN error counts as the bound)
+                cost = cost + cfg.error_weight * np.fmin(eps, cfg.divergence_bound) * dt
+        rewards = np.empty(fire.shape)
+        rewards[...] = -cost
+        if diverged.any():
+            # A lump cost, the same whatever the horizon or the step it happens at.
+            rewards[diverged] -= cfg.divergence_penalty
+        return rewards
+
+    def _episode_ends(self, diverged: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(B,)`` terminated (diverged, or converged where that ends the episode) and ``(B,)`` truncated
+        (out of steps and not terminated)."""
+        cfg = self.config
+        converged = self.worst <= cfg.convergence_tol
+        terminated = diverged | (converged & cfg.terminate_on_convergence)
+        truncated = (self.steps >= cfg.max_cycles) & ~terminated
+        return terminated, truncated
+
     def step(self, actions: np.ndarray):
         """Advance every copy by ``dt``.
 
@@ -313,56 +396,20 @@ class FormationEngine:
             rewards ``(B, n)`` float64, terminated ``(B,)`` bool, truncated ``(B,)`` bool.
         """
         self.require_reset("step()")
-        cfg = self.config
-        # An agent that already fired at this instant (every agent at t = 0,
-        # by reset) has u = -g(p(t)) already: a trigger adds no event.
-        fire = actions.astype(bool) & (self.last_event_step != self.steps[:, None])
-        went = trigger_outcomes(self.rngs, fire, cfg.event_dropout) if cfg.event_dropout else fire
-        self._fire(fire, went)
-        dt = cfg.dt
-        # The plant: the commanded inputs, saturated, then delayed; exact motion under them for dt.
-        applied = self._delay.push(saturate(self._hT, cfg.input_bound, axis=1))
-        integrate(self._pT, self._vT, applied, dt, out_p=self._pT, out_v=self._vT)
-        # Reductions over a copy's own entries run on (B, k) rows, so every
-        # copy is summed in the same order whatever B is (bitwise equal to a
-        # batch of one).
-        held = np.ascontiguousarray(applied.transpose(2, 0, 1)).reshape(self.num_envs, -1)
-        self.control_effort += (held * held).sum(axis=-1) * dt
+        # At t: the events (their inputs from what the agents measured at t), then the motion to t + dt.
+        fire, went = self._triggers(actions)
+        self._set_held_inputs(went)
+        self._record_events(fire, went)
+        applied = self._advance_plant()
+        self._charge_control_effort(applied)
+        # At t + dt: the clock, the geometry, what the agents measure (sensing noise draws here), convergence.
         self.steps += 1
         self._refresh()
         self._measure()
-        normT = self._errT * self._inv_d2[:, None]  # (m, B)
-        with np.errstate(invalid="ignore", over="ignore"):
-            worst = np.abs(normT).max(axis=0)  # a max is exact in any order: use the fast layout
-        away = self.worst > cfg.convergence_tol  # outside tolerance at the step's start: its dt is charged
-        self._note_convergence(self._all, worst)
-        diverged = ~np.isfinite(worst) | (worst > cfg.divergence_bound)
-        converged = worst <= cfg.convergence_tol
-
-        if cfg.reward_mode == "team":
-            triggers = fire.sum(axis=-1, keepdims=True) / self.n
-        else:
-            triggers = fire.astype(np.float64)
-        # Each unit of dimensionless time (t * mean_k d_k^2) outside tolerance costs time_cost; each event trigger_cost.
-        cost = cfg.trigger_cost * triggers + (cfg.time_cost * dt * self.time_unit) * away[:, None]
-        if cfg.error_weight:
-            normalized = np.ascontiguousarray(normT.T)  # (B, m)
-            if cfg.reward_mode == "team":
-                eps = np.sqrt((normalized * normalized).sum(axis=-1) / self.formation.m)[:, None]
-            else:
-                # (fancy indexing may return a non-C-ordered array; make rows contiguous)
-                sq = np.ascontiguousarray(np.where(self.graph.mask, normalized[:, self.graph.neighbour_edges] ** 2,
-                                                   0.0))
-                eps = np.sqrt(sq.sum(axis=-1) / self._degree)
-            with np.errstate(invalid="ignore", over="ignore"):  # (fmin: a NaN error counts as the bound)
-                cost = cost + cfg.error_weight * np.fmin(eps, cfg.divergence_bound) * dt
-        rewards = np.empty(fire.shape)
-        rewards[...] = -cost
-        if diverged.any():
-            # A lump cost, the same whatever the horizon or the step it happens at.
-            rewards[diverged] -= cfg.divergence_penalty
-        terminated = diverged | (converged & cfg.terminate_on_convergence)
-        truncated = (self.steps >= cfg.max_cycles) & ~terminated
+        normalized, away = self._update_convergence()
+        diverged = self._diverged()
+        rewards = self._rewards(fire, normalized, away, diverged)
+        terminated, truncated = self._episode_ends(diverged)
         return rewards, terminated, truncated
 
     # ---------------------------------------------------------- observations
@@ -389,11 +436,11 @@ class FormationEngine:
     def _observe_raw(self, idx=None) -> np.ndarray:
         s = self.layout.slices()
         sel = slice(None) if idx is None else np.atleast_1d(idx)
-        offsets = self._moffT[..., sel].transpose(3, 0, 1, 2)  # (b, n, D, d) views
-        held = self._hT[..., sel].transpose(2, 0, 1)
+        offsets = self._measured_offsets[..., sel].transpose(3, 0, 1, 2)  # (b, n, D, d) views
+        held = self._u[..., sel].transpose(2, 0, 1)
         if self.double:
-            vel = self._vT[..., sel].transpose(2, 0, 1)
-            voff = self._voffT[..., sel].transpose(3, 0, 1, 2)
+            vel = self._v[..., sel].transpose(2, 0, 1)
+            voff = self._velocity_offsets[..., sel].transpose(3, 0, 1, 2)
         if self.config.local_frames:
             frames = self.frames[sel]
             offsets = np.einsum("bnij,bnkj->bnki", frames, offsets)
@@ -406,7 +453,8 @@ class FormationEngine:
         # one strided cast-copy per part, no intermediate arrays. (Positions running off before the
         # divergence bound stops the episode can exceed float32: clamped below, without a warning.)
         with np.errstate(over="ignore", invalid="ignore"):
-            np.copyto(obs[..., s["errors"]], self._mseT[..., sel].transpose(2, 0, 1), casting="same_kind")
+            errors = self._measured_slot_errors[..., sel].transpose(2, 0, 1)
+            np.copyto(obs[..., s["errors"]], errors, casting="same_kind")
             np.copyto(obs[..., s["offsets"]].reshape(offsets.shape), offsets, casting="same_kind")
             np.copyto(obs[..., s["held_input"]], held, casting="same_kind")
             if self.double:
@@ -456,7 +504,7 @@ class FormationEngine:
 
     def _error_norm(self, b: int) -> float:
         """``||e||`` of copy b, summed over a contiguous copy (the same for any B)."""
-        e = np.ascontiguousarray(self._errT[:, b])
+        e = np.ascontiguousarray(self._e[:, b])
         return math.sqrt(float((e * e).sum()))
 
     def error_norms(self) -> np.ndarray:
@@ -477,7 +525,7 @@ class FormationEngine:
             "min_inter_event_time": float(gaps[has_gap].min() * dt) if has_gap.any() else None,
             "final_error_norm": self._error_norm(b),
             "centroid_drift": math.sqrt(float(np.square(
-                np.ascontiguousarray(self._pT[:, :, b]).mean(axis=0) - self.initial_centroid[b]).sum())),
+                np.ascontiguousarray(self._p[:, :, b]).mean(axis=0) - self.initial_centroid[b]).sum())),
             "control_effort": float(self.control_effort[b]),
             "time": float(self.steps[b] * dt),
             "steps": int(self.steps[b]),
@@ -485,65 +533,3 @@ class FormationEngine:
             "diverged": bool(not np.isfinite(self.worst[b]) or self.worst[b] > self.config.divergence_bound),
             **({"dropped_events": self.dropped[b].tolist()} if self.config.event_dropout else {}),
         }
-
-
-class EngineView:
-    """What every wrapper of the engine (parallel, Gymnasium, vector) sets up the same way.
-
-    The environment's arguments are read-only after construction: assigning one (``env.dt = 0.02``) raises
-    ``AttributeError`` saying how to change it (:meth:`set_argument` for :data:`SETTABLE_FIELDS`, else a new
-    environment), where it used to make a new attribute that changed nothing. ``max_cycles`` stays
-    assignable (PettingZoo's API test sets it), through :meth:`set_argument`.
-    """
-
-    def _bind_engine(self, num_envs: int, kwargs: dict) -> None:
-        self.config = EnvConfig.from_kwargs(**kwargs)
-        self._engine = FormationEngine(self.config, num_envs)
-        self.formation = self.config.formation
-        self.layout = self._engine.layout
-        self.obs_size = self._engine.obs_size
-        self.render_mode = self.config.render_mode
-        self._arguments_fixed = True
-
-    def __setattr__(self, name: str, value) -> None:
-        if name in _ARGUMENTS and self.__dict__.get("_arguments_fixed") and \
-                not isinstance(getattr(type(self), name, None), property):
-            raise AttributeError(read_only_message(name, value, "env"))
-        super().__setattr__(name, value)
-
-    def set_argument(self, name: str, value) -> None:
-        """Change a settable argument (:data:`SETTABLE_FIELDS`: the reward's coefficients, ``max_cycles``,
-        the tolerances, ...), validated as at construction (a refused value changes nothing); it applies
-        from the next step. The others fix the physics, array shapes or caches: build a new environment."""
-        if name not in SETTABLE_FIELDS:
-            raise AttributeError(read_only_message(name, value, "env"))
-        config = dataclasses.replace(self.config, **{name: value})
-        self.config = config
-        self._engine.config = config
-
-    @property
-    def max_cycles(self) -> int:
-        """Steps per episode; assignable (validated): ``env.max_cycles = 100``."""
-        return self.config.max_cycles
-
-    @max_cycles.setter
-    def max_cycles(self, value: int) -> None:
-        self.set_argument("max_cycles", value)
-
-    def _observation_box(self, lead: tuple[int, ...] = ()) -> spaces.Box:
-        """One agent's observation space (``lead`` prepends axes): unbounded raw rows, or the features' clip ranges."""
-        if self.config.observation == "raw":
-            return spaces.Box(-np.inf, np.inf, (*lead, self.obs_size), np.float32)
-        shape = (*lead, self.obs_size)
-        return spaces.Box(np.broadcast_to(FEATURE_LOW, shape).astype(np.float32),
-                          np.broadcast_to(FEATURE_HIGH, shape).astype(np.float32), dtype=np.float32)
-
-    def _trail_restart(self) -> None:
-        """A new episode: the renderer's trail (of copy 0) starts again."""
-        if self._renderer is not None:
-            self._renderer.reset()
-            self._renderer.record(self._engine.positions[0])
-
-    def _trail_record(self) -> None:
-        if self._renderer is not None:
-            self._renderer.record(self._engine.positions[0])
