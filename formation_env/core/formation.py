@@ -111,6 +111,213 @@ def check_positions(positions, n: int, dim: int, what: str, graph: Graph | None 
     return p
 
 
+# ------------------------------------------------------------- validation
+# The checks of Formation.__post_init__, one concern each, in the order it runs them: the order is part of
+# the contract (an input wrong in two ways is refused for the first), and each needs what the earlier ones
+# established (int64 edges before the agent count, the count before index ranges, a connected graph before
+# its Graph, distances before a target is compared with them).
+
+
+def _check_dim(dim) -> int:
+    """The space dimension as an int: 2 or 3 (a bool is no dimension)."""
+    if not _is_int(dim) or dim not in (2, 3):
+        raise ValueError(f"dim must be 2 or 3, got {dim!r}")
+    return int(dim)
+
+
+def _check_scalar_arguments(allow_redundant, name, n) -> None:
+    """Refuse a non-bool ``allow_redundant``, a non-string ``name`` and a non-integer ``n`` (None infers it)."""
+    if not isinstance(allow_redundant, (bool, np.bool_)):
+        raise TypeError(f"allow_redundant must be True or False, got {allow_redundant!r}")
+    if not isinstance(name, str):
+        raise TypeError(f"name must be a string, got {name!r}")
+    if n is not None and not _is_int(n):
+        raise TypeError(f"n must be an integer number of agents, got {n!r}")
+
+
+def _edge_array(edges_in) -> np.ndarray:
+    """The edges as an int64 ``(m, 2)`` array, ``m >= 1``: refuses other shapes, non-numbers, non-integral
+    floats and indices beyond int64 (integral floats are accepted, as JSON may give them)."""
+    try:
+        edges = np.asarray(edges_in)
+    except ValueError as exc:
+        raise ValueError(f"edges must be an (m, 2) array of vertex pairs, got {edges_in!r:.200}") from exc
+    if edges.size == 0:
+        raise ValueError("edges must hold at least one pair, got none")
+    if edges.ndim != 2 or edges.shape[1] != 2:
+        raise ValueError(f"edges must be an (m, 2) array of vertex pairs, got shape {edges.shape}")
+    if edges.dtype.kind == "O" or not isinstance(edges_in, np.ndarray):
+        _reject_non_numbers(edges_in, "edges")
+    if edges.dtype.kind not in "iu":
+        if edges.dtype.kind == "f" and np.all(edges == np.round(edges)):
+            _check_index_range(edges)
+            edges = edges.astype(np.int64)
+        else:
+            raise TypeError(f"edges must be integer vertex indices, got dtype {edges.dtype}")
+    _check_index_range(edges)
+    return edges.astype(np.int64)
+
+
+def _agent_count(edges: np.ndarray, n) -> int:
+    """``n``, or one more than the largest index of the ``(m, 2)`` edges when None; at least 2."""
+    count = int(edges.max()) + 1 if n is None else int(n)
+    if count < 2:
+        raise ValueError(f"a formation needs at least 2 agents, got n={count}")
+    return count
+
+
+def _check_edge_indices(edges: np.ndarray, n: int) -> None:
+    """Every index of the ``(m, 2)`` edges names one of the ``n`` agents."""
+    bad = (edges < 0) | (edges >= n)
+    if bad.any():
+        k = int(np.argwhere(bad.any(axis=1))[0, 0])
+        raise ValueError(f"edge {k} = {tuple(edges[k].tolist())} is out of range for n={n} agents "
+                         f"(indices 0..{n - 1})")
+
+
+def _check_no_self_loops(edges: np.ndarray) -> None:
+    loops = edges[:, 0] == edges[:, 1]
+    if loops.any():
+        k = int(np.argmax(loops))
+        raise ValueError(f"edge {k} = {tuple(edges[k].tolist())} is a self-loop")
+
+
+def _check_no_duplicate_edges(edges: np.ndarray) -> None:
+    """No pair appears twice, in either orientation (the graph is simple and undirected)."""
+    seen: dict[tuple[int, int], int] = {}
+    for k, (i, j) in enumerate(edges.tolist()):
+        key = (min(i, j), max(i, j))
+        if key in seen:
+            raise ValueError(f"edge {k} = {(i, j)} duplicates edge {seen[key]}")
+        seen[key] = k
+
+
+def _check_every_agent_has_an_edge(edges: np.ndarray, n: int) -> None:
+    """Every agent needs an edge, so n <= the number of distinct endpoints: checked on the edges alone
+    (never allocating n entries, which n = 10**12 would exhaust)."""
+    used = np.unique(edges)
+    if len(used) < n:
+        gaps = np.flatnonzero(used != np.arange(len(used)))
+        lonely = int(gaps[0]) if gaps.size else len(used)
+        raise ValueError(f"agent {lonely} has no edge (n={n}, but the edges touch only {len(used)} agents; "
+                         "every agent needs a neighbour)")
+
+
+def _distance_array(distances_in, m: int) -> np.ndarray:
+    """The distances as a float64 ``(m,)`` array, each positive, finite and inside
+    ``[MIN_DISTANCE, MAX_DISTANCE]``."""
+    _reject_non_numbers(distances_in, "distances")
+    try:
+        distances = np.array(distances_in, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"distances must be numbers, got {distances_in!r:.200}") from exc
+    if distances.shape != (m,):
+        raise ValueError(f"distances must have one entry per edge ({m}), got {distances.size}")
+    if not np.all(np.isfinite(distances)) or np.any(distances <= 0):
+        k = int(np.argmax(~np.isfinite(distances) | (distances <= 0)))
+        raise ValueError(f"distances must be positive and finite, got d[{k}] = {distances[k]}")
+    out = (distances < MIN_DISTANCE) | (distances > MAX_DISTANCE)
+    if out.any():
+        k = int(np.argmax(out))
+        raise ValueError(f"distances must lie in [{MIN_DISTANCE:g}, {MAX_DISTANCE:g}] (their squares, which the "
+                         f"law reads, must stay normal float64 numbers), got d[{k}] = {distances[k]:.6g}")
+    return distances
+
+
+def _check_connected(n: int, edges: np.ndarray) -> None:
+    if not is_connected(n, edges):
+        raise ValueError(f"the graph is disconnected (n={n}, edges={str(edges.tolist())[:200]})")
+
+
+def _target_array(target_positions, n: int, dim: int, graph: Graph, distances: np.ndarray) -> np.ndarray | None:
+    """``target_positions`` as a float64 ``(n, dim)`` array (None stays None), refused unless its edge
+    lengths are the ``(m,)`` distances to within :data:`DISTANCE_RTOL`."""
+    if target_positions is None:
+        return None
+    target = check_positions(target_positions, n, dim, "target_positions", graph)
+    lengths = np.linalg.norm(edge_vectors(target, graph), axis=-1)
+    mismatch = np.abs(lengths - distances) > DISTANCE_RTOL * distances
+    if mismatch.any():
+        k = int(np.argmax(mismatch))
+        raise ValueError(
+            f"target_positions do not realize the distances: edge {k} has length "
+            f"{lengths[k]:.6g}, desired {distances[k]:.6g}"
+        )
+    return target
+
+
+def _check_generically_rigid(n: int, edges: np.ndarray, dim: int, target_rank: int | None) -> None:
+    """The graph is generically rigid in ``dim``-D. An infinitesimally rigid target (``target_rank``, the rank
+    of its rigidity matrix, at full rank) proves it; only without one (or when it fails) is the exact
+    modular test needed."""
+    need = rigid_rank(n, dim)
+    if target_rank != need and not is_generically_rigid(n, edges, dim, np.random.default_rng(VALIDATION_SEED)):
+        rank = generic_rigidity_rank(n, edges, dim, np.random.default_rng(VALIDATION_SEED))
+        raise ValueError(
+            f"the graph is not rigid in {dim}-D: its generic rigidity rank is {rank} < "
+            f"{need}, so the shape can flex (n={n}, m={len(edges)})"
+        )
+
+
+def _check_minimally_rigid(n: int, m: int, dim: int, allow_redundant: bool) -> None:
+    """A rigid graph has exactly the minimal number of edges, unless ``allow_redundant``."""
+    need = rigid_rank(n, dim)
+    if m != need and not allow_redundant:
+        raise ValueError(
+            f"the graph is rigid but not minimally rigid: m={m} edges, a minimally rigid "
+            f"graph on n={n} agents in {dim}-D has {need}; pass allow_redundant=True to accept it"
+        )
+
+
+def _check_target_rigid(n: int, dim: int, target_rank: int | None) -> None:
+    """A given target (``target_rank`` not None) is infinitesimally rigid: its rigidity matrix has full rank."""
+    need = rigid_rank(n, dim)
+    if target_rank is not None and target_rank != need:
+        raise ValueError(
+            f"target_positions are not infinitesimally rigid (rank R(p) = {target_rank} < {need}: "
+            "a degenerate shape, e.g. collinear in 2-D, where the formation can flex to first order)"
+        )
+
+
+def _search_realization(name: str, n: int, dim: int, edges: np.ndarray, distances: np.ndarray) -> np.ndarray | None:
+    """An ``(n, dim)`` infinitesimally rigid realization of the ``(m,)`` distances, or None.
+
+    Distances that fail the exact Cayley-Menger check are refused; when the search is skipped (more than
+    ``SEARCH_MAX_UNKNOWNS`` unknowns) or finds nothing, an :class:`UnrealisedDistancesWarning` says so
+    (``stacklevel`` 4: this function, ``__post_init__``, the dataclass ``__init__``, then the caller, whose
+    line the warning names)."""
+    flat = cayley_menger_violations(n, edges, distances, dim)
+    if flat:
+        raise ValueError(f"distances admit no {dim}-D shape: {flat[0]}"
+                         + (f" (and {len(flat) - 1} more)" if len(flat) > 1 else ""))
+    if n * dim > SEARCH_MAX_UNKNOWNS:
+        warnings.warn(
+            f"formation {name!r}: no realization of the distances was searched for ({n} agents in "
+            f"{dim}-D is {n * dim} unknowns, more than SEARCH_MAX_UNKNOWNS = {SEARCH_MAX_UNKNOWNS}); "
+            "only triangles and tetrahedra were checked. If the distances are unrealisable the agents will "
+            "never converge: pass target_positions", UnrealisedDistancesWarning, stacklevel=4)
+        return None
+    found, residual, ok = find_realization(
+        n, dim, edges, distances, np.random.default_rng(VALIDATION_SEED),
+        accept=lambda p: is_infinitesimally_rigid(p, edges))
+    if not ok:
+        # Finding a realization is NP-hard in general and the search can miss one
+        # that exists (large 3-D graphs): only the exact checks above refuse.
+        warnings.warn(
+            f"formation {name!r}: no infinitesimally rigid {dim}-D realization of the distances "
+            f"was found (the best of several searches leaves max_k |e_k| / d_k^2 = {residual:.3g}, accepted "
+            f"at {REALIZATION_RTOL:g}); if the distances are unrealisable the agents will never converge. "
+            "Check the distances, or pass target_positions", UnrealisedDistancesWarning, stacklevel=4)
+        return None
+    return found
+
+
+def _read_only(array: np.ndarray | None) -> np.ndarray | None:
+    if array is not None:
+        array.setflags(write=False)
+    return array
+
+
 @dataclass(frozen=True, eq=False)
 class Formation:
     """A rigid target formation.
@@ -152,150 +359,35 @@ class Formation:
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        if not _is_int(self.dim) or self.dim not in (2, 3):
-            raise ValueError(f"dim must be 2 or 3, got {self.dim!r}")
-        set_(self, "dim", int(self.dim))
-        if not isinstance(self.allow_redundant, (bool, np.bool_)):
-            raise TypeError(f"allow_redundant must be True or False, got {self.allow_redundant!r}")
-        if not isinstance(self.name, str):
-            raise TypeError(f"name must be a string, got {self.name!r}")
-        if self.n is not None and not _is_int(self.n):
-            raise TypeError(f"n must be an integer number of agents, got {self.n!r}")
-        try:
-            edges = np.asarray(self.edges)
-        except ValueError as exc:
-            raise ValueError(f"edges must be an (m, 2) array of vertex pairs, got {self.edges!r:.200}") from exc
-        if edges.size == 0:
-            raise ValueError("edges must hold at least one pair, got none")
-        if edges.ndim != 2 or edges.shape[1] != 2:
-            raise ValueError(f"edges must be an (m, 2) array of vertex pairs, got shape {edges.shape}")
-        if edges.dtype.kind == "O" or not isinstance(self.edges, np.ndarray):
-            _reject_non_numbers(self.edges, "edges")
-        if edges.dtype.kind not in "iu":
-            if edges.dtype.kind == "f" and np.all(edges == np.round(edges)):
-                _check_index_range(edges)
-                edges = edges.astype(np.int64)
-            else:
-                raise TypeError(f"edges must be integer vertex indices, got dtype {edges.dtype}")
-        _check_index_range(edges)
-        edges = edges.astype(np.int64)
-        n = int(edges.max()) + 1 if self.n is None else int(self.n)
-        if n < 2:
-            raise ValueError(f"a formation needs at least 2 agents, got n={n}")
-        bad = (edges < 0) | (edges >= n)
-        if bad.any():
-            k = int(np.argwhere(bad.any(axis=1))[0, 0])
-            raise ValueError(f"edge {k} = {tuple(edges[k].tolist())} is out of range for n={n} agents (indices 0..{n - 1})")
-        loops = edges[:, 0] == edges[:, 1]
-        if loops.any():
-            k = int(np.argmax(loops))
-            raise ValueError(f"edge {k} = {tuple(edges[k].tolist())} is a self-loop")
-        seen: dict[tuple[int, int], int] = {}
-        for k, (i, j) in enumerate(edges.tolist()):
-            key = (min(i, j), max(i, j))
-            if key in seen:
-                raise ValueError(f"edge {k} = {(i, j)} duplicates edge {seen[key]}")
-            seen[key] = k
-        # Every agent needs an edge, so n <= the number of distinct endpoints: checked
-        # on the edges alone (never allocating n entries, which n = 10**12 would exhaust).
-        used = np.unique(edges)
-        if len(used) < n:
-            gaps = np.flatnonzero(used != np.arange(len(used)))
-            lonely = int(gaps[0]) if gaps.size else len(used)
-            raise ValueError(f"agent {lonely} has no edge (n={n}, but the edges touch only {len(used)} agents; "
-                             "every agent needs a neighbour)")
+        set_(self, "dim", _check_dim(self.dim))
+        _check_scalar_arguments(self.allow_redundant, self.name, self.n)
+        edges = _edge_array(self.edges)
+        n = _agent_count(edges, self.n)
+        _check_edge_indices(edges, n)
+        _check_no_self_loops(edges)
+        _check_no_duplicate_edges(edges)
+        _check_every_agent_has_an_edge(edges, n)
         m = len(edges)
-        _reject_non_numbers(self.distances, "distances")
-        try:
-            distances = np.array(self.distances, dtype=np.float64).reshape(-1)
-        except (TypeError, ValueError) as exc:
-            raise TypeError(f"distances must be numbers, got {self.distances!r:.200}") from exc
-        if distances.shape != (m,):
-            raise ValueError(f"distances must have one entry per edge ({m}), got {distances.size}")
-        if not np.all(np.isfinite(distances)) or np.any(distances <= 0):
-            k = int(np.argmax(~np.isfinite(distances) | (distances <= 0)))
-            raise ValueError(f"distances must be positive and finite, got d[{k}] = {distances[k]}")
-        out = (distances < MIN_DISTANCE) | (distances > MAX_DISTANCE)
-        if out.any():
-            k = int(np.argmax(out))
-            raise ValueError(f"distances must lie in [{MIN_DISTANCE:g}, {MAX_DISTANCE:g}] (their squares, which the "
-                             f"law reads, must stay normal float64 numbers), got d[{k}] = {distances[k]:.6g}")
-        if not is_connected(n, edges):
-            raise ValueError(f"the graph is disconnected (n={n}, edges={str(edges.tolist())[:200]})")
+        distances = _distance_array(self.distances, m)
+        _check_connected(n, edges)
         graph = Graph.from_edges(n, edges)
-        target = None
-        if self.target_positions is not None:
-            target = check_positions(self.target_positions, n, self.dim, "target_positions", graph)
-            lengths = np.linalg.norm(edge_vectors(target, graph), axis=-1)
-            mismatch = np.abs(lengths - distances) > DISTANCE_RTOL * distances
-            if mismatch.any():
-                k = int(np.argmax(mismatch))
-                raise ValueError(
-                    f"target_positions do not realize the distances: edge {k} has length "
-                    f"{lengths[k]:.6g}, desired {distances[k]:.6g}"
-                )
-        # An infinitesimally rigid target proves the graph generically rigid; only
-        # without one (or when it fails) is the exact modular test needed.
-        need = rigid_rank(n, self.dim)
+        target = _target_array(self.target_positions, n, self.dim, graph, distances)
         target_rank = None if target is None else rigidity_rank(target, edges)
-        if target_rank != need and not is_generically_rigid(n, edges, self.dim, np.random.default_rng(VALIDATION_SEED)):
-            rank = generic_rigidity_rank(n, edges, self.dim, np.random.default_rng(VALIDATION_SEED))
-            raise ValueError(
-                f"the graph is not rigid in {self.dim}-D: its generic rigidity rank is {rank} < "
-                f"{need}, so the shape can flex (n={n}, m={m})"
-            )
-        if m != need and not self.allow_redundant:
-            raise ValueError(
-                f"the graph is rigid but not minimally rigid: m={m} edges, a minimally rigid "
-                f"graph on n={n} agents in {self.dim}-D has {need}; pass allow_redundant=True to accept it"
-            )
-        if target is not None and target_rank != need:
-            raise ValueError(
-                f"target_positions are not infinitesimally rigid (rank R(p) = {target_rank} < {need}: "
-                "a degenerate shape, e.g. collinear in 2-D, where the formation can flex to first order)"
-            )
-        if target is None:
-            flat = cayley_menger_violations(n, edges, distances, self.dim)
-            if flat:
-                raise ValueError(f"distances admit no {self.dim}-D shape: {flat[0]}"
-                                 + (f" (and {len(flat) - 1} more)" if len(flat) > 1 else ""))
-            if n * self.dim > SEARCH_MAX_UNKNOWNS:
-                warnings.warn(
-                    f"formation {self.name!r}: no realization of the distances was searched for ({n} agents in "
-                    f"{self.dim}-D is {n * self.dim} unknowns, more than SEARCH_MAX_UNKNOWNS = {SEARCH_MAX_UNKNOWNS}); "
-                    "only triangles and tetrahedra were checked. If the distances are unrealisable the agents will "
-                    "never converge: pass target_positions", UnrealisedDistancesWarning, stacklevel=3)
-                found, ok = None, True
-            else:
-                found, residual, ok = find_realization(
-                    n, self.dim, edges, distances, np.random.default_rng(VALIDATION_SEED),
-                    accept=lambda p: is_infinitesimally_rigid(p, edges))
-            if not ok:
-                # Finding a realization is NP-hard in general and the search can miss one
-                # that exists (large 3-D graphs): only the exact checks above refuse.
-                warnings.warn(
-                    f"formation {self.name!r}: no infinitesimally rigid {self.dim}-D realization of the distances "
-                    f"was found (the best of several searches leaves max_k |e_k| / d_k^2 = {residual:.3g}, accepted "
-                    f"at {REALIZATION_RTOL:g}); if the distances are unrealisable the agents will never converge. "
-                    "Check the distances, or pass target_positions", UnrealisedDistancesWarning, stacklevel=3)
-                found = None
-        else:
-            found = target
+        _check_generically_rigid(n, edges, self.dim, target_rank)
+        _check_minimally_rigid(n, m, self.dim, self.allow_redundant)
+        _check_target_rigid(n, self.dim, target_rank)
+        found = target if target is not None else _search_realization(self.name, n, self.dim, edges, distances)
         set_(self, "n", n)
         set_(self, "edges", graph.edges)
-        distances.setflags(write=False)
-        set_(self, "distances", distances)
+        set_(self, "distances", _read_only(distances))
         set_(self, "graph", graph)
-        if found is not None:
-            found.setflags(write=False)
-        set_(self, "realization", found)
+        set_(self, "realization", _read_only(found))
         # A found realization serves as the target, so the env, the simulator and
         # perturbed starts work for a formation given by its distances only.
         set_(self, "target_positions", found)
         if self.initial_positions is not None:
             init = check_positions(self.initial_positions, n, self.dim, "initial_positions", graph)
-            init.setflags(write=False)
-            set_(self, "initial_positions", init)
+            set_(self, "initial_positions", _read_only(init))
 
     def __setstate__(self, state: dict) -> None:
         read_only_state(self, state)  # a copy stays read-only, as the original
