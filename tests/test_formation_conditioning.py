@@ -10,7 +10,9 @@ from hypothesis import strategies as st
 from formation_cli import main
 from formation_env import Formation, make_formation, parallel_env, simulate
 import formation_env.core.formation as core
-from formation_env.core.formation import MAX_RANDOM_AGENTS, UnrealisedDistancesWarning
+import formation_env.core.library as library
+from formation_env.core.formation import UnrealisedDistancesWarning
+from formation_env.core.library import MAX_RANDOM_AGENTS
 from formation_env.core.realization import SEARCH_WORK, cayley_menger_violations, search_solves
 from formation_env.core.rigidity import rigidity_margin
 from formation_env.vector import FormationVecEnv
@@ -67,7 +69,7 @@ def test_random_formations_are_far_from_degenerate(dim, n):
     for seed in range(3):
         f = make_formation(f"random_{dim}d", n=n, seed=seed)
         assert rigidity_margin(f.target_positions, f.edges) * n >= MARGIN_TIMES_N, (dim, n, seed)
-        assert core._MIN_RANDOM_DISTANCE <= f.distances.min() and f.distances.max() <= core._MAX_RANDOM_DISTANCE
+        assert library._MIN_RANDOM_DISTANCE <= f.distances.min() and f.distances.max() <= library._MAX_RANDOM_DISTANCE
 
 
 # ------------------------------------------------------------------ a found realization is the target

@@ -7,7 +7,8 @@ the environments, baselines and evaluation compute about the formation comes
 from here.
 """
 
-from .formation import FORMATION_NAMES, Formation, check_positions, make_formation, resolve_formation  # noqa: F401
+from .formation import Formation, check_positions  # noqa: F401
+from .library import FORMATION_NAMES, make_formation, resolve_formation  # noqa: F401
 from .geometry import (  # noqa: F401  (re-exported)
     Graph,
     align_shape,

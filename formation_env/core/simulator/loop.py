@@ -16,8 +16,9 @@ from typing import ClassVar
 import numpy as np
 
 from ..events import EventRule, PeriodicRule, check_real, make_trigger
-from ..formation import Formation, check_positions, resolve_formation
+from ..formation import Formation, check_positions
 from ..geometry import distance_errors, edge_vectors, normalized_errors
+from ..library import resolve_formation
 
 __all__ = ["SimulationResult", "ZenoError", "Dynamics", "EventSearch", "SimulationArguments", "run_segments",
            "check_arguments", "check_max_events", "roundoff_floor", "root_real_parts", "staleness_polynomials",
