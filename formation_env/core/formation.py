@@ -470,7 +470,8 @@ class Formation:
         missing = {"dim", "edges", "distances"} - set(data)
         if missing:
             raise ValueError(f"formation is missing required keys {sorted(missing)}")
-        if "allow_redundant" in data and "allow_redundant" in kwargs and kwargs["allow_redundant"] != data["allow_redundant"]:
+        if ("allow_redundant" in data and "allow_redundant" in kwargs
+                and kwargs["allow_redundant"] != data["allow_redundant"]):
             raise ValueError(f"allow_redundant={kwargs['allow_redundant']!r} contradicts the formation's "
                              f"allow_redundant={data['allow_redundant']!r}")
         if "allow_redundant" in data:

@@ -87,7 +87,7 @@ def _triangle_strip(n: int = 10) -> Formation:
 #: unit spacing of its seed simplex: a new vertex's edges are redrawn outside
 #: this band, so no edge is negligible or dominant (convergence is judged per
 #: edge, |e_k| / d_k^2, while the rate is set by mean d^2: measured on n = 8..20,
-#: narrowing the band from [0.3, 3] to [0.6, 2] doubles sigma_r(R)^2 / mean d^2).
+#: the band [0.6, 2] gives twice the sigma_r(R)^2 / mean d^2 of the band [0.3, 3]).
 _MIN_RANDOM_DISTANCE = 0.6
 _MAX_RANDOM_DISTANCE = 2.0
 #: Floor on a new vertex's local conditioning, :func:`_vertex_conditioning`: the
@@ -95,16 +95,17 @@ _MAX_RANDOM_DISTANCE = 2.0
 #: edges, 0 when the vertex sits on the line / plane of its anchors, where the
 #: framework loses infinitesimal rigidity), by dimension. 0.75 in 2-D is two
 #: edges 64 to 116 degrees apart. Below it the vertex is redrawn. (Measured on
-#: n = 30..300: raising the floor from 0.35 to 0.75 doubles the rigidity margin;
-#: in 3-D a floor of 0.75 leaves some vertices no place among 1,000 choices of anchors.)
+#: n = 30..300: a floor of 0.75 gives twice the rigidity margin of a floor of 0.35;
+#: in 3-D a floor of 0.75 leaves some vertices no place among 1,000 choices of
+#: anchors, so 3-D takes 0.6.)
 _MIN_VERTEX_CONDITIONING = {2: 0.75, 3: 0.6}
 #: Fraction of Henneberg steps that are edge splits (type II) rather than type I.
 _EDGE_SPLIT_FRACTION = 0.3
 #: Where on the split edge (a, b) a type II vertex is drawn: a + t (b - a) with t
 #: uniform in this range, plus a normal offset of this std relative to |ab|. On
 #: the line ab the split framework is infinitesimally rigid exactly when the
-#: old one is (Whiteley's proof of Henneberg II); near it, it stays as well
-#: conditioned.
+#: framework before the split is (Whiteley's proof of Henneberg II); near it, it
+#: stays as well conditioned.
 _SPLIT_POSITION = (0.3, 0.7)
 _SPLIT_OFFSET = 0.02
 #: Redraws of one new vertex (same anchors) before new anchors are picked.
@@ -129,7 +130,8 @@ def _check_seed(seed, what: str = "seed") -> int:
 
 
 def _vertex_conditioning(directions: np.ndarray) -> np.ndarray:
-    """Smallest singular value of each ``(dim, dim)`` matrix of unit ``directions`` (``(..., dim, dim)``): 0 when dependent."""
+    """Smallest singular value of each ``(dim, dim)`` matrix of unit ``directions`` (``(..., dim, dim)``): 0 when
+    they are dependent."""
     unit = directions / np.linalg.norm(directions, axis=-1, keepdims=True)
     return np.linalg.svd(unit, compute_uv=False)[..., -1]
 
@@ -184,7 +186,8 @@ def _random_henneberg(dim: int, n: int, seed: int, name: str) -> Formation:
             # All _VERTEX_REDRAWS candidate places at once; the first acceptable one is taken.
             if split:
                 t = rng.uniform(*_SPLIT_POSITION, size=(_VERTEX_REDRAWS, 1))
-                points = pts[a] + t * ab + rng.normal(scale=_SPLIT_OFFSET * np.linalg.norm(ab), size=(_VERTEX_REDRAWS, dim))
+                points = pts[a] + t * ab + rng.normal(scale=_SPLIT_OFFSET * np.linalg.norm(ab),
+                                                      size=(_VERTEX_REDRAWS, dim))
                 directions = np.concatenate([np.broadcast_to(ab, (_VERTEX_REDRAWS, 1, dim)),
                                              points[:, None] - pts[extra][None]], axis=1)
             else:
