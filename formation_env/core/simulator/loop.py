@@ -513,6 +513,35 @@ class Dynamics(abc.ABC):
         """This instant's state, by result field (``positions``, ``inputs``, ``errors``, ...)."""
 
 
+@dataclass
+class _Run:
+    """The running quantities of :func:`run_segments` (``n`` agents): the time, the events so far, the outcome."""
+
+    t: float  # (s) where the segment begins
+    last: np.ndarray  # (n,) each agent's last event time (s), for the Zeno floor
+    fresh: np.ndarray  # (n,) bool: the agents that fired at t, whose staleness is exactly zero there
+    times: list  # the event instants so far (s)
+    fired: list  # (n,) bool per event instant: who fired there
+    n_events: int  # agent events spent of the budget (a quiet split spends one)
+    convergence_time: float | None  # the first time every edge is within tolerance, once there is one
+    periods_done: int = 0  # the periodic rule's sampling instants so far
+    status: str = "ok"
+    message: str = ""
+
+    @classmethod
+    def start(cls, dyn: Dynamics) -> _Run:
+        """``t = 0``, every agent's first event, recorded."""
+        n = len(dyn.held)
+        dyn.record()
+        converged = bool(np.all(np.abs(dyn.e) <= dyn.tol_sq))
+        return cls(t=0.0, last=np.zeros(n), fresh=np.ones(n, bool), times=[0.0], fired=[np.ones(n, bool)],
+                   n_events=n, convergence_time=0.0 if converged else None)
+
+    @property
+    def n(self) -> int:
+        return len(self.last)
+
+
 def run_segments(dyn: Dynamics, args: SimulationArguments) -> dict:
     """The event loop of both exact simulators, from ``t = 0`` (every agent's first event) to ``args.horizon``.
 
@@ -521,105 +550,145 @@ def run_segments(dyn: Dynamics, args: SimulationArguments) -> dict:
     nothing recorded, one event of the budget). At an event the agents at their threshold fire too, the
     Zeno floor and the budget are checked, and the firing agents take ``-G``. Returns the result's fields.
     """
-    rule, horizon, max_events, on_zeno = args.rule, args.horizon, args.max_events, args.on_zeno
-    min_inter_event_time, divergence_bound = args.min_inter_event_time, args.divergence_bound
-    n = len(dyn.held)
-    fresh = np.ones(n, bool)
-    t = 0.0
-    last = np.zeros(n)
-    times, fired = [0.0], [np.ones(n, bool)]
-    dyn.record()
-    n_events = n
-    conv_time = 0.0 if np.all(np.abs(dyn.e) <= dyn.tol_sq) else None
-    status, message = "ok", ""
-    periods_done = 0
-    search = EventSearch(rule, n, dyn.degree) if isinstance(rule, EventRule) else None
-    while t < horizon:
-        worst_now = float(np.max(np.abs(dyn.e) / dyn.d_sq)) if len(dyn.e) else 0.0
-        if 0.0 < worst_now < _RESCALE_BELOW:
-            message = dyn.tiny_errors(worst_now, t)
-            if message:
-                status = "underflow"
-                break
-        upper = horizon - t
-        with np.errstate(over="ignore", invalid="ignore"):  # (an overflow is caught just below)
-            e_coef, dd, gg = dyn.segment(fresh, polynomials=search is not None)
-            F = None if search is None else rule.combine(dd, gg, axis=-2)
-        if not (np.isfinite(e_coef).all() and (F is None or np.isfinite(F).all())):
-            # A state so large that the segment's polynomials overflow float64: no event search (NaN would
-            # read as "no event") and no convergence test can run on them.
-            which = "error" if F is None or np.isfinite(F).all() else "event"
-            status, message = "diverged", (f"the segment's {which} polynomials overflow float64 at t = {t:.6g} "
-                                           f"(max |e_k|/d_k^2 = {dyn._worst():.3g}): the state is too large to "
-                                           "simulate on")
+    search = EventSearch(args.rule, len(dyn.held), dyn.degree) if isinstance(args.rule, EventRule) else None
+    run = _Run.start(dyn)
+    while run.t < args.horizon:
+        if not _rescale_tiny_errors(dyn, run):
             break
-        fire = None
-        if search is None:  # periodic
-            s_star = rule.period * (periods_done + 1) - t
-            if s_star <= upper:
-                fire = np.ones(n, bool)
-                periods_done += 1
-        else:
-            idle = ~dd.any(axis=1)  # staleness identically zero: an update would change nothing
-            if rule.team:
-                idle = np.array([idle.all()])
-            s_star, fire = search.next_event(F, t, upper, dyn.first_window, dyn.max_window, dyn.log_gain, idle)
-            if fire is not None and rule.team:
-                fire = np.ones(n, bool)
-        quiet = fire is None and s_star < upper  # no event for max_window: split the segment there
-        if fire is None and not quiet:
-            s_star = upper
-        if conv_time is None:  # convergence inside this segment, exactly (e is a polynomial in s)
-            conv_time = dyn.first_converged(e_coef, s_star, t)
-        worst, finite = dyn.advance(e_coef, s_star)
-        if not np.isfinite(worst) or worst > divergence_bound or not finite:
-            t = t + s_star
-            status, message = "diverged", (f"max |e_k|/d_k^2 = {worst:.3g} passed divergence_bound="
-                                           f"{divergence_bound:g} by t = {t:.6g}")
+        polynomials = _segment_polynomials(dyn, run, args.rule, search)
+        if polynomials is None:
+            break
+        e_coef, dd, F = polynomials
+        s, fire, quiet = _segment_end(dyn, run, args.rule, search, args.horizon - run.t, dd, F)
+        if not _move_along(dyn, run, e_coef, s, args.divergence_bound):
             break
         if fire is None and not quiet:
-            t = horizon
+            run.t = args.horizon  # the horizon itself: t + (horizon - t) can round off it
             break
-        t = t + s_star
-        if quiet:
-            # Nobody fires for max_window: carry the state on from here (not an event
-            # instant, nothing recorded) at the cost of one event of the budget.
-            if n_events + 1 > max_events:
-                status, message = "event_budget", (
-                    f"event budget of max_events={max_events} spent: no agent fires within "
-                    f"{dyn.window_units:g} time units (t = {t:.12g} of horizon {horizon:g}); raise "
-                    f"max_events to go on")
-                break
-            n_events += 1
-            fresh = np.zeros(n, bool)
-            continue
-        G_now = dyn.law()
-        if search is not None and not rule.team:
-            fire = fire | at_threshold(rule, dyn.held, G_now, t, dyn.log_gain)
-        message = zeno_message(fire, t - last, t, min_inter_event_time, dyn.held)
-        if message:
-            status = "zeno"
+        run.t = run.t + s
+        go_on = _quiet_split(dyn, run, args) if quiet else _fire(dyn, run, fire, args, search is not None)
+        if not go_on:
             break
-        if n_events + int(fire.sum()) > max_events:
-            i = int(np.argmax(fire))
-            status, message = "event_budget", (f"event budget of max_events={max_events} spent: agent {i} at "
-                                               f"t = {t:.12g} of horizon {horizon:g}; raise max_events to go on")
-            break
-        dyn.held = dyn.held.copy()
-        dyn.held[fire] = -G_now[fire]
-        fresh = fire
-        last[fire] = t
-        n_events += int(fire.sum())
-        times.append(t)
-        fired.append(fire.copy())
-        dyn.record()
-
-    if dyn.at_rest:
-        message = dyn.at_rest_message
-    if status in ("zeno", "event_budget") and on_zeno == "raise":
+    message = dyn.at_rest_message if dyn.at_rest else run.message
+    if run.status in ("zeno", "event_budget") and args.on_zeno == "raise":
         raise ZenoError(message)
-    return dict(times=np.asarray(times), fired=np.asarray(fired), end_time=t, convergence_time=conv_time,
-                status=status, message=message, at_rest_from=0.0 if dyn.at_rest else None, **dyn.results())
+    return dict(times=np.asarray(run.times), fired=np.asarray(run.fired), end_time=run.t,
+                convergence_time=run.convergence_time, status=run.status, message=message,
+                at_rest_from=0.0 if dyn.at_rest else None, **dyn.results())
+
+
+def _rescale_tiny_errors(dyn: Dynamics, run: _Run) -> bool:
+    """Hand errors below ``2^-RESCALE_EXPONENT`` of ``d_k^2`` to the dynamics (which rescales them, or stops
+    the run as ``"underflow"``); False if the run stops."""
+    worst = float(np.max(np.abs(dyn.e) / dyn.d_sq)) if len(dyn.e) else 0.0
+    if 0.0 < worst < _RESCALE_BELOW:
+        message = dyn.tiny_errors(worst, run.t)
+        if message:
+            run.status, run.message = "underflow", message
+            return False
+    return True
+
+
+def _segment_polynomials(dyn: Dynamics, run: _Run, rule: EventRule | PeriodicRule, search: EventSearch | None):
+    """``(e_coef, |delta|^2, F)`` of the segment from ``run.t`` (:meth:`Dynamics.segment`; ``F`` the rule's
+    event polynomials ``(rows, K)``, and ``|delta|^2`` and ``F`` None for the periodic rule), or None when
+    they overflow float64 (the run stops as ``"diverged"``)."""
+    with np.errstate(over="ignore", invalid="ignore"):  # (an overflow is caught just below)
+        e_coef, dd, gg = dyn.segment(run.fresh, polynomials=search is not None)
+        F = None if search is None else rule.combine(dd, gg, axis=-2)
+    if not (np.isfinite(e_coef).all() and (F is None or np.isfinite(F).all())):
+        # A state so large that the segment's polynomials overflow float64: no event search (NaN would
+        # read as "no event") and no convergence test can run on them.
+        which = "error" if F is None or np.isfinite(F).all() else "event"
+        run.status, run.message = "diverged", (f"the segment's {which} polynomials overflow float64 at "
+                                               f"t = {run.t:.6g} (max |e_k|/d_k^2 = {dyn._worst():.3g}): the "
+                                               "state is too large to simulate on")
+        return None
+    return e_coef, dd, F
+
+
+def _segment_end(dyn: Dynamics, run: _Run, rule: EventRule | PeriodicRule, search: EventSearch | None,
+                 upper: float, dd: np.ndarray | None, F: np.ndarray | None):
+    """``(s, fire, quiet)``: the segment from ``run.t`` lasts ``s`` seconds and ends
+
+    - at the next event, ``s <= upper``: ``fire`` ``(n,)`` marks who fires there (before the agents at
+      their threshold join), ``quiet`` False;
+    - at the horizon, ``s = upper`` (the time left): ``fire`` None, ``quiet`` False;
+    - at a quiet split, ``s = max_window < upper`` without an event: ``fire`` None, ``quiet`` True.
+    """
+    if search is None:  # periodic: everybody at the next sampling instant
+        s = rule.period * (run.periods_done + 1) - run.t
+        fire = None
+        if s <= upper:
+            fire = np.ones(run.n, bool)
+            run.periods_done += 1
+    else:
+        idle = ~dd.any(axis=1)  # staleness identically zero: an update would change nothing
+        if rule.team:
+            idle = np.array([idle.all()])
+        s, fire = search.next_event(F, run.t, upper, dyn.first_window, dyn.max_window, dyn.log_gain, idle)
+        if fire is not None and rule.team:
+            fire = np.ones(run.n, bool)
+    quiet = fire is None and s < upper  # no event for max_window: split the segment there
+    if fire is None and not quiet:
+        s = upper
+    return s, fire, quiet
+
+
+def _move_along(dyn: Dynamics, run: _Run, e_coef: np.ndarray, s: float, divergence_bound: float) -> bool:
+    """Look for convergence on the segment's first ``s`` seconds, then move the state there; False (the
+    run stops as ``"diverged"`` at ``run.t + s``) once the state is non-finite or past ``divergence_bound``."""
+    if run.convergence_time is None:  # convergence inside this segment, exactly (e is a polynomial in s)
+        run.convergence_time = dyn.first_converged(e_coef, s, run.t)
+    worst, finite = dyn.advance(e_coef, s)
+    if not np.isfinite(worst) or worst > divergence_bound or not finite:
+        run.t = run.t + s
+        run.status, run.message = "diverged", (f"max |e_k|/d_k^2 = {worst:.3g} passed divergence_bound="
+                                               f"{divergence_bound:g} by t = {run.t:.6g}")
+        return False
+    return True
+
+
+def _quiet_split(dyn: Dynamics, run: _Run, args: SimulationArguments) -> bool:
+    """Nobody fired for ``max_window``: carry the state on from ``run.t`` (not an event instant, nothing
+    recorded) at the cost of one event of the budget; False (``"event_budget"``) if none is left."""
+    if run.n_events + 1 > args.max_events:
+        run.status, run.message = "event_budget", (
+            f"event budget of max_events={args.max_events} spent: no agent fires within "
+            f"{dyn.window_units:g} time units (t = {run.t:.12g} of horizon {args.horizon:g}); raise "
+            f"max_events to go on")
+        return False
+    run.n_events += 1
+    run.fresh = np.zeros(run.n, bool)
+    return True
+
+
+def _fire(dyn: Dynamics, run: _Run, fire: np.ndarray, args: SimulationArguments, event_rule: bool) -> bool:
+    """The event at ``run.t``: the agents in ``fire`` ``(n,)`` and, under a per-agent event rule
+    (``event_rule`` and not team), those at their threshold take ``-G``, and the instant is recorded. False
+    if the run stops there instead: ``"zeno"`` (one of them fired within the floor) or ``"event_budget"``."""
+    G_now = dyn.law()
+    if event_rule and not args.rule.team:
+        fire = fire | at_threshold(args.rule, dyn.held, G_now, run.t, dyn.log_gain)
+    message = zeno_message(fire, run.t - run.last, run.t, args.min_inter_event_time, dyn.held)
+    if message:
+        run.status, run.message = "zeno", message
+        return False
+    if run.n_events + int(fire.sum()) > args.max_events:
+        i = int(np.argmax(fire))
+        run.status, run.message = "event_budget", (f"event budget of max_events={args.max_events} spent: agent "
+                                                   f"{i} at t = {run.t:.12g} of horizon {args.horizon:g}; raise "
+                                                   f"max_events to go on")
+        return False
+    dyn.held = dyn.held.copy()
+    dyn.held[fire] = -G_now[fire]
+    run.fresh = fire
+    run.last[fire] = run.t
+    run.n_events += int(fire.sum())
+    run.times.append(run.t)
+    run.fired.append(fire.copy())
+    dyn.record()
+    return True
 
 
 def at_threshold(rule: EventRule, held: np.ndarray, grad: np.ndarray, t: float, log_gain: float = 0.0) -> np.ndarray:
