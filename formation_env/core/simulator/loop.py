@@ -338,17 +338,35 @@ class EventSearch:
         if idle is not None and idle.any():
             F = np.where(idle[:, None], self.never, F)
         grid = upper * _GRID
-        vals = F @ (grid[None, :] ** self.powers_f[:, None])
-        if self.decay:
-            vals -= self.b[:, None] * np.exp(-self.theta[:, None] * (t0 + grid) + log_gain)
-        nonneg = vals >= 0
-        hit = nonneg.any(axis=1)
-        T = float(grid[nonneg[hit].argmax(axis=1)].min()) if hit.any() else upper
+        T = self._grid_stop(F, t0, grid, upper, log_gain)
+        # Step 2: the rows certainly negative on [0, T] cannot fire next.
         bound = F[:, 0] + np.maximum(F[:, 1:], 0.0) @ (T ** self.powers_f[1:])
         cand = np.flatnonzero(bound >= 0)
         if not len(cand):
             return upper, None
         Fc = F[cand]
+        brackets = self._brackets(Fc, cand, t0, grid, T, log_gain)
+        if brackets is None:
+            return upper, None
+        return self._first_crossing(Fc, cand, t0, log_gain, *brackets)
+
+    def _decay(self, rows: np.ndarray | slice, t0: float, s: np.ndarray, log_gain: float) -> np.ndarray:
+        """The decay term ``b exp(log_gain - theta (t0 + s))`` of ``rows``, at the points ``s`` (one row of
+        points for all, or one per row)."""
+        return self.b[rows, None] * np.exp(-self.theta[rows, None] * (t0 + s) + log_gain)
+
+    def _grid_stop(self, F: np.ndarray, t0: float, grid: np.ndarray, upper: float, log_gain: float) -> float:
+        """Step 1: the first point of ``grid`` ``(P,)`` where any row of ``F`` has ``f >= 0``, or ``upper``."""
+        vals = F @ (grid[None, :] ** self.powers_f[:, None])
+        if self.decay:
+            vals -= self._decay(slice(None), t0, grid, log_gain)
+        nonneg = vals >= 0
+        hit = nonneg.any(axis=1)
+        return float(grid[nonneg[hit].argmax(axis=1)].min()) if hit.any() else upper
+
+    def _break_points(self, Fc: np.ndarray, cand: np.ndarray, T: float) -> np.ndarray:
+        """Step 3's break points: ``(C, K - 1)`` the roots in ``(0, T)`` of ``F' + theta F`` for the rows
+        ``cand`` (their ``F`` is ``Fc`` ``(C, degree + 1)``), ``T`` in place of every other root."""
         Q = Fc[:, 1:] * self.deriv  # F'
         if self.decay:
             Q = np.concatenate([Q, np.zeros((len(cand), 1))], axis=1) + self.theta[cand, None] * Fc
@@ -360,6 +378,14 @@ class EventSearch:
         if len(need):
             r = self.breakpoints(Q[need], T)
             roots[need] = np.where((r > 0) & (r < T), r, T)
+        return roots
+
+    def _brackets(self, Fc: np.ndarray, cand: np.ndarray, t0: float, grid: np.ndarray, T: float,
+                  log_gain: float):
+        """Step 3's brackets: ``(has, lo, hi, f_lo, f_hi)``, each ``(C,)`` for the rows ``cand``, of the first
+        piece of ``[0, T]`` (cut at 0, the grid and the break points) whose right end has ``f >= 0``
+        (``has``: there is one); None if no row has one."""
+        roots = self._break_points(Fc, cand, T)
         pts = np.empty((len(cand), self.grid + roots.shape[1] + 1))
         pts[:, 0] = 0.0
         pts[:, 1 : 1 + self.grid] = np.minimum(grid, T)
@@ -367,15 +393,19 @@ class EventSearch:
         pts.sort(axis=1)
         pv = horner(Fc, pts)
         if self.decay:
-            pv -= self.b[cand, None] * np.exp(-self.theta[cand, None] * (t0 + pts) + log_gain)
+            pv -= self._decay(cand, t0, pts, log_gain)
         above = pv[:, 1:] >= 0
         has = above.any(axis=1)
         if not has.any():
-            return upper, None
+            return None
         k = above.argmax(axis=1)
         r_idx = np.arange(len(cand))
-        lo, hi = pts[r_idx, k], pts[r_idx, k + 1]
-        f_lo, f_hi = pv[r_idx, k], pv[r_idx, k + 1]
+        return has, pts[r_idx, k], pts[r_idx, k + 1], pv[r_idx, k], pv[r_idx, k + 1]
+
+    def _first_crossing(self, Fc: np.ndarray, cand: np.ndarray, t0: float, log_gain: float, has: np.ndarray,
+                        lo: np.ndarray, hi: np.ndarray, f_lo: np.ndarray, f_hi: np.ndarray):
+        """``(s, rows that fire)``: the earliest crossing of the bracketed rows, refined, and every row whose
+        crossing is within ``SIMULTANEOUS_RTOL`` of it."""
         best = float(hi[has].min())
         found = np.full(self.rows, np.inf)
         # Refine in order of the brackets' left ends; a bracket starting after
