@@ -106,13 +106,14 @@ def simulate(
       events keep coming at a constant rate, at any size of the errors (the
       convention of DESIGN.md). The errors are carried exactly, so that rate
       holds far below roundoff of the positions; to keep it below float64's
-      range too (``|g|^2`` underflows near ``e ~ 1e-154``, once a false
-      "zeno"), errors and inputs are carried in units of ``2^-k``: whenever
-      ``max_k |e_k| / d_k^2`` falls below ``2^-RESCALE_EXPONENT`` they are
-      multiplied by a power of two, which is exact, so every result is what
-      arithmetic without an exponent range would give (and, before the first
-      rescale, bit for bit what it was). Returned errors and inputs are in true
-      units (they underflow to 0 in the end; event times do not).
+      range too (``|g|^2`` would underflow near ``e ~ 1e-154`` and stop the
+      run as a false "zeno"), errors and inputs are carried in units of
+      ``2^-k``: whenever ``max_k |e_k| / d_k^2`` falls below
+      ``2^-RESCALE_EXPONENT`` they are multiplied by a power of two, which is
+      exact, so every result is what arithmetic without an exponent range
+      would give (and, before the first rescale, bit for bit what unscaled
+      float64 arithmetic gives). Returned errors and inputs are in true units
+      (they underflow to 0 in the end; event times do not).
     - No event is needed where an update would change nothing: an agent whose
       staleness ``delta_i`` is identically zero on a segment does not fire,
       even though ``0 >= c * 0``. This differs from the paper's ``f >= 0`` only

@@ -12,7 +12,7 @@ segment through its polynomial, as :mod:`.single` carries the quadratic),
 ``g_i`` of degree 6, ``nu_i`` linear, ``G_i`` of degree 6, and every event
 function ``f_i = |delta_i|^2 - c |G_i|^2 - b exp(-theta t)`` with the staleness
 ``delta_i = -u_i - G_i`` is a degree-12 polynomial plus the decay term. The next
-event is found by the single integrator's search (:class:`.loop.EventSearch`
+event is found by the search both simulators share (:class:`.loop.EventSearch`
 at degree 12: break points at the real parts of the roots of ``F' + theta F``,
 a bracket, safeguarded Newton), on windows of the double integrator's own time
 scale ``1 / sqrt(time_unit)`` (:func:`.dynamics.double_time_scale`).
@@ -23,8 +23,9 @@ distributed rule transferred to the held input of the damped law. No proof of
 the paper (nor of the continuous-time laws' sources) covers that transfer:
 ``docs/double_integrator.md`` measures where it converges.
 
-The event loop is the single integrator's (:func:`.loop.run_segments`),
-without its power-of-two rescaling: ``status="underflow"`` stops it instead.
+The event loop is the shared one too (:func:`.loop.run_segments`), but these
+dynamics carry no power-of-two rescaling: ``status="underflow"`` stops the run
+where the single integrator would rescale.
 """
 
 from __future__ import annotations

@@ -45,15 +45,6 @@ _ULPS = 4.0
 _STEP_RTOL = 1e-12
 
 
-def conv_matrix(a: int, b: int) -> np.ndarray:
-    """``(a b, a + b - 1)`` anti-diagonal sums: the flattened ``(a, b)`` outer product of two
-    coefficient vectors (ascending) times this matrix is their product polynomial's coefficients."""
-    out = np.zeros((a * b, a + b - 1))
-    for i in range(a):
-        for j in range(b):
-            out[i * b + j, i + j] = 1.0
-    return out
-
 #: Extra break points, geometric in (0, 1] times the search window: they only
 #: narrow the monotone pieces, so Newton starts within a factor ~1.8 of the root.
 _GRID = np.geomspace(1e-12, 1.0, 48)
@@ -73,16 +64,17 @@ WINDOW_GROWTH = 16.0
 
 
 #: Default Zeno floor, in time units (t * time_unit): 1e-9 s on the paper's
-#: scenario (time_unit = 4 / s) as before, and the same floor relative to the
-#: dynamics for a formation of any size.
+#: scenario (time_unit = 4 / s), and the same floor relative to the dynamics
+#: for a formation of any size.
 ZENO_FLOOR_UNITS = 4e-9
 
 
 #: Carry errors and inputs in units of 2^-k once max_k |e_k| / d_k^2 falls below
 #: 2^-RESCALE_EXPONENT. |g|^2 (the leading term of f) is then about
-#: 2^-2*RESCALE_EXPONENT d^6, still far above float64's 2^-1022; and the paper's
+#: 2^-2*RESCALE_EXPONENT d^6, still far above float64's 2^-1022. The paper's
 #: scenario gets there only after ~45 s, so every earlier instant is bit for bit
-#: what it was before rescaling existed (the rescale itself is exact anyway).
+#: what unscaled float64 arithmetic gives; the rescale itself is exact, so every
+#: later one is what arithmetic without an exponent range would give.
 RESCALE_EXPONENT = 400
 
 
@@ -105,8 +97,6 @@ class ZenoError(RuntimeError):
 
 
 @dataclass
-
-
 class SimulationResult:
     """What :func:`simulate` returns.
 
@@ -198,7 +188,18 @@ class SimulationResult:
             }
         return self._metrics
 
+
 # ------------------------------------------------------------ polynomials
+
+
+def conv_matrix(a: int, b: int) -> np.ndarray:
+    """``(a b, a + b - 1)`` anti-diagonal sums: the flattened ``(a, b)`` outer product of two
+    coefficient vectors (ascending) times this matrix is their product polynomial's coefficients."""
+    out = np.zeros((a * b, a + b - 1))
+    for i in range(a):
+        for j in range(b):
+            out[i * b + j, i + j] = 1.0
+    return out
 
 
 def horner(coef: np.ndarray, s: np.ndarray) -> np.ndarray:
