@@ -50,13 +50,13 @@ from .loop import (
     RESCALE_EXPONENT,
     WINDOW_UNITS,
     ZENO_FLOOR_UNITS,
+    Dynamics,
     SimulationResult,
     check_arguments,
-    Dynamics,
-    horner,
-    run_segments,
     conv_matrix,
+    horner,
     root_real_parts,
+    run_segments,
     staleness_polynomials,
 )
 

@@ -8,11 +8,20 @@ import math
 
 import numpy as np
 
-from ..events import EventRule
 from ..formation import Formation
 from ..geometry import edge_vectors, gradient_from_edge_errors
-from .loop import (DEFAULT_MAX_EVENTS, ZENO_FLOOR_UNITS, WINDOW_UNITS, Dynamics, SimulationResult, check_arguments, conv_matrix,
-                   error_quadratic, run_segments, staleness_polynomials)
+from .loop import (
+    DEFAULT_MAX_EVENTS,
+    WINDOW_UNITS,
+    ZENO_FLOOR_UNITS,
+    Dynamics,
+    SimulationResult,
+    check_arguments,
+    conv_matrix,
+    error_quadratic,
+    run_segments,
+    staleness_polynomials,
+)
 
 __all__ = ["simulate_single", "SingleIntegrator", "segment_polynomials", "SINGLE_DEGREE", "MAX_WINDOW_UNITS"]
 
