@@ -4,6 +4,8 @@ This package sits on top of :mod:`formation_env` and depends on it, never
 the other way round.
 """
 
+from . import policies
+from .learned import SHIPPED_MODEL, LearnedPolicy
 from .policies import (  # noqa: F401  (re-exported)
     POLICY_NAMES,
     AlwaysTrigger,
@@ -18,8 +20,6 @@ from .policies import (  # noqa: F401  (re-exported)
     ThresholdTrigger,
     make_policy,
 )
-from . import policies
-from .learned import SHIPPED_MODEL, LearnedPolicy
 from .rollout import run_episode
 
 __all__ = [*policies.__all__, "LearnedPolicy", "SHIPPED_MODEL", "run_episode"]

@@ -31,8 +31,18 @@ from formation_env.core import INVARIANT_FEATURES
 
 from .policies import Policy
 
-__all__ = ["LearnedPolicy", "SHIPPED_MODEL", "read_config", "check_run_config", "write_run", "RUN_FORMAT", "RUN_FILES",
-           "RUN_GLOBS", "RUN_DIRS", "MAX_PARAMETERS"]
+__all__ = [
+    "LearnedPolicy",
+    "SHIPPED_MODEL",
+    "read_config",
+    "check_run_config",
+    "write_run",
+    "RUN_FORMAT",
+    "RUN_FILES",
+    "RUN_GLOBS",
+    "RUN_DIRS",
+    "MAX_PARAMETERS",
+]
 
 #: The model shipped with the project (``formation-env evaluate --policy learned``).
 SHIPPED_MODEL = Path(__file__).parent / "models" / "ppo_trigger"
@@ -68,8 +78,9 @@ NPY_VERSIONS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.form
 _READ_ERRORS = (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, RuntimeError, NotImplementedError)
 
 
-def write_run(out, weights: dict[str, np.ndarray], env_kwargs: list[dict], features, timesteps: int, libraries: dict,
-              **extra) -> dict:
+def write_run(
+    out, weights: dict[str, np.ndarray], env_kwargs: list[dict], features, timesteps: int, libraries: dict, **extra
+) -> dict:
     """``policy.npz`` and ``config.json`` of a run folder, for either backend (the model itself is the caller's)."""
     import formation_env
 
@@ -115,8 +126,9 @@ def read_config(path: Path) -> dict:
     try:
         size = path.stat().st_size
         if size > MAX_CONFIG_BYTES:
-            raise ValueError(f"{path} holds {size} bytes, more than a run's config.json may "
-                             f"(MAX_CONFIG_BYTES = {MAX_CONFIG_BYTES})")
+            raise ValueError(
+                f"{path} holds {size} bytes, more than a run's config.json may (MAX_CONFIG_BYTES = {MAX_CONFIG_BYTES})"
+            )
         text = path.read_bytes().decode("utf-8")
         config = json.loads(text)
     except OSError as exc:
@@ -169,8 +181,11 @@ def check_run_config(config: dict, path) -> list[int] | None:
             raise bad("policy", 'an object {"hidden": [sizes], "activation": "tanh", ...}', policy)
         if "hidden" in policy:
             hidden = policy["hidden"]
-            if (not isinstance(hidden, list) or len(hidden) >= MAX_LAYERS
-                    or not all(_is_int(h) and 0 < h <= MAX_PARAMETERS for h in hidden)):
+            if (
+                not isinstance(hidden, list)
+                or len(hidden) >= MAX_LAYERS
+                or not all(_is_int(h) and 0 < h <= MAX_PARAMETERS for h in hidden)
+            ):
                 raise bad("policy.hidden", f"a list of fewer than {MAX_LAYERS} positive layer sizes", hidden)
         for key, want in (("activation", ACTIVATION), ("action", ACTION)):
             if key in policy and policy[key] != want:
@@ -190,8 +205,12 @@ def check_run_config(config: dict, path) -> list[int] | None:
                 raise bad(f"env_kwargs[{i}].{odd[0]}", "a string, number, boolean or null", k[odd[0]])
     if "training_seeds" in config:
         seeds = config["training_seeds"]
-        if not (isinstance(seeds, dict) and _is_int(seeds.get("first")) and _is_int(seeds.get("last"))
-                and 0 <= seeds["first"] <= seeds["last"]):
+        if not (
+            isinstance(seeds, dict)
+            and _is_int(seeds.get("first"))
+            and _is_int(seeds.get("last"))
+            and 0 <= seeds["first"] <= seeds["last"]
+        ):
             raise bad("training_seeds", 'an object {"first": int, "last": int} with 0 <= first <= last', seeds)
     if "checkpoint" in config:
         _check_checkpoint(config["checkpoint"], path)
@@ -201,8 +220,10 @@ def check_run_config(config: dict, path) -> list[int] | None:
 def _check_checkpoint(value, path) -> str:
     """config.json's ``checkpoint``: the name of a folder inside the run (relative, no ``..``)."""
     if not isinstance(value, str) or not value or os.path.isabs(value) or ".." in Path(value).parts:
-        raise ValueError(f"{path}: field 'checkpoint' must be the name of a folder inside the run (relative, no "
-                         f"'..'), got {_show(value)}")
+        raise ValueError(
+            f"{path}: field 'checkpoint' must be the name of a folder inside the run (relative, no "
+            f"'..'), got {_show(value)}"
+        )
     return value
 
 
@@ -221,13 +242,16 @@ def _npy_header(zf: zipfile.ZipFile, info: zipfile.ZipInfo, path: Path) -> tuple
         raise ValueError(f"{path}: member {name} holds {dtype}; expected a float array (float16/32/64)")
     data_bytes = math.prod(shape) * dtype.itemsize
     if info.file_size != header_bytes + data_bytes:
-        raise ValueError(f"{path}: member {name} holds {info.file_size} bytes, but its header ({shape}, {dtype}) "
-                         f"says {header_bytes + data_bytes}")
+        raise ValueError(
+            f"{path}: member {name} holds {info.file_size} bytes, but its header ({shape}, {dtype}) "
+            f"says {header_bytes + data_bytes}"
+        )
     return shape, dtype, data_bytes
 
 
-def _load_layers(path: Path, n_inputs: int, hidden: list[int] | None = None,
-                 source: str = "policy.hidden") -> list[tuple[np.ndarray, np.ndarray]]:
+def _load_layers(
+    path: Path, n_inputs: int, hidden: list[int] | None = None, source: str = "policy.hidden"
+) -> list[tuple[np.ndarray, np.ndarray]]:
     """``[(W, b), ...]`` from ``policy.npz``, checked before any array is decompressed: the members are
     ``W0, b0, ..., Wk, bk``, each ``.npy`` header's shape chains from ``n_inputs`` through ``hidden`` (if given,
     else whatever widths the headers say) to two logits, within MAX_PARAMETERS, each member's size is what its
@@ -235,18 +259,24 @@ def _load_layers(path: Path, n_inputs: int, hidden: list[int] | None = None,
     try:
         size = path.stat().st_size
         if size > MAX_WEIGHTS_BYTES:
-            raise ValueError(f"{path} holds {size} bytes, more than a network of MAX_PARAMETERS = {MAX_PARAMETERS} "
-                             f"parameters needs ({MAX_WEIGHTS_BYTES})")
+            raise ValueError(
+                f"{path} holds {size} bytes, more than a network of MAX_PARAMETERS = {MAX_PARAMETERS} "
+                f"parameters needs ({MAX_WEIGHTS_BYTES})"
+            )
         if not zipfile.is_zipfile(path):
             raise ValueError(f"{path} is not an .npz archive (a zip of .npy arrays, as numpy.savez writes)")
         with zipfile.ZipFile(path) as zf:
             infos = zf.infolist()
             names = [i.filename for i in infos]
             k = len(names) // 2
-            if (len(set(names)) != len(names) or not 1 <= k <= MAX_LAYERS
-                    or set(names) != {f"{p}{i}.npy" for i in range(k) for p in "Wb"}):
-                raise ValueError(f"{path} must hold W0, b0, ..., Wk, bk (at most {MAX_LAYERS} layers), got "
-                                 f"{_show(sorted(names))}")
+            if (
+                len(set(names)) != len(names)
+                or not 1 <= k <= MAX_LAYERS
+                or set(names) != {f"{p}{i}.npy" for i in range(k) for p in "Wb"}
+            ):
+                raise ValueError(
+                    f"{path} must hold W0, b0, ..., Wk, bk (at most {MAX_LAYERS} layers), got {_show(sorted(names))}"
+                )
             if hidden is not None and k != len(hidden) + 1:
                 raise ValueError(f"{path} holds {k} layers, but {source} {hidden} says {len(hidden) + 1}")
             by_name = {i.filename: i for i in infos}
@@ -262,8 +292,10 @@ def _load_layers(path: Path, n_inputs: int, hidden: list[int] | None = None,
                     raise ValueError(f"{path}: b{i} has shape {b_shape}; expected ({w_shape[0]},)")
                 parameters += math.prod(w_shape) + w_shape[0]
                 if parameters > MAX_PARAMETERS:
-                    raise ValueError(f"{path} holds a network of more than {parameters} parameters (layers 0..{i}); "
-                                     f"at most MAX_PARAMETERS = {MAX_PARAMETERS} are loaded")
+                    raise ValueError(
+                        f"{path} holds a network of more than {parameters} parameters (layers 0..{i}); "
+                        f"at most MAX_PARAMETERS = {MAX_PARAMETERS} are loaded"
+                    )
                 width = w_shape[0]
             layers = []
             for i in range(k):  # (every header checked: now the arrays, each its header's size)
@@ -274,8 +306,9 @@ def _load_layers(path: Path, n_inputs: int, hidden: list[int] | None = None,
                 layers.append(tuple(pair))
     except ValueError as exc:
         text = str(exc)
-        raise ValueError(text if text.startswith(str(path)) else f"cannot read the actor weights {path}: {text}") \
-            from None
+        raise ValueError(
+            text if text.startswith(str(path)) else f"cannot read the actor weights {path}: {text}"
+        ) from None
     except _READ_ERRORS as exc:
         raise ValueError(f"cannot read the actor weights {path}: {type(exc).__name__}: {exc}") from None
     for i, (W, b) in enumerate(layers):
@@ -306,8 +339,9 @@ class LearnedPolicy(Policy):
         cfg_file, weights_file = self.path / "config.json", self.path / "policy.npz"
         for f in (cfg_file, weights_file):
             if not f.is_file():
-                raise ValueError(f"{self.path} is not a run folder: {f.name} is missing (formation-env train writes "
-                                 "one)")
+                raise ValueError(
+                    f"{self.path} is not a run folder: {f.name} is missing (formation-env train writes one)"
+                )
         self.config = read_config(cfg_file)
         hidden = check_run_config(self.config, cfg_file)
         names = self.config["features"]
@@ -316,7 +350,7 @@ class LearnedPolicy(Policy):
         self.layers = _load_layers(weights_file, len(names), hidden, f"policy.hidden of {cfg_file}")
         self.name = name or "learned"
 
-    def bind(self, env) -> "LearnedPolicy":
+    def bind(self, env) -> LearnedPolicy:
         super().bind(env)
         self._invariant_input = env.config.observation == "invariant"
         self._size = env.obs_size

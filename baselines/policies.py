@@ -45,7 +45,7 @@ class Policy(abc.ABC):
     needs_state: bool = False
     needs_raw: bool = True
 
-    def bind(self, env) -> "Policy":
+    def bind(self, env) -> Policy:
         """Read what the policy needs to parse observations from an environment.
 
         Works with the parallel env, the Gymnasium view and the vector env
@@ -53,19 +53,19 @@ class Policy(abc.ABC):
         read the raw observation (``observation="raw"``, the default).
         """
         if self.needs_raw and env.config.observation != "raw":
-            raise ValueError(f"{type(self).__name__} reads raw observations; the env has "
-                             f"observation={env.config.observation!r}")
+            raise ValueError(
+                f"{type(self).__name__} reads raw observations; the env has observation={env.config.observation!r}"
+            )
         self.layout = env.layout
         self.formation: Formation = env.formation
         self.dt = float(env.config.dt)
         return self
 
-    def reset(self) -> None:
+    def reset(self) -> None:  # noqa: B027 (a hook: most policies keep no per-episode memory)
         """Forget any per-episode memory (the paper's triggers have none)."""
 
     @abc.abstractmethod
-    def act(self, observations: np.ndarray, state: np.ndarray | None = None) -> np.ndarray:
-        ...
+    def act(self, observations: np.ndarray, state: np.ndarray | None = None) -> np.ndarray: ...
 
     def _check(self, observations) -> np.ndarray:
         if not hasattr(self, "layout"):
@@ -183,11 +183,13 @@ class PeriodicTrigger(Policy):
         self.period = make_trigger("periodic", period=period).period
         self.name = "periodic"
 
-    def bind(self, env) -> "PeriodicTrigger":
+    def bind(self, env) -> PeriodicTrigger:
         super().bind(env)
         if self.period < self.dt * (1 - 1e-9):
-            raise ValueError(f"period {self.period} s is shorter than the environment's dt = {self.dt} s: a sampled "
-                             "environment cannot trigger more often than every step")
+            raise ValueError(
+                f"period {self.period} s is shorter than the environment's dt = {self.dt} s: a sampled "
+                "environment cannot trigger more often than every step"
+            )
         return self
 
     def act(self, observations, state=None):

@@ -16,7 +16,7 @@ __all__ = ["run_episode", "run_batch"]
 def run_episode(policy: Policy, seed: int = 0, **env_kwargs) -> dict:
     """One episode of ``policy`` in ``parallel_env(**env_kwargs)``.
 
-    Returns DESIGN.md's metrics plus ``return`` (agent 0's, the team return
+    Returns docs/model.md's metrics plus ``return`` (agent 0's, the team return
     under the default team reward) and ``steps``.
     """
     env = parallel_env(**env_kwargs)
@@ -36,7 +36,8 @@ def run_episode(policy: Policy, seed: int = 0, **env_kwargs) -> dict:
 
 
 def run_batch(policy: Policy, seeds, *, on_step=None, **env_kwargs) -> list[dict]:
-    """One episode per seed, all at once in a :class:`FormationVecEnv`; DESIGN.md's metrics of each, plus ``return``.
+    """One episode per seed, all at once in a :class:`FormationVecEnv`: docs/model.md's metrics of each, plus
+    ``return``.
 
     An episode ends at divergence or after ``max_cycles`` steps (no
     termination at convergence unless ``env_kwargs`` ask for it).

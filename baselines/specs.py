@@ -25,8 +25,10 @@ def policy_from_spec(spec: str) -> Policy:
         raise ValueError(f"policy spec {spec!r} ends with ':'; give a parameter or drop the colon")
     known = ("paper", "learned", *POLICY_NAMES)
     if name not in known:
-        raise ValueError(f"unknown policy {spec!r}; expected one of {', '.join(known)} (some take ':PARAM', e.g. "
-                         "threshold:1.2, learned:PATH)")
+        raise ValueError(
+            f"unknown policy {spec!r}; expected one of {', '.join(known)} (some take ':PARAM', e.g. "
+            "threshold:1.2, learned:PATH)"
+        )
     if name == "learned":
         return LearnedPolicy(arg, name=f"learned:{arg}") if arg else LearnedPolicy()
     params = {"distributed": "gamma", "threshold": "c", "periodic": "period", "centralized": "gamma"}

@@ -9,7 +9,7 @@ is how that claim (and the README's table of it) is produced::
     python examples/readme_seeds.py --reuse            # re-evaluate runs/readme/seed_<s> without retraining
 
 For each seed it executes the README block verbatim except for ``seed=<s>``
-(taken from README.md the way ``tests/test_learning.py`` takes it), saves the
+(taken from README.md the way ``tests/experiments/test_learning.py`` takes it), saves the
 model as a run folder ``runs/readme/seed_<s>`` (``experiments.training.save_run``),
 and evaluates every seed's policy and the paper's distributed trigger on the
 same held-out perturbed starts (seeds from 4,000,000, disjoint from training and from the starts that chose
@@ -71,8 +71,13 @@ def train_seed(block: str, seed: int, out: Path) -> float:
     exec(with_seed(block, seed), scope)  # noqa: S102 - the README's own code
     wall = time.perf_counter() - start
     model, copies = scope["model"], scope["venv"].copies
-    save_run(model, out, [block_env_kwargs(block)], wall_time_s=round(wall, 1),
-             training_seeds={"first": seed, "last": seed + copies - 1})  # copy b is seeded seed + b
+    save_run(
+        model,
+        out,
+        [block_env_kwargs(block)],
+        wall_time_s=round(wall, 1),
+        training_seeds={"first": seed, "last": seed + copies - 1},
+    )  # copy b is seeded seed + b
     return wall
 
 
@@ -82,18 +87,25 @@ def _fmt(x, spec: str) -> str:
 
 def table(rows: list[dict], episodes: int) -> str:
     """The markdown table of ``rows`` (one per seed) and a one-line summary under it."""
-    lines = ["| seed | converged | diverged | events / paper | time / paper | training (s) |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        "| seed | converged | diverged | events / paper | time / paper | training (s) |",
+        "|---|---|---|---|---|---|",
+    ]
     for r in rows:
-        lines.append(f"| {r['seed']} | {r['converged']:.0%} | {r['diverged']:.0%} | {_fmt(r['events'], '.3f')} | "
-                     f"{_fmt(r['time'], '.3f')} | {r['wall']:.0f} |")
+        lines.append(
+            f"| {r['seed']} | {r['converged']:.0%} | {r['diverged']:.0%} | {_fmt(r['events'], '.3f')} | "
+            f"{_fmt(r['time'], '.3f')} | {r['wall']:.0f} |"
+        )
     every = sum(r["converged"] == 1.0 for r in rows)
     ev = [r["events"] for r in rows if r["events"] is not None]
     tm = [r["time"] for r in rows if r["time"] is not None]
-    summary = (f"{every} of {len(rows)} seeds converge on all {episodes} held-out starts; events / paper "
-               f"{min(ev):.3f}–{max(ev):.3f} (mean {np.mean(ev):.3f}), time / paper {min(tm):.3f}–{max(tm):.3f}, "
-               f"training {min(r['wall'] for r in rows):.0f}–{max(r['wall'] for r in rows):.0f} s"
-               if ev else f"{every} of {len(rows)} seeds converge on all {episodes} held-out starts")
+    summary = (
+        f"{every} of {len(rows)} seeds converge on all {episodes} held-out starts; events / paper "
+        f"{min(ev):.3f}–{max(ev):.3f} (mean {np.mean(ev):.3f}), time / paper {min(tm):.3f}–{max(tm):.3f}, "
+        f"training {min(r['wall'] for r in rows):.0f}–{max(r['wall'] for r in rows):.0f} s"
+        if ev
+        else f"{every} of {len(rows)} seeds converge on all {episodes} held-out starts"
+    )
     return "\n".join(lines) + "\n\n" + summary + "."
 
 
@@ -112,9 +124,12 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="runs/readme", help="run folders go to OUT/seed_<s>")
     parser.add_argument("--episodes", type=int, default=100, help="held-out starts per seed")
     parser.add_argument("--first-start", type=int, default=HELD_OUT_SEED, help="seed of the first held-out start")
-    parser.add_argument("--reuse", action="store_true",
-                        help="evaluate run folders that already exist instead of retraining them (the table then "
-                             "reports the training seconds in their config.json)")
+    parser.add_argument(
+        "--reuse",
+        action="store_true",
+        help="evaluate run folders that already exist instead of retraining them (the table then "
+        "reports the training seconds in their config.json)",
+    )
     parser.add_argument("--write-readme", action="store_true", help="put the table in README.md between its markers")
     cli = parser.parse_args(argv)
     if cli.episodes <= 0:
@@ -139,16 +154,29 @@ def main(argv=None) -> int:
             print(f"seed {seed} ({k + 1}/{len(cli.seeds)}): reusing {folder}", file=sys.stderr, flush=True)
             wall = json.loads((folder / "config.json").read_text())["wall_time_s"]
         else:
-            print(f"seed {seed} ({k + 1}/{len(cli.seeds)}): training the README block -> {folder}", file=sys.stderr,
-                  flush=True)
+            print(
+                f"seed {seed} ({k + 1}/{len(cli.seeds)}): training the README block -> {folder}",
+                file=sys.stderr,
+                flush=True,
+            )
             wall = train_seed(block, seed, folder)
         s = summarize(run_batch(LearnedPolicy(folder), starts, **eval_kwargs), reference=paper)
-        rows.append(dict(seed=seed, converged=s["converged_fraction"], diverged=s["diverged_fraction"],
-                         events=s["ratio_events_to_convergence"]["mean"], time=s["ratio_convergence_time"]["mean"],
-                         wall=wall))
-        print(f"seed {seed}: trained in {wall:.0f} s; converged {rows[-1]['converged']:.0%}, diverged "
-              f"{rows[-1]['diverged']:.0%}, events / paper {_fmt(rows[-1]['events'], '.3f')}", file=sys.stderr,
-              flush=True)
+        rows.append(
+            dict(
+                seed=seed,
+                converged=s["converged_fraction"],
+                diverged=s["diverged_fraction"],
+                events=s["ratio_events_to_convergence"]["mean"],
+                time=s["ratio_convergence_time"]["mean"],
+                wall=wall,
+            )
+        )
+        print(
+            f"seed {seed}: trained in {wall:.0f} s; converged {rows[-1]['converged']:.0%}, diverged "
+            f"{rows[-1]['diverged']:.0%}, events / paper {_fmt(rows[-1]['events'], '.3f')}",
+            file=sys.stderr,
+            flush=True,
+        )
     text = table(rows, cli.episodes)
     print(text)
     if cli.write_readme:

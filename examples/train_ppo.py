@@ -32,15 +32,32 @@ cli = parser.parse_args()
 #    a fresh perturbed start per episode, the episode ends at convergence, so the return is
 #    -(trigger_cost * (events to convergence per agent - 1) + time_cost * 4 * seconds to converge)
 #    (the t = 0 event is free; 4 = mean d_k^2 on the double tetrahedron).
-env_kwargs = dict(formation="double_tetrahedron", observation="invariant", init="perturbed", local_frames=True,
-                  terminate_on_convergence=True, max_cycles=500, trigger_cost=0.15, time_cost=0.25,
-                  divergence_penalty=20.0)
+env_kwargs = dict(
+    formation="double_tetrahedron",
+    observation="invariant",
+    init="perturbed",
+    local_frames=True,
+    terminate_on_convergence=True,
+    max_cycles=500,
+    trigger_cost=0.15,
+    time_cost=0.25,
+    divergence_penalty=20.0,
+)
 venv = SB3FormationVecEnv(16, **env_kwargs)  # 16 copies x 5 agents = 80 slots of one shared policy
 
 # 2. PPO, one torch thread (several times faster than two on a 2-core machine).
 torch.set_num_threads(1)
-model = PPO("MlpPolicy", venv, n_steps=128, batch_size=2048, n_epochs=5, gamma=0.995, seed=0, device="cpu",
-            policy_kwargs=dict(net_arch=[128, 128]))
+model = PPO(
+    "MlpPolicy",
+    venv,
+    n_steps=128,
+    batch_size=2048,
+    n_epochs=5,
+    gamma=0.995,
+    seed=0,
+    device="cpu",
+    policy_kwargs=dict(net_arch=[128, 128]),
+)
 model.learn(cli.timesteps)
 run = save_run(model, cli.out, [env_kwargs])  # model.zip, policy.npz, config.json
 
@@ -52,8 +69,13 @@ paper = run_batch(DistributedEventTrigger(), seeds, **eval_kwargs)
 learned = run_batch(LearnedPolicy(cli.out), seeds, **eval_kwargs)
 for name, episodes in (("paper", paper), ("learned", learned)):
     s = summarize(episodes, reference=paper)
-    ev, ct, ratio = s["events_to_convergence"]["mean"], s["convergence_time"]["mean"], \
-        s["ratio_events_to_convergence"]["mean"]
-    print(f"{name:8s} converged {s['converged_fraction']:.0%}   events to convergence per agent "
-          f"{'-' if ev is None else f'{ev:.1f}'}   convergence time {'-' if ct is None else f'{ct:.3f}'} s   "
-          f"events / paper {'-' if ratio is None else f'{ratio:.3f}'}")
+    ev, ct, ratio = (
+        s["events_to_convergence"]["mean"],
+        s["convergence_time"]["mean"],
+        s["ratio_events_to_convergence"]["mean"],
+    )
+    print(
+        f"{name:8s} converged {s['converged_fraction']:.0%}   events to convergence per agent "
+        f"{'-' if ev is None else f'{ev:.1f}'}   convergence time {'-' if ct is None else f'{ct:.3f}'} s   "
+        f"events / paper {'-' if ratio is None else f'{ratio:.3f}'}"
+    )

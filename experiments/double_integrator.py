@@ -22,8 +22,16 @@ from formation_env.config import perturbed_start
 from formation_env.core import make_formation, normalized_errors, simulate
 from formation_env.core.dynamics import DAMPING_MODES, default_damping, double_time_scale, resolve_damping
 
-__all__ = ["SweepArgs", "SweepRow", "run_sweep", "sweep_markdown", "initial_velocities", "figure_runs",
-           "PAPER_A", "SWEEP_FORMATION"]
+__all__ = [
+    "SweepArgs",
+    "SweepRow",
+    "run_sweep",
+    "sweep_markdown",
+    "initial_velocities",
+    "figure_runs",
+    "PAPER_A",
+    "SWEEP_FORMATION",
+]
 
 #: The paper's a_i of the distributed rule (c = gamma a (2 - a)).
 PAPER_A = 0.6
@@ -66,8 +74,9 @@ class SweepArgs:
             values = list(getattr(self, name))
             twice = sorted({x for x in values if values.count(x) > 1}, key=values.index)
             if twice:
-                raise ValueError(f"{name} lists {', '.join(map(repr, twice))} more than once, got "
-                                 f"{getattr(self, name)!r}")
+                raise ValueError(
+                    f"{name} lists {', '.join(map(repr, twice))} more than once, got {getattr(self, name)!r}"
+                )
         for damping in self.dampings:  # the exact simulator's bound (the environment's check, without dt)
             for mode in self.modes:
                 resolve_damping(damping, mode)
@@ -126,24 +135,35 @@ def _summarise(mode, damping, gamma, results) -> SweepRow:
     for r in results:
         statuses[r.status] = statuses.get(r.status, 0) + 1
     # ("underflow": the errors fell below 2^-400, far inside the tolerance; the run stopped there, converged)
-    stays = sum(1 for r in results if r.status in ("ok", "underflow") and np.abs(normalized_errors(
-        r.final_errors, r.formation.distances)).max() <= r.convergence_tol)
+    stays = sum(
+        1
+        for r in results
+        if r.status in ("ok", "underflow")
+        and np.abs(normalized_errors(r.final_errors, r.formation.distances)).max() <= r.convergence_tol
+    )
     return SweepRow(
-        mode=mode, damping=damping, gamma=gamma, runs=len(results), converged=len(conv), stays_converged=stays,
-        events_to_convergence=float(np.mean([sum(r.metrics["events_to_convergence"]) for r in conv]))
-        if conv else None,
+        mode=mode,
+        damping=damping,
+        gamma=gamma,
+        runs=len(results),
+        converged=len(conv),
+        stays_converged=stays,
+        events_to_convergence=float(np.mean([sum(r.metrics["events_to_convergence"]) for r in conv])) if conv else None,
         convergence_time=float(np.mean([r.convergence_time for r in conv])) if conv else None,
         events=float(np.mean([sum(r.metrics["events_per_agent"]) for r in results])),
         statuses=statuses,
-        mean_velocity_drift=float(np.mean([r.metrics["mean_velocity_drift"] for r in results])))
+        mean_velocity_drift=float(np.mean([r.metrics["mean_velocity_drift"] for r in results])),
+    )
 
 
 def run_sweep(args: SweepArgs = SweepArgs(), progress=None) -> list[SweepRow]:
     """Every (mode, damping, rule) cell over every start: ``[SweepRow]``, periodic rows (gamma None) first
     in each (mode, damping). ``progress(text)`` is called after each cell (default: print to stderr)."""
     if progress is None:
+
         def progress(text):
             print(text, file=sys.stderr, flush=True)
+
     f = make_formation(SWEEP_FORMATION)
     starts, rng = _starts(args, f)
     velocities = {mode: [initial_velocities(f, mode, rng) for _ in starts] for mode in args.modes}
@@ -153,16 +173,32 @@ def run_sweep(args: SweepArgs = SweepArgs(), progress=None) -> list[SweepRow]:
     for mode in args.modes:
         for damping in args.dampings:
             for gamma in (None, *args.gammas):
-                rule = dict(trigger="periodic", period=args.period) if gamma is None else \
-                    dict(trigger="distributed", gamma=gamma, a=PAPER_A)
-                results = [simulate(f, horizon=args.horizon, p0=p0, dynamics="double", damping=damping,
-                                    damping_mode=mode, v0=v0, divergence_bound=DIVERGENCE_BOUND, **rule)
-                           for p0, v0 in zip(starts, velocities[mode])]
+                rule = (
+                    dict(trigger="periodic", period=args.period)
+                    if gamma is None
+                    else dict(trigger="distributed", gamma=gamma, a=PAPER_A)
+                )
+                results = [
+                    simulate(
+                        f,
+                        horizon=args.horizon,
+                        p0=p0,
+                        dynamics="double",
+                        damping=damping,
+                        damping_mode=mode,
+                        v0=v0,
+                        divergence_bound=DIVERGENCE_BOUND,
+                        **rule,
+                    )
+                    for p0, v0 in zip(starts, velocities[mode])
+                ]
                 rows.append(_summarise(mode, damping, gamma, results))
                 row = rows[-1]
-                progress(f"[{len(rows)}/{cells}] {mode} damping={damping:g} "
-                         f"{'periodic' if gamma is None else f'gamma={gamma:g}'}: converged "
-                         f"{row.converged}/{row.runs}, {time.perf_counter() - begun:.0f} s")
+                progress(
+                    f"[{len(rows)}/{cells}] {mode} damping={damping:g} "
+                    f"{'periodic' if gamma is None else f'gamma={gamma:g}'}: converged "
+                    f"{row.converged}/{row.runs}, {time.perf_counter() - begun:.0f} s"
+                )
     return rows
 
 
@@ -172,28 +208,37 @@ def _fmt(x, spec):
 
 def sweep_markdown(rows: list[SweepRow], args: SweepArgs) -> str:
     """The sweep's tables (one per damping mode) as markdown."""
-    out = [f"# Double integrator: the transferred distributed rule over gamma x damping", "",
-           f"Exact simulator (`simulate(..., dynamics=\"double\")`), {SWEEP_FORMATION} (the paper's scenario), "
-           f"{1 + args.perturbed} starts per cell (the paper's and {args.perturbed} perturbed at init_noise "
-           f"{args.init_noise:g}, seed {args.seed}), horizon {args.horizon:g} s, converged = max_k |e_k|/d_k^2 "
-           f"<= 1e-3 (DESIGN.md). Rule: |delta_i|^2 >= gamma a (2 - a) |G_i|^2, a = {PAPER_A}, G_i = g_i + "
-           f"k_v nu_i, k_v = damping sqrt(time_unit) (= 2 damping / s here); `periodic` is every agent "
-           f"every {args.period:g} s. Absolute damping starts at rest; relative damping with a common velocity "
-           f"plus zero-mean spread. Event counts are all agents' events (t = 0 included); times and events "
-           f"to convergence are means over the converged runs. No proof covers this rule.", ""]
+    out = [
+        "# Double integrator: the transferred distributed rule over gamma x damping",
+        "",
+        f'Exact simulator (`simulate(..., dynamics="double")`), {SWEEP_FORMATION} (the paper\'s scenario), '
+        f"{1 + args.perturbed} starts per cell (the paper's and {args.perturbed} perturbed at init_noise "
+        f"{args.init_noise:g}, seed {args.seed}), horizon {args.horizon:g} s, converged = max_k |e_k|/d_k^2 "
+        f"<= 1e-3 (docs/model.md). Rule: |delta_i|^2 >= gamma a (2 - a) |G_i|^2, a = {PAPER_A}, G_i = g_i + "
+        f"k_v nu_i, k_v = damping sqrt(time_unit) (= 2 damping / s here); `periodic` is every agent "
+        f"every {args.period:g} s. Absolute damping starts at rest; relative damping with a common velocity "
+        f"plus zero-mean spread. Event counts are all agents' events (t = 0 included); times and events "
+        f"to convergence are means over the converged runs. No proof covers this rule.",
+        "",
+    ]
     for mode in args.modes:
-        out += [f"## {mode} damping", "",
-                "| damping | rule | converged | stays converged | events to conv. | conv. time (s) | "
-                "events over run | statuses | mean-velocity drift |",
-                "|---|---|---|---|---|---|---|---|---|"]
+        out += [
+            f"## {mode} damping",
+            "",
+            "| damping | rule | converged | stays converged | events to conv. | conv. time (s) | "
+            "events over run | statuses | mean-velocity drift |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
         for r in rows:
             if r.mode != mode:
                 continue
             rule = "periodic" if r.gamma is None else f"gamma {r.gamma:g}"
             statuses = ", ".join(f"{k} {v}" for k, v in sorted(r.statuses.items()))
-            out.append(f"| {r.damping:g} | {rule} | {r.converged}/{r.runs} | {r.stays_converged}/{r.runs} | "
-                       f"{_fmt(r.events_to_convergence, '.0f')} | {_fmt(r.convergence_time, '.2f')} | "
-                       f"{r.events:.0f} | {statuses} | {r.mean_velocity_drift:.3g} |")
+            out.append(
+                f"| {r.damping:g} | {rule} | {r.converged}/{r.runs} | {r.stays_converged}/{r.runs} | "
+                f"{_fmt(r.events_to_convergence, '.0f')} | {_fmt(r.convergence_time, '.2f')} | "
+                f"{r.events:.0f} | {statuses} | {r.mean_velocity_drift:.3g} |"
+            )
         out.append("")
     return "\n".join(out)
 
@@ -205,5 +250,16 @@ def figure_runs(horizon: float = 30.0, seed: int = 0, modes=DAMPING_MODES) -> di
     draws nothing, so a mode's run is the same whichever others are drawn): ``{mode: DoubleSimulationResult}``."""
     f = make_formation(SWEEP_FORMATION)
     rng = np.random.default_rng(seed)
-    return {mode: simulate(f, "distributed", horizon, dynamics="double", damping=default_damping(mode), damping_mode=mode,
-                           v0=initial_velocities(f, mode, rng)) for mode in DAMPING_MODES if mode in modes}
+    return {
+        mode: simulate(
+            f,
+            "distributed",
+            horizon,
+            dynamics="double",
+            damping=default_damping(mode),
+            damping_mode=mode,
+            v0=initial_velocities(f, mode, rng),
+        )
+        for mode in DAMPING_MODES
+        if mode in modes
+    }

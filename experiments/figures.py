@@ -12,7 +12,7 @@ from pathlib import Path
 __all__ = ["figure", "save", "require_matplotlib", "PLOT_EXTRA_HINT"]
 
 #: What to install for figures.
-PLOT_EXTRA_HINT = "pip install \"formation-env[plot]\" (or pip install matplotlib)"
+PLOT_EXTRA_HINT = 'pip install "formation-env[plot]" (or pip install matplotlib)'
 
 
 def require_matplotlib():

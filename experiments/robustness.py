@@ -2,7 +2,7 @@
 
 Each effect is applied alone, at increasing levels from its "off" level (the
 paper's setting, shared by every effect), to the paper's distributed trigger,
-its modified form and a periodic trigger, by DESIGN.md's evaluation protocol:
+its modified form and a periodic trigger, by docs/model.md's evaluation protocol:
 the same sampled environment and seeds for every policy and level (paired),
 perturbed starts, local frames, no termination at convergence and
 :data:`experiments.evaluation.protocol.HORIZON_UNITS` of dimensionless time. Episodes run
@@ -45,19 +45,44 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from formation_env.core import distance_errors, local_gradients, normalized_errors, resolve_formation
-
 from baselines.rollout import run_batch
 from baselines.specs import policy_from_spec
-from experiments.evaluation.protocol import (EVAL_SEED, HORIZON_UNITS, EvalArgs, check_disjoint_seeds, check_memory,
-                                             env_kwargs_for, memory_estimate, summarize)
+from experiments.evaluation.protocol import (
+    EVAL_SEED,
+    HORIZON_UNITS,
+    EvalArgs,
+    check_disjoint_seeds,
+    check_memory,
+    env_kwargs_for,
+    memory_estimate,
+    summarize,
+)
 from experiments.evaluation.stats import mean_ci
+from formation_env.core import distance_errors, local_gradients, normalized_errors, resolve_formation
 
 from .figures import figure, require_matplotlib, save
 
-__all__ = ["RobustnessArgs", "sweep", "plan_sweep", "run_recorded", "noise_floor", "tolerance", "effect_kwargs", "reference_input",
-           "post_convergence", "parse_levels", "markdown", "plot", "EFFECTS", "OFF_LEVEL", "DEFAULT_LEVELS",
-           "DEFAULT_POLICIES", "FLOOR_POLICY", "TOL_FACTOR", "FLOOR_START_FRACTION"]
+__all__ = [
+    "RobustnessArgs",
+    "sweep",
+    "plan_sweep",
+    "run_recorded",
+    "noise_floor",
+    "tolerance",
+    "effect_kwargs",
+    "reference_input",
+    "post_convergence",
+    "parse_levels",
+    "markdown",
+    "plot",
+    "EFFECTS",
+    "OFF_LEVEL",
+    "DEFAULT_LEVELS",
+    "DEFAULT_POLICIES",
+    "FLOOR_POLICY",
+    "TOL_FACTOR",
+    "FLOOR_START_FRACTION",
+]
 
 #: The effects, in the order of the table and the plot's panels.
 EFFECTS = ("noise", "delay", "dropout", "saturation")
@@ -127,7 +152,7 @@ class RobustnessArgs:
     max_cycles: int | None = None
     """horizon in steps; default HORIZON_UNITS of dimensionless time (12 s on the paper's scenario)"""
     convergence_tol: float = 1e-3
-    """tolerance without noise (DESIGN.md's), and the least tolerance under noise"""
+    """tolerance without noise (docs/model.md's), and the least tolerance under noise"""
     tol_factor: float = TOL_FACTOR
     """tolerance under noise: this many times the continuous-update law's noise floor"""
 
@@ -144,13 +169,16 @@ class RobustnessArgs:
         for effect in EFFECTS:
             setattr(self, f"{effect}_levels", check_levels(effect, self.levels(effect)))
             if effect not in self.effects and self.levels(effect) != DEFAULT_LEVELS[effect]:
-                raise ValueError(f"{effect}_levels is set to {self.levels(effect)}, but {effect!r} is not among effects "
-                                 f"{self.effects}: add it to effects or leave its levels at the default")
+                raise ValueError(
+                    f"{effect}_levels is set to {self.levels(effect)}, but {effect!r} is not among effects "
+                    f"{self.effects}: add it to effects or leave its levels at the default"
+                )
         for name in ("episodes", "seed"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < (1 if name == "episodes" else 0):
-                raise ValueError(f"{name} must be a {'positive' if name == 'episodes' else 'non-negative'} "
-                                 f"integer, got {v!r}")
+                raise ValueError(
+                    f"{name} must be a {'positive' if name == 'episodes' else 'non-negative'} integer, got {v!r}"
+                )
         for name in ("convergence_tol", "tol_factor", "dt"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
@@ -180,8 +208,9 @@ def check_levels(effect: str, levels) -> tuple:
         if effect == "dropout" and not 0 <= v < 1:
             raise ValueError(f"dropout level {v!r} must be a probability in [0, 1)")
         if effect == "saturation" and not v > 0:
-            raise ValueError(f"saturation level {v!r} must be a bound > 0 (a fraction of the largest initial |u|; "
-                             "inf = no bound)")
+            raise ValueError(
+                f"saturation level {v!r} must be a bound > 0 (a fraction of the largest initial |u|; inf = no bound)"
+            )
         out.append(int(v) if effect == "delay" else v)
     severity = [-v for v in out] if effect == "saturation" else out
     if any(b <= a for a, b in zip(severity, severity[1:])):
@@ -255,9 +284,17 @@ def effect_kwargs(effect: str, level, formation, u_ref: float) -> dict:
 
 
 def _eval_args(args: RobustnessArgs) -> EvalArgs:
-    return EvalArgs(policies=tuple(args.policies), formations=(args.formation,), init=args.init,
-                    init_noise=args.init_noise, episodes=args.episodes, seed=args.seed, dt=args.dt,
-                    max_cycles=args.max_cycles, local_frames=True)
+    return EvalArgs(
+        policies=tuple(args.policies),
+        formations=(args.formation,),
+        init=args.init,
+        init_noise=args.init_noise,
+        episodes=args.episodes,
+        seed=args.seed,
+        dt=args.dt,
+        max_cycles=args.max_cycles,
+        local_frames=True,
+    )
 
 
 def _base_kwargs(args: RobustnessArgs, formation) -> dict:
@@ -300,8 +337,10 @@ def noise_floor(seeds, start_step: int, **env_kwargs) -> dict:
     """
     _, v = run_recorded(policy_from_spec(FLOOR_POLICY), seeds, start_step, **env_kwargs)
     if v.size == 0:
-        raise ValueError(f"no running episode from step {start_step} on to measure the noise floor: the horizon is "
-                         "too short, or every episode of the continuous-update law diverged before it")
+        raise ValueError(
+            f"no running episode from step {start_step} on to measure the noise floor: the horizon is "
+            "too short, or every episode of the continuous-update law diverged before it"
+        )
     return _quantiles(v)
 
 
@@ -340,8 +379,9 @@ def _summary(episodes: list[dict], dt: float, errors: np.ndarray) -> dict:
     out["events_per_second_after_convergence"] = mean_ci([r[0] for r in conv])
     out["fire_fraction_after_convergence"] = mean_ci([r[1] for r in conv])
     if all("dropped_events" in m for m in episodes):
-        out["dropped_fraction"] = mean_ci([float(np.sum(m["dropped_events"])) / float(np.sum(m["events_per_agent"]))
-                                           for m in episodes])
+        out["dropped_fraction"] = mean_ci(
+            [float(np.sum(m["dropped_events"])) / float(np.sum(m["events_per_agent"])) for m in episodes]
+        )
     return out
 
 
@@ -359,8 +399,11 @@ def plan_sweep(args: RobustnessArgs) -> SimpleNamespace:
     base = _base_kwargs(args, f)
     start_step = int(math.ceil(FLOOR_START_FRACTION * base["max_cycles"]))
     # (one run's episodes at a time: each run is summarized before the next; every step from start_step recorded)
-    check_memory(args.episodes, memory_estimate(args.episodes, f.n, 1, 1, base["max_cycles"] - start_step),
-                 f"one run at a time of {f.n} agents, {base['max_cycles'] - start_step} recorded steps")
+    check_memory(
+        args.episodes,
+        memory_estimate(args.episodes, f.n, 1, 1, base["max_cycles"] - start_step),
+        f"one run at a time of {f.n} agents, {base['max_cycles'] - start_step} recorded steps",
+    )
     seeds = list(range(args.seed, args.seed + args.episodes))
     specs = list(dict.fromkeys(args.policies))
     policies = {spec: policy_from_spec(spec) for spec in specs}
@@ -374,18 +417,34 @@ def plan_sweep(args: RobustnessArgs) -> SimpleNamespace:
     noisy = sorted({lv for e, lv in settings if e == "noise" and lv > 0})
     if noisy:
         if start_step > base["max_cycles"] - 1:  # (the last step is not recorded: its copies are already reset)
-            raise ValueError(f"max_cycles = {base['max_cycles']} leaves no step to measure the noise floor on (from "
-                             f"step {start_step}, FLOOR_START_FRACTION = {FLOOR_START_FRACTION:g} of the horizon, to "
-                             "the step before the last): give a longer horizon")
+            raise ValueError(
+                f"max_cycles = {base['max_cycles']} leaves no step to measure the noise floor on (from "
+                f"step {start_step}, FLOOR_START_FRACTION = {FLOOR_START_FRACTION:g} of the horizon, to "
+                "the step before the last): give a longer horizon"
+            )
         if args.tol_factor * args.convergence_tol >= bound:
             raise ValueError(
                 f"tol_factor = {args.tol_factor:g} is too large: the tolerance under noise, tol_factor x floor, must "
                 f"stay below divergence_bound = {bound:g}, and from tol_factor = divergence_bound / convergence_tol "
                 f"= {bound / args.convergence_tol:g} on it can only for floors below convergence_tol = "
-                f"{args.convergence_tol:g}, where noise changes nothing (the default is {TOL_FACTOR:g})")
-    return SimpleNamespace(given=given, args=args, formation=f, base=base, seeds=seeds, specs=specs, policies=policies, u_ref=u_ref,
-                           u_ref_from=u_ref_from, settings=settings, distinct=distinct, noisy=noisy,
-                           start_step=start_step, divergence_bound=bound)
+                f"{args.convergence_tol:g}, where noise changes nothing (the default is {TOL_FACTOR:g})"
+            )
+    return SimpleNamespace(
+        given=given,
+        args=args,
+        formation=f,
+        base=base,
+        seeds=seeds,
+        specs=specs,
+        policies=policies,
+        u_ref=u_ref,
+        u_ref_from=u_ref_from,
+        settings=settings,
+        distinct=distinct,
+        noisy=noisy,
+        start_step=start_step,
+        divergence_bound=bound,
+    )
 
 
 def sweep(args: RobustnessArgs, progress=None, plan: SimpleNamespace | None = None) -> dict:
@@ -417,13 +476,19 @@ def sweep(args: RobustnessArgs, progress=None, plan: SimpleNamespace | None = No
     for lv in noisy:
         say(f"noise floor at noise {lv:g} ({FLOOR_POLICY})")
         fl = noise_floor(seeds, start_step, **base, **effect_kwargs("noise", lv, f, u_ref))
-        tolerances[lv] = {"floor": fl["median"], "floor_p99": fl["p99"], "floor_samples": fl["samples"],
-                          "convergence_tol": tolerance(fl["median"], args)}
+        tolerances[lv] = {
+            "floor": fl["median"],
+            "floor_p99": fl["p99"],
+            "floor_samples": fl["samples"],
+            "convergence_tol": tolerance(fl["median"], args),
+        }
     for lv, t in tolerances.items():  # (every tolerance checked before any policy runs)
         if not t["convergence_tol"] < plan.divergence_bound:
-            raise ValueError(f"tol_factor = {args.tol_factor:g} times the noise floor at noise {lv:g} ({t['floor']:.3g}) "
-                             f"gives a tolerance of {t['convergence_tol']:.3g}, not below divergence_bound = "
-                             f"{plan.divergence_bound:g}: lower tol_factor or the noise level")
+            raise ValueError(
+                f"tol_factor = {args.tol_factor:g} times the noise floor at noise {lv:g} ({t['floor']:.3g}) "
+                f"gives a tolerance of {t['convergence_tol']:.3g}, not below divergence_bound = "
+                f"{plan.divergence_bound:g}: lower tol_factor or the noise level"
+            )
     cache: dict = {}
     results = []
     for effect, lv in plan.settings:
@@ -433,21 +498,38 @@ def sweep(args: RobustnessArgs, progress=None, plan: SimpleNamespace | None = No
             key = (spec, _key(kw))
             if key not in cache:
                 say(f"{effect} {lv:g} ({_setting(kw)}): {spec}")
-                eps, errors = run_recorded(plan.policies[spec], seeds, start_step, **{**base, "convergence_tol": tol, **kw})
+                eps, errors = run_recorded(
+                    plan.policies[spec], seeds, start_step, **{**base, "convergence_tol": tol, **kw}
+                )
                 cache[key] = _summary(eps, args.dt, errors)
-            results.append({"effect": effect, "level": lv, "env": kw, "convergence_tol": tol, "policy": spec,
-                            **cache[key]})
-    protocol = {"formation": f.name, "dt": args.dt, "horizon_steps": base["max_cycles"],
-                "horizon_s": round(base["max_cycles"] * args.dt, 9), "horizon_units": HORIZON_UNITS,
-                "init": args.init, "init_noise": args.init_noise, "episodes": args.episodes,
-                "seeds": [seeds[0], seeds[-1]], "local_frames": True, "policies": specs,
-                "effects": list(args.effects), "levels": {e: list(args.levels(e)) for e in args.effects},
-                "saturation_reference_input": u_ref, "saturation_reference": plan.u_ref_from,
-                "start_input_median": start_u,
-                "convergence_tol": args.convergence_tol,
-                "tol_factor": args.tol_factor, "floor_policy": FLOOR_POLICY,
-                "floor_from_step": start_step, "events": "per agent, t = 0 included",
-                "ci": "95% t interval of the mean", "wall_time_s": round(time.perf_counter() - started, 1)}
+            results.append(
+                {"effect": effect, "level": lv, "env": kw, "convergence_tol": tol, "policy": spec, **cache[key]}
+            )
+    protocol = {
+        "formation": f.name,
+        "dt": args.dt,
+        "horizon_steps": base["max_cycles"],
+        "horizon_s": round(base["max_cycles"] * args.dt, 9),
+        "horizon_units": HORIZON_UNITS,
+        "init": args.init,
+        "init_noise": args.init_noise,
+        "episodes": args.episodes,
+        "seeds": [seeds[0], seeds[-1]],
+        "local_frames": True,
+        "policies": specs,
+        "effects": list(args.effects),
+        "levels": {e: list(args.levels(e)) for e in args.effects},
+        "saturation_reference_input": u_ref,
+        "saturation_reference": plan.u_ref_from,
+        "start_input_median": start_u,
+        "convergence_tol": args.convergence_tol,
+        "tol_factor": args.tol_factor,
+        "floor_policy": FLOOR_POLICY,
+        "floor_from_step": start_step,
+        "events": "per agent, t = 0 included",
+        "ci": "95% t interval of the mean",
+        "wall_time_s": round(time.perf_counter() - started, 1),
+    }
     return {"protocol": protocol, "tolerances": {str(k): v for k, v in tolerances.items()}, "results": results}
 
 
@@ -489,18 +571,26 @@ def _reading(report: dict) -> str:
         at_default = [float(lv) for lv, t in tols.items() if t["convergence_tol"] == p["convergence_tol"]]
         floor_text = (
             f"On this run the floor is {min(slopes):.2f}–{max(slopes):.2f} σ / mean d (linear in σ) and its 99th "
-            f"percentile is {min(spread):.2f}–{max(spread):.2f} times its median. ")
-        floor_text += (f"tol is the default {p['convergence_tol']:g} up to σ = {max(at_default):g}. "
-                       if at_default else "")
+            f"percentile is {min(spread):.2f}–{max(spread):.2f} times its median. "
+        )
+        floor_text += (
+            f"tol is the default {p['convergence_tol']:g} up to σ = {max(at_default):g}. " if at_default else ""
+        )
     else:
         floor_text = ""
     sat = ""
     if p.get("saturation_reference_input") is not None:
-        sat = (f" Saturation is relative to the largest |u| at {p['saturation_reference']} "
-               f"({p['saturation_reference_input']:.3g} length/s; the median over these perturbed starts is "
-               f"{p['start_input_median']:.3g})")
-        sat += ("; that start is farther out than most, so only bounds well below it bind for long: the default "
-                "levels go down to 0.003 of it." if p["saturation_reference_input"] > p["start_input_median"] else ".")
+        sat = (
+            f" Saturation is relative to the largest |u| at {p['saturation_reference']} "
+            f"({p['saturation_reference_input']:.3g} length/s; the median over these perturbed starts is "
+            f"{p['start_input_median']:.3g})"
+        )
+        sat += (
+            "; that start is farther out than most, so only bounds well below it bind for long: the default "
+            "levels go down to 0.003 of it."
+            if p["saturation_reference_input"] > p["start_input_median"]
+            else "."
+        )
     return f"""\
 ## How to read it
 
@@ -510,14 +600,14 @@ def _reading(report: dict) -> str:
   use the true positions); `delay` is the number of steps between an event and its input acting on the
   agent; `dropout` is the probability that a trigger fails (the held input stays; the attempt still counts
   as an event); `saturation` bounds each agent's applied input norm, as a fraction of the largest |u| at
-  {p.get('saturation_reference') or "the paper's start"}.
+  {p.get("saturation_reference") or "the paper's start"}.
 - **Paired**: episode k starts from the same perturbed start (seed k) at every level and for every policy;
   the off level is one run shared by every effect (the paper's setting: `formation-env evaluate`'s numbers
   for these policies, exactly).
 - **Converged under noise.** No rule can hold the true errors at zero when every input comes from a noisy
-  measurement. The continuous-update law (`{p['floor_policy']}`: every agent fires every step, the closest any
+  measurement. The continuous-update law (`{p["floor_policy"]}`: every agent fires every step, the closest any
   trigger can follow the noisy gradient) settles to a noise floor, the median of its true max_k |e_k|/d_k²
-  from step {p['floor_from_step']} on. tol(σ) = max({p['convergence_tol']:g}, {p['tol_factor']:g} × floor(σ))
+  from step {p["floor_from_step"]} on. tol(σ) = max({p["convergence_tol"]:g}, {p["tol_factor"]:g} × floor(σ))
   sits above the floor's fluctuations, so "converged" means "as close as the noise lets the best update
   get", not "one lucky sample"; the same tol holds for every policy at a level. {floor_text}A larger
   tolerance is reached sooner: events to convergence and convergence time under noise compare policies at
@@ -525,15 +615,15 @@ def _reading(report: dict) -> str:
 - **After convergence**: (events over the horizon − events to convergence) / (horizon − convergence time)
   per agent, averaged over the converged episodes; "fires per step" divides the same count by the steps
   instead (1 = an event every step). **Steady error**: the median true max_k |e_k|/d_k² over every running
-  episode's steps from step {p['floor_from_step']} on (float64 roundoff, about 1e-16, without noise).
+  episode's steps from step {p["floor_from_step"]} on (float64 roundoff, about 1e-16, without noise).
   Without noise, most steps after convergence have the errors at that roundoff (the homogeneous rules
   fire at a constant rate at any error size, but the sampled env's g is then roundoff too): the
   noise-free rate is a lower reference, not the rate of a formation just inside tolerance.
 - **Why these levels** (the defaults). Noise from 1e-6 of the mean distance (far below the default
-  tolerance) to 3% (0.06 on the paper's edges of length 2). Delay from one step ({p['dt'] * 1000:g} ms) to 10 steps.
+  tolerance) to 3% (0.06 on the paper's edges of length 2). Delay from one step ({p["dt"] * 1000:g} ms) to 10 steps.
   Dropout from 10% to 90% of triggers lost.{sat}
 - The periodic trigger's default period, 0.02 s, is the longest of `formation-env evaluate`'s period sweep
-  that converges from every default start (0.01 s, every step, is `{p['floor_policy']}`).
+  that converges from every default start (0.01 s, every step, is `{p["floor_policy"]}`).
 """
 
 
@@ -555,13 +645,19 @@ def markdown(report: dict, command: str | None = None, image: str | None = None)
         f"of the continuous-update law (`{p['floor_policy']}`) from step {p['floor_from_step']} on at that "
         f"noise. After convergence: events per second per agent, and the fraction of steps an agent fires. "
         f"Steady error: the median true max_k |e_k|/d_k² over every running episode's steps from step "
-        f"{p['floor_from_step']} on (float64 roundoff, about 1e-16, without noise).")
+        f"{p['floor_from_step']} on (float64 roundoff, about 1e-16, without noise)."
+    )
     if p.get("saturation_reference_input") is not None:
-        out.append(f"Saturation levels are fractions of {p['saturation_reference_input']:.4g} length/s, the "
-                   f"largest |u| at {p['saturation_reference']}.")
-    out += ["", "| effect | level | tol | policy | converged | diverged | events to convergence | convergence "
-            "time (s) | events/s after convergence | fires per step after convergence | steady error |",
-            "|---|---|---|---|---|---|---|---|---|---|---|"]
+        out.append(
+            f"Saturation levels are fractions of {p['saturation_reference_input']:.4g} length/s, the "
+            f"largest |u| at {p['saturation_reference']}."
+        )
+    out += [
+        "",
+        "| effect | level | tol | policy | converged | diverged | events to convergence | convergence "
+        "time (s) | events/s after convergence | fires per step after convergence | steady error |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     shown_off = set()
     for r in report["results"]:
         off = r["level"] == OFF_LEVEL[r["effect"]]
@@ -570,16 +666,26 @@ def markdown(report: dict, command: str | None = None, image: str | None = None)
         if off:
             shown_off.add(r["policy"])
         n = r["episodes"]
-        effect, level = ("none (the paper's setting)", "-") if off else (
-            r["effect"], f"{_level_text(r['effect'], r['level'])} {LEVEL_UNITS[r['effect']]}")
-        out.append(f"| {effect} | {level} | {r['convergence_tol']:.2g} | {r['policy']} | "
-                   f"{r['converged_fraction']:.0%} | {r['diverged_fraction']:.0%} | "
-                   f"{_fmt(r['events_to_convergence'], 1, n)} | {_fmt(r['convergence_time'], 3, n)} | "
-                   f"{_fmt(r['events_per_second_after_convergence'], 1, n)} | "
-                   f"{_fmt(r['fire_fraction_after_convergence'], 3, n)} | {_steady(r)} |")
+        effect, level = (
+            ("none (the paper's setting)", "-")
+            if off
+            else (r["effect"], f"{_level_text(r['effect'], r['level'])} {LEVEL_UNITS[r['effect']]}")
+        )
+        out.append(
+            f"| {effect} | {level} | {r['convergence_tol']:.2g} | {r['policy']} | "
+            f"{r['converged_fraction']:.0%} | {r['diverged_fraction']:.0%} | "
+            f"{_fmt(r['events_to_convergence'], 1, n)} | {_fmt(r['convergence_time'], 3, n)} | "
+            f"{_fmt(r['events_per_second_after_convergence'], 1, n)} | "
+            f"{_fmt(r['fire_fraction_after_convergence'], 3, n)} | {_steady(r)} |"
+        )
     if report["tolerances"]:
-        out += ["", "Noise floors of the continuous-update law (true max_k |e_k|/d_k², pooled over episodes and "
-                "steps):", "", "| noise (σ / mean d) | floor (median) | 99th percentile | tol |", "|---|---|---|---|"]
+        out += [
+            "",
+            "Noise floors of the continuous-update law (true max_k |e_k|/d_k², pooled over episodes and steps):",
+            "",
+            "| noise (σ / mean d) | floor (median) | 99th percentile | tol |",
+            "|---|---|---|---|",
+        ]
         for lv, t in report["tolerances"].items():
             out.append(f"| {float(lv):g} | {t['floor']:.3g} | {t['floor_p99']:.3g} | {t['convergence_tol']:.3g} |")
     if image:
@@ -587,10 +693,12 @@ def markdown(report: dict, command: str | None = None, image: str | None = None)
     return "\n".join(out) + "\n\n" + _reading(report)
 
 
-_ROWS = (("converged_fraction", "converged fraction"),
-         ("events_to_convergence", "events to convergence\nper agent"),
-         ("events_per_second_after_convergence", "events / s per agent\nafter convergence"),
-         ("steady_error", "steady error: median\nmax|e_k|/d_k², 2nd half"))
+_ROWS = (
+    ("converged_fraction", "converged fraction"),
+    ("events_to_convergence", "events to convergence\nper agent"),
+    ("events_per_second_after_convergence", "events / s per agent\nafter convergence"),
+    ("steady_error", "steady error: median\nmax|e_k|/d_k², 2nd half"),
+)
 #: Horizontal offset between the policies' markers at one level (fraction of the level spacing), so that
 #: equal values stay visible.
 _JITTER = 0.07
@@ -631,12 +739,19 @@ def plot(report: dict, path) -> Path:
             for row_i, (key, _) in enumerate(_ROWS):
                 y, err = map(np.array, zip(*[_stat(r, key) for r in rows]))
                 ax, color, m = axes[row_i, c], f"C{k}", markers[k % len(markers)]
-                ax.errorbar(x, y, yerr=err if err.any() else None, color=color, ls=styles[k % len(styles)], lw=1.2,
-                            capsize=2, label=spec if (row_i, c) == (0, 0) else None)
+                ax.errorbar(
+                    x,
+                    y,
+                    yerr=err if err.any() else None,
+                    color=color,
+                    ls=styles[k % len(styles)],
+                    lw=1.2,
+                    capsize=2,
+                    label=spec if (row_i, c) == (0, 0) else None,
+                )
                 ax.plot(x[full], y[full], m, color=color, ms=5)
                 ax.plot(x[~full], y[~full], m, color=color, ms=6, mfc="white")
-        axes[3, c].plot(np.arange(len(tols)), tols, color="grey", ls="--", lw=1,
-                        label="tolerance" if c == 0 else None)
+        axes[3, c].plot(np.arange(len(tols)), tols, color="grey", ls="--", lw=1, label="tolerance" if c == 0 else None)
         labels = [_level_text(effect, lv) for lv in levels]
         if effect == "noise":  # (the tolerance grows with the noise: say so under each level)
             labels = [f"{t}\ntol {tol:.2g}" for t, tol in zip(labels, tols)]
@@ -659,8 +774,9 @@ def plot(report: dict, path) -> Path:
         axes[0, c].set_ylim(-0.05, 1.05)
     every_step = 1.0 / p["dt"]
     for c in range(len(effects)):
-        axes[2, c].axhline(every_step, color="grey", ls=":", lw=1,
-                           label=f"an event every step ({every_step:g}/s)" if c == 0 else None)
+        axes[2, c].axhline(
+            every_step, color="grey", ls=":", lw=1, label=f"an event every step ({every_step:g}/s)" if c == 0 else None
+        )
     handles, names = [], []
     for ax in axes.flat:
         for h, n in zip(*ax.get_legend_handles_labels()):
@@ -668,9 +784,14 @@ def plot(report: dict, path) -> Path:
                 handles.append(h)
                 names.append(n)
     fig.legend(handles, names, loc="upper right", fontsize=8, ncol=len(names), bbox_to_anchor=(0.99, 0.995))
-    fig.suptitle(f"{p['formation']}: {p['episodes']} perturbed starts per point (the same seeds everywhere), dt = "
-                 f"{p['dt']} s, horizon {p['horizon_s']:g} s\nbars: 95% intervals; hollow: not every episode "
-                 "converged (means over the converged ones); each effect alone", fontsize=9, x=0.01, ha="left",
-                 y=0.995)
+    fig.suptitle(
+        f"{p['formation']}: {p['episodes']} perturbed starts per point (the same seeds everywhere), dt = "
+        f"{p['dt']} s, horizon {p['horizon_s']:g} s\nbars: 95% intervals; hollow: not every episode "
+        "converged (means over the converged ones); each effect alone",
+        fontsize=9,
+        x=0.01,
+        ha="left",
+        y=0.995,
+    )
     fig.tight_layout(rect=(0, 0, 1, 0.975))
     return save(fig, path)

@@ -73,8 +73,13 @@ def _names_a_given_path(exc: OSError, args: argparse.Namespace) -> bool:
     import os
 
     given = [os.path.abspath(v) for v in vars(args).values() if isinstance(v, str) and v]
-    given += [os.path.abspath(x) for v in vars(args).values() if isinstance(v, (list, tuple))
-              for x in v if isinstance(x, str) and x]
+    given += [
+        os.path.abspath(x)
+        for v in vars(args).values()
+        if isinstance(v, (list, tuple))
+        for x in v
+        if isinstance(x, str) and x
+    ]
     for name in (exc.filename, exc.filename2):
         if isinstance(name, (str, os.PathLike)):
             path = os.path.abspath(os.fspath(name))

@@ -43,8 +43,12 @@ def remove_created_dirs() -> None:
 def add_formation_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--formation", default="double_tetrahedron", help="library name or a formation JSON file")
     parser.add_argument("--n", type=int, default=None, help="number of agents (random_2d / random_3d only)")
-    parser.add_argument("--formation-seed", type=seed_type, default=None,
-                        help="seed of a random formation (random_2d / random_3d only; default 0)")
+    parser.add_argument(
+        "--formation-seed",
+        type=seed_type,
+        default=None,
+        help="seed of a random formation (random_2d / random_3d only; default 0)",
+    )
 
 
 def load_formation(args):
@@ -60,11 +64,14 @@ def load_formation(args):
         return make_formation(args.formation, **kwargs)
     for flag, value in (("--n", args.n), ("--formation-seed", args.formation_seed)):
         if value is not None:
-            raise ValueError(f"{flag} {value} applies only to random_2d / random_3d, not {args.formation!r} "
-                             "(a spec random_3d:N:SEED or a JSON file carries its own)")
+            raise ValueError(
+                f"{flag} {value} applies only to random_2d / random_3d, not {args.formation!r} "
+                "(a spec random_3d:N:SEED or a JSON file carries its own)"
+            )
     if os.path.isdir(args.formation):
-        raise ValueError(f"--formation {args.formation!r} is a directory; expected a library name "
-                         "or a formation JSON file")
+        raise ValueError(
+            f"--formation {args.formation!r} is a directory; expected a library name or a formation JSON file"
+        )
     return resolve_formation(args.formation)
 
 
@@ -108,8 +115,10 @@ def check_output_file(path, flag: str, suffixes: tuple[str, ...] | None = None) 
         return None
     out = Path(path)
     if suffixes is not None and out.suffix.lower() not in suffixes:
-        raise ValueError(f"{flag} {str(path)!r} has an unknown extension {out.suffix or '(none)'!r}; "
-                         f"expected one of {', '.join(suffixes)}")
+        raise ValueError(
+            f"{flag} {str(path)!r} has an unknown extension {out.suffix or '(none)'!r}; "
+            f"expected one of {', '.join(suffixes)}"
+        )
     if out.is_dir():
         raise ValueError(f"{flag} {str(path)!r} is a directory; expected a file name")
     _probe_directory(out.parent, flag, path)
@@ -120,8 +129,11 @@ def flags_of(parser: argparse.ArgumentParser) -> dict[str, str]:
     """Each option's destination -> its long flag (``tol_factor`` -> ``--tol-factor``, ``policies`` ->
     ``--policy``); ``formation_cli.main`` stores it on the parsed arguments as ``_flags``."""
     # (argparse has no public list of a parser's actions; _actions is the one every version keeps)
-    return {a.dest: next(o for o in a.option_strings if o.startswith("--"))
-            for a in parser._actions if any(o.startswith("--") for o in a.option_strings) and a.dest != "help"}
+    return {
+        a.dest: next(o for o in a.option_strings if o.startswith("--"))
+        for a in parser._actions
+        if any(o.startswith("--") for o in a.option_strings) and a.dest != "help"
+    }
 
 
 @contextlib.contextmanager
@@ -169,11 +181,18 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls) -> None:
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_)
         elif isinstance(default, tuple):
             kind = f.metadata.get("type") or (type(default[0]) if default else str)
-            parser.add_argument(flag, nargs="+", type=kind, default=default, dest=f.name,
-                                help=f"{help_} (default: {' '.join(map(str, default)) or 'none'})")
+            parser.add_argument(
+                flag,
+                nargs="+",
+                type=kind,
+                default=default,
+                dest=f.name,
+                help=f"{help_} (default: {' '.join(map(str, default)) or 'none'})",
+            )
         else:
-            parser.add_argument(flag, type=type(default), default=default, dest=f.name,
-                                help=f"{help_} (default: {default})")
+            parser.add_argument(
+                flag, type=type(default), default=default, dest=f.name, help=f"{help_} (default: {default})"
+            )
 
 
 def dataclass_from_args(cls, args: argparse.Namespace):

@@ -16,10 +16,9 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     from experiments.paper.sampled import compare_sampled, sampled_markdown
+    from formation_env.config import MAX_CYCLES
 
     from .common import check_positive
-
-    from formation_env.config import MAX_CYCLES
 
     check_positive(dt=args.dt, horizon=args.horizon)
     for dt in args.dt:
@@ -27,8 +26,10 @@ def run(args) -> int:
         if steps < 1:
             raise ValueError(f"--dt {dt} is longer than --horizon {args.horizon}: not one step to take")
         if steps > MAX_CYCLES:
-            raise ValueError(f"--dt {dt:g} over --horizon {args.horizon:g} is {steps:.3g} steps, more than the "
-                             f"environment's MAX_CYCLES = {MAX_CYCLES:.0e}")
+            raise ValueError(
+                f"--dt {dt:g} over --horizon {args.horizon:g} is {steps:.3g} steps, more than the "
+                f"environment's MAX_CYCLES = {MAX_CYCLES:.0e}"
+            )
     rows = compare_sampled(args.trigger, args.dt, horizon=args.horizon)
     print(json.dumps(rows) if args.json else sampled_markdown(rows, args.trigger, args.horizon))
     return 0

@@ -1,4 +1,4 @@
-"""``formation-env evaluate``: learned policies against the paper's triggers, by DESIGN.md's protocol."""
+"""``formation-env evaluate``: learned policies against the paper's triggers, by docs/model.md's protocol."""
 
 from __future__ import annotations
 
@@ -23,24 +23,44 @@ EXACT_EPISODES = 20
 def add_arguments(p) -> None:
     from experiments.evaluation.protocol import DEFAULT_POLICIES, EVAL_SEED
 
-    p.add_argument("--policy", action="append", dest="policies", metavar="SPEC",
-                   help="repeatable: paper, modified, centralized, distributed:GAMMA, threshold:C, descent, "
-                        "periodic:PERIOD, always, never, learned (the shipped model), learned:PATH "
-                        f"(default: {' '.join(DEFAULT_POLICIES)})")
-    p.add_argument("--formation", action="append", dest="formations", metavar="NAME",
-                   help="repeatable: library name, random_3d:N[:SEED] or JSON (default: double_tetrahedron)")
+    p.add_argument(
+        "--policy",
+        action="append",
+        dest="policies",
+        metavar="SPEC",
+        help="repeatable: paper, modified, centralized, distributed:GAMMA, threshold:C, descent, "
+        "periodic:PERIOD, always, never, learned (the shipped model), learned:PATH "
+        f"(default: {' '.join(DEFAULT_POLICIES)})",
+    )
+    p.add_argument(
+        "--formation",
+        action="append",
+        dest="formations",
+        metavar="NAME",
+        help="repeatable: library name, random_3d:N[:SEED] or JSON (default: double_tetrahedron)",
+    )
     p.add_argument("--init", choices=["formation", "perturbed"], default="perturbed")
     p.add_argument("--init-noise", type=float, default=0.3, help="perturbation, fraction of the mean desired distance")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=seed_type, default=EVAL_SEED, help="first evaluation seed (disjoint from training)")
     p.add_argument("--dt", type=float, default=0.01)
-    p.add_argument("--max-cycles", type=int, default=None,
-                   help="horizon in steps (default: 48 units of dimensionless time t * mean(d_k^2), 12 s on the "
-                        "paper's double tetrahedron)")
-    p.add_argument("--env-option", action="append", dest="env_options", metavar="KEY=VALUE", default=[],
-                   help="repeatable: an environment option beyond the paper, the same for every policy (dynamics, "
-                        "damping, damping_mode, init_velocity_noise, sensing_noise, actuation_delay, event_dropout, "
-                        "input_bound), e.g. --env-option sensing_noise=0.002")
+    p.add_argument(
+        "--max-cycles",
+        type=int,
+        default=None,
+        help="horizon in steps (default: 48 units of dimensionless time t * mean(d_k^2), 12 s on the "
+        "paper's double tetrahedron)",
+    )
+    p.add_argument(
+        "--env-option",
+        action="append",
+        dest="env_options",
+        metavar="KEY=VALUE",
+        default=[],
+        help="repeatable: an environment option beyond the paper, the same for every policy (dynamics, "
+        "damping, damping_mode, init_velocity_noise, sensing_noise, actuation_delay, event_dropout, "
+        "input_bound), e.g. --env-option sensing_noise=0.002",
+    )
     p.add_argument("--json", metavar="FILE", help="write the results as JSON ('-' for stdout)")
     p.add_argument("--csv", metavar="FILE", help="write one CSV row per policy and formation ('-' for stdout)")
     p.add_argument("--markdown", metavar="FILE", help="write the results table as markdown ('-' for stdout)")
@@ -56,10 +76,17 @@ def run(args) -> int:
     from .common import check_output_dir, check_output_file, flags_in_errors
 
     with flags_in_errors(args, EvalArgs):  # (--episodes, --seed, --dt, --max-cycles: before anything else)
-        ev = EvalArgs(policies=tuple(args.policies or DEFAULT_POLICIES),
-                      formations=tuple(args.formations or ("double_tetrahedron",)), init=args.init,
-                      init_noise=args.init_noise, episodes=args.episodes, seed=args.seed, dt=args.dt,
-                      max_cycles=args.max_cycles, env_options=tuple(args.env_options))
+        ev = EvalArgs(
+            policies=tuple(args.policies or DEFAULT_POLICIES),
+            formations=tuple(args.formations or ("double_tetrahedron",)),
+            init=args.init,
+            init_noise=args.init_noise,
+            episodes=args.episodes,
+            seed=args.seed,
+            dt=args.dt,
+            max_cycles=args.max_cycles,
+            env_options=tuple(args.env_options),
+        )
     for flag in ("json", "csv", "markdown"):  # (checked before the evaluation, not after)
         check_output_file(getattr(args, flag), f"--{flag}")
     if args.plot:
@@ -110,23 +137,32 @@ def _fmt(stat, digits=2, episodes=None) -> str:
 
 def markdown(report: dict) -> str:
     p = report["protocol"]
-    out = [f"{p['episodes']} episodes per row (seeds {p['seeds'][0]}–{p['seeds'][1]}), init `{p['init']}` "
-           f"(noise {p['init_noise']}), dt = {p['dt']} s (sampled: no inter-event time below dt), horizon "
-           f"{_horizon(report)}, no termination at convergence. Events per agent (t = 0 included); "
-           f"± is a {p['ci']}; ratios are per-seed against `{p['reference']}` (the paper's distributed trigger). (n=…): a mean over "
-           f"fewer episodes (the converged ones; for events over the horizon, those that did not diverge)."
-           + (f" Environment options: {', '.join(f'{k}={v}' for k, v in p['env_options'].items())}."
-              if p.get("env_options") else ""), "",
-           "| formation | policy | converged | stays converged | diverged | events to convergence | convergence "
-           "time (s) | events / paper | time / paper | events over horizon | min inter-event (s) |",
-           "|---|---|---|---|---|---|---|---|---|---|---|"]
+    out = [
+        f"{p['episodes']} episodes per row (seeds {p['seeds'][0]}–{p['seeds'][1]}), init `{p['init']}` "
+        f"(noise {p['init_noise']}), dt = {p['dt']} s (sampled: no inter-event time below dt), horizon "
+        f"{_horizon(report)}, no termination at convergence. Events per agent (t = 0 included); "
+        f"± is a {p['ci']}; ratios are per-seed against `{p['reference']}` (the paper's distributed trigger). "
+        "(n=…): a mean over "
+        f"fewer episodes (the converged ones; for events over the horizon, those that did not diverge)."
+        + (
+            f" Environment options: {', '.join(f'{k}={v}' for k, v in p['env_options'].items())}."
+            if p.get("env_options")
+            else ""
+        ),
+        "",
+        "| formation | policy | converged | stays converged | diverged | events to convergence | convergence "
+        "time (s) | events / paper | time / paper | events over horizon | min inter-event (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in report["results"]:
         gap, n = r["min_inter_event_time"], r["episodes"]
-        out.append(f"| {r['formation']} | {r['policy']} | {r['converged_fraction']:.0%} | "
-                   f"{r['stays_converged_fraction']:.0%} | {r['diverged_fraction']:.0%} | "
-                   f"{_fmt(r['events_to_convergence'], 1, n)} | {_fmt(r['convergence_time'], 3, n)} | "
-                   f"{_fmt(r['ratio_events_to_convergence'], 3, n)} | {_fmt(r['ratio_convergence_time'], 3, n)} | "
-                   f"{_fmt(r['events_per_agent'], 1, n)} | {'-' if gap is None else f'{gap:.2g}'} |")
+        out.append(
+            f"| {r['formation']} | {r['policy']} | {r['converged_fraction']:.0%} | "
+            f"{r['stays_converged_fraction']:.0%} | {r['diverged_fraction']:.0%} | "
+            f"{_fmt(r['events_to_convergence'], 1, n)} | {_fmt(r['convergence_time'], 3, n)} | "
+            f"{_fmt(r['ratio_events_to_convergence'], 3, n)} | {_fmt(r['ratio_convergence_time'], 3, n)} | "
+            f"{_fmt(r['events_per_agent'], 1, n)} | {'-' if gap is None else f'{gap:.2g}'} |"
+        )
     for note in p.get("warnings", ()):
         out += ["", f"**Warning:** {note}."]
     if report.get("across_seeds"):
@@ -135,25 +171,37 @@ def markdown(report: dict) -> str:
 
 
 #: Across-seed rows of the markdown table: metric, label, digits.
-_ACROSS_ROWS = (("converged_fraction", "converged", 3), ("diverged_fraction", "diverged", 3),
-                ("events_to_convergence", "events to convergence", 2), ("convergence_time", "convergence time (s)", 3),
-                ("ratio_events_to_convergence", "events / paper", 3), ("ratio_convergence_time", "time / paper", 3),
-                ("events_per_agent", "events over horizon", 1))
+_ACROSS_ROWS = (
+    ("converged_fraction", "converged", 3),
+    ("diverged_fraction", "diverged", 3),
+    ("events_to_convergence", "events to convergence", 2),
+    ("convergence_time", "convergence time (s)", 3),
+    ("ratio_events_to_convergence", "events / paper", 3),
+    ("ratio_convergence_time", "time / paper", 3),
+    ("events_per_agent", "events over horizon", 1),
+)
 
 
 def _across_markdown(report: dict) -> list[str]:
     a = report["protocol"]["across_seeds"]
-    out = ["### Across training seeds", "",
-           f"Each training seed's value is its mean over the starts above; the mean over seeds with a {a['ci']}; "
-           f"per-start ±: {a['per_start_ci95']}; IQM: {a['iqm']}; worst: the worst seed's value. Median seed: "
-           f"{a['median_seed']}."]
+    out = [
+        "### Across training seeds",
+        "",
+        f"Each training seed's value is its mean over the starts above; the mean over seeds with a {a['ci']}; "
+        f"per-start ±: {a['per_start_ci95']}; IQM: {a['iqm']}; worst: the worst seed's value. Median seed: "
+        f"{a['median_seed']}.",
+    ]
     for g in report["across_seeds"]:
         seeds = g["seeds"]
-        out += ["", f"**{g['policy']}** on {g['formation']}: {len(seeds)} seeds ({', '.join(map(str, seeds))}); "
-                    f"{g['all_starts_converged_fraction']:.0%} of them converge on every start; median seed by "
-                    f"events / paper: **{g['median_seed']}**.", "",
-                "| metric | mean over seeds | 95% interval over seeds | per-start ± | IQM | worst (seed) | seeds |",
-                "|---|---|---|---|---|---|---|"]
+        out += [
+            "",
+            f"**{g['policy']}** on {g['formation']}: {len(seeds)} seeds ({', '.join(map(str, seeds))}); "
+            f"{g['all_starts_converged_fraction']:.0%} of them converge on every start; median seed by "
+            f"events / paper: **{g['median_seed']}**.",
+            "",
+            "| metric | mean over seeds | 95% interval over seeds | per-start ± | IQM | worst (seed) | seeds |",
+            "|---|---|---|---|---|---|---|",
+        ]
         for metric, label, d in _ACROSS_ROWS:
             m = g["metrics"][metric]
             if m["mean"] is None:
@@ -161,8 +209,10 @@ def _across_markdown(report: dict) -> list[str]:
                 continue
             ci = "-" if m["ci95"] is None else f"[{m['ci95'][0]:.{d}f}, {m['ci95'][1]:.{d}f}]"
             half = "-" if m["per_start_ci95"] is None else f"{m['per_start_ci95']:.{d}f}"
-            out.append(f"| {label} | {m['mean']:.{d}f} | {ci} | {half} | {m['iqm']:.{d}f} | "
-                       f"{m['worst']:.{d}f} ({m['worst_seed']}) | {m['n']} |")
+            out.append(
+                f"| {label} | {m['mean']:.{d}f} | {ci} | {half} | {m['iqm']:.{d}f} | "
+                f"{m['worst']:.{d}f} ({m['worst_seed']}) | {m['n']} |"
+            )
     return out
 
 
@@ -188,13 +238,25 @@ def to_csv(report: dict) -> str:
     for g in across:
         for metric, m in g["metrics"].items():
             ci = m.get("ci95") or (None, None)
-            rows.append({"table": "across_seeds", "policy": g["policy"], "formation": g["formation"],
-                         "metric": metric, "seeds": " ".join(map(str, g["seeds"])), "n_seeds": m["n"],
-                         "mean": m["mean"], "ci95_low": ci[0], "ci95_high": ci[1],
-                         "per_start_ci95": m.get("per_start_ci95"), "iqm": m.get("iqm"), "worst": m.get("worst"),
-                         "worst_seed": m.get("worst_seed"),
-                         "all_starts_converged_fraction": g["all_starts_converged_fraction"],
-                         "median_seed": g["median_seed"]})
+            rows.append(
+                {
+                    "table": "across_seeds",
+                    "policy": g["policy"],
+                    "formation": g["formation"],
+                    "metric": metric,
+                    "seeds": " ".join(map(str, g["seeds"])),
+                    "n_seeds": m["n"],
+                    "mean": m["mean"],
+                    "ci95_low": ci[0],
+                    "ci95_high": ci[1],
+                    "per_start_ci95": m.get("per_start_ci95"),
+                    "iqm": m.get("iqm"),
+                    "worst": m.get("worst"),
+                    "worst_seed": m.get("worst_seed"),
+                    "all_starts_converged_fraction": g["all_starts_converged_fraction"],
+                    "median_seed": g["median_seed"],
+                }
+            )
     fields = list(dict.fromkeys(k for row in rows for k in row))
     w = csv.DictWriter(buf, fieldnames=fields, restval="")
     w.writeheader()
@@ -208,9 +270,9 @@ def _plots(ev, report: dict, references: dict, out: Path, say) -> list[Path]:
 
     from baselines.rollout import run_batch
     from baselines.specs import policy_from_spec
+    from experiments.evaluation.figures import plot_episode, plot_pareto, record_episode
     from experiments.evaluation.protocol import env_kwargs_for, summarize
     from experiments.evaluation.stats import mean_ci
-    from experiments.evaluation.figures import plot_episode, plot_pareto, record_episode
     from formation_env.core import resolve_formation, simulate
     from formation_env.vector import FormationVecEnv
 
@@ -222,8 +284,11 @@ def _plots(ev, report: dict, references: dict, out: Path, say) -> list[Path]:
         kwargs = env_kwargs_for(ev, f)
         ref = references[f.name]
         fronts = {}
-        for kind, name, values in (("gamma", "distributed", GAMMA_SWEEP), ("c", "threshold", C_SWEEP),
-                                   ("period", "periodic", PERIOD_SWEEP)):
+        for kind, name, values in (
+            ("gamma", "distributed", GAMMA_SWEEP),
+            ("c", "threshold", C_SWEEP),
+            ("period", "periodic", PERIOD_SWEEP),
+        ):
             rows = []
             for v in values:
                 say(f"{f.name}: {name}:{v:g} (Pareto sweep)")
@@ -241,9 +306,14 @@ def _plots(ev, report: dict, references: dict, out: Path, say) -> list[Path]:
             say(f"{f.name}: exact simulator, gamma {g:g}")
             ms = [simulate(f, "distributed", ev.dt * kwargs["max_cycles"], p0=p0, gamma=g).metrics for p0 in starts]
             conv = [m for m in ms if m["convergence_time"] is not None]
-            rows.append({"param": g, "converged_fraction": len(conv) / len(ms),
-                         "events_to_convergence": mean_ci([np.mean(m["events_to_convergence"]) for m in conv]),
-                         "convergence_time": mean_ci([m["convergence_time"] for m in conv])})
+            rows.append(
+                {
+                    "param": g,
+                    "converged_fraction": len(conv) / len(ms),
+                    "events_to_convergence": mean_ci([np.mean(m["events_to_convergence"]) for m in conv]),
+                    "convergence_time": mean_ci([m["convergence_time"] for m in conv]),
+                }
+            )
         fronts["exact_gamma"] = rows
         points = [r for r in report["results"] if r["formation"] == f.name]
         report.setdefault("fronts", {})[f.name] = fronts
@@ -251,10 +321,18 @@ def _plots(ev, report: dict, references: dict, out: Path, say) -> list[Path]:
         for r in points:
             if r["policy"].startswith("learned"):
                 report["dominated_by"][f"{f.name}/{r['policy']}"] = dominating(r, fronts, points)
-        title = (f"{f.name}: {ev.episodes} {ev.init} starts (noise {ev.init_noise}), sampled at dt = {ev.dt} s; bars: 95% "
-                 f"intervals of the means\nexact front: the first {len(starts)} starts in continuous time (no dt floor)")
-        written.append(plot_pareto({k: fronts[k] for k in ("exact_gamma", "gamma", "c", "period")}, points,
-                                   out / f"pareto_{_slug(f.name)}.png", title))
+        title = (
+            f"{f.name}: {ev.episodes} {ev.init} starts (noise {ev.init_noise}), sampled at dt = {ev.dt} s; bars: 95% "
+            f"intervals of the means\nexact front: the first {len(starts)} starts in continuous time (no dt floor)"
+        )
+        written.append(
+            plot_pareto(
+                {k: fronts[k] for k in ("exact_gamma", "gamma", "c", "period")},
+                points,
+                out / f"pareto_{_slug(f.name)}.png",
+                title,
+            )
+        )
         for r in points:
             if r["policy"].startswith("learned"):
                 ep = record_episode(policy_from_spec(r["policy"]), seeds[0], **kwargs)

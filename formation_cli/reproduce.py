@@ -20,24 +20,28 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from experiments.paper.sampled import compare_sampled, sampled_markdown
     from experiments.paper import figures as plots
     from experiments.paper.claims import PAPER_TRIGGERS, check_claims, claims_markdown
+    from experiments.paper.sampled import compare_sampled, sampled_markdown
     from formation_env.core import simulate
 
     from .common import check_output_dir, check_positive
 
     check_positive(horizon=args.horizon)
     if args.horizon > MAX_HORIZON:
-        raise ValueError(f"--horizon must be at most {MAX_HORIZON:g} s (the paper's runs fire for ever after "
-                         f"convergence and stop at the event budget past it), got {args.horizon:g}")
+        raise ValueError(
+            f"--horizon must be at most {MAX_HORIZON:g} s (the paper's runs fire for ever after "
+            f"convergence and stop at the event budget past it), got {args.horizon:g}"
+        )
     out = check_output_dir(args.out, "--out")  # (before the runs, not after)
     results = {}
     for name in PAPER_TRIGGERS:
         results[name] = r = simulate("double_tetrahedron", name, args.horizon)
         if r.status != "ok":  # figures and claims of a run that stopped short would mislead
-            raise ValueError(f"--horizon {args.horizon:g}: the exact {name} run stopped at t = {r.end_time:.6g} "
-                             f"({r.status}: {r.message}); choose a shorter --horizon")
+            raise ValueError(
+                f"--horizon {args.horizon:g}: the exact {name} run stopped at t = {r.end_time:.6g} "
+                f"({r.status}: {r.message}); choose a shorter --horizon"
+            )
     written = [
         plots.plot_trajectories(results["centralized"], out / "fig2_trajectories_centralized.png"),
         plots.plot_errors(results["centralized"], out / "fig3_errors_centralized.png"),
@@ -48,22 +52,35 @@ def run(args) -> int:
     ]
     claims = check_claims("double_tetrahedron", args.horizon, args.seed, results=results)
     sampled = compare_sampled("distributed", horizon=args.horizon)
-    summary = {
-        name: {"params": r.trigger.params, **r.metrics} for name, r in results.items()
-    }
-    (out / "claims.json").write_text(json.dumps({"horizon": args.horizon, "claims": claims, "runs": summary,
-                                                  "sampled_vs_exact": sampled}, indent=2) + "\n")
-    md = [claims_markdown(claims, f"# The paper's claims on its scenario (double tetrahedron, horizon "
-                                  f"{args.horizon} s, exact simulator)"),
-          "## Runs", "", "| trigger | events | events to convergence | convergence time (s) | min inter-event (s) |",
-          "|---|---|---|---|---|"]
+    summary = {name: {"params": r.trigger.params, **r.metrics} for name, r in results.items()}
+    (out / "claims.json").write_text(
+        json.dumps({"horizon": args.horizon, "claims": claims, "runs": summary, "sampled_vs_exact": sampled}, indent=2)
+        + "\n"
+    )
+    md = [
+        claims_markdown(
+            claims,
+            f"# The paper's claims on its scenario (double tetrahedron, horizon {args.horizon} s, exact simulator)",
+        ),
+        "## Runs",
+        "",
+        "| trigger | events | events to convergence | convergence time (s) | min inter-event (s) |",
+        "|---|---|---|---|---|",
+    ]
     for name, m in summary.items():
-        md.append(f"| {name} | {sum(m['events_per_agent'])} {m['events_per_agent']} | "
-                  f"{sum(m['events_to_convergence'])} | {m['convergence_time']:.4f} | "
-                  f"{m['min_inter_event_time']:.4g} |")
-    md += ["", "The centralized trigger costs n events per firing (every agent updates).", "",
-           "## Sampled environment against the exact simulator", "", sampled_markdown(sampled, "distributed",
-                                                                                         args.horizon)]
+        md.append(
+            f"| {name} | {sum(m['events_per_agent'])} {m['events_per_agent']} | "
+            f"{sum(m['events_to_convergence'])} | {m['convergence_time']:.4f} | "
+            f"{m['min_inter_event_time']:.4g} |"
+        )
+    md += [
+        "",
+        "The centralized trigger costs n events per firing (every agent updates).",
+        "",
+        "## Sampled environment against the exact simulator",
+        "",
+        sampled_markdown(sampled, "distributed", args.horizon),
+    ]
     (out / "claims.md").write_text("\n".join(md))
     for c in claims:
         print(f"{'ok  ' if c['holds'] else 'FAIL'} {c['claim']} [{c['trigger']}]: {c['detail']}")

@@ -11,35 +11,62 @@ from dataclasses import fields
 
 from .common import check_output_file, seed_type
 
-HELP = ("the paper's distributed and modified triggers and a periodic one under increasing sensing noise, "
-        "actuation delay, event dropout and input saturation: converged fraction, events to convergence, events "
-        "per second after convergence")
+HELP = (
+    "the paper's distributed and modified triggers and a periodic one under increasing sensing noise, "
+    "actuation delay, event dropout and input saturation: converged fraction, events to convergence, events "
+    "per second after convergence"
+)
 
 
 def add_arguments(p) -> None:
     from experiments.robustness import DEFAULT_LEVELS, DEFAULT_POLICIES, EFFECTS, EVAL_SEED, TOL_FACTOR
 
-    p.add_argument("--policy", action="append", dest="policies", metavar="SPEC",
-                   help="repeatable: any spec of `formation-env evaluate --policy` "
-                        f"(default: {' '.join(DEFAULT_POLICIES)})")
-    p.add_argument("--effect", action="append", dest="effects", choices=EFFECTS,
-                   help=f"repeatable: the effects to sweep (default: all of {', '.join(EFFECTS)})")
+    p.add_argument(
+        "--policy",
+        action="append",
+        dest="policies",
+        metavar="SPEC",
+        help=f"repeatable: any spec of `formation-env evaluate --policy` (default: {' '.join(DEFAULT_POLICIES)})",
+    )
+    p.add_argument(
+        "--effect",
+        action="append",
+        dest="effects",
+        choices=EFFECTS,
+        help=f"repeatable: the effects to sweep (default: all of {', '.join(EFFECTS)})",
+    )
     defaults = "; ".join(f"{e}={','.join(f'{v:g}' for v in lv)}" for e, lv in DEFAULT_LEVELS.items())
-    p.add_argument("--levels", action="append", default=[], metavar="EFFECT=V1,V2,...",
-                   help="repeatable: one effect's levels, from off to most severe (noise: std / mean desired "
-                        "distance; delay: steps; dropout: probability; saturation: bound / largest |u| at the "
-                        f"paper's start, inf = none, decreasing). Defaults: {defaults}")
+    p.add_argument(
+        "--levels",
+        action="append",
+        default=[],
+        metavar="EFFECT=V1,V2,...",
+        help="repeatable: one effect's levels, from off to most severe (noise: std / mean desired "
+        "distance; delay: steps; dropout: probability; saturation: bound / largest |u| at the "
+        f"paper's start, inf = none, decreasing). Defaults: {defaults}",
+    )
     p.add_argument("--formation", default="double_tetrahedron", help="library name or formation JSON")
     p.add_argument("--init-noise", type=float, default=0.3, help="perturbation, fraction of the mean desired distance")
     p.add_argument("--episodes", type=int, default=100, help="starts per policy and level (the same at every level)")
     p.add_argument("--seed", type=seed_type, default=EVAL_SEED, help="first evaluation seed")
     p.add_argument("--dt", type=float, default=0.01)
-    p.add_argument("--max-cycles", type=int, default=None,
-                   help="horizon in steps (default: 48 units of dimensionless time, 12 s on the paper's scenario)")
-    p.add_argument("--tol-factor", type=float, default=TOL_FACTOR,
-                   help="tolerance under noise: this many times the continuous-update law's noise floor")
-    p.add_argument("--markdown", metavar="FILE", help="write the table as markdown ('-' for stdout; the default "
-                                                      "when no output is named)")
+    p.add_argument(
+        "--max-cycles",
+        type=int,
+        default=None,
+        help="horizon in steps (default: 48 units of dimensionless time, 12 s on the paper's scenario)",
+    )
+    p.add_argument(
+        "--tol-factor",
+        type=float,
+        default=TOL_FACTOR,
+        help="tolerance under noise: this many times the continuous-update law's noise floor",
+    )
+    p.add_argument(
+        "--markdown",
+        metavar="FILE",
+        help="write the table as markdown ('-' for stdout; the default when no output is named)",
+    )
     p.add_argument("--plot", metavar="FILE", help="write the plot (PNG)")
     p.add_argument("--json", metavar="FILE", help="write the results as JSON ('-' for stdout)")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -55,14 +82,25 @@ def _robustness_args(args):
         if f"{effect}_levels" in levels:
             raise ValueError(f"--levels names {effect!r} twice; give each effect once")
         if effect not in effects:
-            raise ValueError(f"--levels {text!r}: {effect} is not swept (--effect names {', '.join(effects)}); add "
-                             f"--effect {effect} or drop these levels")
+            raise ValueError(
+                f"--levels {text!r}: {effect} is not swept (--effect names {', '.join(effects)}); add "
+                f"--effect {effect} or drop these levels"
+            )
         levels[f"{effect}_levels"] = values
     if args.max_cycles is not None and args.max_cycles < 1:
         raise ValueError(f"--max-cycles must be at least 1, got {args.max_cycles}")
-    ra = RobustnessArgs(policies=tuple(args.policies or DEFAULT_POLICIES), effects=effects,
-                        formation=args.formation, init_noise=args.init_noise, episodes=args.episodes,
-                        seed=args.seed, dt=args.dt, max_cycles=args.max_cycles, tol_factor=args.tol_factor, **levels)
+    ra = RobustnessArgs(
+        policies=tuple(args.policies or DEFAULT_POLICIES),
+        effects=effects,
+        formation=args.formation,
+        init_noise=args.init_noise,
+        episodes=args.episodes,
+        seed=args.seed,
+        dt=args.dt,
+        max_cycles=args.max_cycles,
+        tol_factor=args.tol_factor,
+        **levels,
+    )
     ra.validate()
     return ra
 
@@ -108,8 +146,9 @@ def run(args) -> int:
     for flag in ("json", "markdown"):  # (checked before the sweep, not after)
         check_output_file(getattr(args, flag), f"--{flag}")
     check_output_file(args.plot, "--plot", (".png",))
-    say = (lambda text: None) if args.quiet else (
-        lambda text: print(f"robustness: {text}", file=sys.stderr, flush=True))
+    say = (
+        (lambda text: None) if args.quiet else (lambda text: print(f"robustness: {text}", file=sys.stderr, flush=True))
+    )
     with flags_in_errors(args, RobustnessArgs):  # (the tolerances, checked once the floors are measured)
         report = sweep(ra, progress=say, plan=plan)
     outputs = {"markdown": args.markdown, "plot": args.plot, "json": args.json}
@@ -120,8 +159,10 @@ def run(args) -> int:
 
         image = os.path.relpath(os.path.abspath(args.plot), os.path.dirname(os.path.abspath(args.markdown)))
     md = markdown(report, report["protocol"]["command"], image)
-    targets = [(args.markdown if (args.markdown or args.json or args.plot) else "-", md),
-               (args.json, json.dumps(report, indent=2) + "\n")]
+    targets = [
+        (args.markdown if (args.markdown or args.json or args.plot) else "-", md),
+        (args.json, json.dumps(report, indent=2) + "\n"),
+    ]
     for target, text in targets:  # (the table first: a plotting failure must not lose it)
         if target == "-":
             sys.stdout.write(text)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+
 import numpy as np
 
 from .common import IMAGE_SUFFIXES, add_formation_arguments, check_output_file, load_formation, seed_type
@@ -12,9 +13,13 @@ HELP = "run a policy-free demo rollout, print its metrics, write a PNG"
 
 def add_arguments(p) -> None:
     add_formation_arguments(p)
-    p.add_argument("--actions", choices=["always", "random"], default="always",
-                   help="'always': every agent triggers every step (the sampled continuous law); "
-                        "'random': each agent triggers with probability --p")
+    p.add_argument(
+        "--actions",
+        choices=["always", "random"],
+        default="always",
+        help="'always': every agent triggers every step (the sampled continuous law); "
+        "'random': each agent triggers with probability --p",
+    )
     p.add_argument("--p", type=float, default=0.3, help="trigger probability for --actions random")
     p.add_argument("--dt", type=float, default=0.01, help="sampling period (s)")
     p.add_argument("--max-cycles", type=int, default=300, help="steps")
@@ -22,8 +27,11 @@ def add_arguments(p) -> None:
     p.add_argument("--noise", type=float, default=0.3, help="perturbation scale (fraction of mean distance)")
     p.add_argument("--local-frames", action="store_true", help="each agent observes in a random frame")
     p.add_argument("--seed", type=seed_type, default=0)
-    p.add_argument("--out", default="rollout.png",
-                   help=f"image to write, first and last frame side by side ({', '.join(IMAGE_SUFFIXES)})")
+    p.add_argument(
+        "--out",
+        default="rollout.png",
+        help=f"image to write, first and last frame side by side ({', '.join(IMAGE_SUFFIXES)})",
+    )
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
 
 
@@ -39,8 +47,13 @@ def run(args) -> int:
         raise ValueError(f"--p must be a probability in [0, 1], got {args.p}")
     out = check_output_file(args.out, "--out", IMAGE_SUFFIXES)  # (before the rollout, not after)
     env = parallel_env(
-        formation=load_formation(args), dt=args.dt, max_cycles=args.max_cycles, init=args.init,
-        init_noise=args.noise, local_frames=args.local_frames, render_mode="rgb_array",
+        formation=load_formation(args),
+        dt=args.dt,
+        max_cycles=args.max_cycles,
+        init=args.init,
+        init_noise=args.noise,
+        local_frames=args.local_frames,
+        render_mode="rgb_array",
     )
     rng = np.random.default_rng(args.seed)
     env.reset(seed=args.seed)
@@ -62,8 +75,10 @@ def run(args) -> int:
     if args.json:
         print(json.dumps(metrics))
     else:
-        print(f"rollout on {env.formation.name} (n={env.formation.n}, dim={env.formation.dim}), "
-              f"actions={args.actions}, dt={args.dt}, {args.max_cycles} steps")
+        print(
+            f"rollout on {env.formation.name} (n={env.formation.n}, dim={env.formation.dim}), "
+            f"actions={args.actions}, dt={args.dt}, {args.max_cycles} steps"
+        )
         for key, value in metrics.items():
             print(f"  {key:24s} {value}")
         print(f"wrote {out}")

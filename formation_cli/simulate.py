@@ -8,7 +8,7 @@ import numpy as np
 
 from .common import add_formation_arguments, load_formation, seed_type
 
-HELP = "simulate the event-triggered formation exactly (no time grid) and print DESIGN.md's metrics"
+HELP = "simulate the event-triggered formation exactly (no time grid) and print docs/model.md's metrics"
 
 
 def add_arguments(p) -> None:
@@ -22,8 +22,12 @@ def add_arguments(p) -> None:
     p.add_argument("--theta", type=float, default=None, help="theta > 0 of the modified trigger (paper: 10)")
     p.add_argument("--period", type=float, default=None, help="period (s) of the periodic trigger (default 0.01)")
     p.add_argument("--horizon", type=float, default=3.0, help="end time (s)")
-    p.add_argument("--init", choices=["formation", "perturbed"], default=None,
-                   help="start: the formation's initial_positions (default when it has them) or a perturbed target")
+    p.add_argument(
+        "--init",
+        choices=["formation", "perturbed"],
+        default=None,
+        help="start: the formation's initial_positions (default when it has them) or a perturbed target",
+    )
     p.add_argument("--noise", type=float, default=0.3, help="perturbation scale, fraction of the mean distance")
     p.add_argument("--seed", type=seed_type, default=0, help="seed of the perturbation")
     p.add_argument("--convergence-tol", type=float, default=1e-3)
@@ -54,17 +58,32 @@ def run(args) -> int:
     from formation_env.core import simulate
 
     f = load_formation(args)
-    result = simulate(f, args.trigger, args.horizon, start_positions(args, f),
-                      convergence_tol=args.convergence_tol, **trigger_params(args))
+    result = simulate(
+        f,
+        args.trigger,
+        args.horizon,
+        start_positions(args, f),
+        convergence_tol=args.convergence_tol,
+        **trigger_params(args),
+    )
     m = result.metrics
     if args.json:
-        out = {"formation": f.name, "trigger": args.trigger, "params": result.trigger.params,
-               "horizon": args.horizon, "status": result.status, "message": result.message, **m,
-               "event_times": [t.tolist() for t in result.event_times]}
+        out = {
+            "formation": f.name,
+            "trigger": args.trigger,
+            "params": result.trigger.params,
+            "horizon": args.horizon,
+            "status": result.status,
+            "message": result.message,
+            **m,
+            "event_times": [t.tolist() for t in result.event_times],
+        }
         print(json.dumps(out))
         return 0 if result.status == "ok" else 1
-    print(f"{args.trigger} trigger on {f.name} (n={f.n}, dim={f.dim}), horizon {args.horizon} s, "
-          f"params {result.trigger.params}")
+    print(
+        f"{args.trigger} trigger on {f.name} (n={f.n}, dim={f.dim}), horizon {args.horizon} s, "
+        f"params {result.trigger.params}"
+    )
     if result.status != "ok":
         print(f"  stopped: {result.status}: {result.message}")
     rows = [("agent", "events", "to conv.", "min gap (s)")]

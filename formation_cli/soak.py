@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import json
 import sys
+
 from .common import add_formation_arguments, check_output_file, load_formation, seed_type
 
-HELP = ("drive FormationVecEnv with random triggers, auto-reset, perturbed starts and local frames for --seconds; "
-        "report agent-steps, episodes, divergences, non-finite values and resident memory")
+HELP = (
+    "drive FormationVecEnv with random triggers, auto-reset, perturbed starts and local frames for --seconds; "
+    "report agent-steps, episodes, divergences, non-finite values and resident memory"
+)
 
 
 def add_arguments(p) -> None:
@@ -28,12 +31,15 @@ def run(args) -> int:
     kwargs = {"formation": formation, "observation": args.observation, "init_noise": args.init_noise}
     check_num_envs(args.num_envs, "--num-envs", init="perturbed", local_frames=True, **kwargs)  # (soak's own env)
     markdown = check_output_file(args.markdown, "--markdown", (".md",))
-    report = soak(args.seconds, num_envs=args.num_envs, seed=args.seed, **kwargs,
-                  progress=lambda msg: print(msg, file=sys.stderr, flush=True))
+    report = soak(
+        args.seconds,
+        num_envs=args.num_envs,
+        seed=args.seed,
+        **kwargs,
+        progress=lambda msg: print(msg, file=sys.stderr, flush=True),
+    )
     table = soak_markdown(report)
     if markdown is not None:
-        markdown.write_text(
-            "# Soak run\n\nWritten by `formation-env soak "
-            + " ".join(sys.argv[2:]) + "`.\n\n" + table)
+        markdown.write_text("# Soak run\n\nWritten by `formation-env soak " + " ".join(sys.argv[2:]) + "`.\n\n" + table)
     print(json.dumps(report, indent=2) if args.json else table, end="" if not args.json else "\n")
     return 0 if report["nonfinite_observations"] == 0 and report["nonfinite_rewards"] == 0 else 1

@@ -17,8 +17,8 @@ import gymnasium
 
 from .aec import FormationAECEnv, FormationOrderEnforcingWrapper
 from .core import FORMATION_NAMES, Formation, SimulationResult, ZenoError, make_formation, make_trigger, simulate
-from .observation import ObservationLayout, split_observation
 from .gym_env import FormationGymEnv
+from .observation import ObservationLayout, split_observation
 from .parallel import FormationParallelEnv, parallel_env
 
 __version__ = "0.1.0"

@@ -17,8 +17,10 @@ FALLBACK_AVAILABLE_BYTES = 2 * 2**30
 #: Linux's memory report (its MemAvailable line: what can be allocated without swapping).
 MEMINFO = "/proc/meminfo"
 #: cgroup (container) memory limit and usage files, v2 then v1, read when present.
-CGROUP_FILES = (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
-                ("/sys/fs/cgroup/memory/memory.limit_in_bytes", "/sys/fs/cgroup/memory/memory.usage_in_bytes"))
+CGROUP_FILES = (
+    ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+    ("/sys/fs/cgroup/memory/memory.limit_in_bytes", "/sys/fs/cgroup/memory/memory.usage_in_bytes"),
+)
 
 
 def available_memory() -> tuple[int, str]:

@@ -38,11 +38,15 @@ class FormationAECEnv(parallel_to_aec_wrapper):
         agent = self.agent_selection
         if self.terminations[agent] or self.truncations[agent]:
             if action is not None:
-                raise ValueError(f"{agent!r} is done (terminated or truncated): its action must be None, got {action!r}")
+                raise ValueError(
+                    f"{agent!r} is done (terminated or truncated): its action must be None, got {action!r}"
+                )
         else:
             if action is None:
-                raise TypeError(f"action for {agent!r} must be 0 (hold) or 1 (trigger), got None (None is only "
-                                "for an agent that is done)")
+                raise TypeError(
+                    f"action for {agent!r} must be 0 (hold) or 1 (trigger), got None (None is only "
+                    "for an agent that is done)"
+                )
             action = validate_action_value(agent, action)
         super().step(action)
 

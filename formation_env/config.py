@@ -17,13 +17,13 @@ so that nothing a user chose can fail later in ``reset()`` or ``step()``
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import math
 import numbers
 import os
 import sys
 import warnings
-import dataclasses
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -31,10 +31,27 @@ import numpy as np
 from .core import Formation, check_positions, distance_errors, normalized_errors, resolve_formation
 from .core.dynamics import DAMPING_MODES, DYNAMICS_MODES, MAX_DAMPING, resolve_damping
 
-__all__ = ["EnvConfig", "INIT_MODES", "REWARD_MODES", "OBSERVATION_MODES", "RENDER_MODES", "MAX_STEP_REWARD",
-           "MAX_CYCLES", "MAX_DIVERGENCE_BOUND", "MAX_INIT_NOISE", "MAX_DAMPING", "MIN_SCALE", "MAX_SCALE",
-           "MAX_STEP_UNITS", "MAX_SENSING_NOISE",
-           "MAX_ACTUATION_DELAY", "OPTION_FIELDS", "SETTABLE_FIELDS", "parse_env_options", "perturbed_start"]
+__all__ = [
+    "EnvConfig",
+    "INIT_MODES",
+    "REWARD_MODES",
+    "OBSERVATION_MODES",
+    "RENDER_MODES",
+    "MAX_STEP_REWARD",
+    "MAX_CYCLES",
+    "MAX_DIVERGENCE_BOUND",
+    "MAX_INIT_NOISE",
+    "MAX_DAMPING",
+    "MIN_SCALE",
+    "MAX_SCALE",
+    "MAX_STEP_UNITS",
+    "MAX_SENSING_NOISE",
+    "MAX_ACTUATION_DELAY",
+    "OPTION_FIELDS",
+    "SETTABLE_FIELDS",
+    "parse_env_options",
+    "perturbed_start",
+]
 
 #: Initial-condition names accepted by ``init``.
 INIT_MODES = ("formation", "paper", "perturbed")
@@ -107,26 +124,44 @@ _SHRINK_HALVINGS, _SHRINK_BISECTIONS = 1100, 60
 #: The arguments that may change after construction (between episodes: they are read at every step and
 #: fix no array shape, cache or start): ``env.set_argument(name, value)`` (SB3: ``venv.set_attr``) validates
 #: the change as at construction. Every other argument is fixed: build a new environment to change it.
-SETTABLE_FIELDS = ("trigger_cost", "time_cost", "divergence_penalty", "error_weight", "reward_mode", "max_cycles",
-                   "convergence_tol", "terminate_on_convergence", "divergence_bound")
+SETTABLE_FIELDS = (
+    "trigger_cost",
+    "time_cost",
+    "divergence_penalty",
+    "error_weight",
+    "reward_mode",
+    "max_cycles",
+    "convergence_tol",
+    "terminate_on_convergence",
+    "divergence_bound",
+)
 
 
 def read_only_message(name: str, value, owner: str) -> str:
     """Why ``owner.name = value`` is refused, and how to change the argument instead."""
     shown = f"{value!r:.60}"
     if name in SETTABLE_FIELDS:
-        how = (f"change it with env.set_argument({name!r}, {shown}) (validated as at construction; SB3: "
-               "venv.set_attr)")
+        how = f"change it with env.set_argument({name!r}, {shown}) (validated as at construction; SB3: venv.set_attr)"
     else:
-        how = (f"it is fixed at construction (it sets the physics, array shapes or caches): build a new environment "
-               f"with {name}={shown}; settable after construction: {', '.join(SETTABLE_FIELDS)}")
+        how = (
+            f"it is fixed at construction (it sets the physics, array shapes or caches): build a new environment "
+            f"with {name}={shown}; settable after construction: {', '.join(SETTABLE_FIELDS)}"
+        )
     return f"cannot assign {owner}.{name}: the environment's arguments are read-only after construction; {how}"
 
 
 #: The environment arguments beyond the paper that ``env_options`` (``formation-env train``, ``evaluate``,
 #: ``robustness``) may set: the dynamics and the sensing and actuation effects.
-OPTION_FIELDS = ("dynamics", "damping", "damping_mode", "init_velocity_noise", "sensing_noise", "actuation_delay",
-                 "event_dropout", "input_bound")
+OPTION_FIELDS = (
+    "dynamics",
+    "damping",
+    "damping_mode",
+    "init_velocity_noise",
+    "sensing_noise",
+    "actuation_delay",
+    "event_dropout",
+    "input_bound",
+)
 
 
 def parse_env_options(items) -> dict:
@@ -199,8 +234,9 @@ def _caller_stacklevel() -> int:
     """The ``stacklevel`` of the first frame outside this package (and dataclass-made code): a warning points
     at the user's line, however deep the construction path."""
     level, frame = 1, sys._getframe(1)
-    while frame is not None and (frame.f_globals.get("__name__", "").startswith("formation_env")
-                                 or frame.f_code.co_filename.startswith("<")):
+    while frame is not None and (
+        frame.f_globals.get("__name__", "").startswith("formation_env") or frame.f_code.co_filename.startswith("<")
+    ):
         frame, level = frame.f_back, level + 1
     return level
 
@@ -291,15 +327,16 @@ class EnvConfig:
         object.__setattr__(self, name, value)
 
     @classmethod
-    def from_kwargs(cls, **kwargs) -> "EnvConfig":
+    def from_kwargs(cls, **kwargs) -> EnvConfig:
         """The config of these keyword arguments; an unknown one is refused with the closest known name."""
         known = [f.name for f in fields(cls)]
         unknown = sorted(set(kwargs) - set(known))
         if unknown:
             close = [c for name in unknown for c in difflib.get_close_matches(name, known, n=1)]
             hint = f"; did you mean {', '.join(map(repr, close))}?" if close else ""
-            raise TypeError(f"unknown argument(s) {', '.join(map(repr, unknown))}; known arguments: "
-                            f"{', '.join(known)}{hint}")
+            raise TypeError(
+                f"unknown argument(s) {', '.join(map(repr, unknown))}; known arguments: {', '.join(known)}{hint}"
+            )
         return cls(**kwargs)
 
     def validate(self) -> None:
@@ -309,21 +346,27 @@ class EnvConfig:
             dataclasses.replace(self)
             return
         if not isinstance(self.formation, (Formation, str, os.PathLike)):
-            raise TypeError(f"formation must be a Formation, a library name or a JSON path, got {self.formation!r} "
-                            f"(type {type(self.formation).__name__})")
+            raise TypeError(
+                f"formation must be a Formation, a library name or a JSON path, got {self.formation!r} "
+                f"(type {type(self.formation).__name__})"
+            )
         self.formation = resolve_formation(self.formation)
         f = self.formation
         out = (f.distances < MIN_SCALE) | (f.distances > MAX_SCALE)
         if out.any():
             k = int(np.argmax(out))
-            raise ValueError(f"formation {f.name!r} has desired distance d[{k}] = {f.distances[k]:.3g}, outside the "
-                             f"environment's range [{MIN_SCALE:g}, {MAX_SCALE:g}] where float32 observations hold it "
-                             "faithfully (the exact simulator takes any); rescale its length unit")
+            raise ValueError(
+                f"formation {f.name!r} has desired distance d[{k}] = {f.distances[k]:.3g}, outside the "
+                f"environment's range [{MIN_SCALE:g}, {MAX_SCALE:g}] where float32 observations hold it "
+                "faithfully (the exact simulator takes any); rescale its length unit"
+            )
         self.dt = _positive("dt", self.dt)
         unit = 1.0 / math.sqrt(f.time_unit) if self.dynamics == "double" else 1.0 / f.time_unit
         if self.dt > MAX_STEP_UNITS * unit:
-            raise ValueError(f"dt must be at most MAX_STEP_UNITS = {MAX_STEP_UNITS:g} time units of the dynamics "
-                             f"({unit:.3g} s each for {f.name!r}), i.e. {MAX_STEP_UNITS * unit:.3g} s, got {self.dt!r}")
+            raise ValueError(
+                f"dt must be at most MAX_STEP_UNITS = {MAX_STEP_UNITS:g} time units of the dynamics "
+                f"({unit:.3g} s each for {f.name!r}), i.e. {MAX_STEP_UNITS * unit:.3g} s, got {self.dt!r}"
+            )
         self.max_cycles = _positive("max_cycles", self.max_cycles, integer=True, maximum=MAX_CYCLES)
         self.init_noise = _positive("init_noise", self.init_noise, allow_zero=True, maximum=MAX_INIT_NOISE)
         for name in ("trigger_cost", "time_cost", "error_weight", "divergence_penalty"):
@@ -336,7 +379,10 @@ class EnvConfig:
             warnings.warn(
                 f"divergence_penalty={self.divergence_penalty} is less than the time cost of a whole episode away from "
                 f"the shape (time_cost * mean(d_k^2) * dt * max_cycles = {episode_time_cost:.3g}): diverging can "
-                "then return more than never converging", UserWarning, stacklevel=_caller_stacklevel())
+                "then return more than never converging",
+                UserWarning,
+                stacklevel=_caller_stacklevel(),
+            )
         if self.divergence_bound <= self.convergence_tol:
             raise ValueError(
                 f"divergence_bound ({self.divergence_bound}) must exceed convergence_tol ({self.convergence_tol})"
@@ -380,27 +426,34 @@ class EnvConfig:
     def _validate_dynamics_and_effects(self) -> None:
         f = self.formation
         _choice("dynamics", self.dynamics, DYNAMICS_MODES)
-        self.init_velocity_noise = _positive("init_velocity_noise", self.init_velocity_noise, allow_zero=True,
-                                             maximum=MAX_INIT_NOISE)
-        double_only = {"damping": self.damping, "damping_mode": self.damping_mode,
-                       "init_velocity_noise": self.init_velocity_noise or None}
+        self.init_velocity_noise = _positive(
+            "init_velocity_noise", self.init_velocity_noise, allow_zero=True, maximum=MAX_INIT_NOISE
+        )
+        double_only = {
+            "damping": self.damping,
+            "damping_mode": self.damping_mode,
+            "init_velocity_noise": self.init_velocity_noise or None,
+        }
         if not self.double:
             given = [k for k, v in double_only.items() if v is not None]
             if given:
-                raise ValueError(f"{', '.join(given)} apply only to dynamics='double' (got dynamics="
-                                 f"{self.dynamics!r})")
+                raise ValueError(f"{', '.join(given)} apply only to dynamics='double' (got dynamics={self.dynamics!r})")
         else:
             self.damping_mode = "absolute" if self.damping_mode is None else self.damping_mode
             _choice("damping_mode", self.damping_mode, DAMPING_MODES)
             self.damping, _ = resolve_damping(self.damping, self.damping_mode, formation=f, dt=self.dt)
-        self.sensing_noise = _positive("sensing_noise", self.sensing_noise, allow_zero=True,
-                                       maximum=MAX_SENSING_NOISE * f.scale)
-        self.actuation_delay = _positive("actuation_delay", self.actuation_delay, integer=True, allow_zero=True,
-                                         maximum=MAX_ACTUATION_DELAY)
+        self.sensing_noise = _positive(
+            "sensing_noise", self.sensing_noise, allow_zero=True, maximum=MAX_SENSING_NOISE * f.scale
+        )
+        self.actuation_delay = _positive(
+            "actuation_delay", self.actuation_delay, integer=True, allow_zero=True, maximum=MAX_ACTUATION_DELAY
+        )
         self.event_dropout = _positive("event_dropout", self.event_dropout, allow_zero=True)
         if not self.event_dropout < 1.0:
-            raise ValueError(f"event_dropout must be a probability below 1 (at 1 no trigger ever goes through), "
-                             f"got {self.event_dropout!r}")
+            raise ValueError(
+                f"event_dropout must be a probability below 1 (at 1 no trigger ever goes through), "
+                f"got {self.event_dropout!r}"
+            )
         if self.input_bound is not None:
             self.input_bound = _positive("input_bound", self.input_bound)
 
@@ -416,6 +469,8 @@ class EnvConfig:
         total = math.fsum(terms.values()) if all(map(math.isfinite, terms.values())) else math.inf
         if not total <= MAX_STEP_REWARD:
             detail = ", ".join(f"{k} = {v:.3g}" for k, v in terms.items())
-            raise ValueError(f"the reward's worst one-step magnitude {total:.3g} exceeds MAX_STEP_REWARD = "
-                             f"{MAX_STEP_REWARD:g} ({detail}): lower the largest term (rewards must stay finite "
-                             "in float32 learners)")
+            raise ValueError(
+                f"the reward's worst one-step magnitude {total:.3g} exceeds MAX_STEP_REWARD = "
+                f"{MAX_STEP_REWARD:g} ({detail}): lower the largest term (rewards must stay finite "
+                "in float32 learners)"
+            )

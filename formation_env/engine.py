@@ -56,8 +56,14 @@ class FormationEngine:
         self.n, self.dim = f.n, f.dim
         self.double = config.double
         self.k_v = damping_gain(f.time_unit, config.damping) if self.double else 0.0
-        self.layout = ObservationLayout(f.dim, f.graph.max_degree, config.dynamics, config.damping_mode or "absolute",
-                                        self.k_v, config.event_dropout > 0)
+        self.layout = ObservationLayout(
+            f.dim,
+            f.graph.max_degree,
+            config.dynamics,
+            config.damping_mode or "absolute",
+            self.k_v,
+            config.event_dropout > 0,
+        )
         B, n, d = self.num_envs, self.n, self.dim
         self._desired_slots = np.where(self.graph.mask, f.distances[self.graph.neighbour_edges], 0.0)
         self._degree = self.graph.degrees().astype(np.float64)
@@ -248,12 +254,18 @@ class FormationEngine:
         """``(n, d, b)`` the law's ``G`` (world frame) from what the agents measure, for all copies or ``idx``:
         the local gradient ``g`` (single integrator) or ``g + k_v nu`` (double; velocities are sensed exactly)."""
         sel = slice(None) if idx is None else np.atleast_1d(idx)
-        g = gradient_from_errors(self._measured_offsets[..., sel], self._measured_slot_errors[..., sel],
-                                 batch_last=True)
+        g = gradient_from_errors(
+            self._measured_offsets[..., sel], self._measured_slot_errors[..., sel], batch_last=True
+        )
         if not self.double:
             return g
-        nu = damping_velocity(self._v[..., sel], self._velocity_offsets[..., sel], self._slot_mask[..., 0],
-                              self.config.damping_mode, batch_last=True)
+        nu = damping_velocity(
+            self._v[..., sel],
+            self._velocity_offsets[..., sel],
+            self._slot_mask[..., 0],
+            self.config.damping_mode,
+            batch_last=True,
+        )
         return law_gradient(g, nu, self.k_v)
 
     def _local_gradients(self) -> np.ndarray:
@@ -353,8 +365,7 @@ class FormationEngine:
         sq = np.ascontiguousarray(np.where(self.graph.mask, per_copy[:, self.graph.neighbour_edges] ** 2, 0.0))
         return np.sqrt(sq.sum(axis=-1) / self._degree)
 
-    def _rewards(self, fire: np.ndarray, normalized: np.ndarray, away: np.ndarray,
-                 diverged: np.ndarray) -> np.ndarray:
+    def _rewards(self, fire: np.ndarray, normalized: np.ndarray, away: np.ndarray, diverged: np.ndarray) -> np.ndarray:
         """``(B, n)`` float64 rewards of the step: minus the events' ``fire`` ``(B, n)`` cost, the time outside
         tolerance (``away`` ``(B,)``), the error term (from ``normalized`` ``(m, B)``), and the divergence
         penalty of the copies in ``diverged`` ``(B,)``."""
@@ -513,7 +524,7 @@ class FormationEngine:
         return np.sqrt((e * e).sum(axis=-1))
 
     def metrics(self, b: int) -> dict:
-        """DESIGN.md's metrics for copy ``b``'s episode so far (sampled times: multiples of dt)."""
+        """docs/model.md's metrics for copy ``b``'s episode so far (sampled times: multiples of dt)."""
         dt = self.config.dt
         gaps = self.min_gap_steps[b]
         has_gap = gaps < np.iinfo(np.int64).max
@@ -524,8 +535,9 @@ class FormationEngine:
             "convergence_time": conv * dt if conv >= 0 else None,
             "min_inter_event_time": float(gaps[has_gap].min() * dt) if has_gap.any() else None,
             "final_error_norm": self._error_norm(b),
-            "centroid_drift": math.sqrt(float(np.square(
-                np.ascontiguousarray(self._p[:, :, b]).mean(axis=0) - self.initial_centroid[b]).sum())),
+            "centroid_drift": math.sqrt(
+                float(np.square(np.ascontiguousarray(self._p[:, :, b]).mean(axis=0) - self.initial_centroid[b]).sum())
+            ),
             "control_effort": float(self.control_effort[b]),
             "time": float(self.steps[b] * dt),
             "steps": int(self.steps[b]),

@@ -62,7 +62,15 @@ class ObservationLayout:
 
     @staticmethod
     def _compute_slices(D: int, d: int, double: bool = False, dropout: bool = False) -> dict[str, slice]:
-        bounds = {"offsets": D * d, "desired": D, "errors": D, "mask": D, "held_input": d, "time_since_event": 1, "time": 1}
+        bounds = {
+            "offsets": D * d,
+            "desired": D,
+            "errors": D,
+            "mask": D,
+            "held_input": d,
+            "time_since_event": 1,
+            "time": 1,
+        }
         if double:
             bounds.update(velocity=d, velocity_offsets=D * d)
         if dropout:
@@ -99,9 +107,11 @@ class ObservationLayout:
         """
         obs = np.asarray(obs)
         if obs.shape[-1] != self.size:
-            raise ValueError(f"observation has last axis {obs.shape[-1]}, expected {self.size} (a layout of "
-                             f"dynamics={self.dynamics!r}, dropout={self.dropout}; split an env's rows with its own "
-                             "env.layout.split)")
+            raise ValueError(
+                f"observation has last axis {obs.shape[-1]}, expected {self.size} (a layout of "
+                f"dynamics={self.dynamics!r}, dropout={self.dropout}; split an env's rows with its own "
+                "env.layout.split)"
+            )
         s = self.slices()
         lead = obs.shape[:-1]
         out = {
@@ -150,11 +160,12 @@ class ObservationLayout:
         """
         p = self.split(np.asarray(obs, dtype=np.float64))
         G = self._law_gradient(p) if self.dynamics == "double" else None
-        return invariant_features(p["offsets"], p["errors"], p["mask"], p["desired"], p["held_input"],
-                                  p["time_since_event"], law_gradient=G)
+        return invariant_features(
+            p["offsets"], p["errors"], p["mask"], p["desired"], p["held_input"], p["time_since_event"], law_gradient=G
+        )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _layout_slices(D: int, d: int, double: bool = False, dropout: bool = False) -> dict[str, slice]:
     return ObservationLayout._compute_slices(D, d, double, dropout)
 
@@ -192,8 +203,12 @@ def check_same_observations(envs, what: str = "parts") -> None:
         else:
             cols = [i for i, (a, b) in enumerate(zip(first[3], other[3])) if a != b]
             at = cols[0] if cols else min(len(first[3]), len(other[3]))
-            why = (f"raw rows whose column {at} means {first[3][at] if at < len(first[3]) else 'nothing'!r} in one "
-                   f"and {other[3][at] if at < len(other[3]) else 'nothing'!r} in the other")
-        raise ValueError(f"all {what} must share one observation layout by meaning, not only by width: {what} 0 "
-                         f"({envs[0].formation.name}) and {k} ({env.formation.name}) have {why} (use "
-                         "observation='invariant' to mix formations)")
+            why = (
+                f"raw rows whose column {at} means {first[3][at] if at < len(first[3]) else 'nothing'!r} in one "
+                f"and {other[3][at] if at < len(other[3]) else 'nothing'!r} in the other"
+            )
+        raise ValueError(
+            f"all {what} must share one observation layout by meaning, not only by width: {what} 0 "
+            f"({envs[0].formation.name}) and {k} ({env.formation.name}) have {why} (use "
+            "observation='invariant' to mix formations)"
+        )

@@ -194,7 +194,7 @@ class FormationParallelEnv(EngineView, ParallelEnv):
       convergence_tol``.
     - Truncation (all agents): after ``max_cycles`` steps.
 
-    "Converged" is DESIGN.md's, on the shape alone, for either dynamics: an
+    "Converged" is docs/model.md's, on the shape alone, for either dynamics: an
     underdamped double integrator (small ``damping``) can pass through the
     tolerance while still moving and leave it again, so with
     ``terminate_on_convergence=True`` keep ``damping`` near its default, and
@@ -204,7 +204,7 @@ class FormationParallelEnv(EngineView, ParallelEnv):
     ``infos[agent]`` holds ``events`` (this agent's, t = 0 included),
     ``error_norm`` (``||e||``), ``max_normalized_error``, ``converged`` and
     ``time``; at the episode's last step also ``episode_metrics`` with
-    DESIGN.md's metric names.
+    docs/model.md's metric names.
 
     ## Arguments
 
@@ -274,8 +274,9 @@ class FormationParallelEnv(EngineView, ParallelEnv):
         space = cache.get(agent)
         if space is None:
             if agent not in self._index:
-                raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents[0]!r} .. "
-                                 f"{self.possible_agents[-1]!r}")
+                raise ValueError(
+                    f"unknown agent {agent!r}; agents are {self.possible_agents[0]!r} .. {self.possible_agents[-1]!r}"
+                )
             space = cache[agent] = build()
         return space
 
@@ -335,7 +336,7 @@ class FormationParallelEnv(EngineView, ParallelEnv):
         return self._engine.state()[0]
 
     def metrics(self) -> dict:
-        """DESIGN.md's metrics of the current episode so far."""
+        """docs/model.md's metrics of the current episode so far."""
         self._engine.require_reset("metrics()")
         return self._engine.metrics(0)
 

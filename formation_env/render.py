@@ -118,5 +118,6 @@ def _require_matplotlib() -> None:
     try:
         import matplotlib  # noqa: F401
     except ImportError:
-        raise ImportError("rendering needs matplotlib: pip install \"formation-env[plot]\" (or pip install "
-                          "matplotlib)") from None
+        raise ImportError(
+            'rendering needs matplotlib: pip install "formation-env[plot]" (or pip install matplotlib)'
+        ) from None

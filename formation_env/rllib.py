@@ -43,10 +43,19 @@ overlap between runners ``s`` and ``s + 1``).
 from __future__ import annotations
 
 from collections.abc import Mapping
+
 import numpy as np
 
-__all__ = ["FormationSlotVectorEnv", "FormationMultiAgentEnv", "make_slot_vector_env", "make_multi_agent_env",
-           "register_envs", "SLOTS_ENV", "MULTI_AGENT_ENV", "slot_seeds"]
+__all__ = [
+    "FormationSlotVectorEnv",  # noqa: F822 (built on first access by the module __getattr__: needs ray)
+    "FormationMultiAgentEnv",  # noqa: F822 (likewise)
+    "make_slot_vector_env",
+    "make_multi_agent_env",
+    "register_envs",
+    "SLOTS_ENV",
+    "MULTI_AGENT_ENV",
+    "slot_seeds",
+]
 
 #: Names the two adapters are registered under (``ray.tune.register_env``) by :func:`register_envs`.
 SLOTS_ENV = "formation_env_slots"
@@ -84,7 +93,7 @@ def _make_slot_class():
         per slot: ``copy`` (over all parts), ``agent``, ``events``,
         ``error_norm``, ``converged``, ``autoreset`` (this step was the slot's
         reset) and, masked by ``_episode_metrics``, the ended episode's
-        ``episode_metrics`` (DESIGN.md's names; the same dict in each of the
+        ``episode_metrics`` (docs/model.md's names; the same dict in each of the
         copy's slots) in the step its episode ends.
         """
 
@@ -94,8 +103,10 @@ def _make_slot_class():
             if parts is None:
                 parts = [env_kwargs]
             elif env_kwargs:
-                raise TypeError(f"give the environment arguments in parts or as keywords, not both (got "
-                                f"{sorted(env_kwargs)} besides parts)")
+                raise TypeError(
+                    f"give the environment arguments in parts or as keywords, not both (got "
+                    f"{sorted(env_kwargs)} besides parts)"
+                )
             if not isinstance(parts, (list, tuple)) or not parts or not all(isinstance(p, Mapping) for p in parts):
                 raise TypeError(f"parts must be a non-empty list of environment-argument dicts, got {parts!r}")
             self.parts = [FormationVecEnv(copies, autoreset="next_step", **dict(p)) for p in parts]
@@ -103,8 +114,10 @@ def _make_slot_class():
             check_same_observations(self.parts)
             for p in self.parts[1:]:
                 if p.observation_space != first.observation_space:
-                    raise ValueError(f"all parts must share one observation space; got {first.observation_space} and "
-                                     f"{p.observation_space} (use observation='invariant' to mix formations)")
+                    raise ValueError(
+                        f"all parts must share one observation space; got {first.observation_space} and "
+                        f"{p.observation_space} (use observation='invariant' to mix formations)"
+                    )
             self.copies = first.num_envs
             self.copies_total = self.copies * len(self.parts)
             box = first.observation_space
@@ -124,8 +137,9 @@ def _make_slot_class():
             self.observation_space = gym.vector.utils.batch_space(box, self.num_envs)
             self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
             self.render_mode = "rgb_array"
-            self._copy = np.concatenate([np.repeat(np.arange(p.num_envs), p.n_agents) + k * self.copies
-                                         for k, p in enumerate(self.parts)])
+            self._copy = np.concatenate(
+                [np.repeat(np.arange(p.num_envs), p.n_agents) + k * self.copies for k, p in enumerate(self.parts)]
+            )
             self._agent = np.concatenate([np.tile(np.arange(p.n_agents), p.num_envs) for p in self.parts])
 
         def _obs(self, rows: list[np.ndarray]) -> np.ndarray:
@@ -134,12 +148,22 @@ def _make_slot_class():
 
         def _infos(self, infos: list[dict]) -> dict:
             def per_slot(key):
-                return np.concatenate([np.repeat(np.asarray(i[key]), p.n_agents, axis=0).reshape(-1)
-                                       if np.ndim(i[key]) == 1 else np.asarray(i[key]).reshape(-1)
-                                       for i, p in zip(infos, self.parts)])
+                return np.concatenate(
+                    [
+                        np.repeat(np.asarray(i[key]), p.n_agents, axis=0).reshape(-1)
+                        if np.ndim(i[key]) == 1
+                        else np.asarray(i[key]).reshape(-1)
+                        for i, p in zip(infos, self.parts)
+                    ]
+                )
 
-            out = {"copy": self._copy.copy(), "agent": self._agent.copy(), "events": per_slot("events"),
-                   "error_norm": per_slot("error_norm"), "converged": per_slot("converged")}
+            out = {
+                "copy": self._copy.copy(),
+                "agent": self._agent.copy(),
+                "events": per_slot("events"),
+                "error_norm": per_slot("error_norm"),
+                "converged": per_slot("converged"),
+            }
             out["autoreset"] = per_slot("autoreset")
             per_copy = []
             for i, p in zip(infos, self.parts):  # one entry per copy, repeated over its agents as arrays
@@ -156,8 +180,11 @@ def _make_slot_class():
                 raise TypeError(f"seed must be None or a non-negative int, got {seed!r}")
             results = []
             for k, p in enumerate(self.parts):
-                s = None if seed is None else [slot_seeds(seed, self.copies_total)[k * self.copies + c]
-                                               for c in range(self.copies)]
+                s = (
+                    None
+                    if seed is None
+                    else [slot_seeds(seed, self.copies_total)[k * self.copies + c] for c in range(self.copies)]
+                )
                 results.append(p.reset(seed=s))
             return self._obs([o for o, _ in results]), self._infos([i for _, i in results])
 
@@ -166,8 +193,10 @@ def _make_slot_class():
             if a.shape not in ((self.num_envs,), (self.num_envs, 1)):
                 raise ValueError(f"actions must have shape ({self.num_envs},) (one per slot), got {a.shape}")
             a = a.reshape(self.num_envs)
-            results = [p.step(a[self._bounds[k]:self._bounds[k + 1]].reshape(p.num_envs, p.n_agents))
-                       for k, p in enumerate(self.parts)]
+            results = [
+                p.step(a[self._bounds[k] : self._bounds[k + 1]].reshape(p.num_envs, p.n_agents))
+                for k, p in enumerate(self.parts)
+            ]
             obs = self._obs([r[0] for r in results])
             rewards = np.concatenate([r[1].reshape(-1) for r in results]).astype(np.float32)
             terms = np.concatenate([r[2].reshape(-1) for r in results])
@@ -270,8 +299,10 @@ def make_slot_vector_env(config: Mapping | None = None, num_envs: int | None = N
     per_copy = probe.num_envs
     probe.close()
     if num_envs % per_copy:
-        raise ValueError(f"num_envs_per_env_runner counts slots (copies x agents): it must be a multiple of "
-                         f"{per_copy} (the agents of one copy of every part), got {num_envs}")
+        raise ValueError(
+            f"num_envs_per_env_runner counts slots (copies x agents): it must be a multiple of "
+            f"{per_copy} (the agents of one copy of every part), got {num_envs}"
+        )
     if copies is not None and copies * per_copy != num_envs:
         raise ValueError(f"copies={copies} gives {copies * per_copy} slots, but num_envs is {num_envs}")
     return cls(copies=num_envs // per_copy, parts=parts, features=features, **cfg)

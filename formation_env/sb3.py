@@ -184,7 +184,7 @@ class SB3ConcatVecEnv(VecEnv):
     def step_wait(self):
         obs, rewards, dones, infos = [], [], [], []
         for k, p in enumerate(self.parts):
-            p.step_async(self._actions[self._bounds[k]:self._bounds[k + 1]])
+            p.step_async(self._actions[self._bounds[k] : self._bounds[k + 1]])
             o, r, d, i = p.step_wait()
             obs.append(o), rewards.append(r), dones.append(d), infos.extend(i)
         return np.concatenate(obs), np.concatenate(rewards), np.concatenate(dones), infos
@@ -203,8 +203,10 @@ class SB3ConcatVecEnv(VecEnv):
             p.set_attr(attr_name, value)
 
     def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
-        return [p.env_method(method_name, *method_args, indices=[local], **method_kwargs)[0]
-                for p, local in self._part_slots(indices)]
+        return [
+            p.env_method(method_name, *method_args, indices=[local], **method_kwargs)[0]
+            for p, local in self._part_slots(indices)
+        ]
 
     def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
         return [False for _ in self._get_indices(indices)]

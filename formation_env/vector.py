@@ -48,7 +48,7 @@ class FormationVecEnv(EngineView):
     | ``done`` | (B,) | ended | the copy's episode ended this step (and it was reset) |
     | ``final_observation`` | (B, n, obs_dim) | ended | its last observation (rows where ``done``; present when any is) |
     | ``final_state`` | (B, state_size) | ended | its last global state (rows where ``done``; present when any is) |
-    | ``episode_metrics`` | list of B | ended | DESIGN.md's metrics of each ended episode, else None |
+    | ``episode_metrics`` | list of B | ended | docs/model.md's metrics of each ended episode, else None |
 
     ``autoreset`` chooses when a copy whose episode ended starts its next one
     (the two modes of ``gymnasium.vector.AutoresetMode``):
@@ -156,8 +156,13 @@ class FormationVecEnv(EngineView):
         infos.update(ended)
         obs = obs.copy()
         n = self.n_agents
-        return (obs, rewards, np.repeat(terminated[:, None], n, axis=1),
-                np.repeat(truncated[:, None], n, axis=1), infos)
+        return (
+            obs,
+            rewards,
+            np.repeat(terminated[:, None], n, axis=1),
+            np.repeat(truncated[:, None], n, axis=1),
+            infos,
+        )
 
     def _step_next(self, a: np.ndarray):
         """One step in ``autoreset="next_step"`` mode (see the class docstring)."""
@@ -197,8 +202,13 @@ class FormationVecEnv(EngineView):
         infos = self._current_infos()
         infos.update(done=done.copy(), episode_metrics=metrics, autoreset=pending)
         n = self.n_agents
-        return (eng.observe().copy(), rewards, np.repeat(terminated[:, None], n, axis=1),
-                np.repeat(truncated[:, None], n, axis=1), infos)
+        return (
+            eng.observe().copy(),
+            rewards,
+            np.repeat(terminated[:, None], n, axis=1),
+            np.repeat(truncated[:, None], n, axis=1),
+            infos,
+        )
 
     def _current_infos(self) -> dict:
         """The current-episode keys (for a copy just reset: its new episode's)."""
@@ -221,7 +231,7 @@ class FormationVecEnv(EngineView):
         return self._engine.positions.copy()
 
     def metrics(self, index: int) -> dict:
-        """DESIGN.md's metrics of copy ``index``'s current episode so far."""
+        """docs/model.md's metrics of copy ``index``'s current episode so far."""
         self._engine.require_reset("metrics()")
         return self._engine.metrics(index)
 
@@ -234,8 +244,9 @@ class FormationVecEnv(EngineView):
             self._renderer = FormationRenderer(self.formation, "rgb_array")
             self._renderer.record(self._engine.positions[0])
         t = self._engine.steps[0] * self.config.dt
-        return self._renderer.draw(self._engine.positions[0], self._last_fired[0],
-                                   f"{self.formation.name}  copy 0  t = {t:.2f} s")
+        return self._renderer.draw(
+            self._engine.positions[0], self._last_fired[0], f"{self.formation.name}  copy 0  t = {t:.2f} s"
+        )
 
     def close(self) -> None:
         if self._renderer is not None:

@@ -42,8 +42,11 @@ class EngineView:
         self._arguments_fixed = True
 
     def __setattr__(self, name: str, value) -> None:
-        if name in _ARGUMENTS and self.__dict__.get("_arguments_fixed") and \
-                not isinstance(getattr(type(self), name, None), property):
+        if (
+            name in _ARGUMENTS
+            and self.__dict__.get("_arguments_fixed")
+            and not isinstance(getattr(type(self), name, None), property)
+        ):
             raise AttributeError(read_only_message(name, value, "env"))
         super().__setattr__(name, value)
 
@@ -71,8 +74,11 @@ class EngineView:
         if self.config.observation == "raw":
             return spaces.Box(-np.inf, np.inf, (*lead, self.obs_size), np.float32)
         shape = (*lead, self.obs_size)
-        return spaces.Box(np.broadcast_to(FEATURE_LOW, shape).astype(np.float32),
-                          np.broadcast_to(FEATURE_HIGH, shape).astype(np.float32), dtype=np.float32)
+        return spaces.Box(
+            np.broadcast_to(FEATURE_LOW, shape).astype(np.float32),
+            np.broadcast_to(FEATURE_HIGH, shape).astype(np.float32),
+            dtype=np.float32,
+        )
 
     def _trail_restart(self) -> None:
         """A new episode: the renderer's trail (of copy 0) starts again."""

@@ -13,8 +13,10 @@ ENV_FORMATIONS = ["triangle", "hexagon", "double_tetrahedron", "octahedron"]
 
 
 def library_formations():
-    out = [make_formation(name) for name in ("triangle", "square", "pentagon", "hexagon",
-                                             "tetrahedron", "double_tetrahedron", "octahedron")]
+    out = [
+        make_formation(name)
+        for name in ("triangle", "square", "pentagon", "hexagon", "tetrahedron", "double_tetrahedron", "octahedron")
+    ]
     out += [make_formation("random_2d", n=n, seed=s) for n, s in [(4, 0), (9, 1), (15, 2)]]
     out += [make_formation("random_3d", n=n, seed=s) for n, s in [(5, 0), (10, 1), (20, 2)]]
     return out

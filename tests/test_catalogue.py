@@ -6,7 +6,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 CATALOGUE = ROOT / "docs" / "hardening.md"
-TEST_REF = re.compile(r"`(tests/test_\w+\.py)::(\w+)`")
+TEST_REF = re.compile(r"`(tests/(?:\w+/)?test_\w+\.py)::(\w+)`")
 
 
 def catalogue_rows() -> list[list[str]]:

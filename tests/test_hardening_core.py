@@ -22,8 +22,17 @@ FEW = settings(max_examples=25, deadline=None, suppress_health_check=[HealthChec
 
 
 # ------------------------------------------------------------ damping: one bound (items 1, 4, 12, 17)
-@pytest.mark.parametrize("kw", [dict(damping=1e200), dict(damping=1e300), dict(damping=1e6 * 1.5),
-                                dict(damping=0.0), dict(damping=-1.0), dict(damping=float("inf"))])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(damping=1e200),
+        dict(damping=1e300),
+        dict(damping=1e6 * 1.5),
+        dict(damping=0.0),
+        dict(damping=-1.0),
+        dict(damping=float("inf")),
+    ],
+)
 def test_the_double_simulator_refuses_the_damping_the_env_refuses(kw):
     with pytest.raises(ValueError, match="damping must be"):
         simulate(PAPER, "distributed", 1.0, dynamics="double", **kw)
@@ -56,9 +65,9 @@ def test_a_huge_divergence_bound_ends_as_diverged(dynamics):
 
 @pytest.mark.parametrize("bound", [np.inf, np.nan, 0.0, -1.0])
 def test_an_infinite_divergence_bound_is_refused(bound):
-    for dynamics in ("single", "double"):
+    for mode in ("single", "double"):
         with pytest.raises(ValueError, match="divergence_bound must be > 0, finite"):
-            simulate(PAPER, "distributed", 1.0, dynamics=dynamics, divergence_bound=bound)
+            simulate(PAPER, "distributed", 1.0, dynamics=mode, divergence_bound=bound)
 
 
 @pytest.mark.parametrize("mode, limit", [("absolute", 100.0), ("relative", 20.0)])
@@ -77,22 +86,22 @@ def test_damping_past_the_limit_really_diverges_and_below_it_does_not():
     # MAX_DAMPING. Just below the limit it crawls to rest (heavily overdamped), just past it it diverges.
     for mode in ("absolute", "relative"):
         limit = dynamics.max_sampled_damping(PAPER.time_unit, PAPER.graph, mode, 0.01)
-        below = simulate(PAPER, "periodic", 20.0, dynamics="double", damping_mode=mode, damping=0.95 * limit,
-                         period=0.01)
-        past = simulate(PAPER, "periodic", 20.0, dynamics="double", damping_mode=mode, damping=1.05 * limit,
-                        period=0.01)
+        below = simulate(
+            PAPER, "periodic", 20.0, dynamics="double", damping_mode=mode, damping=0.95 * limit, period=0.01
+        )
+        past = simulate(
+            PAPER, "periodic", 20.0, dynamics="double", damping_mode=mode, damping=1.05 * limit, period=0.01
+        )
         assert below.status == "ok" and np.abs(below.final_velocities).max() < 0.1, (mode, below.message)
         assert past.status == "diverged", (mode, past.status)
 
 
 @FEW
-@given(damping=st.floats(1e-3, 1e12), mode=st.sampled_from(["absolute", "relative"]),
-       dt=st.floats(1e-4, 0.1))
+@given(damping=st.floats(1e-3, 1e12), mode=st.sampled_from(["absolute", "relative"]), dt=st.floats(1e-4, 0.1))
 def test_every_damping_is_refused_or_steps_finite(damping, mode, dt):
     limit = dynamics.max_sampled_damping(PAPER.time_unit, PAPER.graph, mode, dt)
     try:
-        env = parallel_env(dynamics="double", damping=damping, damping_mode=mode, dt=dt, max_cycles=50,
-                           time_cost=0.0)
+        env = parallel_env(dynamics="double", damping=damping, damping_mode=mode, dt=dt, max_cycles=50, time_cost=0.0)
     except ValueError as exc:
         assert damping >= limit or damping > dynamics.MAX_DAMPING, exc
         assert "damping" in str(exc)
@@ -187,8 +196,14 @@ def test_finite_positions_too_large_or_small_name_their_real_distance(s, shown):
 def _scaled(s):
     from formation_env import Formation
 
-    return Formation(3, PAPER.edges, PAPER.distances * s, PAPER.target_positions * s, PAPER.initial_positions * s,
-                     name=f"paper x {s:g}")
+    return Formation(
+        3,
+        PAPER.edges,
+        PAPER.distances * s,
+        PAPER.target_positions * s,
+        PAPER.initial_positions * s,
+        name=f"paper x {s:g}",
+    )
 
 
 def _decisions(s, dynamics, steps=100):
@@ -236,9 +251,19 @@ def _views():
     return [parallel_env(), FormationVecEnv(2), FormationGymEnv()]
 
 
-@pytest.mark.parametrize("name, value", [("trigger_cost", 0.5), ("sensing_noise", 0.1), ("event_dropout", 0.5),
-                                         ("dt", 0.02), ("dynamics", "double"), ("observation", "invariant"),
-                                         ("local_frames", True), ("formation", "hexagon")])
+@pytest.mark.parametrize(
+    "name, value",
+    [
+        ("trigger_cost", 0.5),
+        ("sensing_noise", 0.1),
+        ("event_dropout", 0.5),
+        ("dt", 0.02),
+        ("dynamics", "double"),
+        ("observation", "invariant"),
+        ("local_frames", True),
+        ("formation", "hexagon"),
+    ],
+)
 def test_assigning_an_argument_is_refused_saying_how_to_change_it(name, value):
     for env in _views():
         before = getattr(env.config, name)
@@ -318,8 +343,7 @@ def test_sb3_concat_refuses_raw_rows_of_equal_width_but_different_meaning():
     assert hexagon.observation_space == paper.observation_space  # both 29 wide: the old check passed
     with pytest.raises(ValueError, match=r"by meaning, not only by width: .*raw rows of 2-D and 3-D"):
         SB3ConcatVecEnv([hexagon, paper])
-    invariant = [SB3FormationVecEnv(1, formation=f, observation="invariant") for f in ("hexagon",
-                                                                                       "double_tetrahedron")]
+    invariant = [SB3FormationVecEnv(1, formation=f, observation="invariant") for f in ("hexagon", "double_tetrahedron")]
     assert SB3ConcatVecEnv(invariant).num_envs == 6 + 5
     same = [SB3FormationVecEnv(1, formation="triangle"), SB3FormationVecEnv(1, formation="triangle")]
     assert SB3ConcatVecEnv(same).num_envs == 6
@@ -335,39 +359,51 @@ def test_layouts_of_one_width_differ_by_their_column_names():
     with pytest.raises(ValueError, match="parts 0 \\(hexagon\\) and 1 \\(double_tetrahedron\\)"):
         check_same_observations([hexagon, paper])
     with pytest.raises(ValueError, match="dynamics='single' and 'double'"):
-        check_same_observations([parallel_env(formation="hexagon"), parallel_env(formation="hexagon",
-                                                                                 dynamics="double")])
+        check_same_observations(
+            [parallel_env(formation="hexagon"), parallel_env(formation="hexagon", dynamics="double")]
+        )
 
 
 def test_the_rllib_slot_env_refuses_parts_of_different_meaning():
     from formation_env.rllib import make_slot_vector_env  # (the slot env needs gymnasium only, not Ray)
 
     with pytest.raises(ValueError, match="by meaning, not only by width"):
-        make_slot_vector_env({"parts": [{"formation": "hexagon"}, {"formation": "double_tetrahedron"}]},
-                             num_envs=11)
+        make_slot_vector_env({"parts": [{"formation": "hexagon"}, {"formation": "double_tetrahedron"}]}, num_envs=11)
     both = [{"formation": f, "observation": "invariant"} for f in ("hexagon", "double_tetrahedron")]
     assert make_slot_vector_env({"parts": both}, num_envs=11).num_envs == 11
 
 
 # ------------------------------------------------------------ huge steps and input bounds (item 18)
 def test_a_step_of_more_than_a_million_time_units_is_refused():
-    for dynamics, unit in (("single", 0.25), ("double", 0.5)):  # the paper's time units, 1/4 s and 1/2 s
+    for mode, unit in (("single", 0.25), ("double", 0.5)):  # the paper's time units, 1/4 s and 1/2 s
         with pytest.raises(ValueError, match=r"dt must be at most MAX_STEP_UNITS = 1e\+06 time units"):
-            parallel_env(dt=1e300, time_cost=0.0, dynamics=dynamics)
-        parallel_env(dt=0.99e6 * unit, time_cost=0.0, dynamics=dynamics)
+            parallel_env(dt=1e300, time_cost=0.0, dynamics=mode)
+        parallel_env(dt=0.99e6 * unit, time_cost=0.0, dynamics=mode)
         with pytest.raises(ValueError, match="MAX_STEP_UNITS"):
-            parallel_env(dt=1.01e6 * unit, time_cost=0.0, dynamics=dynamics)
+            parallel_env(dt=1.01e6 * unit, time_cost=0.0, dynamics=mode)
 
 
 @FEW
-@given(log_dt=st.floats(-4, 6), dynamics=st.sampled_from(["single", "double"]),
-       input_bound=st.sampled_from([None, 1e-3, 1.0, 1e308]), bound=st.sampled_from([10.0, 1e12]),
-       seed=st.integers(0, 2**16))
-def test_any_accepted_step_and_input_bound_give_finite_metrics_without_warnings(log_dt, dynamics, input_bound,
-                                                                                 bound, seed):
+@given(
+    log_dt=st.floats(-4, 6),
+    dynamics=st.sampled_from(["single", "double"]),
+    input_bound=st.sampled_from([None, 1e-3, 1.0, 1e308]),
+    bound=st.sampled_from([10.0, 1e12]),
+    seed=st.integers(0, 2**16),
+)
+def test_any_accepted_step_and_input_bound_give_finite_metrics_without_warnings(
+    log_dt, dynamics, input_bound, bound, seed
+):
     unit = 0.25 if dynamics == "single" else 0.5
-    kw = dict(dt=10.0**log_dt * unit * 0.99, dynamics=dynamics, input_bound=input_bound, divergence_bound=bound,
-              time_cost=0.0, init="perturbed", max_cycles=20)
+    kw = dict(
+        dt=10.0**log_dt * unit * 0.99,
+        dynamics=dynamics,
+        input_bound=input_bound,
+        divergence_bound=bound,
+        time_cost=0.0,
+        init="perturbed",
+        max_cycles=20,
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # (the divergence-penalty advice)
         env = parallel_env(**kw)

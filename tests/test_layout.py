@@ -106,8 +106,9 @@ def test_no_module_imports_itself_back():
 
 def test_imports_run_downwards_only():
     rank = {pkg: k for k, pkg in enumerate(LAYERS)}
-    upward = sorted((a, b) for a, deps in import_graph().items() for b in deps
-                    if rank[b.split(".")[0]] > rank[a.split(".")[0]])
+    upward = sorted(
+        (a, b) for a, deps in import_graph().items() for b in deps if rank[b.split(".")[0]] > rank[a.split(".")[0]]
+    )
     assert upward == []
 
 
@@ -154,3 +155,18 @@ print("ok")
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+
+
+def test_the_engine_and_the_core_know_nothing_of_the_env_apis():
+    """The numpy core and the engine under every env face import no Gymnasium, PettingZoo or SB3 (MPE2's
+    layering: the world knows nothing of the API that wraps it)."""
+    apis = ("gymnasium", "pettingzoo", "stable_baselines3", "ray", "torch", "matplotlib")
+    offenders = []
+    for name, path in _modules().items():
+        if name.startswith("formation_env.core") or name in ("formation_env.engine", "formation_env.config"):
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, ast.Import):
+                    offenders += [(name, a.name) for a in node.names if a.name.split(".")[0] in apis]
+                elif isinstance(node, ast.ImportFrom) and not node.level and node.module.split(".")[0] in apis:
+                    offenders.append((name, node.module))
+    assert offenders == []

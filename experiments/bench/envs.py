@@ -20,8 +20,16 @@ from collections.abc import Callable
 
 import numpy as np
 
-__all__ = ["run_benchmarks", "format_report", "find_versioned_module", "run_scale", "format_scale", "run_options",
-           "format_options", "OPTION_CONFIGS"]
+__all__ = [
+    "run_benchmarks",
+    "format_report",
+    "find_versioned_module",
+    "run_scale",
+    "format_scale",
+    "run_options",
+    "format_options",
+    "OPTION_CONFIGS",
+]
 
 #: Random-action blocks are drawn once and cycled, so no benchmark times its RNG.
 _ACTION_BLOCK = 256
@@ -145,8 +153,9 @@ def bench_vmas(num_envs: int = 1024, n_agents: int = 5, seconds=1.0) -> float | 
     except Exception as exc:  # noqa: BLE001
         return f"installed, but fails to load: {type(exc).__name__}: {exc}"
     torch.set_num_threads(1)
-    env = vmas.make_env("navigation", num_envs=num_envs, device="cpu", continuous_actions=True,
-                        n_agents=n_agents, seed=0)
+    env = vmas.make_env(
+        "navigation", num_envs=num_envs, device="cpu", continuous_actions=True, n_agents=n_agents, seed=0
+    )
     env.reset()
     gen = torch.Generator().manual_seed(0)
     block = [[torch.rand(num_envs, 2, generator=gen) * 2 - 1 for _ in range(n_agents)] for _ in range(16)]
@@ -252,7 +261,8 @@ def run_benchmarks(seconds: float = 1.0, progress: Callable[[str], None] | None 
     res["ratios"] = {
         "parallel_env n=5 / mpe2 N=5 (target >= 10)": _ratio(rates["parallel_env n=5"], rates[_mpe2_label(5)]),
         "FormationVecEnv B=1024 / VMAS batch=1024 (target >= 30)": _ratio(
-            rates["FormationVecEnv B=1024 n=5"], rates["VMAS navigation n=5 batch=1024 (CPU, 1 thread)"]),
+            rates["FormationVecEnv B=1024 n=5"], rates["VMAS navigation n=5 batch=1024 (CPU, 1 thread)"]
+        ),
         "solve_ivp time / simulate time (target >= 50)": _ratio(sim["solve_ivp_s"], sim["simulate_s"]),
     }
     return res
@@ -266,19 +276,34 @@ def _random_3d_20():
 
 def format_report(res: dict) -> str:
     m = res["machine"]
-    lines = [f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, numpy {m['numpy']}", "",
-             "| what | agent-steps/s |", "|---|---|"]
+    lines = [
+        f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, numpy {m['numpy']}",
+        "",
+        "| what | agent-steps/s |",
+        "|---|---|",
+    ]
     for name, rate in res["agent_steps_per_s"].items():
         lines.append(f"| {name} | {rate if isinstance(rate, str) else f'{rate:,.0f}'} |")
     s = res["simulate"]
-    lines += ["", "| exact simulator, paper's distributed run, 3 s | time | events |", "|---|---|---|",
-              f"| formation_env.simulate | {s['simulate_s'] * 1e3:.1f} ms | {s['simulate_events']} |"]
+    lines += [
+        "",
+        "| exact simulator, paper's distributed run, 3 s | time | events |",
+        "|---|---|---|",
+        f"| formation_env.simulate | {s['simulate_s'] * 1e3:.1f} ms | {s['simulate_events']} |",
+    ]
     if s["solve_ivp_s"] is not None:
-        lines.append(f"| SciPy solve_ivp with event functions | {s['solve_ivp_s'] * 1e3:.0f} ms | {s['solve_ivp_events']} |")
+        lines.append(
+            f"| SciPy solve_ivp with event functions | {s['solve_ivp_s'] * 1e3:.0f} ms | {s['solve_ivp_events']} |"
+        )
     mem = res["memory"]
-    lines += ["", f"memory: {mem['vector_bytes_per_copy'] / 1024:.1f} KiB per copy in FormationVecEnv(1024); "
-                  f"{mem['parallel_env_bytes'] / 1024:.0f} KiB peak for one parallel_env (tracemalloc)", "",
-              "| ratio | value |", "|---|---|"]
+    lines += [
+        "",
+        f"memory: {mem['vector_bytes_per_copy'] / 1024:.1f} KiB per copy in FormationVecEnv(1024); "
+        f"{mem['parallel_env_bytes'] / 1024:.0f} KiB peak for one parallel_env (tracemalloc)",
+        "",
+        "| ratio | value |",
+        "|---|---|",
+    ]
     for name, value in res["ratios"].items():
         lines.append(f"| {name} | {'n/a (peer not measured, see above)' if value is None else f'{value:.1f}x'} |")
     return "\n".join(lines)
@@ -373,25 +398,40 @@ def run_scale(sizes=SCALE_SIZES, dims=(2, 3), progress: Callable[[str], None] | 
         else:
             peers[n] = f"not timed above N={SCALE_PEER_MAX_N}"
     module, name = _mpe2_spread()
-    return {"machine": _machine(), "rows": rows, "peer": f"mpe2 {name}" if module is not None else "mpe2",
-            "peer_step_s": peers, "batch": SCALE_BATCH, "init_noise": SCALE_INIT_NOISE}
+    return {
+        "machine": _machine(),
+        "rows": rows,
+        "peer": f"mpe2 {name}" if module is not None else "mpe2",
+        "peer_step_s": peers,
+        "batch": SCALE_BATCH,
+        "init_noise": SCALE_INIT_NOISE,
+    }
 
 
 def format_scale(res: dict) -> str:
     m = res["machine"]
-    lines = [f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, numpy {m['numpy']}", "",
-             f"starts perturbed at init_noise={res['init_noise']}; step times are medians of {_SCALE_STEPS}", "",
-             f"| formation | n | m | max degree | build + validate | parallel_env step | FormationVecEnv({res['batch']}) "
-             f"step | per agent-step (vector) | obs size | graph arrays | vector env peak |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, numpy {m['numpy']}",
+        "",
+        f"starts perturbed at init_noise={res['init_noise']}; step times are medians of {_SCALE_STEPS}",
+        "",
+        f"| formation | n | m | max degree | build + validate | parallel_env step | FormationVecEnv({res['batch']}) "
+        f"step | per agent-step (vector) | obs size | graph arrays | vector env peak |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in res["rows"]:
         per = r["vector_step_s"] / (res["batch"] * r["n"])
         lines.append(
             f"| {r['formation']} | {r['n']} | {r['m']} | {r['max_degree']} | {r['build_s'] * 1e3:,.1f} ms | "
             f"{r['parallel_step_s'] * 1e3:,.2f} ms | {r['vector_step_s'] * 1e3:,.2f} ms | {per * 1e9:,.0f} ns | "
-            f"{r['obs_size']} | {r['graph_bytes'] / 2**20:,.2f} MiB | {r['vector_peak_bytes'] / 2**20:,.1f} MiB |")
-    lines += ["", f"| peer: {res['peer']} parallel env, one step | N | time | peer time / parallel_env step (ours, random_2d, same N) |",
-              "|---|---|---|---|"]
+            f"{r['obs_size']} | {r['graph_bytes'] / 2**20:,.2f} MiB | {r['vector_peak_bytes'] / 2**20:,.1f} MiB |"
+        )
+    lines += [
+        "",
+        f"| peer: {res['peer']} parallel env, one step | N | time "
+        "| peer time / parallel_env step (ours, random_2d, same N) |",
+        "|---|---|---|---|",
+    ]
     ours = {r["n"]: r["parallel_step_s"] for r in res["rows"] if r["dim"] == 2}
     for n, t in res["peer_step_s"].items():
         if isinstance(t, str):
@@ -413,8 +453,14 @@ OPTION_CONFIGS = {
     "input_bound=1": {"input_bound": 1.0},
     "dynamics=double": {"dynamics": "double"},
     "dynamics=double, relative damping": {"dynamics": "double", "damping_mode": "relative"},
-    "all of the above (double, relative)": {"dynamics": "double", "damping_mode": "relative", "sensing_noise": 0.01,
-                                            "actuation_delay": 3, "event_dropout": 0.2, "input_bound": 1.0},
+    "all of the above (double, relative)": {
+        "dynamics": "double",
+        "damping_mode": "relative",
+        "sensing_noise": 0.01,
+        "actuation_delay": 3,
+        "event_dropout": 0.2,
+        "input_bound": 1.0,
+    },
 }
 
 
@@ -427,15 +473,22 @@ def run_options(num_envs: int = 256, seconds: float = 1.0, progress: Callable[[s
         say(f"measuring FormationVecEnv B={num_envs} with {name} ...")
         rates[name] = bench_vector_env(num_envs, seconds=seconds, **kw)
     base = rates["paper (all off)"]
-    return {"machine": _machine(), "num_envs": num_envs, "agent_steps_per_s": rates,
-            "relative_to_paper": {k: _ratio(v, base) for k, v in rates.items()}}
+    return {
+        "machine": _machine(),
+        "num_envs": num_envs,
+        "agent_steps_per_s": rates,
+        "relative_to_paper": {k: _ratio(v, base) for k, v in rates.items()},
+    }
 
 
 def format_options(res: dict) -> str:
     m = res["machine"]
-    lines = [f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, numpy {m['numpy']}", "",
-             f"| FormationVecEnv B={res['num_envs']} n=5, random triggers | agent-steps/s | relative to the paper's |",
-             "|---|---|---|"]
+    lines = [
+        f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, numpy {m['numpy']}",
+        "",
+        f"| FormationVecEnv B={res['num_envs']} n=5, random triggers | agent-steps/s | relative to the paper's |",
+        "|---|---|---|",
+    ]
     for name, rate in res["agent_steps_per_s"].items():
         lines.append(f"| {name} | {rate:,.0f} | {res['relative_to_paper'][name]:.2f}x |")
     return "\n".join(lines)

@@ -23,7 +23,7 @@ import resource
 import sys
 import time
 import tracemalloc
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -44,7 +44,6 @@ PROBE_COPIES = (2, 10)
 MEMORY_FRACTION = 0.5
 
 
-
 def rss_bytes() -> int:
     """This process's resident set size now, in bytes (Linux ``/proc``; else the peak from ``getrusage``)."""
     try:
@@ -59,6 +58,7 @@ def bytes_per_copy(**env_kwargs) -> int:
     """Peak bytes one more copy of ``FormationVecEnv(num_envs, **env_kwargs)`` takes, built, reset and stepped
     once with every agent triggering (tracemalloc, which numpy reports its arrays to: the difference of two
     probes of PROBE_COPIES copies, after an unmeasured one that pays the first use's one-time costs)."""
+
     def probe(copies: int) -> None:
         env = FormationVecEnv(copies, **env_kwargs)
         env.reset(seed=0)
@@ -96,11 +96,13 @@ def check_num_envs(num_envs, name: str = "num_envs", **env_kwargs) -> None:
         raise ValueError(
             f"{shown} needs about {num_envs * per_copy / 2**30:.3g} GiB ({per_copy:,} bytes per copy, measured) but "
             f"{available / 2**30:.3g} GiB are available ({source}) and a soak takes at most {MEMORY_FRACTION:.0%} "
-            f"of it: use at most {max(allowed // per_copy, 0):,} copies")
+            f"of it: use at most {max(allowed // per_copy, 0):,} copies"
+        )
 
 
-def soak(seconds: float, *, num_envs: int = 64, seed: int = 0,
-         progress: Callable[[str], None] | None = None, **env_kwargs) -> dict:
+def soak(
+    seconds: float, *, num_envs: int = 64, seed: int = 0, progress: Callable[[str], None] | None = None, **env_kwargs
+) -> dict:
     """Drive ``FormationVecEnv(num_envs, **env_kwargs)`` with random triggers for ``seconds`` of wall time.
 
     ``env_kwargs`` default to ``init="perturbed"``, ``local_frames=True`` on the
@@ -119,8 +121,14 @@ def soak(seconds: float, *, num_envs: int = 64, seed: int = 0,
     rng = np.random.default_rng(seed)
     trigger_prob = rng.uniform(0.0, 1.0, size=(env.num_envs, 1))
     obs, _ = env.reset(seed=seed)
-    counts = {"env_steps": 0, "episodes": 0, "divergences": 0, "converged_episodes": 0,
-              "nonfinite_observations": int(np.size(obs) - np.isfinite(obs).sum()), "nonfinite_rewards": 0}
+    counts = {
+        "env_steps": 0,
+        "episodes": 0,
+        "divergences": 0,
+        "converged_episodes": 0,
+        "nonfinite_observations": int(np.size(obs) - np.isfinite(obs).sum()),
+        "nonfinite_rewards": 0,
+    }
     rss_start = rss_bytes()
     start = last_report = time.perf_counter()
     while True:
@@ -138,13 +146,18 @@ def soak(seconds: float, *, num_envs: int = 64, seed: int = 0,
         now = time.perf_counter()
         if progress is not None and now - last_report >= PROGRESS_EVERY:
             last_report = now
-            progress(f"soak: {now - start:6.0f} s  {counts['env_steps'] * env.num_envs * env.n_agents:,} agent-steps  "
-                     f"{counts['episodes']:,} episodes  rss {rss_bytes() / 2**20:.0f} MB")
+            progress(
+                f"soak: {now - start:6.0f} s  {counts['env_steps'] * env.num_envs * env.n_agents:,} agent-steps  "
+                f"{counts['episodes']:,} episodes  rss {rss_bytes() / 2**20:.0f} MB"
+            )
         if now - start >= seconds:
             break
     env.close()
     return {
-        "formation": env.formation.name, "num_envs": env.num_envs, "n_agents": env.n_agents, "seed": seed,
+        "formation": env.formation.name,
+        "num_envs": env.num_envs,
+        "n_agents": env.n_agents,
+        "seed": seed,
         "env_kwargs": {k: v for k, v in kwargs.items() if isinstance(v, (str, int, float, bool))},
         "seconds": now - start,
         "agent_steps": counts["env_steps"] * env.num_envs * env.n_agents,

@@ -45,9 +45,8 @@ def _multi_agent_rate(args: TrainArgs, env_name: str, runners: int, envs_per_run
     from ray.rllib.algorithms.ppo import PPOConfig
     from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
 
-    from formation_env.core import resolve_formation
-
     from experiments.training.rllib import episode_callback_class
+    from formation_env.core import resolve_formation
 
     (spec,) = args.formations
     n = resolve_formation(spec).n
@@ -58,11 +57,21 @@ def _multi_agent_rate(args: TrainArgs, env_name: str, runners: int, envs_per_run
         .environment(env_name, env_config=env_kwargs_of(args, spec))
         .env_runners(num_env_runners=runners, num_envs_per_env_runner=envs, rollout_fragment_length=args.n_steps)
         .multi_agent(policies={"shared"}, policy_mapping_fn=lambda agent, episode, **kw: "shared")
-        .training(train_batch_size_per_learner=batch * n, minibatch_size=min(args.batch_size, batch * n), num_epochs=args.n_epochs,
-                  lr=args.learning_rate, gamma=args.gamma, lambda_=args.gae_lambda, clip_param=args.clip_range,
-                  use_kl_loss=False)
-        .rl_module(model_config=DefaultModelConfig(fcnet_hiddens=list(args.net_arch), fcnet_activation="tanh",
-                                                   vf_share_layers=False))
+        .training(
+            train_batch_size_per_learner=batch * n,
+            minibatch_size=min(args.batch_size, batch * n),
+            num_epochs=args.n_epochs,
+            lr=args.learning_rate,
+            gamma=args.gamma,
+            lambda_=args.gae_lambda,
+            clip_param=args.clip_range,
+            use_kl_loss=False,
+        )
+        .rl_module(
+            model_config=DefaultModelConfig(
+                fcnet_hiddens=list(args.net_arch), fcnet_activation="tanh", vf_share_layers=False
+            )
+        )
         .callbacks(episode_callback_class(args.torch_threads))
         .debugging(seed=args.seed)
     )
@@ -87,15 +96,16 @@ def _train_rate(args: TrainArgs, out: str) -> float:
     return json.loads((Path(run) / "config.json").read_text())["fps"]
 
 
-def run_training_benchmarks(timesteps: int = BENCH_ARGS.timesteps, runners: tuple[int, ...] = (0, 2),
-                            progress=None) -> dict:
+def run_training_benchmarks(
+    timesteps: int = BENCH_ARGS.timesteps, runners: tuple[int, ...] = (0, 2), progress=None
+) -> dict:
     """Agent-steps/s of each training path (see the module docstring); ratios to the stock wrapper."""
     import tempfile
 
     import ray
     import torch
-    from ray.tune.registry import register_env
     from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
+    from ray.tune.registry import register_env
 
     from formation_env import parallel_env
     from formation_env.rllib import MULTI_AGENT_ENV, register_envs
@@ -109,8 +119,13 @@ def run_training_benchmarks(timesteps: int = BENCH_ARGS.timesteps, runners: tupl
             import stable_baselines3  # noqa: F401
 
             say("measuring sb3 ...")
-            rows.append({"path": "sb3 (SB3FormationVecEnv)", "runners": "-",
-                         "rate": _train_rate(args, os.path.join(tmp, "sb3"))})
+            rows.append(
+                {
+                    "path": "sb3 (SB3FormationVecEnv)",
+                    "runners": "-",
+                    "rate": _train_rate(args, os.path.join(tmp, "sb3")),
+                }
+            )
         except ImportError:
             rows.append({"path": "sb3 (SB3FormationVecEnv)", "runners": "-", "rate": None})
         ray.init(address="local", num_cpus=max(runners) + 1, include_dashboard=False, log_to_driver=False)
@@ -119,35 +134,71 @@ def run_training_benchmarks(timesteps: int = BENCH_ARGS.timesteps, runners: tupl
             register_env(STOCK_ENV, lambda cfg: ParallelPettingZooEnv(parallel_env(**cfg)))
             for r in runners:
                 say(f"measuring rllib at {r} env runner(s) ...")
-                rows.append({"path": "rllib stock ParallelPettingZooEnv, 1 env per runner (RLlib's default)",
-                             "runners": r, "rate": _multi_agent_rate(args, STOCK_ENV, r, envs_per_runner=1)})
-                rows.append({"path": "rllib stock ParallelPettingZooEnv", "runners": r,
-                             "rate": _multi_agent_rate(args, STOCK_ENV, r)})
-                rows.append({"path": "rllib FormationMultiAgentEnv", "runners": r,
-                             "rate": _multi_agent_rate(args, MULTI_AGENT_ENV, r)})
-                rows.append({"path": "rllib batched (FormationSlotVectorEnv)", "runners": r,
-                             "rate": _train_rate(replace(args, backend="rllib", num_env_runners=r),
-                                                 os.path.join(tmp, f"rllib{r}"))})
+                rows.append(
+                    {
+                        "path": "rllib stock ParallelPettingZooEnv, 1 env per runner (RLlib's default)",
+                        "runners": r,
+                        "rate": _multi_agent_rate(args, STOCK_ENV, r, envs_per_runner=1),
+                    }
+                )
+                rows.append(
+                    {
+                        "path": "rllib stock ParallelPettingZooEnv",
+                        "runners": r,
+                        "rate": _multi_agent_rate(args, STOCK_ENV, r),
+                    }
+                )
+                rows.append(
+                    {
+                        "path": "rllib FormationMultiAgentEnv",
+                        "runners": r,
+                        "rate": _multi_agent_rate(args, MULTI_AGENT_ENV, r),
+                    }
+                )
+                rows.append(
+                    {
+                        "path": "rllib batched (FormationSlotVectorEnv)",
+                        "runners": r,
+                        "rate": _train_rate(
+                            replace(args, backend="rllib", num_env_runners=r), os.path.join(tmp, f"rllib{r}")
+                        ),
+                    }
+                )
         finally:
             ray.shutdown()
     stock = {row["runners"]: row["rate"] for row in rows if row["path"] == "rllib stock ParallelPettingZooEnv"}
     for row in rows:
         ref = stock.get(row["runners"], stock.get(0))
         row["vs_stock"] = None if row["rate"] is None or not ref else row["rate"] / ref
-    return {"machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-                        "ray": ray.__version__, "torch": torch.__version__},
-            "workload": {"formation": args.formations[0], "copies": args.copies, "n_steps": args.n_steps,
-                         "net_arch": list(args.net_arch), "n_epochs": args.n_epochs, "timesteps": args.timesteps},
-            "rows": rows}
+    return {
+        "machine": {
+            "cpu": platform.processor() or platform.machine(),
+            "cores": os.cpu_count(),
+            "ray": ray.__version__,
+            "torch": torch.__version__,
+        },
+        "workload": {
+            "formation": args.formations[0],
+            "copies": args.copies,
+            "n_steps": args.n_steps,
+            "net_arch": list(args.net_arch),
+            "n_epochs": args.n_epochs,
+            "timesteps": args.timesteps,
+        },
+        "rows": rows,
+    }
 
 
 def format_training_report(res: dict) -> str:
     m, w = res["machine"], res["workload"]
-    lines = [f"machine: {m['cores']} cores, ray {m['ray']}, torch {m['torch']}; PPO on {w['formation']}, "
-             f"{w['copies']} copies per sampler, n_steps {w['n_steps']}, net {w['net_arch']}, {w['n_epochs']} epochs, "
-             f"{w['timesteps']} agent-steps per row", "",
-             "| training path | env runners | agent-steps/s | vs stock wrapper (same runners; sb3: vs 0) |",
-             "|---|---|---|---|"]
+    lines = [
+        f"machine: {m['cores']} cores, ray {m['ray']}, torch {m['torch']}; PPO on {w['formation']}, "
+        f"{w['copies']} copies per sampler, n_steps {w['n_steps']}, net {w['net_arch']}, {w['n_epochs']} epochs, "
+        f"{w['timesteps']} agent-steps per row",
+        "",
+        "| training path | env runners | agent-steps/s | vs stock wrapper (same runners; sb3: vs 0) |",
+        "|---|---|---|---|",
+    ]
     for row in res["rows"]:
         rate = "not installed" if row["rate"] is None else f"{row['rate']:,.0f}"
         ratio = "-" if row["vs_stock"] is None else f"{row['vs_stock']:.1f}x"

@@ -45,17 +45,24 @@ def plot_pareto(fronts: dict, points: list[dict], path, title: str = "") -> Path
         for r, xi, yi in zip(rows, x, y):
             if r["converged_fraction"] < 1:
                 ax.plot(xi, yi, "o", ms=10, mfc="none", mec="red", mew=1.2)
-            ax.annotate(f"{r['param']:g}", (xi, yi), textcoords="offset points", xytext=(4, 3), fontsize=7,
-                        color=color)
+            ax.annotate(f"{r['param']:g}", (xi, yi), textcoords="offset points", xytext=(4, 3), fontsize=7, color=color)
     markers = ["*", "D", "P", "X", "v", "h"]
     for k, p in enumerate(points):
         ev, ct = p["events_to_convergence"], p["convergence_time"]
         if ev["mean"] is None:
             continue
-        ax.errorbar(ct["mean"], ev["mean"], xerr=ct["ci95"] or 0, yerr=ev["ci95"] or 0,
-                    fmt=markers[k % len(markers)], ms=11 if p["policy"].startswith("learned") else 8, capsize=3,
-                    label=f"{p['policy']}" + ("" if p["converged_fraction"] == 1 else
-                                               f" ({p['converged_fraction']:.0%} converged)"), zorder=5)
+        ax.errorbar(
+            ct["mean"],
+            ev["mean"],
+            xerr=ct["ci95"] or 0,
+            yerr=ev["ci95"] or 0,
+            fmt=markers[k % len(markers)],
+            ms=11 if p["policy"].startswith("learned") else 8,
+            capsize=3,
+            label=f"{p['policy']}"
+            + ("" if p["converged_fraction"] == 1 else f" ({p['converged_fraction']:.0%} converged)"),
+            zorder=5,
+        )
     ax.plot([], [], "o", ms=10, mfc="none", mec="red", label="not every episode converged")
     ax.set_xlabel("convergence time (s)")
     ax.set_ylabel("events to convergence per agent")
@@ -68,7 +75,8 @@ def plot_pareto(fronts: dict, points: list[dict], path, title: str = "") -> Path
 
 
 def record_episode(policy, seed: int, **env_kwargs) -> dict:
-    """One episode of ``policy`` in ``parallel_env``, recorded: positions ``(T+1, n, d)``, fired ``(T, n)``, errors ``(T+1, m)``."""
+    """One episode of ``policy`` in ``parallel_env``, recorded: positions ``(T+1, n, d)``, fired ``(T, n)``,
+    errors ``(T+1, m)``."""
     from formation_env import parallel_env
 
     env = parallel_env(**env_kwargs)
@@ -84,9 +92,15 @@ def record_episode(policy, seed: int, **env_kwargs) -> dict:
         fired.append(env._engine.events[0] > before)
         positions.append(env.positions)
         errors.append(env._engine.errors[0].copy())
-    out = {"positions": np.array(positions), "fired": np.array(fired), "errors": np.array(errors),
-           "dt": env.config.dt, "formation": env.formation, "metrics": infos[agents[0]]["episode_metrics"],
-           "policy": policy.name}
+    out = {
+        "positions": np.array(positions),
+        "fired": np.array(fired),
+        "errors": np.array(errors),
+        "dt": env.config.dt,
+        "formation": env.formation,
+        "metrics": infos[agents[0]]["episode_metrics"],
+        "policy": policy.name,
+    }
     env.close()
     return out
 

@@ -1,4 +1,4 @@
-"""Evaluate trigger policies against the paper, by DESIGN.md's protocol.
+"""Evaluate trigger policies against the paper, by docs/model.md's protocol.
 
 Every policy runs in the same sampled environment, at the same ``dt``, from
 the same starts (one per evaluation seed, disjoint from training seeds), with
@@ -26,20 +26,37 @@ from pathlib import Path
 
 import numpy as np
 
+from baselines.policies import Policy
+from baselines.rollout import run_batch
+from baselines.specs import policy_from_spec
 from formation_env._memory import available_memory
 from formation_env.config import parse_env_options
 from formation_env.core import resolve_formation
 
-from baselines.policies import Policy
-from baselines.rollout import run_batch
-from baselines.specs import policy_from_spec
-
 from .stats import BOOTSTRAP_RESAMPLES, bootstrap_ci, mean_ci, scipy_stats
 
-__all__ = ["EvalArgs", "summarize", "evaluate", "check_disjoint_seeds", "horizon_steps", "env_kwargs_for",
-           "seed_runs", "across_seeds", "check_eval_fields",
-           "plan_evaluation", "option_mismatch", "memory_estimate", "check_memory", "EVAL_SEED", "SELECTION_SEED", "REFERENCE",
-           "DEFAULT_POLICIES", "HORIZON_UNITS", "ACROSS_SEED_METRICS", "BOOTSTRAP_SEED"]
+__all__ = [
+    "EvalArgs",
+    "summarize",
+    "evaluate",
+    "check_disjoint_seeds",
+    "horizon_steps",
+    "env_kwargs_for",
+    "seed_runs",
+    "across_seeds",
+    "check_eval_fields",
+    "plan_evaluation",
+    "option_mismatch",
+    "memory_estimate",
+    "check_memory",
+    "EVAL_SEED",
+    "SELECTION_SEED",
+    "REFERENCE",
+    "DEFAULT_POLICIES",
+    "HORIZON_UNITS",
+    "ACROSS_SEED_METRICS",
+    "BOOTSTRAP_SEED",
+]
 
 #: First evaluation seed. Training seeds are ``seed + k`` for a few hundred k
 #: at most (``config.json`` records the range), far below this. (Seeds
@@ -60,9 +77,17 @@ DEFAULT_POLICIES = ("learned", "paper", "modified", "centralized", "descent")
 
 #: Across-seed metrics and which way is worse (``max``: a larger value is the worse seed).
 ACROSS_SEED_METRICS = {
-    "converged_fraction": "min", "stays_converged_fraction": "min", "diverged_fraction": "max",
-    "events_to_convergence": "max", "convergence_time": "max", "ratio_events_to_convergence": "max",
-    "ratio_convergence_time": "max", "events_per_agent": "max", "return": "min", "control_effort": "max"}
+    "converged_fraction": "min",
+    "stays_converged_fraction": "min",
+    "diverged_fraction": "max",
+    "events_to_convergence": "max",
+    "convergence_time": "max",
+    "ratio_events_to_convergence": "max",
+    "ratio_convergence_time": "max",
+    "events_per_agent": "max",
+    "return": "min",
+    "control_effort": "max",
+}
 #: The seed of the bootstrap over seeds (the report is reproducible; the resample count: stats.BOOTSTRAP_RESAMPLES).
 BOOTSTRAP_SEED = 0
 #: A seed-runs folder's subfolders: ``seed_<s>``.
@@ -82,19 +107,29 @@ _MEMORY_SHARE = 0.5
 class EvalArgs:
     """Arguments of ``formation-env evaluate``."""
 
-    policies: tuple[str, ...] = field(default=DEFAULT_POLICIES, metadata={"help": "policy specs (see policy_from_spec)"})
+    policies: tuple[str, ...] = field(
+        default=DEFAULT_POLICIES, metadata={"help": "policy specs (see policy_from_spec)"}
+    )
     formations: tuple[str, ...] = field(default=("double_tetrahedron",), metadata={"help": "formations"})
     init: str = field(default="perturbed", metadata={"help": "formation (its initial positions) or perturbed"})
     init_noise: float = field(default=0.3, metadata={"help": "perturbation, fraction of the mean desired distance"})
     episodes: int = field(default=100, metadata={"help": "episodes (starts) per policy and formation"})
     seed: int = field(default=EVAL_SEED, metadata={"help": "first evaluation seed (episode k uses seed + k)"})
     dt: float = field(default=0.01, metadata={"help": "sampling period (s), the same for every policy"})
-    max_cycles: int | None = field(default=None, metadata={
-        "help": "horizon in steps; default: HORIZON_UNITS of dimensionless time (12 s on the paper's scenario)"})
+    max_cycles: int | None = field(
+        default=None,
+        metadata={
+            "help": "horizon in steps; default: HORIZON_UNITS of dimensionless time (12 s on the paper's scenario)"
+        },
+    )
     local_frames: bool = field(default=True, metadata={"help": "each agent observes in its own random frame"})
-    env_options: tuple[str, ...] = field(default=(), metadata={
-        "help": "KEY=VALUE environment options beyond the paper (formation_env.config.OPTION_FIELDS), the same "
-                "for every policy"})
+    env_options: tuple[str, ...] = field(
+        default=(),
+        metadata={
+            "help": "KEY=VALUE environment options beyond the paper (formation_env.config.OPTION_FIELDS), the same "
+            "for every policy"
+        },
+    )
 
     def __post_init__(self) -> None:
         """The scalar fields checked now (formations, policies and memory: :func:`plan_evaluation`)."""
@@ -121,18 +156,21 @@ def check_eval_fields(args) -> None:
     if not (math.isfinite(args.dt) and args.dt > 0):
         raise ValueError(f"dt must be positive and finite, got {args.dt!r}")
     if args.max_cycles is not None and (not integer(args.max_cycles) or not 1 <= args.max_cycles <= MAX_CYCLES):
-        raise ValueError(f"max_cycles must be an integer from 1 to the environment's MAX_CYCLES = "
-                         f"{MAX_CYCLES:.0e}, got {args.max_cycles!r}")
+        raise ValueError(
+            f"max_cycles must be an integer from 1 to the environment's MAX_CYCLES = "
+            f"{MAX_CYCLES:.0e}, got {args.max_cycles!r}"
+        )
 
 
 def _events_to_convergence(episodes: list[dict]) -> list[float | None]:
     """Per episode: events to convergence per agent, or None where it never converged."""
-    return [None if m["events_to_convergence"] is None else float(np.mean(m["events_to_convergence"]))
-            for m in episodes]
+    return [
+        None if m["events_to_convergence"] is None else float(np.mean(m["events_to_convergence"])) for m in episodes
+    ]
 
 
 def summarize(episodes: list[dict], reference: list[dict] | None = None) -> dict:
-    """One policy's episodes on one formation as DESIGN.md's evaluation metrics.
+    """One policy's episodes on one formation as docs/model.md's evaluation metrics.
 
     ``events_to_convergence`` and ``events_per_agent`` are per agent (the mean
     over agents of each episode). Each statistic says over how many episodes it
@@ -163,11 +201,16 @@ def summarize(episodes: list[dict], reference: list[dict] | None = None) -> dict
             raise ValueError("paired ratios need the reference's episodes from the same seeds")
         ref_etc = _events_to_convergence(reference)
         out["ratio_events_to_convergence"] = mean_ci(
-            [a / b if a is not None and b else None for a, b in zip(etc, ref_etc)])
+            [a / b if a is not None and b else None for a, b in zip(etc, ref_etc)]
+        )
         out["ratio_convergence_time"] = mean_ci(
-            [a["convergence_time"] / b["convergence_time"]
-             if a["convergence_time"] is not None and b["convergence_time"] else None
-             for a, b in zip(episodes, reference)])
+            [
+                a["convergence_time"] / b["convergence_time"]
+                if a["convergence_time"] is not None and b["convergence_time"]
+                else None
+                for a, b in zip(episodes, reference)
+            ]
+        )
     return out
 
 
@@ -184,9 +227,11 @@ def _horizon_steps(args: EvalArgs, formation) -> int:
     f = resolve_formation(formation)
     steps = HORIZON_UNITS / (f.time_unit * args.dt)
     if not steps <= MAX_CYCLES:  # (also NaN; ceil would overflow or fail there)
-        raise ValueError(f"dt {args.dt:g} makes the default horizon ({HORIZON_UNITS:g} units of "
-                         f"dimensionless time on {f.name}) {steps:.3g} steps, more than the environment's "
-                         f"MAX_CYCLES = {MAX_CYCLES:.0e}; use a larger dt or set max_cycles")
+        raise ValueError(
+            f"dt {args.dt:g} makes the default horizon ({HORIZON_UNITS:g} units of "
+            f"dimensionless time on {f.name}) {steps:.3g} steps, more than the environment's "
+            f"MAX_CYCLES = {MAX_CYCLES:.0e}; use a larger dt or set max_cycles"
+        )
     # (the 1e-9: a horizon that is a whole number of steps up to roundoff is that number, not one more)
     return max(1, int(math.ceil(steps - 1e-9)))
 
@@ -200,17 +245,27 @@ def env_kwargs_for(args: EvalArgs, formation) -> dict:
     steps = _horizon_steps(args, f)
     base = EnvConfig()
     penalty = max(base.divergence_penalty, base.time_cost * f.time_unit * args.dt * steps)
-    return dict(formation=f, init=args.init, init_noise=args.init_noise, dt=args.dt, max_cycles=steps,
-                local_frames=args.local_frames, terminate_on_convergence=False, divergence_penalty=penalty,
-                **parse_env_options(args.env_options))
+    return dict(
+        formation=f,
+        init=args.init,
+        init_noise=args.init_noise,
+        dt=args.dt,
+        max_cycles=steps,
+        local_frames=args.local_frames,
+        terminate_on_convergence=False,
+        divergence_penalty=penalty,
+        **parse_env_options(args.env_options),
+    )
 
 
 def check_disjoint_seeds(policy: Policy, seeds: list[int]) -> None:
     """Refuse to evaluate a learned policy on the seeds it was trained on (its ``config.json`` says which)."""
     rng = getattr(policy, "config", {}).get("training_seeds")
     if rng and max(seeds) >= rng["first"] and min(seeds) <= rng["last"]:
-        raise ValueError(f"evaluation seeds {min(seeds)}..{max(seeds)} overlap {policy.name}'s training seeds "
-                         f"{rng['first']}..{rng['last']}; use --seed {EVAL_SEED} (the default) or another disjoint range")
+        raise ValueError(
+            f"evaluation seeds {min(seeds)}..{max(seeds)} overlap {policy.name}'s training seeds "
+            f"{rng['first']}..{rng['last']}; use --seed {EVAL_SEED} (the default) or another disjoint range"
+        )
 
 
 def seed_runs(path) -> list[tuple[int, Path]]:
@@ -222,12 +277,12 @@ def seed_runs(path) -> list[tuple[int, Path]]:
     folder = Path(path)
     if not folder.is_dir() or (folder / "config.json").exists():
         return []
-    found = sorted((int(m.group(1)), d) for d in folder.iterdir()
-                   if d.is_dir() and (m := _SEED_DIR.fullmatch(d.name)))
+    found = sorted((int(m.group(1)), d) for d in folder.iterdir() if d.is_dir() and (m := _SEED_DIR.fullmatch(d.name)))
     for (s, a), (t, b) in itertools.pairwise(found):  # (the across-seed table is keyed by seed: one run would be lost)
         if s == t:
-            raise ValueError(f"{folder} holds {a.name} and {b.name}, both the run of seed_{s}: keep one "
-                             "(train writes seed_<s>)")
+            raise ValueError(
+                f"{folder} holds {a.name} and {b.name}, both the run of seed_{s}: keep one (train writes seed_<s>)"
+            )
     return found
 
 
@@ -250,8 +305,10 @@ def option_mismatch(policy: Policy, env_kwargs: dict) -> str | None:
             diffs.append(f"{k}={'/'.join(was)} (here {json_key(now[k])})")
     if not diffs:
         return None
-    return (f"{policy.name} was trained with {', '.join(diffs)}: this evaluation runs it off its training "
-            "conditions (pass the same --env-option / --dt to evaluate it as trained)")
+    return (
+        f"{policy.name} was trained with {', '.join(diffs)}: this evaluation runs it off its training "
+        "conditions (pass the same --env-option / --dt to evaluate it as trained)"
+    )
 
 
 def json_key(value) -> str:
@@ -268,8 +325,11 @@ def memory_estimate(episodes: int, agents: int, runs: int, formations: int, reco
     """Bytes an evaluation keeps at its peak: one batch of ``episodes`` starts of the largest formation
     (``agents``) in flight, the metrics of every episode of ``runs`` policy runs on ``formations``, and
     ``recorded_steps`` steps of one float per episode recorded during a run (robustness' steady error)."""
-    return (episodes * agents * _BYTES_IN_FLIGHT_PER_AGENT + episodes * runs * formations * _BYTES_KEPT_PER_EPISODE
-            + episodes * recorded_steps * _BYTES_PER_RECORDED_STEP)
+    return (
+        episodes * agents * _BYTES_IN_FLIGHT_PER_AGENT
+        + episodes * runs * formations * _BYTES_KEPT_PER_EPISODE
+        + episodes * recorded_steps * _BYTES_PER_RECORDED_STEP
+    )
 
 
 def check_memory(episodes: int, need: int, what: str) -> None:
@@ -278,9 +338,11 @@ def check_memory(episodes: int, need: int, what: str) -> None:
     largest count that fits; before anything of the size of ``episodes`` is built."""
     have, source = available_memory()
     if need > _MEMORY_SHARE * have:
-        raise ValueError(f"episodes {episodes} would need about {need / 1e9:.3g} GB of memory ({what}), more than "
-                         f"{_MEMORY_SHARE:.0%} of the {have / 1e9:.3g} GB available ({source}); at most "
-                         f"{int(_MEMORY_SHARE * have / (need / episodes))} fit at once")
+        raise ValueError(
+            f"episodes {episodes} would need about {need / 1e9:.3g} GB of memory ({what}), more than "
+            f"{_MEMORY_SHARE:.0%} of the {have / 1e9:.3g} GB available ({source}); at most "
+            f"{int(_MEMORY_SHARE * have / (need / episodes))} fit at once"
+        )
 
 
 def plan_evaluation(args: EvalArgs) -> dict:
@@ -308,8 +370,11 @@ def plan_evaluation(args: EvalArgs) -> dict:
         elif spec not in specs:
             specs.append(spec)
     agents = max(f.n for f in formations)
-    check_memory(args.episodes, memory_estimate(args.episodes, agents, len(specs) + 1, len(formations)),
-                 f"{len(specs) + 1} policy runs on {len(formations)} formation(s), up to {agents} agents")
+    check_memory(
+        args.episodes,
+        memory_estimate(args.episodes, agents, len(specs) + 1, len(formations)),
+        f"{len(specs) + 1} policy runs on {len(formations)} formation(s), up to {agents} agents",
+    )
     seeds = list(seeds)
     policies = {spec: policy_from_spec(spec) for spec in specs}  # (every spec checked before any run)
     for pol in policies.values():
@@ -320,8 +385,17 @@ def plan_evaluation(args: EvalArgs) -> dict:
             note = option_mismatch(policies[spec], kwargs[f.name])
             if note and note not in mismatches:
                 mismatches.append(note)
-    return {"args": args, "seeds": seeds, "options": options, "formations": formations, "env_kwargs": kwargs, "specs": specs,
-            "policies": policies, "groups": groups, "mismatches": mismatches}
+    return {
+        "args": args,
+        "seeds": seeds,
+        "options": options,
+        "formations": formations,
+        "env_kwargs": kwargs,
+        "specs": specs,
+        "policies": policies,
+        "groups": groups,
+        "mismatches": mismatches,
+    }
 
 
 def evaluate(args: EvalArgs, progress=None, references: dict | None = None, plan: dict | None = None) -> dict:
@@ -353,29 +427,45 @@ def evaluate(args: EvalArgs, progress=None, references: dict | None = None, plan
             if progress is not None:
                 progress(f"{f.name}: {spec}")
             eps = ref if spec == REFERENCE else run_batch(policies[spec], seeds, **kwargs)
-            results.append({"policy": spec, "formation": f.name, "horizon_s": round(kwargs["max_cycles"] * args.dt, 9),
-                            **summarize(eps, ref)})
+            results.append(
+                {
+                    "policy": spec,
+                    "formation": f.name,
+                    "horizon_s": round(kwargs["max_cycles"] * args.dt, 9),
+                    **summarize(eps, ref),
+                }
+            )
     across = []
     for group, members in plan["groups"].items():
         for f in plan["formations"]:
             rows = {members[r["policy"]]: r for r in results if r["formation"] == f.name and r["policy"] in members}
             across.append({"policy": group, "formation": f.name, **across_seeds(rows)})
-    protocol = {"dt": args.dt, "max_cycles": args.max_cycles, "horizon_units": HORIZON_UNITS,
-                "init": args.init, "init_noise": args.init_noise, "episodes": args.episodes,
-                "seeds": [seeds[0], seeds[-1]], "local_frames": args.local_frames, "reference": REFERENCE,
-                "events": "per agent, t = 0 included", "ci": "95% t interval of the mean",
-                "return": "the env's default reward; divergence_penalty at least the whole horizon's time cost",
-                **({"env_options": plan["options"]} if plan["options"] else {}),
-                **({"warnings": plan["mismatches"]} if plan["mismatches"] else {})}
+    protocol = {
+        "dt": args.dt,
+        "max_cycles": args.max_cycles,
+        "horizon_units": HORIZON_UNITS,
+        "init": args.init,
+        "init_noise": args.init_noise,
+        "episodes": args.episodes,
+        "seeds": [seeds[0], seeds[-1]],
+        "local_frames": args.local_frames,
+        "reference": REFERENCE,
+        "events": "per agent, t = 0 included",
+        "ci": "95% t interval of the mean",
+        "return": "the env's default reward; divergence_penalty at least the whole horizon's time cost",
+        **({"env_options": plan["options"]} if plan["options"] else {}),
+        **({"warnings": plan["mismatches"]} if plan["mismatches"] else {}),
+    }
     if across:
         protocol["across_seeds"] = {
             "unit": "training seed (each seed's value is its mean over the same starts)",
             "ci": f"95% percentile bootstrap interval of the mean over seeds (scipy.stats.bootstrap, "
-                  f"{BOOTSTRAP_RESAMPLES} resamples, Generator seed {BOOTSTRAP_SEED})",
+            f"{BOOTSTRAP_RESAMPLES} resamples, Generator seed {BOOTSTRAP_SEED})",
             "per_start_ci95": "mean over seeds of each seed's 95% t half-width over starts",
             "iqm": "interquartile mean over seeds (scipy.stats.trim_mean, 25% cut from each end)",
             "median_seed": "the seed whose events-to-convergence ratio is the median (the lower one of an even "
-                           "count; a seed that never converged ranks last)"}
+            "count; a seed that never converged ranks last)",
+        }
     report = {"protocol": protocol, "results": results}
     if across:
         report["across_seeds"] = across
@@ -410,10 +500,15 @@ def across_seeds(rows: dict[int, dict]) -> dict:
         pick = max if worse == "max" else min
         worst = pick(per_seed, key=lambda s: per_seed[s])
         out["metrics"][metric] = {
-            "mean": float(vals.mean()), "ci95": bootstrap_ci(vals, np.random.default_rng(BOOTSTRAP_SEED)),
-            "iqm": float(stats.trim_mean(vals, 0.25)), "worst": per_seed[worst], "worst_seed": worst,
-            "per_start_ci95": float(np.mean(halves)) if halves else None, "n": len(per_seed),
-            "per_seed": per_seed}
+            "mean": float(vals.mean()),
+            "ci95": bootstrap_ci(vals, np.random.default_rng(BOOTSTRAP_SEED)),
+            "iqm": float(stats.trim_mean(vals, 0.25)),
+            "worst": per_seed[worst],
+            "worst_seed": worst,
+            "per_start_ci95": float(np.mean(halves)) if halves else None,
+            "n": len(per_seed),
+            "per_seed": per_seed,
+        }
     out["all_starts_converged_fraction"] = float(np.mean([rows[s]["converged_fraction"] == 1.0 for s in seeds]))
     ratio = {s: (rows[s].get("ratio_events_to_convergence") or {}).get("mean") for s in seeds}
     ranked = sorted(seeds, key=lambda s: (ratio[s] is None, ratio[s] if ratio[s] is not None else 0.0, s))

@@ -14,9 +14,38 @@ BOOTSTRAP_RESAMPLES = 9999
 
 
 #: Student's t 0.975 quantiles for 1..30 degrees of freedom (beyond, the normal-approximation series below).
-_T975 = (12.7062, 4.3027, 3.1824, 2.7764, 2.5706, 2.4469, 2.3646, 2.3060, 2.2622, 2.2281, 2.2010, 2.1788, 2.1604,
-         2.1448, 2.1314, 2.1199, 2.1098, 2.1009, 2.0930, 2.0860, 2.0796, 2.0739, 2.0687, 2.0639, 2.0595, 2.0555,
-         2.0518, 2.0484, 2.0452, 2.0423)
+_T975 = (
+    12.7062,
+    4.3027,
+    3.1824,
+    2.7764,
+    2.5706,
+    2.4469,
+    2.3646,
+    2.3060,
+    2.2622,
+    2.2281,
+    2.2010,
+    2.1788,
+    2.1604,
+    2.1448,
+    2.1314,
+    2.1199,
+    2.1098,
+    2.1009,
+    2.0930,
+    2.0860,
+    2.0796,
+    2.0739,
+    2.0687,
+    2.0639,
+    2.0595,
+    2.0555,
+    2.0518,
+    2.0484,
+    2.0452,
+    2.0423,
+)
 
 
 def _t975(df: int) -> float:
@@ -26,8 +55,12 @@ def _t975(df: int) -> float:
     if df <= len(_T975):
         return _T975[df - 1]
     z = 1.959963984540054
-    return (z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
-            + (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / (384 * df**3))
+    return (
+        z
+        + (z**3 + z) / (4 * df)
+        + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+        + (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / (384 * df**3)
+    )
 
 
 def mean_ci(values) -> dict:
@@ -44,8 +77,10 @@ def scipy_stats():
     try:
         from scipy import stats
     except ImportError:
-        raise ImportError("evaluating a folder of training-seed runs needs scipy (its bootstrap intervals): "
-                          "pip install scipy, or the train extra: pip install -e \".[train]\"") from None
+        raise ImportError(
+            "evaluating a folder of training-seed runs needs scipy (its bootstrap intervals): "
+            'pip install scipy, or the train extra: pip install -e ".[train]"'
+        ) from None
     return stats
 
 
@@ -63,6 +98,7 @@ def bootstrap_ci(values, rng: np.random.Generator, resamples: int = BOOTSTRAP_RE
         return [float(v[0]), float(v[0])]
     # (scipy >= 1.15 takes rng=, older versions random_state=; both accept a Generator)
     key = "rng" if "rng" in inspect.signature(stats.bootstrap).parameters else "random_state"
-    res = stats.bootstrap((v,), np.mean, n_resamples=resamples, confidence_level=0.95, method="percentile",
-                          **{key: rng})
+    res = stats.bootstrap(
+        (v,), np.mean, n_resamples=resamples, confidence_level=0.95, method="percentile", **{key: rng}
+    )
     return [float(res.confidence_interval.low), float(res.confidence_interval.high)]

@@ -11,8 +11,14 @@ import numpy as np
 
 from formation_env.core import SimulationResult, random_rotations, resolve_formation, simulate
 
-__all__ = ["exponential_rate", "check_claims", "claims_markdown", "PAPER_TRIGGERS", "event_set_change_time",
-           "matched_time_difference"]
+__all__ = [
+    "exponential_rate",
+    "check_claims",
+    "claims_markdown",
+    "PAPER_TRIGGERS",
+    "event_set_change_time",
+    "matched_time_difference",
+]
 
 PAPER_TRIGGERS = ("centralized", "distributed", "modified")
 #: Fit the exponential rate once ||e|| has fallen below this fraction of ||e(0)||
@@ -61,20 +67,25 @@ def exponential_rate(result: SimulationResult, points: int = 4000) -> tuple[floa
     return float(-slope), float(r2), (float(tw[0]), float(tw[-1]))
 
 
-def check_claims(formation="double_tetrahedron", horizon: float = 3.0, seed: int = 0,
-                 results: dict | None = None) -> list[dict]:
+def check_claims(
+    formation="double_tetrahedron", horizon: float = 3.0, seed: int = 0, results: dict | None = None
+) -> list[dict]:
     """Check the paper's claims on its scenario; ``results`` may pass runs already made."""
     f = resolve_formation(formation)
     results = results or {name: simulate(f, name, horizon) for name in PAPER_TRIGGERS}
     out = []
     for name, r in results.items():
         kappa, r2, (ta, tb) = exponential_rate(r)
-        out.append({
-            "claim": "exponential convergence", "trigger": name, "value": kappa,
-            "holds": bool(kappa > 0 and r2 >= MIN_R2),
-            "detail": f"‖e(t)‖ ~ exp(-{kappa:.3f} t): least squares on log ‖e‖ over t in [{ta:.2f}, {tb:.2f}] s, "
-                      f"R^2 = {r2:.4f}; converged (tol {r.convergence_tol:g}) at t = {r.convergence_time}",
-        })
+        out.append(
+            {
+                "claim": "exponential convergence",
+                "trigger": name,
+                "value": kappa,
+                "holds": bool(kappa > 0 and r2 >= MIN_R2),
+                "detail": f"‖e(t)‖ ~ exp(-{kappa:.3f} t): least squares on log ‖e‖ over t in [{ta:.2f}, {tb:.2f}] s, "
+                f"R^2 = {r2:.4f}; converged (tol {r.convergence_tol:g}) at t = {r.convergence_time}",
+            }
+        )
     for name, r in results.items():
         drift = r.metrics["centroid_drift"]
         if name == "centralized":
@@ -86,11 +97,15 @@ def check_claims(formation="double_tetrahedron", horizon: float = 3.0, seed: int
         out.append({"claim": "centroid", "trigger": name, "value": drift, "holds": bool(holds), "detail": detail})
     for name, r in results.items():
         gaps = [float(np.diff(t).min()) if len(t) > 1 else float("inf") for t in r.event_times]
-        out.append({
-            "claim": "positive minimum inter-event time (no Zeno)", "trigger": name, "value": min(gaps),
-            "holds": bool(min(gaps) > 0 and r.status == "ok"),
-            "detail": "per agent: " + ", ".join(f"{g:.4g}" for g in gaps) + f" s; {r.status}",
-        })
+        out.append(
+            {
+                "claim": "positive minimum inter-event time (no Zeno)",
+                "trigger": name,
+                "value": min(gaps),
+                "holds": bool(min(gaps) > 0 and r.status == "ok"),
+                "detail": "per agent: " + ", ".join(f"{g:.4g}" for g in gaps) + f" s; {r.status}",
+            }
+        )
     rng = np.random.default_rng(seed)
     rot = random_rotations(rng, (), f.dim)
     shift = rng.normal(scale=10 * f.scale, size=f.dim)
@@ -99,23 +114,26 @@ def check_claims(formation="double_tetrahedron", horizon: float = 3.0, seed: int
         p_moved = p0 @ rot.T + shift
         moved = simulate(f, r.trigger, horizon, p_moved)
         ulp = np.spacing(np.abs(p_moved).max())
-        nudged = [simulate(f, r.trigger, horizon, p0 + ulp * rng.standard_normal(p0.shape))
-                  for _ in range(ULP_RUNS)]
+        nudged = [simulate(f, r.trigger, horizon, p0 + ulp * rng.standard_normal(p0.shape)) for _ in range(ULP_RUNS)]
         change = min(event_set_change_time(u, r) for u in nudged)
         trusted = TRUSTED_FRACTION * min(change, r.end_time)
         floor = max(matched_time_difference(u, r, trusted) for u in nudged)
         diff = matched_time_difference(moved, r, trusted)
         changed = event_set_change_time(moved, r)
-        out.append({
-            "claim": "SE(d) invariance", "trigger": name, "value": diff,
-            "holds": bool(diff <= SPREAD_FACTOR * floor),
-            "detail": f"random rotation and translation (‖b‖ = {np.linalg.norm(shift):.1f}) of p(0): up to "
-                      f"t = {trusted:.3f} s ({TRUSTED_FRACTION:g} x the time up to which {ULP_RUNS} perturbations "
-                      f"of p(0) by one ulp of the moved start leave the event set alone; "
-                      f"{_when(change, 'they change it')}) the same events, times apart by at most {diff:.2e} s "
-                      f"against {floor:.2e} s from those perturbations (<= {SPREAD_FACTOR:g}x required; roundoff "
-                      f"amplified by the event map); {_when(changed, 'the moved run differs')}",
-        })
+        out.append(
+            {
+                "claim": "SE(d) invariance",
+                "trigger": name,
+                "value": diff,
+                "holds": bool(diff <= SPREAD_FACTOR * floor),
+                "detail": f"random rotation and translation (‖b‖ = {np.linalg.norm(shift):.1f}) of p(0): up to "
+                f"t = {trusted:.3f} s ({TRUSTED_FRACTION:g} x the time up to which {ULP_RUNS} perturbations "
+                f"of p(0) by one ulp of the moved start leave the event set alone; "
+                f"{_when(change, 'they change it')}) the same events, times apart by at most {diff:.2e} s "
+                f"against {floor:.2e} s from those perturbations (<= {SPREAD_FACTOR:g}x required; roundoff "
+                f"amplified by the event map); {_when(changed, 'the moved run differs')}",
+            }
+        )
     return out
 
 
@@ -148,6 +166,8 @@ def _when(t: float, what: str) -> str:
 def claims_markdown(claims: list[dict], header: str = "") -> str:
     lines = [header, "", "| claim | trigger | value | holds | detail |", "|---|---|---|---|---|"]
     for c in claims:
-        lines.append(f"| {c['claim']} | {c['trigger']} | {c['value']:.4g} | {'yes' if c['holds'] else '**no**'} "
-                     f"| {c['detail']} |")
+        lines.append(
+            f"| {c['claim']} | {c['trigger']} | {c['value']:.4g} | {'yes' if c['holds'] else '**no**'} "
+            f"| {c['detail']} |"
+        )
     return "\n".join(lines) + "\n"

@@ -16,8 +16,14 @@ from formation_env.core import SimulationResult, local_gradients
 
 from ..figures import figure, require_matplotlib, save
 
-__all__ = ["plot_trajectories", "plot_errors", "plot_centralized_staleness", "plot_events_and_errors",
-           "plot_velocities", "plot_grid_heatmaps"]
+__all__ = [
+    "plot_trajectories",
+    "plot_errors",
+    "plot_centralized_staleness",
+    "plot_events_and_errors",
+    "plot_velocities",
+    "plot_grid_heatmaps",
+]
 
 #: Points of dense output per figure (positions are exact at every one).
 DENSE_POINTS = 3000
@@ -38,7 +44,7 @@ def plot_trajectories(result: SimulationResult, path, title: str = "") -> Path:
     ax = fig.add_subplot(projection="3d") if three_d else fig.add_subplot()
     for i in range(f.n):
         ax.plot(*p[:, i].T, color=f"C{i}", lw=1.2, label=f"agent {i + 1}")
-    for (i, j) in f.edges:
+    for i, j in f.edges:
         ax.plot(*p[0, [i, j]].T, color="0.4", ls="--", lw=1)
         ax.plot(*p[-1, [i, j]].T, color="red", lw=1.6)
     ax.scatter(*p[0].T, marker="o", s=40, facecolors="none", edgecolors="k", label="initial")
@@ -64,8 +70,13 @@ def _plot_errors_on(ax, result: SimulationResult) -> None:
     e = result.errors_at(t)
     for k, (i, j) in enumerate(result.formation.edges):
         ax.semilogy(t, np.abs(e[:, k]) + 1e-300, lw=1, label=f"e({i + 1},{j + 1})")
-    ax.axhline(result.convergence_tol * result.formation.distances.min() ** 2, color="k", ls=":", lw=1,
-               label="converged (tol d²)")
+    ax.axhline(
+        result.convergence_tol * result.formation.distances.min() ** 2,
+        color="k",
+        ls=":",
+        lw=1,
+        label="converged (tol d²)",
+    )
     ax.set_xlabel("t (s)")
     ax.set_ylabel("|e_k| = | ‖z_k‖² − d_k² |")
     ax.legend(fontsize=6, ncol=2)
@@ -135,8 +146,7 @@ def plot_velocities(result, path, title: str = "") -> Path:
     fig = figure(figsize=(11, 4))
     ax1, ax2 = fig.subplots(1, 2)
     for i in range(result.formation.n):
-        ax1.semilogy(t, np.linalg.norm(v[:, i] - vbar, axis=-1) + 1e-300, color=f"C{i}", lw=1,
-                     label=f"agent {i + 1}")
+        ax1.semilogy(t, np.linalg.norm(v[:, i] - vbar, axis=-1) + 1e-300, color=f"C{i}", lw=1, label=f"agent {i + 1}")
         ax2.plot(t, np.linalg.norm(v[:, i], axis=-1), color=f"C{i}", lw=1, label=f"agent {i + 1}")
     ax1.set_ylabel("‖v_i − v̄‖")
     ax1.set_title("velocity consensus: spread about the mean velocity", fontsize=9)
@@ -156,8 +166,9 @@ def _tick(x) -> str:
     return x if isinstance(x, str) else f"{x:g}"
 
 
-def plot_grid_heatmaps(panels: list, row_values, col_values, path, row_label: str, col_label: str,
-                       title: str = "") -> Path:
+def plot_grid_heatmaps(
+    panels: list, row_values, col_values, path, row_label: str, col_label: str, title: str = ""
+) -> Path:
     """Heatmaps over a (rows x columns) parameter grid, one panel per entry of ``panels``.
 
     ``row_values`` / ``col_values`` are numbers or strings (the tick labels).
@@ -182,8 +193,15 @@ def plot_grid_heatmaps(panels: list, row_values, col_values, path, row_label: st
         ax.set_facecolor("0.8")
         im = ax.imshow(np.ma.masked_invalid(values), origin="lower", aspect="auto", cmap="viridis", norm=norm)
         for (r, c), text in np.ndenumerate(np.asarray(panel["labels"], dtype=object)):
-            ax.text(c, r, text, ha="center", va="center", fontsize=7,
-                    color="k" if not np.isfinite(values[r, c]) or norm(values[r, c]) > 0.5 else "w")
+            ax.text(
+                c,
+                r,
+                text,
+                ha="center",
+                va="center",
+                fontsize=7,
+                color="k" if not np.isfinite(values[r, c]) or norm(values[r, c]) > 0.5 else "w",
+            )
         ax.set_xticks(range(len(col_values)), [_tick(x) for x in col_values])
         ax.set_yticks(range(len(row_values)), [_tick(x) for x in row_values])
         ax.set_xlabel(col_label)
@@ -192,7 +210,7 @@ def plot_grid_heatmaps(panels: list, row_values, col_values, path, row_label: st
         cbar = fig.colorbar(im, ax=ax, label=panel.get("cbar", ""))
         cbar.ax.yaxis.set_major_formatter(FormatStrFormatter("%g"))
         cbar.ax.yaxis.set_minor_formatter(NullFormatter())
-    for ax in axes[len(panels):]:
+    for ax in axes[len(panels) :]:
         ax.set_visible(False)
     if title:
         fig.suptitle(title, fontsize=10)

@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
-from formation_env.core import resolve_formation, simulate
-
 from baselines.policies import make_policy
 from baselines.rollout import run_episode
+from formation_env.core import resolve_formation, simulate
 
 __all__ = ["compare_sampled", "sampled_markdown"]
 
 
-def compare_sampled(trigger: str = "distributed", dts=(0.001, 0.002, 0.005, 0.01, 0.02),
-                    formation="double_tetrahedron", horizon: float = 3.0) -> list[dict]:
+def compare_sampled(
+    trigger: str = "distributed",
+    dts=(0.001, 0.002, 0.005, 0.01, 0.02),
+    formation="double_tetrahedron",
+    horizon: float = 3.0,
+) -> list[dict]:
     """One row for the exact run and one per sampling period ``dt``.
 
     Each row: ``source``, ``dt``, total events over the horizon, total events up
@@ -41,14 +44,19 @@ def _summary(m: dict) -> dict:
 
 
 def sampled_markdown(rows: list[dict], trigger: str, horizon: float) -> str:
-    out = [f"{trigger} trigger on the paper's scenario, horizon {horizon} s: exact simulator against the "
-           "sampled environment (the baseline policy acting every dt from observations). No sampled "
-           "inter-event time can be below dt.", "",
-           "| source | dt (s) | events | events to convergence | convergence time (s) | vs exact | min inter-event (s) |",
-           "|---|---|---|---|---|---|---|"]
+    out = [
+        f"{trigger} trigger on the paper's scenario, horizon {horizon} s: exact simulator against the "
+        "sampled environment (the baseline policy acting every dt from observations). No sampled "
+        "inter-event time can be below dt.",
+        "",
+        "| source | dt (s) | events | events to convergence | convergence time (s) | vs exact | min inter-event (s) |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         rel = r["convergence_time_rel_diff"]
-        out.append(f"| {r['source']} | {r['dt'] if r['dt'] is not None else '-'} | {r['events']} | "
-                   f"{r['events_to_convergence']} | {r['convergence_time']:.4f} | "
-                   f"{'-' if rel is None else f'{rel:+.1%}'} | {r['min_inter_event_time']:.4g} |")
+        out.append(
+            f"| {r['source']} | {r['dt'] if r['dt'] is not None else '-'} | {r['events']} | "
+            f"{r['events_to_convergence']} | {r['convergence_time']:.4f} | "
+            f"{'-' if rel is None else f'{rel:+.1%}'} | {r['min_inter_event_time']:.4g} |"
+        )
     return "\n".join(out) + "\n"

@@ -2,8 +2,8 @@
 
 What a user would write to reproduce the paper: ``solve_ivp`` on ``p' = u``
 (or, with ``dynamics="double"``, on ``p' = v, v' = u``) with one event function
-per agent (the team one for the centralized rule), restarted at every event. It shares only the formation's data and the core's
-gradient/event-function evaluations (not the exact simulator's polynomial
+per agent (the team one for the centralized rule), restarted at every event. It shares only the formation's
+data and the core's gradient/event-function evaluations (not the exact simulator's polynomial
 machinery), so it is the cross-check of :func:`formation_env.simulate` and its
 peer in the benchmark. Needs SciPy (the ``test`` extra).
 """
@@ -12,7 +12,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from formation_env.core import EventRule, PeriodicRule, local_gradients, make_trigger, neighbour_offsets, resolve_formation
+from formation_env.core import (
+    EventRule,
+    PeriodicRule,
+    local_gradients,
+    make_trigger,
+    neighbour_offsets,
+    resolve_formation,
+)
 from formation_env.core.dynamics import damping_gain, damping_velocity, law_gradient, resolve_damping
 from formation_env.core.events import check_real
 from formation_env.core.formation import check_positions
@@ -21,9 +28,22 @@ from formation_env.core.simulator.loop import check_max_events
 __all__ = ["simulate_scipy"]
 
 
-def simulate_scipy(formation, trigger="distributed", horizon=3.0, p0=None, *, max_step=1e-2,
-                   rtol=1e-12, atol=1e-12, max_events=20_000, dynamics="single", damping=None, damping_mode=None,
-                   v0=None, **trigger_params):
+def simulate_scipy(
+    formation,
+    trigger="distributed",
+    horizon=3.0,
+    p0=None,
+    *,
+    max_step=1e-2,
+    rtol=1e-12,
+    atol=1e-12,
+    max_events=20_000,
+    dynamics="single",
+    damping=None,
+    damping_mode=None,
+    v0=None,
+    **trigger_params,
+):
     """Event times per agent, from ``solve_ivp`` with event functions.
 
     ``dynamics="double"`` (with ``damping``, ``damping_mode``, ``v0`` as for
@@ -53,8 +73,7 @@ def simulate_scipy(formation, trigger="distributed", horizon=3.0, p0=None, *, ma
     f = resolve_formation(formation)
     rule = make_trigger(trigger, **trigger_params)
     if dynamics == "double":
-        return _simulate_scipy_double(f, rule, horizon, p0, v0, damping, damping_mode, max_step, rtol, atol,
-                                      max_events)
+        return _simulate_scipy_double(f, rule, horizon, p0, v0, damping, damping_mode, max_step, rtol, atol, max_events)
     if dynamics != "single":
         raise ValueError(f"dynamics must be 'single' or 'double', got {dynamics!r}")
     if not isinstance(rule, EventRule):
@@ -72,8 +91,15 @@ def simulate_scipy(formation, trigger="distributed", horizon=3.0, p0=None, *, ma
     rows = 1 if rule.team else n
     while t < horizon:
         velocity = held.reshape(-1)  # constant until the next event
-        sol = solve_ivp(lambda s, y: velocity, (t, horizon), p.reshape(-1),
-                        events=_event_functions(rule, rows, held, law), max_step=max_step, rtol=rtol, atol=atol)
+        sol = solve_ivp(
+            lambda s, y, velocity=velocity: velocity,
+            (t, horizon),
+            p.reshape(-1),
+            events=_event_functions(rule, rows, held, law),
+            max_step=max_step,
+            rtol=rtol,
+            atol=atol,
+        )
         hit = [r for r in range(rows) if len(sol.t_events[r])]
         p = sol.y[:, -1].reshape(n, d)  # a terminal event ends the solution at the event
         if not hit:
@@ -101,6 +127,7 @@ def _check_run(f, rule, horizon, p0, max_step, rtol, atol, max_events):
 def _event_functions(rule, rows, held, law):
     """One terminal, upward ``solve_ivp`` event function per row of ``rule``: its event function at the
     state ``y``, from the law's gradient ``law(y)`` ``(n, d)`` and the held inputs ``held`` ``(n, d)``."""
+
     def make_event(row):
         def event(s, y):
             G = law(y)
@@ -121,8 +148,9 @@ def _fire(held, G, firing, events, t, total, max_events, horizon):
     held = held.copy()
     total += len(firing)
     if total > max_events:
-        raise RuntimeError(f"simulate_scipy: event budget of max_events={max_events} spent at t = {t:.6g} "
-                           f"of horizon {horizon:g}")
+        raise RuntimeError(
+            f"simulate_scipy: event budget of max_events={max_events} spent at t = {t:.6g} of horizon {horizon:g}"
+        )
     for i in firing:
         held[i] = -G[i]
         events[i].append(t)
@@ -157,8 +185,15 @@ def _simulate_scipy_double(f, rule, horizon, p0, v0, damping, damping_mode, max_
         # the k-th sampling instant k * period (k = len(events[0])), or the horizon
         end = min(rule.period * len(events[0]), horizon) if periodic else horizon
         fns = None if periodic else _event_functions(rule, rows, held, law)
-        sol = solve_ivp(lambda s, y: np.concatenate([y[n * d :], accel]), (t, end), y, events=fns,
-                        max_step=max_step, rtol=rtol, atol=atol)
+        sol = solve_ivp(
+            lambda s, y, accel=accel: np.concatenate([y[n * d :], accel]),
+            (t, end),
+            y,
+            events=fns,
+            max_step=max_step,
+            rtol=rtol,
+            atol=atol,
+        )
         y = sol.y[:, -1]
         if periodic:
             if rule.period * len(events[0]) > horizon:

@@ -14,8 +14,17 @@ from formation_env.config import parse_env_options
 from formation_env.core import INVARIANT_FEATURES
 from formation_env.core.features import feature_columns
 
-__all__ = ["TrainArgs", "env_kwargs_of", "args_from_config", "recorded_args", "seed_folder", "available_cores",
-           "EPISODE_METRICS", "BACKENDS", "RUN_CONTROL_FIELDS"]
+__all__ = [
+    "TrainArgs",
+    "env_kwargs_of",
+    "args_from_config",
+    "recorded_args",
+    "seed_folder",
+    "available_cores",
+    "EPISODE_METRICS",
+    "BACKENDS",
+    "RUN_CONTROL_FIELDS",
+]
 
 #: The episode metrics logged during training, as ``trigger/<name>``.
 EPISODE_METRICS = ("events_to_convergence", "convergence_time", "converged_fraction", "diverged_fraction")
@@ -53,28 +62,50 @@ class TrainArgs:
     from the default here and is ignored (the command line tells them apart and refuses ``--seed 0 --seeds``).
     """
 
-    formations: tuple[str, ...] = field(default=("double_tetrahedron",), metadata={
-        "help": "formations trained on together, 2-D and 3-D mixed (library names, random_3d:N[:SEED], or JSON)"})
-    features: tuple[str, ...] = field(default=INVARIANT_FEATURES, metadata={
-        "help": "invariant features the policy reads (a subset of formation_env.core.INVARIANT_FEATURES)"})
-    init: str = field(default="perturbed", metadata={"help": "starting state: perturbed (fresh each episode) or formation"})
+    formations: tuple[str, ...] = field(
+        default=("double_tetrahedron",),
+        metadata={
+            "help": "formations trained on together, 2-D and 3-D mixed (library names, random_3d:N[:SEED], or JSON)"
+        },
+    )
+    features: tuple[str, ...] = field(
+        default=INVARIANT_FEATURES,
+        metadata={"help": "invariant features the policy reads (a subset of formation_env.core.INVARIANT_FEATURES)"},
+    )
+    init: str = field(
+        default="perturbed", metadata={"help": "starting state: perturbed (fresh each episode) or formation"}
+    )
     init_noise: float = field(default=0.3, metadata={"help": "perturbation, fraction of the mean desired distance"})
     dt: float = field(default=0.01, metadata={"help": "sampling period (s)"})
     trigger_cost: float = field(default=0.15, metadata={"help": "reward: cost of one event (team mean per step)"})
-    time_cost: float = field(default=0.25, metadata={
-        "help": "reward: cost per unit of dimensionless time t * mean(d_k^2) outside tolerance (1/s on the paper's)"})
+    time_cost: float = field(
+        default=0.25,
+        metadata={
+            "help": "reward: cost per unit of dimensionless time t * mean(d_k^2) outside tolerance (1/s on the paper's)"
+        },
+    )
     divergence_penalty: float = field(default=5.0, metadata={"help": "reward: one-off cost of diverging"})
-    reward_mode: str = field(default="team", metadata={
-        "help": "team: everyone pays the mean trigger cost; local: each agent pays for its own events"})
+    reward_mode: str = field(
+        default="team",
+        metadata={"help": "team: everyone pays the mean trigger cost; local: each agent pays for its own events"},
+    )
     max_cycles: int = field(default=500, metadata={"help": "steps per episode (it ends at convergence)"})
     local_frames: bool = field(default=True, metadata={"help": "each agent observes in its own random frame"})
-    terminate_on_convergence: bool = field(default=True, metadata={
-        "help": "end a training episode at convergence (the shipped recipe); --no-terminate-on-convergence keeps "
-                "it running, so events after convergence cost too (what sensing noise needs: a policy that "
-                "fires rarely once converged; raise --divergence-penalty with it)"})
-    env_options: tuple[str, ...] = field(default=(), metadata={
-        "help": "KEY=VALUE environment options beyond the paper: dynamics, damping, damping_mode, "
-                "init_velocity_noise, sensing_noise, actuation_delay, event_dropout, input_bound"})
+    terminate_on_convergence: bool = field(
+        default=True,
+        metadata={
+            "help": "end a training episode at convergence (the shipped recipe); --no-terminate-on-convergence keeps "
+            "it running, so events after convergence cost too (what sensing noise needs: a policy that "
+            "fires rarely once converged; raise --divergence-penalty with it)"
+        },
+    )
+    env_options: tuple[str, ...] = field(
+        default=(),
+        metadata={
+            "help": "KEY=VALUE environment options beyond the paper: dynamics, damping, damping_mode, "
+            "init_velocity_noise, sensing_noise, actuation_delay, event_dropout, input_bound"
+        },
+    )
     timesteps: int = field(default=15_000_000, metadata={"help": "agent-steps of experience (SB3 timesteps)"})
     copies: int = field(default=16, metadata={"help": "environment copies per formation (slots: copies x n)"})
     n_steps: int = field(default=128, metadata={"help": "PPO rollout length per slot"})
@@ -88,24 +119,43 @@ class TrainArgs:
     ent_coef: float = field(default=0.0, metadata={"help": "entropy bonus"})
     net_arch: tuple[int, ...] = field(default=(128, 128), metadata={"help": "hidden layer sizes (actor and critic)"})
     seed: int = field(default=0, metadata={"help": "seed of PPO and of the training copies (seed + k)"})
-    seeds: tuple[int, ...] = field(default=(), metadata={
-        "type": int, "help": "train one run per seed, OUT/seed_<s> for each (instead of --seed: one run at OUT)"})
-    workers: int = field(default=1, metadata={
-        "help": "with --seeds: seeds trained at once in worker processes, each with --torch-threads threads "
-                "(at most this machine's cores)"})
-    overwrite: bool = field(default=False, metadata={
-        "help": "train into a run folder that is not empty: first remove the run's own files there (model.zip, "
-                "policy.npz, config.json, progress.csv, events.out.tfevents.*, checkpoint/), keep anything else"})
+    seeds: tuple[int, ...] = field(
+        default=(),
+        metadata={
+            "type": int,
+            "help": "train one run per seed, OUT/seed_<s> for each (instead of --seed: one run at OUT)",
+        },
+    )
+    workers: int = field(
+        default=1,
+        metadata={
+            "help": "with --seeds: seeds trained at once in worker processes, each with --torch-threads threads "
+            "(at most this machine's cores)"
+        },
+    )
+    overwrite: bool = field(
+        default=False,
+        metadata={
+            "help": "train into a run folder that is not empty: first remove the run's own files there (model.zip, "
+            "policy.npz, config.json, progress.csv, events.out.tfevents.*, checkpoint/), keep anything else"
+        },
+    )
     torch_threads: int = field(default=1, metadata={"help": "torch threads (1 is fastest on 2 cores)"})
     out: str = field(default="runs/ppo", metadata={"help": "run folder (created)"})
-    backend: str = field(default="sb3", metadata={
-        "help": "sb3 (Stable-Baselines3, the train extra) or rllib (Ray RLlib, the rllib extra)"})
-    num_env_runners: int = field(default=0, metadata={
-        "help": "rllib: Ray actors sampling in parallel (0: sample in the driver)"})
-    envs_per_runner: int = field(default=0, metadata={
-        "help": "rllib: environment copies per formation in each env runner (0: --copies)"})
-    ray_address: str = field(default="", metadata={
-        "help": "rllib: address of a running Ray cluster (e.g. auto or HOST:6379; empty: start a local Ray)"})
+    backend: str = field(
+        default="sb3",
+        metadata={"help": "sb3 (Stable-Baselines3, the train extra) or rllib (Ray RLlib, the rllib extra)"},
+    )
+    num_env_runners: int = field(
+        default=0, metadata={"help": "rllib: Ray actors sampling in parallel (0: sample in the driver)"}
+    )
+    envs_per_runner: int = field(
+        default=0, metadata={"help": "rllib: environment copies per formation in each env runner (0: --copies)"}
+    )
+    ray_address: str = field(
+        default="",
+        metadata={"help": "rllib: address of a running Ray cluster (e.g. auto or HOST:6379; empty: start a local Ray)"},
+    )
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
     verbose: int = field(default=1, metadata={"help": "SB3 verbosity (0: quiet)"})
 
@@ -155,11 +205,13 @@ class TrainArgs:
         for name in ("progress", "local_frames", "terminate_on_convergence"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name} must be True or False, got {getattr(self, name)!r}")
-        for name, ok, want in (("learning_rate", self.learning_rate > 0, "positive"),
-                               ("gamma", 0 < self.gamma <= 1, "in (0, 1]"),
-                               ("gae_lambda", 0 <= self.gae_lambda <= 1, "in [0, 1]"),
-                               ("clip_range", self.clip_range > 0, "positive"),
-                               ("ent_coef", self.ent_coef >= 0, "non-negative")):
+        for name, ok, want in (
+            ("learning_rate", self.learning_rate > 0, "positive"),
+            ("gamma", 0 < self.gamma <= 1, "in (0, 1]"),
+            ("gae_lambda", 0 <= self.gae_lambda <= 1, "in [0, 1]"),
+            ("clip_range", self.clip_range > 0, "positive"),
+            ("ent_coef", self.ent_coef >= 0, "non-negative"),
+        ):
             if not ok or not np.isfinite(getattr(self, name)):
                 raise ValueError(f"{name} must be {want}, got {getattr(self, name)!r}")
         if self.lr_schedule not in ("constant", "linear"):
@@ -174,16 +226,22 @@ class TrainArgs:
             raise TypeError(f"ray_address must be a string (empty: a local Ray), got {self.ray_address!r}")
         if self.backend == "rllib" and not self.ray_address and self.num_env_runners > cores:
             # (a local Ray queues the runners it has no CPU for: with 1,000,000 it started over 100 and hung)
-            raise ValueError(f"num_env_runners must be at most this machine's {cores} cores for a local Ray, got "
-                             f"{self.num_env_runners} (a cluster: --ray-address)")
+            raise ValueError(
+                f"num_env_runners must be at most this machine's {cores} cores for a local Ray, got "
+                f"{self.num_env_runners} (a cluster: --ray-address)"
+            )
         if self.backend == "rllib" and self.workers > 1:
-            raise ValueError(f"workers applies to backend='sb3' only (RLlib samples in parallel itself: "
-                             f"num_env_runners), got {self.workers}")
+            raise ValueError(
+                f"workers applies to backend='sb3' only (RLlib samples in parallel itself: "
+                f"num_env_runners), got {self.workers}"
+            )
         if self.backend != "rllib":
             for name, default in (("num_env_runners", 0), ("envs_per_runner", 0), ("ray_address", "")):
                 if getattr(self, name) != default:
-                    raise ValueError(f"{name} applies to backend='rllib' only, got {getattr(self, name)!r} with "
-                                     f"backend={self.backend!r}")
+                    raise ValueError(
+                        f"{name} applies to backend='rllib' only, got {getattr(self, name)!r} with "
+                        f"backend={self.backend!r}"
+                    )
         self.env_options = (self.env_options,) if isinstance(self.env_options, str) else tuple(self.env_options)
         parse_env_options(self.env_options)  # (names and syntax; EnvConfig below checks the values)
         if self.init not in ("perturbed", "formation"):
@@ -194,11 +252,22 @@ class TrainArgs:
 
 def env_kwargs_of(args: TrainArgs, formation: str) -> dict:
     """The environment arguments a training copy of ``formation`` runs with."""
-    return dict(formation=formation, observation="invariant", init=args.init, init_noise=args.init_noise, dt=args.dt,
-                trigger_cost=args.trigger_cost, time_cost=args.time_cost, error_weight=0.0,
-                divergence_penalty=args.divergence_penalty, reward_mode=args.reward_mode, max_cycles=args.max_cycles,
-                local_frames=args.local_frames, terminate_on_convergence=args.terminate_on_convergence,
-                **parse_env_options(args.env_options))
+    return dict(
+        formation=formation,
+        observation="invariant",
+        init=args.init,
+        init_noise=args.init_noise,
+        dt=args.dt,
+        trigger_cost=args.trigger_cost,
+        time_cost=args.time_cost,
+        error_weight=0.0,
+        divergence_penalty=args.divergence_penalty,
+        reward_mode=args.reward_mode,
+        max_cycles=args.max_cycles,
+        local_frames=args.local_frames,
+        terminate_on_convergence=args.terminate_on_convergence,
+        **parse_env_options(args.env_options),
+    )
 
 
 def recorded_args(args: TrainArgs) -> dict:

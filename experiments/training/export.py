@@ -18,8 +18,9 @@ def tanh_mlp_weights(hidden, head, hint: str) -> dict[str, np.ndarray]:
     for k, m in enumerate(modules):
         want = torch.nn.Linear if k % 2 == 0 else torch.nn.Tanh
         if not isinstance(m, want):
-            raise TypeError(f"only Linear layers with tanh between them can be exported; layer {k} is "
-                            f"{type(m).__name__} ({hint})")
+            raise TypeError(
+                f"only Linear layers with tanh between them can be exported; layer {k} is {type(m).__name__} ({hint})"
+            )
     layers = [m for m in modules if isinstance(m, torch.nn.Linear)] + [head]
     out = {}
     for k, layer in enumerate(layers):
@@ -28,5 +29,3 @@ def tanh_mlp_weights(hidden, head, hint: str) -> dict[str, np.ndarray]:
     if out[f"W{len(layers) - 1}"].shape[0] != 2:
         raise TypeError("the action head must have two logits (hold, trigger)")
     return out
-
-

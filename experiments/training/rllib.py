@@ -31,23 +31,42 @@ from pathlib import Path
 
 import numpy as np
 
-from formation_env.core import INVARIANT_FEATURES
-
 from baselines.learned import write_run
+from formation_env.core import INVARIANT_FEATURES
 
 from .args import EPISODE_METRICS, TrainArgs, env_kwargs_of, recorded_args
 from .export import tanh_mlp_weights
 
-__all__ = ["train_rllib", "build_config", "export_rl_module", "episode_callback_class", "CSV_FIELDS",
-           "training_seed_range"]
+__all__ = [
+    "train_rllib",
+    "build_config",
+    "export_rl_module",
+    "episode_callback_class",
+    "CSV_FIELDS",
+    "training_seed_range",
+]
 
 #: Columns of ``progress.csv`` (the names SB3's logger uses for the same quantities).
-CSV_FIELDS = ("training_iteration", "time/total_timesteps", "time/fps", "time/time_elapsed", "rollout/ep_rew_mean",
-              "rollout/ep_len_mean", "trigger/episodes", *(f"trigger/{m}" for m in EPISODE_METRICS))
+CSV_FIELDS = (
+    "training_iteration",
+    "time/total_timesteps",
+    "time/fps",
+    "time/time_elapsed",
+    "rollout/ep_rew_mean",
+    "rollout/ep_len_mean",
+    "trigger/episodes",
+    *(f"trigger/{m}" for m in EPISODE_METRICS),
+)
 
 #: Per-iteration sums the env runners log (summed over runners, reset each iteration).
-_COUNTS = ("formation_episodes", "formation_converged", "formation_diverged", "formation_events_sum",
-           "formation_time_sum", "formation_length_sum")
+_COUNTS = (
+    "formation_episodes",
+    "formation_converged",
+    "formation_diverged",
+    "formation_events_sum",
+    "formation_time_sum",
+    "formation_length_sum",
+)
 #: Per-iteration sums over every slot's episode (one per agent): the returns.
 _SLOT_COUNTS = ("formation_slot_episodes", "formation_return_sum")
 
@@ -95,10 +114,14 @@ def episode_callback_class(torch_threads: int = 1):
             if int(infos.get("agent", 0)) != 0:
                 return
             converged = m["convergence_time"] is not None
-            values = (1, int(converged), int(m["diverged"]),
-                      float(np.mean(m["events_to_convergence"])) if converged else 0.0,
-                      float(m["convergence_time"]) if converged else 0.0,
-                      int(m["steps"]))  # (our own count: RLlib's env_t read one short in 1 of ~10 runs)
+            values = (
+                1,
+                int(converged),
+                int(m["diverged"]),
+                float(np.mean(m["events_to_convergence"])) if converged else 0.0,
+                float(m["convergence_time"]) if converged else 0.0,
+                int(m["steps"]),
+            )  # (our own count: RLlib's env_t read one short in 1 of ~10 runs)
             for key, v in zip(_COUNTS, values):
                 metrics_logger.log_value(key, v, reduce="sum")
 
@@ -111,8 +134,10 @@ def training_seed_range(args: TrainArgs, copies_total: int) -> dict:
 
     first_runner = 0 if args.num_env_runners == 0 else 1
     last_runner = args.num_env_runners
-    return {"first": slot_seeds(args.seed + first_runner, copies_total)[0],
-            "last": slot_seeds(args.seed + last_runner, copies_total)[-1]}
+    return {
+        "first": slot_seeds(args.seed + first_runner, copies_total)[0],
+        "last": slot_seeds(args.seed + last_runner, copies_total)[-1],
+    }
 
 
 def _own_packages() -> list:
@@ -150,15 +175,32 @@ def build_config(args: TrainArgs):
     return (
         PPOConfig()
         .environment(SLOTS_ENV, env_config=env_config)
-        .env_runners(num_env_runners=args.num_env_runners, num_envs_per_env_runner=slots,
-                     gym_env_vectorize_mode="vector_entry_point", rollout_fragment_length=args.n_steps)
-        .training(train_batch_size_per_learner=batch, minibatch_size=min(args.batch_size, batch),
-                  num_epochs=args.n_epochs, lr=lr, gamma=args.gamma, lambda_=args.gae_lambda,
-                  clip_param=args.clip_range, entropy_coeff=args.ent_coef, use_kl_loss=False,
-                  vf_loss_coeff=_SB3_VF_COEF, vf_clip_param=_NO_VF_CLIP, grad_clip=_SB3_MAX_GRAD_NORM,
-                  grad_clip_by="global_norm")
-        .rl_module(model_config=DefaultModelConfig(fcnet_hiddens=list(args.net_arch), fcnet_activation="tanh",
-                                                   vf_share_layers=False, head_fcnet_hiddens=[]))
+        .env_runners(
+            num_env_runners=args.num_env_runners,
+            num_envs_per_env_runner=slots,
+            gym_env_vectorize_mode="vector_entry_point",
+            rollout_fragment_length=args.n_steps,
+        )
+        .training(
+            train_batch_size_per_learner=batch,
+            minibatch_size=min(args.batch_size, batch),
+            num_epochs=args.n_epochs,
+            lr=lr,
+            gamma=args.gamma,
+            lambda_=args.gae_lambda,
+            clip_param=args.clip_range,
+            entropy_coeff=args.ent_coef,
+            use_kl_loss=False,
+            vf_loss_coeff=_SB3_VF_COEF,
+            vf_clip_param=_NO_VF_CLIP,
+            grad_clip=_SB3_MAX_GRAD_NORM,
+            grad_clip_by="global_norm",
+        )
+        .rl_module(
+            model_config=DefaultModelConfig(
+                fcnet_hiddens=list(args.net_arch), fcnet_activation="tanh", vf_share_layers=False, head_fcnet_hiddens=[]
+            )
+        )
         .callbacks(episode_callback_class(args.torch_threads))
         .debugging(seed=args.seed)
     )
@@ -197,8 +239,12 @@ def _count(er: dict, key: str) -> float:
 def _row(result: dict, iteration: int, wall: float) -> dict:
     er = result.get("env_runners", {})
     steps = int(result.get("num_env_steps_sampled_lifetime", er.get("num_env_steps_sampled_lifetime", 0)))
-    row = {"training_iteration": iteration, "time/total_timesteps": steps, "time/fps": round(steps / max(wall, 1e-9)),
-           "time/time_elapsed": round(wall, 3)}
+    row = {
+        "training_iteration": iteration,
+        "time/total_timesteps": steps,
+        "time/fps": round(steps / max(wall, 1e-9)),
+        "time/time_elapsed": round(wall, 3),
+    }
     episodes = _count(er, "formation_episodes")
     row["trigger/episodes"] = int(episodes)
     slot_episodes = _count(er, "formation_slot_episodes")
@@ -245,9 +291,11 @@ def train_rllib(args: TrainArgs, label: str = "") -> Path:
         config = build_config(args)
         algo = config.build_algo()
         if args.verbose:
-            print(f"{prefix}: {len(kwargs)} formation(s); {max(1, args.num_env_runners)} runner(s) x {slots} "
-                  f"slots ({copies} copies each), rollout {config.train_batch_size_per_learner} agent-steps, "
-                  f"{args.timesteps} timesteps; Ray at {ray.get_runtime_context().gcs_address}")
+            print(
+                f"{prefix}: {len(kwargs)} formation(s); {max(1, args.num_env_runners)} runner(s) x {slots} "
+                f"slots ({copies} copies each), rollout {config.train_batch_size_per_learner} agent-steps, "
+                f"{args.timesteps} timesteps; Ray at {ray.get_runtime_context().gcs_address}"
+            )
         steps, iteration = 0, 0
         start = time.perf_counter()
         with open(out / "progress.csv", "w", newline="") as fh:
@@ -261,17 +309,29 @@ def train_rllib(args: TrainArgs, label: str = "") -> Path:
                 fh.flush()
                 steps = row["time/total_timesteps"]
                 if args.verbose:
-                    print(f"  {label + ' ' if label else ''}iter {iteration}: {steps} timesteps, "
-                          f"{row['time/fps']} agent-steps/s, "
-                          f"return {row['rollout/ep_rew_mean']}, converged {row['trigger/converged_fraction']}")
+                    print(
+                        f"  {label + ' ' if label else ''}iter {iteration}: {steps} timesteps, "
+                        f"{row['time/fps']} agent-steps/s, "
+                        f"return {row['rollout/ep_rew_mean']}, converged {row['trigger/converged_fraction']}"
+                    )
         wall = time.perf_counter() - start
         algo.save_to_path(str((out / "checkpoint").resolve()))
         weights = export_rl_module(algo.get_module())
         copies_total = copies * len(kwargs)
-        write_run(out, weights, kwargs, args.features, steps, {"ray": ray.__version__, "torch": torch.__version__},
-                  args=recorded_args(args), backend="rllib", checkpoint="checkpoint",
-                  training_seeds=training_seed_range(args, copies_total), wall_time_s=round(wall, 1),
-                  fps=round(steps / wall))
+        write_run(
+            out,
+            weights,
+            kwargs,
+            args.features,
+            steps,
+            {"ray": ray.__version__, "torch": torch.__version__},
+            args=recorded_args(args),
+            backend="rllib",
+            checkpoint="checkpoint",
+            training_seeds=training_seed_range(args, copies_total),
+            wall_time_s=round(wall, 1),
+            fps=round(steps / wall),
+        )
         if args.verbose:
             print(f"{prefix}: {steps} timesteps in {wall:.0f} s ({round(steps / wall)} agent-steps/s) -> {out}")
     finally:
@@ -280,4 +340,3 @@ def train_rllib(args: TrainArgs, label: str = "") -> Path:
         if started:
             ray.shutdown()
     return out
-

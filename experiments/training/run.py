@@ -46,9 +46,11 @@ def check_folders(args: TrainArgs, flag: str = "out") -> list[tuple[TrainArgs, l
     root_clear = []
     if _is_run(root):
         if not args.overwrite:
-            raise ValueError(f"{flag} {str(root)!r} holds a run ({', '.join(_run_entries(root))}); seed runs go into "
-                             "its seed_<s> folders, and a run beside them would hide them from evaluate: choose "
-                             "another folder, or pass --overwrite (overwrite=True) to remove that run's own files")
+            raise ValueError(
+                f"{flag} {str(root)!r} holds a run ({', '.join(_run_entries(root))}); seed runs go into "
+                "its seed_<s> folders, and a run beside them would hide them from evaluate: choose "
+                "another folder, or pass --overwrite (overwrite=True) to remove that run's own files"
+            )
         root_clear = _run_entries(root, full=True)
     plan = []
     for s in args.seeds:
@@ -127,13 +129,17 @@ def check_out_folder(out, overwrite: bool, flag: str = "out") -> list[Path]:
     seeds = [e for e in entries if e.startswith("seed_") and _is_run(folder / e)]
     if seeds:
         more = ", ..." if len(seeds) > 3 else ""
-        raise ValueError(f"{flag} {str(out)!r} holds seed runs ({', '.join(seeds[:3])}{more}): train one run "
-                         "elsewhere, or add seeds there with seeds (--seeds)")
+        raise ValueError(
+            f"{flag} {str(out)!r} holds seed runs ({', '.join(seeds[:3])}{more}): train one run "
+            "elsewhere, or add seeds there with seeds (--seeds)"
+        )
     if not overwrite:
         shown = ", ".join(entries[:4]) + (f", ... ({len(entries)} entries)" if len(entries) > 4 else "")
-        raise ValueError(f"{flag} {str(out)!r} is not empty ({shown}); training would overwrite it: choose an "
-                         "empty folder, or pass --overwrite (overwrite=True) to remove the run's own files there "
-                         f"({', '.join((*RUN_FILES, *RUN_GLOBS, *(d + '/' for d in RUN_DIRS)))}) and keep the rest")
+        raise ValueError(
+            f"{flag} {str(out)!r} is not empty ({shown}); training would overwrite it: choose an "
+            "empty folder, or pass --overwrite (overwrite=True) to remove the run's own files there "
+            f"({', '.join((*RUN_FILES, *RUN_GLOBS, *(d + '/' for d in RUN_DIRS)))}) and keep the rest"
+        )
     return _run_entries(folder, full=True)
 
 
@@ -145,5 +151,3 @@ def _remove(paths: list[Path]) -> None:
             shutil.rmtree(path)
         elif path.exists() or path.is_symlink():
             path.unlink()
-
-

@@ -3,7 +3,7 @@
 The flow, top to bottom (CleanRL style): arguments (:class:`TrainArgs`) ->
 one :class:`~formation_env.sb3.SB3FormationVecEnv` per formation, side by side
 -> PPO on torch with the threads this machine wants -> logs (stdout, CSV,
-TensorBoard) with the episode metrics of DESIGN.md under ``trigger/`` -> a run
+TensorBoard) with the episode metrics of docs/model.md under ``trigger/`` -> a run
 folder::
 
     RUN/model.zip      the SB3 model (PPO.load)
@@ -43,7 +43,7 @@ def _episode_callback():
     from stable_baselines3.common.callbacks import BaseCallback
 
     class EpisodeMetrics(BaseCallback):
-        """Logs DESIGN.md's metrics of the episodes that ended since the last dump, as ``trigger/...``."""
+        """Logs docs/model.md's metrics of the episodes that ended since the last dump, as ``trigger/...``."""
 
         def _on_training_start(self) -> None:
             self._episodes: list[dict] = []
@@ -65,8 +65,9 @@ def _episode_callback():
             self.logger.record("trigger/converged_fraction", len(conv) / len(eps))
             self.logger.record("trigger/diverged_fraction", float(np.mean([m["diverged"] for m in eps])))
             if conv:
-                self.logger.record("trigger/events_to_convergence",
-                                   float(np.mean([np.mean(m["events_to_convergence"]) for m in conv])))
+                self.logger.record(
+                    "trigger/events_to_convergence", float(np.mean([np.mean(m["events_to_convergence"]) for m in conv]))
+                )
                 self.logger.record("trigger/convergence_time", float(np.mean([m["convergence_time"] for m in conv])))
             self.logger.record("trigger/episodes", len(eps))
             self._episodes = []
@@ -104,14 +105,15 @@ def export_actor(model) -> dict[str, np.ndarray]:
     flatten feature extractor, Linear layers with tanh between them (SB3's
     default), a categorical action head. Anything else is a ``TypeError``.
     """
-    import torch
     from stable_baselines3.common.torch_layers import FlattenExtractor
 
     pol = model.policy
     extractors = [pol.features_extractor] if pol.share_features_extractor else [pol.pi_features_extractor]
     if not all(isinstance(e, FlattenExtractor) for e in extractors):
         raise TypeError(f"only SB3's FlattenExtractor can be exported, got {type(extractors[0]).__name__}")
-    return tanh_mlp_weights(pol.mlp_extractor.policy_net, pol.action_net, "use activation_fn=torch.nn.Tanh, SB3's default")
+    return tanh_mlp_weights(
+        pol.mlp_extractor.policy_net, pol.action_net, "use activation_fn=torch.nn.Tanh, SB3's default"
+    )
 
 
 def _progress_callback(label: str, total: int):
@@ -126,8 +128,11 @@ def _progress_callback(label: str, total: int):
         def _on_step(self) -> bool:
             while self.num_timesteps >= self._next * total / _PROGRESS_LINES and self._next <= _PROGRESS_LINES:
                 fps = self.num_timesteps / max(time.perf_counter() - self._start, 1e-9)
-                print(f"train [{label}]: {self._next * 100 // _PROGRESS_LINES}% ({self.num_timesteps}/{total} "
-                      f"timesteps, {fps:.0f} agent-steps/s)", flush=True)
+                print(
+                    f"train [{label}]: {self._next * 100 // _PROGRESS_LINES}% ({self.num_timesteps}/{total} "
+                    f"timesteps, {fps:.0f} agent-steps/s)",
+                    flush=True,
+                )
                 self._next += 1
             return True
 
@@ -156,16 +161,28 @@ def train_sb3(args: TrainArgs, label: str = "") -> Path:
     prefix = f"train [{label}]" if label else "train"
     if args.verbose:
         names = ", ".join(f"{f.name} (n={f.n}, {f.dim}-D)" for f in formations)
-        print(f"{prefix}: {names}; {venv.num_envs} slots, rollout {rollout} agent-steps, {args.timesteps} timesteps",
-              flush=True)
+        print(
+            f"{prefix}: {names}; {venv.num_envs} slots, rollout {rollout} agent-steps, {args.timesteps} timesteps",
+            flush=True,
+        )
 
     model = PPO(
-        "MlpPolicy", venv, n_steps=args.n_steps,
-        learning_rate=args.learning_rate if args.lr_schedule == "constant" else
-        (lambda remaining, lr=args.learning_rate: lr * remaining),
-        batch_size=min(args.batch_size, rollout), n_epochs=args.n_epochs, gamma=args.gamma,
-        gae_lambda=args.gae_lambda, clip_range=args.clip_range, ent_coef=args.ent_coef,
-        policy_kwargs=dict(net_arch=list(args.net_arch)), seed=args.seed, device="cpu", verbose=0,
+        "MlpPolicy",
+        venv,
+        n_steps=args.n_steps,
+        learning_rate=args.learning_rate
+        if args.lr_schedule == "constant"
+        else (lambda remaining, lr=args.learning_rate: lr * remaining),
+        batch_size=min(args.batch_size, rollout),
+        n_epochs=args.n_epochs,
+        gamma=args.gamma,
+        gae_lambda=args.gae_lambda,
+        clip_range=args.clip_range,
+        ent_coef=args.ent_coef,
+        policy_kwargs=dict(net_arch=list(args.net_arch)),
+        seed=args.seed,
+        device="cpu",
+        verbose=0,
     )
     formats = ["csv"] + (["stdout"] if args.verbose and not label else [])
     try:
@@ -181,12 +198,21 @@ def train_sb3(args: TrainArgs, label: str = "") -> Path:
     wall = time.perf_counter() - start
     venv.close()
 
-    config = save_run(model, out, kwargs, features=args.features, args=recorded_args(args),
-                      training_seeds={"first": args.seed, "last": args.seed + args.copies * len(parts) - 1},
-                      wall_time_s=round(wall, 1), fps=round(model.num_timesteps / wall))
+    config = save_run(
+        model,
+        out,
+        kwargs,
+        features=args.features,
+        args=recorded_args(args),
+        training_seeds={"first": args.seed, "last": args.seed + args.copies * len(parts) - 1},
+        wall_time_s=round(wall, 1),
+        fps=round(model.num_timesteps / wall),
+    )
     if args.verbose:
-        print(f"{prefix}: {model.num_timesteps} timesteps in {wall:.0f} s ({config['fps']} agent-steps/s) -> {out}",
-              flush=True)
+        print(
+            f"{prefix}: {model.num_timesteps} timesteps in {wall:.0f} s ({config['fps']} agent-steps/s) -> {out}",
+            flush=True,
+        )
     return out
 
 
@@ -204,7 +230,12 @@ def save_run(model, out, env_kwargs: list[dict], features=INVARIANT_FEATURES, **
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     model.save(out / "model.zip")
-    return write_run(out, weights, env_kwargs, features, int(model.num_timesteps),
-                     {"stable_baselines3": stable_baselines3.__version__, "torch": torch.__version__}, **extra)
-
-
+    return write_run(
+        out,
+        weights,
+        env_kwargs,
+        features,
+        int(model.num_timesteps),
+        {"stable_baselines3": stable_baselines3.__version__, "torch": torch.__version__},
+        **extra,
+    )

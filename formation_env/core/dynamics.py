@@ -38,10 +38,24 @@ import math
 
 import numpy as np
 
-__all__ = ["DYNAMICS_MODES", "DAMPING_MODES", "DEFAULT_DAMPING", "DEFAULT_RELATIVE_DAMPING", "default_damping",
-           "damping_gain", "double_time_scale", "damping_velocity", "damping_velocity_edges", "law_gradient",
-           "integrate", "resolve_damping", "MAX_DAMPING", "SAMPLED_STABILITY_LIMIT", "damping_eigenvalue",
-           "max_sampled_damping"]
+__all__ = [
+    "DYNAMICS_MODES",
+    "DAMPING_MODES",
+    "DEFAULT_DAMPING",
+    "DEFAULT_RELATIVE_DAMPING",
+    "default_damping",
+    "damping_gain",
+    "double_time_scale",
+    "damping_velocity",
+    "damping_velocity_edges",
+    "law_gradient",
+    "integrate",
+    "resolve_damping",
+    "MAX_DAMPING",
+    "SAMPLED_STABILITY_LIMIT",
+    "damping_eigenvalue",
+    "max_sampled_damping",
+]
 
 #: ``dynamics=`` values: the paper's single integrator, or a double integrator.
 DYNAMICS_MODES = ("single", "double")
@@ -116,8 +130,10 @@ def resolve_damping(damping, damping_mode, *, formation=None, dt: float | None =
         return default_damping(mode), mode
     value = check_real("damping", damping, low=0.0)
     if value > MAX_DAMPING:
-        raise ValueError(f"damping must be at most MAX_DAMPING = {MAX_DAMPING:g} (far past critical damping, "
-                         f"about 2), got {damping!r}")
+        raise ValueError(
+            f"damping must be at most MAX_DAMPING = {MAX_DAMPING:g} (far past critical damping, "
+            f"about 2), got {damping!r}"
+        )
     if dt is not None:
         limit = max_sampled_damping(formation.time_unit, formation.graph, mode, dt)
         if not value < limit:
@@ -127,7 +143,8 @@ def resolve_damping(damping, damping_mode, *, formation=None, dt: float | None =
                 f"damping={value:g} ({mode}) is unstable at dt={dt:g}: an event holds -k_v nu for the whole step, "
                 f"which diverges once k_v{where} * dt >= {SAMPLED_STABILITY_LIMIT:g} (k_v = damping * "
                 f"sqrt(time_unit) = {damping_gain(formation.time_unit, value):.4g}/s); at this dt damping must "
-                f"be below {limit:.4g} (or lower dt)")
+                f"be below {limit:.4g} (or lower dt)"
+            )
     return value, mode
 
 
@@ -146,8 +163,9 @@ def double_time_scale(time_unit: float) -> float:
     return 1.0 / math.sqrt(float(time_unit))
 
 
-def damping_velocity(velocities: np.ndarray, velocity_offsets: np.ndarray | None, mask, mode: str,
-                     batch_last: bool = False) -> np.ndarray:
+def damping_velocity(
+    velocities: np.ndarray, velocity_offsets: np.ndarray | None, mask, mode: str, batch_last: bool = False
+) -> np.ndarray:
     """``nu_i`` of the law from what agent i measures: ``(..., n, d)`` (``(n, d, ...)`` with ``batch_last``).
 
     Args:

@@ -86,9 +86,11 @@ class DelayLine:
         self.steps = int(steps)
         size = self.steps * int(np.prod(shape)) * 8
         if size > MAX_DELAY_BYTES:
-            raise ValueError(f"an actuation delay of {self.steps} steps on inputs of shape {shape} needs "
-                             f"{size / 2**30:.1f} GiB (at most {MAX_DELAY_BYTES / 2**30:g} GiB): shorten the delay or "
-                             "use fewer copies")
+            raise ValueError(
+                f"an actuation delay of {self.steps} steps on inputs of shape {shape} needs "
+                f"{size / 2**30:.1f} GiB (at most {MAX_DELAY_BYTES / 2**30:g} GiB): shorten the delay or "
+                "use fewer copies"
+            )
         self._buf = np.zeros((self.steps, *shape)) if self.steps else None
         self._head = 0
 

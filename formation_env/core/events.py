@@ -28,9 +28,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["EventRule", "PeriodicRule", "centralized", "distributed", "modified", "periodic", "threshold",
-           "make_trigger", "check_real",
-           "PAPER_PARAMETERS", "TRIGGER_NAMES"]
+__all__ = [
+    "EventRule",
+    "PeriodicRule",
+    "centralized",
+    "distributed",
+    "modified",
+    "periodic",
+    "threshold",
+    "make_trigger",
+    "check_real",
+    "PAPER_PARAMETERS",
+    "TRIGGER_NAMES",
+]
 
 #: The paper's Section V parameters, the default of each trigger.
 PAPER_PARAMETERS = {
@@ -52,13 +62,13 @@ def _numeric_array(name: str, value) -> np.ndarray:
     raw = np.asarray(value)
     mixed = isinstance(value, (list, tuple)) and any(isinstance(x, (str, bytes, bool, np.bool_)) for x in value)
     if raw.dtype.kind not in "iuf" or mixed or isinstance(value, (str, bytes, bool, np.bool_)):
-        raise TypeError(f"{name} must be a number or an array of numbers, got {value!r}"
-                        f" ({type(value).__name__})")
+        raise TypeError(f"{name} must be a number or an array of numbers, got {value!r} ({type(value).__name__})")
     return raw.astype(np.float64)
 
 
-def check_real(name: str, value, *, low: float | None = None, inclusive: bool = False,
-               allow_inf: bool = False) -> float:
+def check_real(
+    name: str, value, *, low: float | None = None, inclusive: bool = False, allow_inf: bool = False
+) -> float:
     """A scalar real parameter: a number (not a string or bool), not NaN, above ``low``.
 
     ``inclusive`` accepts ``low`` itself; ``allow_inf`` accepts ``+inf``.
@@ -205,16 +215,23 @@ def centralized(gamma: float = 0.6) -> EventRule:
 def distributed(gamma: float = 0.8, a: float = 0.6) -> EventRule:
     """The paper's distributed trigger ``|delta_i|^2 >= gamma_i a_i (2 - a_i) |g_i|^2``."""
     g, a_ = _param("gamma", gamma, 0.0, 1.0), _param("a", a, 0.0, 1.0)
-    return EventRule("distributed", False, g * a_ * (2 - a_), np.zeros(()), np.zeros(()),
-                     {"gamma": g.tolist(), "a": a_.tolist()})
+    return EventRule(
+        "distributed", False, g * a_ * (2 - a_), np.zeros(()), np.zeros(()), {"gamma": g.tolist(), "a": a_.tolist()}
+    )
 
 
 def modified(gamma: float = 0.8, a: float = 0.6, v: float = 1.0, theta: float = 10.0) -> EventRule:
     """The distributed trigger with the decay term ``+ 2 a_i v_i exp(-theta_i t)``."""
     g, a_ = _param("gamma", gamma, 0.0, 1.0), _param("a", a, 0.0, 1.0)
     v_, th = _param("v", v, 0.0, None), _param("theta", theta, 0.0, None)
-    return EventRule("modified", False, g * a_ * (2 - a_), 2 * a_ * v_, th,
-                     {"gamma": g.tolist(), "a": a_.tolist(), "v": v_.tolist(), "theta": th.tolist()})
+    return EventRule(
+        "modified",
+        False,
+        g * a_ * (2 - a_),
+        2 * a_ * v_,
+        th,
+        {"gamma": g.tolist(), "a": a_.tolist(), "v": v_.tolist(), "theta": th.tolist()},
+    )
 
 
 def threshold(c: float = 0.6) -> EventRule:
@@ -235,8 +252,13 @@ def periodic(period: float = PAPER_PARAMETERS["periodic"]["period"]) -> Periodic
     return PeriodicRule(float(p))
 
 
-_BUILDERS = {"centralized": centralized, "distributed": distributed, "modified": modified, "periodic": periodic,
-             "threshold": threshold}
+_BUILDERS = {
+    "centralized": centralized,
+    "distributed": distributed,
+    "modified": modified,
+    "periodic": periodic,
+    "threshold": threshold,
+}
 
 
 def make_trigger(name: str, **params) -> EventRule | PeriodicRule:

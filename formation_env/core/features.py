@@ -6,7 +6,7 @@ scale) or on the agent's frame. These are built from what agent i measures
 alone: the neighbour offsets ``p_j - p_i`` and their squared-distance errors,
 the desired distances, its held input ``u_i`` and the time since its last
 event. With ``g_i`` the local gradient, ``delta_i = -u_i - g_i`` the
-staleness (DESIGN.md) and ``s_i^2 = mean_j d_ij^2``:
+staleness (docs/model.md) and ``s_i^2 = mean_j d_ij^2``:
 
 | # | name | value | range |
 |---|---|---|---|
@@ -40,8 +40,14 @@ import numpy as np
 
 from .geometry import gradient_from_errors
 
-__all__ = ["INVARIANT_FEATURES", "FEATURE_RANGES", "FEATURE_LOW", "FEATURE_HIGH", "invariant_features",
-           "feature_columns"]
+__all__ = [
+    "INVARIANT_FEATURES",
+    "FEATURE_RANGES",
+    "FEATURE_LOW",
+    "FEATURE_HIGH",
+    "invariant_features",
+    "feature_columns",
+]
 
 #: Name and clip range of each feature, in order.
 FEATURE_RANGES = {
@@ -101,8 +107,11 @@ def invariant_features(offsets, errors, mask, desired, held, time_since_event, l
     since = np.asarray(time_since_event, dtype=np.float64)
 
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):  # non-finite input: clipped below
-        g = gradient_from_errors(offsets, errors, mask) if law_gradient is None else np.asarray(law_gradient,
-                                                                                                 dtype=np.float64)
+        g = (
+            gradient_from_errors(offsets, errors, mask)
+            if law_gradient is None
+            else np.asarray(law_gradient, dtype=np.float64)
+        )
         delta = -held - g
         gn = np.sqrt(np.einsum("...d,...d->...", g, g))
         un = np.sqrt(np.einsum("...d,...d->...", held, held))

@@ -173,8 +173,7 @@ def _check_edge_indices(edges: np.ndarray, n: int) -> None:
     bad = (edges < 0) | (edges >= n)
     if bad.any():
         k = int(np.argwhere(bad.any(axis=1))[0, 0])
-        raise ValueError(f"edge {k} = {tuple(edges[k].tolist())} is out of range for n={n} agents "
-                         f"(indices 0..{n - 1})")
+        raise ValueError(f"edge {k} = {tuple(edges[k].tolist())} is out of range for n={n} agents (indices 0..{n - 1})")
 
 
 def _check_no_self_loops(edges: np.ndarray) -> None:
@@ -201,8 +200,10 @@ def _check_every_agent_has_an_edge(edges: np.ndarray, n: int) -> None:
     if len(used) < n:
         gaps = np.flatnonzero(used != np.arange(len(used)))
         lonely = int(gaps[0]) if gaps.size else len(used)
-        raise ValueError(f"agent {lonely} has no edge (n={n}, but the edges touch only {len(used)} agents; "
-                         "every agent needs a neighbour)")
+        raise ValueError(
+            f"agent {lonely} has no edge (n={n}, but the edges touch only {len(used)} agents; "
+            "every agent needs a neighbour)"
+        )
 
 
 def _distance_array(distances_in, m: int) -> np.ndarray:
@@ -221,8 +222,10 @@ def _distance_array(distances_in, m: int) -> np.ndarray:
     out = (distances < MIN_DISTANCE) | (distances > MAX_DISTANCE)
     if out.any():
         k = int(np.argmax(out))
-        raise ValueError(f"distances must lie in [{MIN_DISTANCE:g}, {MAX_DISTANCE:g}] (their squares, which the "
-                         f"law reads, must stay normal float64 numbers), got d[{k}] = {distances[k]:.6g}")
+        raise ValueError(
+            f"distances must lie in [{MIN_DISTANCE:g}, {MAX_DISTANCE:g}] (their squares, which the "
+            f"law reads, must stay normal float64 numbers), got d[{k}] = {distances[k]:.6g}"
+        )
     return distances
 
 
@@ -290,18 +293,27 @@ def _search_realization(name: str, n: int, dim: int, edges: np.ndarray, distance
     line the warning names)."""
     flat = cayley_menger_violations(n, edges, distances, dim)
     if flat:
-        raise ValueError(f"distances admit no {dim}-D shape: {flat[0]}"
-                         + (f" (and {len(flat) - 1} more)" if len(flat) > 1 else ""))
+        raise ValueError(
+            f"distances admit no {dim}-D shape: {flat[0]}" + (f" (and {len(flat) - 1} more)" if len(flat) > 1 else "")
+        )
     if n * dim > SEARCH_MAX_UNKNOWNS:
         warnings.warn(
             f"formation {name!r}: no realization of the distances was searched for ({n} agents in "
             f"{dim}-D is {n * dim} unknowns, more than SEARCH_MAX_UNKNOWNS = {SEARCH_MAX_UNKNOWNS}); "
             "only triangles and tetrahedra were checked. If the distances are unrealisable the agents will "
-            "never converge: pass target_positions", UnrealisedDistancesWarning, stacklevel=4)
+            "never converge: pass target_positions",
+            UnrealisedDistancesWarning,
+            stacklevel=4,
+        )
         return None
     found, residual, ok = find_realization(
-        n, dim, edges, distances, np.random.default_rng(VALIDATION_SEED),
-        accept=lambda p: is_infinitesimally_rigid(p, edges))
+        n,
+        dim,
+        edges,
+        distances,
+        np.random.default_rng(VALIDATION_SEED),
+        accept=lambda p: is_infinitesimally_rigid(p, edges),
+    )
     if not ok:
         # Finding a realization is NP-hard in general and the search can miss one
         # that exists (large 3-D graphs): only the exact checks above refuse.
@@ -309,7 +321,10 @@ def _search_realization(name: str, n: int, dim: int, edges: np.ndarray, distance
             f"formation {name!r}: no infinitesimally rigid {dim}-D realization of the distances "
             f"was found (the best of several searches leaves max_k |e_k| / d_k^2 = {residual:.3g}, accepted "
             f"at {REALIZATION_RTOL:g}); if the distances are unrealisable the agents will never converge. "
-            "Check the distances, or pass target_positions", UnrealisedDistancesWarning, stacklevel=4)
+            "Check the distances, or pass target_positions",
+            UnrealisedDistancesWarning,
+            stacklevel=4,
+        )
         return None
     return found
 
@@ -416,7 +431,7 @@ class Formation:
 
     # ----------------------------------------------------------- constructors
     @classmethod
-    def from_positions(cls, positions, edges, name: str = "formation", **kwargs) -> "Formation":
+    def from_positions(cls, positions, edges, name: str = "formation", **kwargs) -> Formation:
         """The formation whose desired distances are those of ``positions``."""
         try:
             _reject_non_numbers(positions, "positions")
@@ -460,7 +475,7 @@ class Formation:
         return out
 
     @classmethod
-    def from_dict(cls, data: dict, **kwargs) -> "Formation":
+    def from_dict(cls, data: dict, **kwargs) -> Formation:
         if not isinstance(data, dict):
             raise TypeError(f"a formation dict must be a dict, got {type(data).__name__}")
         known = {"name", "dim", "edges", "distances", "target_positions", "initial_positions", "allow_redundant"}
@@ -470,10 +485,15 @@ class Formation:
         missing = {"dim", "edges", "distances"} - set(data)
         if missing:
             raise ValueError(f"formation is missing required keys {sorted(missing)}")
-        if ("allow_redundant" in data and "allow_redundant" in kwargs
-                and kwargs["allow_redundant"] != data["allow_redundant"]):
-            raise ValueError(f"allow_redundant={kwargs['allow_redundant']!r} contradicts the formation's "
-                             f"allow_redundant={data['allow_redundant']!r}")
+        if (
+            "allow_redundant" in data
+            and "allow_redundant" in kwargs
+            and kwargs["allow_redundant"] != data["allow_redundant"]
+        ):
+            raise ValueError(
+                f"allow_redundant={kwargs['allow_redundant']!r} contradicts the formation's "
+                f"allow_redundant={data['allow_redundant']!r}"
+            )
         if "allow_redundant" in data:
             kwargs["allow_redundant"] = data["allow_redundant"]
         return cls(
@@ -490,7 +510,7 @@ class Formation:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
 
     @classmethod
-    def from_json(cls, path: str | os.PathLike, **kwargs) -> "Formation":
+    def from_json(cls, path: str | os.PathLike, **kwargs) -> Formation:
         try:
             data = json.loads(Path(path).read_text())
         except json.JSONDecodeError as exc:

@@ -3,7 +3,7 @@
 Everything here is plain numpy and is the single implementation of the
 formation's math that the simulator, the environments and the baselines call.
 
-Notation (DESIGN.md): edge k = (i, j), ``z_k = p_i - p_j``,
+Notation (docs/model.md): edge k = (i, j), ``z_k = p_i - p_j``,
 ``e_k = |z_k|^2 - d_k^2``, ``V = 1/4 sum_k e_k^2`` and agent i's local gradient
 ``g_i = {R^T e}_i = sum_{j in N_i} (p_i - p_j) e_ij``.
 
@@ -79,7 +79,7 @@ class Graph:
     edge_slots: np.ndarray = field(repr=False)
 
     @classmethod
-    def from_edges(cls, n: int, edges) -> "Graph":
+    def from_edges(cls, n: int, edges) -> Graph:
         edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
         m = len(edges)
         incidence = np.zeros((m, n))
@@ -167,7 +167,7 @@ def distance_errors(positions: np.ndarray, graph: Graph, distances: np.ndarray) 
 def normalized_errors(errors: np.ndarray, distances: np.ndarray) -> np.ndarray:
     """Dimensionless errors ``e_k / d_k^2``: ``(..., m) -> (..., m)``.
 
-    ``max_k |e_k| / d_k^2 <= tol`` is DESIGN.md's definition of converged.
+    ``max_k |e_k| / d_k^2 <= tol`` is docs/model.md's definition of converged.
     """
     return np.asarray(errors) / np.asarray(distances) ** 2
 

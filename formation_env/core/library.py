@@ -169,8 +169,10 @@ def _random_henneberg(dim: int, n: int, seed: int, name: str) -> Formation:
         while v < n:
             tries += 1
             if tries > _ANCHOR_ATTEMPTS:
-                raise RuntimeError(f"{name}: no well-conditioned place for vertex {v} after {_ANCHOR_ATTEMPTS} "
-                                   f"choices of anchors (n={n}, seed={seed})")
+                raise RuntimeError(
+                    f"{name}: no well-conditioned place for vertex {v} after {_ANCHOR_ATTEMPTS} "
+                    f"choices of anchors (n={n}, seed={seed})"
+                )
             split = rng.random() < _EDGE_SPLIT_FRACTION
             if split:
                 k_split = int(rng.integers(len(edges)))
@@ -186,16 +188,21 @@ def _random_henneberg(dim: int, n: int, seed: int, name: str) -> Formation:
             # All _VERTEX_REDRAWS candidate places at once; the first acceptable one is taken.
             if split:
                 t = rng.uniform(*_SPLIT_POSITION, size=(_VERTEX_REDRAWS, 1))
-                points = pts[a] + t * ab + rng.normal(scale=_SPLIT_OFFSET * np.linalg.norm(ab),
-                                                      size=(_VERTEX_REDRAWS, dim))
-                directions = np.concatenate([np.broadcast_to(ab, (_VERTEX_REDRAWS, 1, dim)),
-                                             points[:, None] - pts[extra][None]], axis=1)
+                points = (
+                    pts[a] + t * ab + rng.normal(scale=_SPLIT_OFFSET * np.linalg.norm(ab), size=(_VERTEX_REDRAWS, dim))
+                )
+                directions = np.concatenate(
+                    [np.broadcast_to(ab, (_VERTEX_REDRAWS, 1, dim)), points[:, None] - pts[extra][None]], axis=1
+                )
             else:
                 points = centre + rng.normal(scale=1.0, size=(_VERTEX_REDRAWS, dim))
                 directions = points[:, None] - anchor_pts[None]
             lengths = np.linalg.norm(points[:, None] - anchor_pts[None], axis=-1)
-            good = ((lengths.min(axis=1) >= _MIN_RANDOM_DISTANCE) & (lengths.max(axis=1) <= _MAX_RANDOM_DISTANCE)
-                    & (_vertex_conditioning(directions) >= _MIN_VERTEX_CONDITIONING[dim]))
+            good = (
+                (lengths.min(axis=1) >= _MIN_RANDOM_DISTANCE)
+                & (lengths.max(axis=1) <= _MAX_RANDOM_DISTANCE)
+                & (_vertex_conditioning(directions) >= _MIN_VERTEX_CONDITIONING[dim])
+            )
             if not good.any():
                 continue  # this vertex's anchors leave no well-conditioned place: pick new ones
             point = points[int(np.argmax(good))]

@@ -25,8 +25,15 @@ import numpy as np
 
 from .geometry import Graph, distance_errors, normalized_errors, rigidity_matrix
 
-__all__ = ["cayley_menger_violations", "find_realization", "REALIZATION_RTOL", "REALIZATION_STARTS",
-           "SEARCH_MAX_UNKNOWNS", "SEARCH_WORK", "search_solves"]
+__all__ = [
+    "cayley_menger_violations",
+    "find_realization",
+    "REALIZATION_RTOL",
+    "REALIZATION_STARTS",
+    "SEARCH_MAX_UNKNOWNS",
+    "SEARCH_WORK",
+    "search_solves",
+]
 
 #: A realization is accepted when ``max_k |e_k| / d_k^2`` is at most this
 #: (dimensionless: invariant under scaling every distance).
@@ -115,8 +122,10 @@ def cayley_menger_violations(n: int, edges, distances, dim: int) -> list[str]:
         # Sides normalised by the longest: the term is then in [0, 3] at any scale
         # (raw fourth powers overflow above ~1e77 and underflow below ~1e-77).
         if _triangle_area_term(a / big, b / big, c / big) <= CM_RTOL:
-            out.append(f"triangle ({i}, {j}, {k}) with sides {a:.6g}, {b:.6g}, {c:.6g} violates the strict "
-                       f"triangle inequality (longest {big:.6g} >= sum of the others {a + b + c - big:.6g})")
+            out.append(
+                f"triangle ({i}, {j}, {k}) with sides {a:.6g}, {b:.6g}, {c:.6g} violates the strict "
+                f"triangle inequality (longest {big:.6g} >= sum of the others {a + b + c - big:.6g})"
+            )
     if dim == 3:
         for i, j, k in triangles:
             for h in sorted(adj[i] & adj[j] & adj[k]):
@@ -126,8 +135,10 @@ def cayley_menger_violations(n: int, edges, distances, dim: int) -> list[str]:
                     big = float(side.max())
                     term = _tetra_volume_term((side / big) ** 2)  # normalised by the longest edge, as triangles
                     if term <= CM_RTOL:
-                        out.append(f"tetrahedron {q} has no proper shape: its Cayley-Menger determinant "
-                                   f"(288 V^2 / d_max^6) is {term:.6g} <= 0")
+                        out.append(
+                            f"tetrahedron {q} has no proper shape: its Cayley-Menger determinant "
+                            f"(288 V^2 / d_max^6) is {term:.6g} <= 0"
+                        )
     return out
 
 
@@ -176,8 +187,9 @@ def search_solves(unknowns: int) -> int:
     return int(min(_SEARCH_ITERATIONS, SEARCH_WORK // max(int(unknowns), 1) ** 3))
 
 
-def find_realization(n: int, dim: int, edges, distances, rng: np.random.Generator,
-                     starts: int = REALIZATION_STARTS, accept=None) -> tuple[np.ndarray, float, bool]:
+def find_realization(
+    n: int, dim: int, edges, distances, rng: np.random.Generator, starts: int = REALIZATION_STARTS, accept=None
+) -> tuple[np.ndarray, float, bool]:
     """Search for positions ``(n, dim)`` realising the distances.
 
     Returns ``(positions, residual, accepted)``: the best positions found, their

@@ -42,7 +42,6 @@ GENERIC_TRIALS = 2
 RANK_RTOL = float(np.finfo(np.float64).eps)
 
 
-
 def rigid_rank(n: int, dim: int) -> int:
     """Rank of the rigidity matrix of a rigid framework of n points in R^dim."""
     if n <= dim + 1:
@@ -230,8 +229,9 @@ def _peel_low_degree(n: int, edges: np.ndarray, dim: int) -> tuple[list[tuple[in
     return removed, edges[keep]
 
 
-def generic_rigidity_rank(n: int, edges, dim: int, rng: np.random.Generator | None = None,
-                          trials: int = GENERIC_TRIALS) -> int:
+def generic_rigidity_rank(
+    n: int, edges, dim: int, rng: np.random.Generator | None = None, trials: int = GENERIC_TRIALS
+) -> int:
     """The rank of the rigidity matrix at a generic realization, exactly modulo a prime.
 
     Integer coordinates are drawn uniformly from ``Z/p`` (``p =``

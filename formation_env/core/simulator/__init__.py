@@ -38,8 +38,18 @@ from .double import DOUBLE_DEGREE, DoubleSimulationResult, simulate_double
 from .loop import DEFAULT_MAX_EVENTS, RESCALE_EXPONENT, SimulationResult, ZenoError
 from .single import SINGLE_DEGREE, simulate_single
 
-__all__ = ["simulate", "simulate_single", "simulate_double", "SimulationResult", "DoubleSimulationResult",
-           "ZenoError", "DEFAULT_MAX_EVENTS", "RESCALE_EXPONENT", "SINGLE_DEGREE", "DOUBLE_DEGREE"]
+__all__ = [
+    "simulate",
+    "simulate_single",
+    "simulate_double",
+    "SimulationResult",
+    "DoubleSimulationResult",
+    "ZenoError",
+    "DEFAULT_MAX_EVENTS",
+    "RESCALE_EXPONENT",
+    "SINGLE_DEGREE",
+    "DOUBLE_DEGREE",
+]
 
 
 # -------------------------------------------------------------- simulate
@@ -104,7 +114,7 @@ def simulate(
     - The paper's triggers are homogeneous: ``|delta|^2`` and ``c |g|^2``
       both scale as ``e^2``, so once the formation is near its target the
       events keep coming at a constant rate, at any size of the errors (the
-      convention of DESIGN.md). The errors are carried exactly, so that rate
+      convention of docs/model.md). The errors are carried exactly, so that rate
       holds far below roundoff of the positions; to keep it below float64's
       range too (``|g|^2`` would underflow near ``e ~ 1e-154`` and stop the
       run as a false "zeno"), errors and inputs are carried in units of
@@ -127,13 +137,22 @@ def simulate(
     """
     if not isinstance(dynamics, str) or dynamics not in DYNAMICS_MODES:
         raise ValueError(f"dynamics must be one of {DYNAMICS_MODES}, got {dynamics!r}")
-    common = dict(convergence_tol=convergence_tol, min_inter_event_time=min_inter_event_time, max_events=max_events,
-                  on_zeno=on_zeno, divergence_bound=divergence_bound, **trigger_params)
+    common = dict(
+        convergence_tol=convergence_tol,
+        min_inter_event_time=min_inter_event_time,
+        max_events=max_events,
+        on_zeno=on_zeno,
+        divergence_bound=divergence_bound,
+        **trigger_params,
+    )
     if dynamics == "double":
-        return simulate_double(formation, trigger, horizon, p0, v0=v0, damping=damping, damping_mode=damping_mode,
-                               **common)
+        return simulate_double(
+            formation, trigger, horizon, p0, v0=v0, damping=damping, damping_mode=damping_mode, **common
+        )
     for name, value in (("damping", damping), ("damping_mode", damping_mode), ("v0", v0)):
         if value is not None:
-            raise ValueError(f"{name} applies only to dynamics='double' (the single integrator has no velocity "
-                             f"state), got {name}={value!r:.60}")
+            raise ValueError(
+                f"{name} applies only to dynamics='double' (the single integrator has no velocity "
+                f"state), got {name}={value!r:.60}"
+            )
     return simulate_single(formation, trigger, horizon, p0, **common)

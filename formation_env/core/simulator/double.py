@@ -60,8 +60,13 @@ from .loop import (
     staleness_polynomials,
 )
 
-__all__ = ["simulate_double", "DoubleSimulationResult", "DOUBLE_DEGREE", "error_coefficients",
-           "segment_polynomials_double"]
+__all__ = [
+    "simulate_double",
+    "DoubleSimulationResult",
+    "DOUBLE_DEGREE",
+    "error_coefficients",
+    "segment_polynomials_double",
+]
 
 #: Degree of the double integrator's event polynomials: G is of degree 6 in s (z quadratic, e quartic).
 DOUBLE_DEGREE = 12
@@ -109,8 +114,12 @@ class DoubleSimulationResult(SimulationResult):
         errors and its quartic (:func:`error_coefficients`)."""
         k, s = self._segments(t)
         g = self.formation.graph
-        coef = error_coefficients(edge_vectors(self.positions[k], g), edge_vectors(self.velocities[k], g),
-                                  edge_vectors(self.inputs[k], g), self.errors[k])
+        coef = error_coefficients(
+            edge_vectors(self.positions[k], g),
+            edge_vectors(self.velocities[k], g),
+            edge_vectors(self.inputs[k], g),
+            self.errors[k],
+        )
         return horner(coef, s[..., None, None])[..., 0]
 
     @property
@@ -178,8 +187,9 @@ def _first_converged(e_coef: np.ndarray, tol_sq: np.ndarray, length: float, t0: 
     reach = np.abs(e_coef[:, 1:]) @ (length ** np.arange(1, e_coef.shape[1], dtype=np.float64))
     if np.any(np.abs(c0) - reach > tol_sq):
         return None
-    shifted = np.concatenate([e_coef - np.eye(e_coef.shape[1])[0] * tol_sq[:, None],
-                              e_coef + np.eye(e_coef.shape[1])[0] * tol_sq[:, None]])
+    shifted = np.concatenate(
+        [e_coef - np.eye(e_coef.shape[1])[0] * tol_sq[:, None], e_coef + np.eye(e_coef.shape[1])[0] * tol_sq[:, None]]
+    )
     with np.errstate(all="ignore"):
         roots = root_real_parts(shifted, length) if length > 0 else np.zeros((1, 1))
     s = np.concatenate([[0.0, length], roots.ravel()])
@@ -241,15 +251,32 @@ def simulate_double(
         k = damping_gain(f.time_unit, damping)
         return ZENO_FLOOR_UNITS * min(double_time_scale(f.time_unit), 1.0 / k if k > 0 else np.inf)
 
-    args = check_arguments(formation, trigger, horizon, p0, convergence_tol, min_inter_event_time, max_events,
-                           on_zeno, divergence_bound, trigger_params, zeno_floor)
+    args = check_arguments(
+        formation,
+        trigger,
+        horizon,
+        p0,
+        convergence_tol,
+        min_inter_event_time,
+        max_events,
+        on_zeno,
+        divergence_bound,
+        trigger_params,
+        zeno_floor,
+    )
     f = args.formation
     v = np.zeros((f.n, f.dim)) if v0 is None else check_positions(v0, f.n, f.dim, "v0")
     k_v = damping_gain(f.time_unit, damping)
-    return DoubleSimulationResult(formation=f, trigger=args.rule, horizon=args.horizon,
-                                  convergence_tol=args.convergence_tol, damping=damping, damping_mode=damping_mode,
-                                  k_v=k_v, **run_segments(DoubleIntegrator(f, args.p0, v, args.convergence_tol,
-                                                                           damping_mode, k_v), args))
+    return DoubleSimulationResult(
+        formation=f,
+        trigger=args.rule,
+        horizon=args.horizon,
+        convergence_tol=args.convergence_tol,
+        damping=damping,
+        damping_mode=damping_mode,
+        k_v=k_v,
+        **run_segments(DoubleIntegrator(f, args.p0, v, args.convergence_tol, damping_mode, k_v), args),
+    )
 
 
 class DoubleIntegrator(Dynamics):
@@ -257,8 +284,10 @@ class DoubleIntegrator(Dynamics):
     no rescaling (tiny errors stop the run), windows in units of ``1 / sqrt(time_unit)``."""
 
     degree = DOUBLE_DEGREE
-    at_rest_message = ("the start is the target up to roundoff of the positions (every |e_k| within it) with "
-                       "nu(v0) = 0: no change of shape, no event after t = 0")
+    at_rest_message = (
+        "the start is the target up to roundoff of the positions (every |e_k| within it) with "
+        "nu(v0) = 0: no change of shape, no event after t = 0"
+    )
 
     def __init__(self, f, p: np.ndarray, v: np.ndarray, convergence_tol: float, mode: str, k_v: float):
         super().__init__(f, p, convergence_tol, still=not damping_velocity_edges(v, f.graph, mode).any())
@@ -276,16 +305,20 @@ class DoubleIntegrator(Dynamics):
         self.held = -self.law()
 
     def tiny_errors(self, worst: float, t: float) -> str:
-        return (f"max |e_k|/d_k^2 = {worst:.3g} < 2^-{RESCALE_EXPONENT} at t = {t:.12g}: the double-integrator "
-                f"simulator carries no rescaling, so it stops here rather than lose accuracy to underflow")
+        return (
+            f"max |e_k|/d_k^2 = {worst:.3g} < 2^-{RESCALE_EXPONENT} at t = {t:.12g}: the double-integrator "
+            f"simulator carries no rescaling, so it stops here rather than lose accuracy to underflow"
+        )
 
     def segment(self, fresh: np.ndarray, polynomials: bool):
         z0, wv = edge_vectors(self.p, self.graph), edge_vectors(self.v, self.graph)
         e_coef = error_coefficients(z0, wv, edge_vectors(self.held, self.graph), self.e)
         if not polynomials:
             return e_coef, None, None
-        return (e_coef, *segment_polynomials_double(z0, wv, e_coef, self.v, self.held, self.graph, self.mode,
-                                                    self.k_v, fresh))
+        return (
+            e_coef,
+            *segment_polynomials_double(z0, wv, e_coef, self.v, self.held, self.graph, self.mode, self.k_v, fresh),
+        )
 
     def first_converged(self, e_coef: np.ndarray, length: float, t0: float) -> float | None:
         return _first_converged(e_coef, self.tol_sq, length, t0)
@@ -303,6 +336,9 @@ class DoubleIntegrator(Dynamics):
     def snapshot(self) -> dict:
         """The state in the world frame (``p = q + c t``, ``v = w + c``)."""
         moving = self.c.any()
-        return {"positions": self.p + self.c * self.time if moving else self.p.copy(),
-                "velocities": self.v + self.c if moving else self.v.copy(), "inputs": self.held.copy(),
-                "errors": self.e.copy()}
+        return {
+            "positions": self.p + self.c * self.time if moving else self.p.copy(),
+            "velocities": self.v + self.c if moving else self.v.copy(),
+            "inputs": self.held.copy(),
+            "errors": self.e.copy(),
+        }

@@ -20,11 +20,31 @@ from ..formation import Formation, check_positions
 from ..geometry import distance_errors, edge_vectors, normalized_errors
 from ..library import resolve_formation
 
-__all__ = ["SimulationResult", "ZenoError", "Dynamics", "EventSearch", "SimulationArguments", "run_segments",
-           "check_arguments", "check_max_events", "roundoff_floor", "root_real_parts", "staleness_polynomials",
-           "error_quadratic", "conv_matrix", "horner", "at_threshold", "zeno_message", "DEFAULT_MAX_EVENTS",
-           "RESCALE_EXPONENT", "WINDOW_UNITS", "WINDOW_GROWTH", "ZENO_FLOOR_UNITS", "SIMULTANEOUS_RTOL",
-           "THRESHOLD_RTOL"]
+__all__ = [
+    "SimulationResult",
+    "ZenoError",
+    "Dynamics",
+    "EventSearch",
+    "SimulationArguments",
+    "run_segments",
+    "check_arguments",
+    "check_max_events",
+    "roundoff_floor",
+    "root_real_parts",
+    "staleness_polynomials",
+    "error_quadratic",
+    "conv_matrix",
+    "horner",
+    "at_threshold",
+    "zeno_message",
+    "DEFAULT_MAX_EVENTS",
+    "RESCALE_EXPONENT",
+    "WINDOW_UNITS",
+    "WINDOW_GROWTH",
+    "ZENO_FLOOR_UNITS",
+    "SIMULTANEOUS_RTOL",
+    "THRESHOLD_RTOL",
+]
 
 
 #: Events of different agents closer than this (relative to the time since the
@@ -171,7 +191,7 @@ class SimulationResult:
 
     @property
     def metrics(self) -> dict:
-        """DESIGN.md's metrics (exact event times, no sampling)."""
+        """docs/model.md's metrics (exact event times, no sampling)."""
         if self._metrics is None:
             ev = self.event_times
             gaps = [np.diff(t) for t in ev if len(t) > 1]
@@ -294,8 +314,16 @@ class EventSearch:
         """``(rows, K - 1)`` real parts of all roots of each row of ``Q`` (:func:`root_real_parts`)."""
         return root_real_parts(Q, upper, self.comp)
 
-    def next_event(self, F: np.ndarray, t0: float, upper: float, first_window: float, max_window: float,
-                   log_gain: float = 0.0, idle=None):
+    def next_event(
+        self,
+        F: np.ndarray,
+        t0: float,
+        upper: float,
+        first_window: float,
+        max_window: float,
+        log_gain: float = 0.0,
+        idle=None,
+    ):
         """``(s, rows that fire)`` of the next event, ``(upper, None)`` if none by ``upper`` (the
         horizon), or ``(max_window, None)`` if none within ``max_window < upper``.
 
@@ -382,8 +410,7 @@ class EventSearch:
             roots[need] = np.where((r > 0) & (r < T), r, T)
         return roots
 
-    def _brackets(self, Fc: np.ndarray, cand: np.ndarray, t0: float, grid: np.ndarray, T: float,
-                  log_gain: float):
+    def _brackets(self, Fc: np.ndarray, cand: np.ndarray, t0: float, grid: np.ndarray, T: float, log_gain: float):
         """Step 3's brackets: ``(has, lo, hi, f_lo, f_hi)``, each ``(C,)`` for the rows ``cand``, of the first
         piece of ``[0, T]`` (cut at 0, the grid and the break points) whose right end has ``f >= 0``
         (``has``: there is one); None if no row has one."""
@@ -404,8 +431,18 @@ class EventSearch:
         r_idx = np.arange(len(cand))
         return has, pts[r_idx, k], pts[r_idx, k + 1], pv[r_idx, k], pv[r_idx, k + 1]
 
-    def _first_crossing(self, Fc: np.ndarray, cand: np.ndarray, t0: float, log_gain: float, has: np.ndarray,
-                        lo: np.ndarray, hi: np.ndarray, f_lo: np.ndarray, f_hi: np.ndarray):
+    def _first_crossing(
+        self,
+        Fc: np.ndarray,
+        cand: np.ndarray,
+        t0: float,
+        log_gain: float,
+        has: np.ndarray,
+        lo: np.ndarray,
+        hi: np.ndarray,
+        f_lo: np.ndarray,
+        f_hi: np.ndarray,
+    ):
         """``(s, rows that fire)``: the earliest crossing of the bracketed rows, refined, and every row whose
         crossing is within ``SIMULTANEOUS_RTOL`` of it."""
         best = float(hi[has].min())
@@ -416,15 +453,25 @@ class EventSearch:
             if lo[j] >= best * (1 + SIMULTANEOUS_RTOL):
                 break
             r = cand[j]
-            found[r] = _refine(Fc[j].tolist(), float(self.b[r]), float(self.theta[r]), t0,
-                               float(lo[j]), float(hi[j]), float(f_lo[j]), float(f_hi[j]), log_gain)
+            found[r] = _refine(
+                Fc[j].tolist(),
+                float(self.b[r]),
+                float(self.theta[r]),
+                t0,
+                float(lo[j]),
+                float(hi[j]),
+                float(f_lo[j]),
+                float(f_hi[j]),
+                log_gain,
+            )
             best = min(best, found[r])
         s_star = float(found.min())
         return s_star, found <= s_star + SIMULTANEOUS_RTOL * s_star
 
 
-def _refine(c: list, b: float, theta: float, t0: float, lo: float, hi: float, f_lo: float, f_hi: float,
-            log_gain: float = 0.0) -> float:
+def _refine(
+    c: list, b: float, theta: float, t0: float, lo: float, hi: float, f_lo: float, f_hi: float, log_gain: float = 0.0
+) -> float:
     """The crossing in ``(lo, hi]`` of ``f(s) = sum_k c_k s^k - b exp(log_gain - theta (t0 + s))``.
 
     ``f(lo) < 0 <= f(hi)`` with one sign change in between. Safeguarded Newton
@@ -514,8 +561,10 @@ class Dynamics(abc.ABC):
 
     def results(self) -> dict:
         """The recorded instants' arrays, and the final state as the ``final_`` fields (all but inputs)."""
-        return {**{name: np.asarray(rows) for name, rows in self.records.items()},
-                **{f"final_{name}": x for name, x in self.snapshot().items() if name != "inputs"}}
+        return {
+            **{name: np.asarray(rows) for name, rows in self.records.items()},
+            **{f"final_{name}": x for name, x in self.snapshot().items() if name != "inputs"},
+        }
 
     @abc.abstractmethod
     def tiny_errors(self, worst: float, t: float) -> str:
@@ -566,8 +615,15 @@ class _Run:
         n = len(dyn.held)
         dyn.record()
         converged = bool(np.all(np.abs(dyn.e) <= dyn.tol_sq))
-        return cls(t=0.0, last=np.zeros(n), fresh=np.ones(n, bool), times=[0.0], fired=[np.ones(n, bool)],
-                   n_events=n, convergence_time=0.0 if converged else None)
+        return cls(
+            t=0.0,
+            last=np.zeros(n),
+            fresh=np.ones(n, bool),
+            times=[0.0],
+            fired=[np.ones(n, bool)],
+            n_events=n,
+            convergence_time=0.0 if converged else None,
+        )
 
     @property
     def n(self) -> int:
@@ -604,9 +660,16 @@ def run_segments(dyn: Dynamics, args: SimulationArguments) -> dict:
     message = dyn.at_rest_message if dyn.at_rest else run.message
     if run.status in ("zeno", "event_budget") and args.on_zeno == "raise":
         raise ZenoError(message)
-    return dict(times=np.asarray(run.times), fired=np.asarray(run.fired), end_time=run.t,
-                convergence_time=run.convergence_time, status=run.status, message=message,
-                at_rest_from=0.0 if dyn.at_rest else None, **dyn.results())
+    return dict(
+        times=np.asarray(run.times),
+        fired=np.asarray(run.fired),
+        end_time=run.t,
+        convergence_time=run.convergence_time,
+        status=run.status,
+        message=message,
+        at_rest_from=0.0 if dyn.at_rest else None,
+        **dyn.results(),
+    )
 
 
 def _rescale_tiny_errors(dyn: Dynamics, run: _Run) -> bool:
@@ -632,15 +695,27 @@ def _segment_polynomials(dyn: Dynamics, run: _Run, rule: EventRule | PeriodicRul
         # A state so large that the segment's polynomials overflow float64: no event search (NaN would
         # read as "no event") and no convergence test can run on them.
         which = "error" if F is None or np.isfinite(F).all() else "event"
-        run.status, run.message = "diverged", (f"the segment's {which} polynomials overflow float64 at "
-                                               f"t = {run.t:.6g} (max |e_k|/d_k^2 = {dyn._worst():.3g}): the "
-                                               "state is too large to simulate on")
+        run.status, run.message = (
+            "diverged",
+            (
+                f"the segment's {which} polynomials overflow float64 at "
+                f"t = {run.t:.6g} (max |e_k|/d_k^2 = {dyn._worst():.3g}): the "
+                "state is too large to simulate on"
+            ),
+        )
         return None
     return e_coef, dd, F
 
 
-def _segment_end(dyn: Dynamics, run: _Run, rule: EventRule | PeriodicRule, search: EventSearch | None,
-                 upper: float, dd: np.ndarray | None, F: np.ndarray | None):
+def _segment_end(
+    dyn: Dynamics,
+    run: _Run,
+    rule: EventRule | PeriodicRule,
+    search: EventSearch | None,
+    upper: float,
+    dd: np.ndarray | None,
+    F: np.ndarray | None,
+):
     """``(s, fire, quiet)``: the segment from ``run.t`` lasts ``s`` seconds and ends
 
     - at the next event, ``s <= upper``: ``fire`` ``(n,)`` marks who fires there (before the agents at
@@ -675,8 +750,10 @@ def _move_along(dyn: Dynamics, run: _Run, e_coef: np.ndarray, s: float, divergen
     worst, finite = dyn.advance(e_coef, s)
     if not np.isfinite(worst) or worst > divergence_bound or not finite:
         run.t = run.t + s
-        run.status, run.message = "diverged", (f"max |e_k|/d_k^2 = {worst:.3g} passed divergence_bound="
-                                               f"{divergence_bound:g} by t = {run.t:.6g}")
+        run.status, run.message = (
+            "diverged",
+            (f"max |e_k|/d_k^2 = {worst:.3g} passed divergence_bound={divergence_bound:g} by t = {run.t:.6g}"),
+        )
         return False
     return True
 
@@ -685,10 +762,14 @@ def _quiet_split(dyn: Dynamics, run: _Run, args: SimulationArguments) -> bool:
     """Nobody fired for ``max_window``: carry the state on from ``run.t`` (not an event instant, nothing
     recorded) at the cost of one event of the budget; False (``"event_budget"``) if none is left."""
     if run.n_events + 1 > args.max_events:
-        run.status, run.message = "event_budget", (
-            f"event budget of max_events={args.max_events} spent: no agent fires within "
-            f"{dyn.window_units:g} time units (t = {run.t:.12g} of horizon {args.horizon:g}); raise "
-            f"max_events to go on")
+        run.status, run.message = (
+            "event_budget",
+            (
+                f"event budget of max_events={args.max_events} spent: no agent fires within "
+                f"{dyn.window_units:g} time units (t = {run.t:.12g} of horizon {args.horizon:g}); raise "
+                f"max_events to go on"
+            ),
+        )
         return False
     run.n_events += 1
     run.fresh = np.zeros(run.n, bool)
@@ -708,9 +789,14 @@ def _fire(dyn: Dynamics, run: _Run, fire: np.ndarray, args: SimulationArguments,
         return False
     if run.n_events + int(fire.sum()) > args.max_events:
         i = int(np.argmax(fire))
-        run.status, run.message = "event_budget", (f"event budget of max_events={args.max_events} spent: agent "
-                                                   f"{i} at t = {run.t:.12g} of horizon {args.horizon:g}; raise "
-                                                   f"max_events to go on")
+        run.status, run.message = (
+            "event_budget",
+            (
+                f"event budget of max_events={args.max_events} spent: agent "
+                f"{i} at t = {run.t:.12g} of horizon {args.horizon:g}; raise "
+                f"max_events to go on"
+            ),
+        )
         return False
     dyn.held = dyn.held.copy()
     dyn.held[fire] = -G_now[fire]
@@ -750,9 +836,11 @@ def zeno_message(fire: np.ndarray, gaps: np.ndarray, t: float, floor: float, hel
     if not held[i].any():
         # Its gradient was exactly zero at its last event while its neighbours moved:
         # |delta_i| = |g_i| >= c |g_i| from then on, events accumulate there (true Zeno).
-        message += ("; its gradient was exactly zero at its previous event while its neighbours "
-                    "moved, where a rule without a decay term fires at once (the modified rule's "
-                    "decay term prevents it)")
+        message += (
+            "; its gradient was exactly zero at its previous event while its neighbours "
+            "moved, where a rule without a decay term fires at once (the modified rule's "
+            "decay term prevents it)"
+        )
     return message
 
 
@@ -771,8 +859,19 @@ class SimulationArguments:
     on_zeno: str
 
 
-def check_arguments(formation, trigger, horizon, p0, convergence_tol, min_inter_event_time, max_events, on_zeno,
-                    divergence_bound, trigger_params, default_floor) -> SimulationArguments:
+def check_arguments(
+    formation,
+    trigger,
+    horizon,
+    p0,
+    convergence_tol,
+    min_inter_event_time,
+    max_events,
+    on_zeno,
+    divergence_bound,
+    trigger_params,
+    default_floor,
+) -> SimulationArguments:
     """The arguments every exact simulator shares, checked; ``default_floor(formation)`` is the Zeno floor (s)
     used when ``min_inter_event_time`` is None."""
     f = resolve_formation(formation)
@@ -780,8 +879,10 @@ def check_arguments(formation, trigger, horizon, p0, convergence_tol, min_inter_
     if not isinstance(rule, (EventRule, PeriodicRule)):
         raise TypeError(f"trigger must be a name or an event rule, got {type(trigger).__name__}")
     if isinstance(trigger, (EventRule, PeriodicRule)) and trigger_params:
-        raise TypeError(f"trigger parameters {sorted(trigger_params)} given with a ready-made rule; "
-                        f"build the rule with them instead")
+        raise TypeError(
+            f"trigger parameters {sorted(trigger_params)} given with a ready-made rule; "
+            f"build the rule with them instead"
+        )
     rule.check_agents(f.n)
     if isinstance(horizon, bool) or not isinstance(horizon, (int, float, np.floating, np.integer)):
         raise TypeError(f"horizon must be a number of seconds, got {horizon!r}")
@@ -806,8 +907,9 @@ def check_arguments(formation, trigger, horizon, p0, convergence_tol, min_inter_
             raise ValueError(f"formation {f.name!r} has no initial_positions; pass p0 as an (n, d) array")
         p0 = f.initial_positions
     p = check_positions(p0, f.n, f.dim, "p0", f.graph)
-    return SimulationArguments(f, rule, float(horizon), convergence_tol, min_inter_event_time, divergence_bound,
-                               max_events, p, on_zeno)
+    return SimulationArguments(
+        f, rule, float(horizon), convergence_tol, min_inter_event_time, divergence_bound, max_events, p, on_zeno
+    )
 
 
 def roundoff_floor(p: np.ndarray, graph, distances: np.ndarray) -> np.ndarray:
@@ -829,8 +931,7 @@ def roundoff_floor(p: np.ndarray, graph, distances: np.ndarray) -> np.ndarray:
 def check_max_events(value, n: int) -> int:
     """``max_events`` as an int >= n (the t = 0 update is n events); refuses bools, floats, strings."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"max_events must be an int (a number of agent events), got {value!r}"
-                        f" ({type(value).__name__})")
+        raise TypeError(f"max_events must be an int (a number of agent events), got {value!r} ({type(value).__name__})")
     if value < n:
         raise ValueError(f"max_events must be at least n = {n} (the update at t = 0 is n events), got {value}")
     return int(value)

@@ -60,25 +60,52 @@ def segment_polynomials(z0, w, e0, held, graph, fresh=None, scale_exp: int = 0):
     wz = np.ldexp(w, -scale_exp) if scale_exp else w  # the true relative velocity, for z(s)
     e_coef = error_quadratic(z0, w, e0, scale_exp)
     e1, e2 = e_coef[:, 1], e_coef[:, 2]
-    ze = np.stack([z0 * e0[:, None], z0 * e1[:, None] + wz * e0[:, None],
-                   z0 * e2[:, None] + wz * e1[:, None], wz * e2[:, None]], axis=-1)  # (m, d, 4)
+    ze = np.stack(
+        [z0 * e0[:, None], z0 * e1[:, None] + wz * e0[:, None], z0 * e2[:, None] + wz * e1[:, None], wz * e2[:, None]],
+        axis=-1,
+    )  # (m, d, 4)
     g = np.einsum("kn,kdc->ndc", graph.incidence, ze)  # (n, d, 4)
     return (*staleness_polynomials(g, held, fresh, _CONV44), e_coef)
 
 
-def simulate_single(formation, trigger="distributed", horizon: float = 3.0, p0=None, *, convergence_tol: float = 1e-3,
-                    min_inter_event_time: float | None = None, max_events: int = DEFAULT_MAX_EVENTS,
-                    on_zeno: str = "flag", divergence_bound: float = 1e3, **trigger_params) -> SimulationResult:
+def simulate_single(
+    formation,
+    trigger="distributed",
+    horizon: float = 3.0,
+    p0=None,
+    *,
+    convergence_tol: float = 1e-3,
+    min_inter_event_time: float | None = None,
+    max_events: int = DEFAULT_MAX_EVENTS,
+    on_zeno: str = "flag",
+    divergence_bound: float = 1e3,
+    **trigger_params,
+) -> SimulationResult:
     """Simulate the event-triggered single integrator exactly on ``[0, horizon]``.
 
     :func:`formation_env.core.simulate` (``dynamics="single"``, the default) calls this and documents the
     arguments; the default Zeno floor is ``ZENO_FLOOR_UNITS / time_unit``.
     """
-    args = check_arguments(formation, trigger, horizon, p0, convergence_tol, min_inter_event_time, max_events,
-                           on_zeno, divergence_bound, trigger_params, lambda f: ZENO_FLOOR_UNITS / f.time_unit)
-    return SimulationResult(formation=args.formation, trigger=args.rule, horizon=args.horizon,
-                            convergence_tol=args.convergence_tol,
-                            **run_segments(SingleIntegrator(args.formation, args.p0, args.convergence_tol), args))
+    args = check_arguments(
+        formation,
+        trigger,
+        horizon,
+        p0,
+        convergence_tol,
+        min_inter_event_time,
+        max_events,
+        on_zeno,
+        divergence_bound,
+        trigger_params,
+        lambda f: ZENO_FLOOR_UNITS / f.time_unit,
+    )
+    return SimulationResult(
+        formation=args.formation,
+        trigger=args.rule,
+        horizon=args.horizon,
+        convergence_tol=args.convergence_tol,
+        **run_segments(SingleIntegrator(args.formation, args.p0, args.convergence_tol), args),
+    )
 
 
 class SingleIntegrator(Dynamics):
@@ -86,8 +113,9 @@ class SingleIntegrator(Dynamics):
     errors and inputs are rescaled by powers of two once they get tiny (see :func:`simulate`)."""
 
     degree = SINGLE_DEGREE
-    at_rest_message = ("the start is the target up to roundoff of the positions (every |e_k| within it): "
-                       "at rest, no event after t = 0")
+    at_rest_message = (
+        "the start is the target up to roundoff of the positions (every |e_k| within it): at rest, no event after t = 0"
+    )
 
     def __init__(self, f: Formation, p: np.ndarray, convergence_tol: float):
         super().__init__(f, p, convergence_tol)

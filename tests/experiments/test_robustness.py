@@ -1,0 +1,220 @@
+"""The robustness sweep (experiments.robustness, ``formation-env robustness``) on tiny budgets."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from baselines.rollout import run_batch
+from baselines.specs import policy_from_spec
+from experiments.evaluation.protocol import EvalArgs, env_kwargs_for, evaluate
+from experiments.robustness import (
+    OFF_LEVEL,
+    RobustnessArgs,
+    check_levels,
+    effect_kwargs,
+    noise_floor,
+    parse_levels,
+    post_convergence,
+    reference_input,
+    sweep,
+)
+from formation_cli import main
+
+#: A short horizon (4 s: the paper's trigger converges from these starts in under 3 s) and a few starts.
+STEPS, EPISODES = 400, 4
+OFF = {f"{e}_levels": (lv,) for e, lv in OFF_LEVEL.items()}
+
+
+def _args(**kw) -> RobustnessArgs:
+    return RobustnessArgs(**{"episodes": EPISODES, "max_cycles": STEPS, **OFF, **kw})
+
+
+def _row(report, effect, level, policy="paper"):
+    (r,) = [r for r in report["results"] if r["effect"] == effect and r["level"] == level and r["policy"] == policy]
+    return r
+
+
+def test_with_every_effect_off_the_sweep_is_evaluate():
+    """The off level is exactly evaluate's protocol: the same episodes, the same numbers, for every effect."""
+    report = sweep(_args(policies=("paper", "modified")))
+    ev = evaluate(EvalArgs(policies=("paper", "modified"), episodes=EPISODES, max_cycles=STEPS))
+    for expected in ev["results"]:
+        for effect in OFF_LEVEL:
+            got = _row(report, effect, OFF_LEVEL[effect], expected["policy"])
+            assert got["env"] == {} and got["convergence_tol"] == 1e-3
+            for key in (
+                "converged_fraction",
+                "diverged_fraction",
+                "events_to_convergence",
+                "convergence_time",
+                "events_per_agent",
+                "control_effort",
+            ):
+                assert got[key] == expected[key], key
+    assert report["tolerances"] == {}
+
+
+def test_post_convergence_rate_by_hand():
+    m = {"convergence_time": 1.0, "time": 3.0, "events_per_agent": [30, 50], "events_to_convergence": [10, 10]}
+    rate, frac = post_convergence(m, 0.01)
+    assert rate == pytest.approx(15.0) and frac == pytest.approx(0.15)  # (40 - 10) / 2 s, / 200 steps
+    assert post_convergence({**m, "convergence_time": None, "events_to_convergence": None}, 0.01) == (None, None)
+    assert post_convergence({**m, "convergence_time": 3.0}, 0.01) == (None, None)  # converged at the last step
+
+
+def test_run_batch_calls_on_step_every_step_with_the_live_copies():
+    kw = env_kwargs_for(EvalArgs(max_cycles=50), "double_tetrahedron")
+    calls = []
+    eps = run_batch(
+        policy_from_spec("paper"),
+        [1, 2, 3],
+        on_step=lambda env, a, infos, live: calls.append((a.shape, live.copy(), infos["done"].copy())),
+        **kw,
+    )
+    assert len(calls) == 50 and all(shape == (3, 5) for shape, _, _ in calls)
+    assert all(live.all() for _, live, _ in calls) and calls[-1][2].all() and not calls[-2][2].any()
+    assert eps == run_batch(policy_from_spec("paper"), [1, 2, 3], **kw)  # the hook changes nothing
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(0, 1e3, allow_nan=False), min_size=1, max_size=6, unique=True))
+def test_levels_parse_back_and_must_increase(values):
+    inc = sorted(values)
+    assert parse_levels("noise=" + ",".join(map(repr, inc))) == ("noise", tuple(inc))
+    bounds = [v for v in inc[::-1] if v > 0]
+    assert parse_levels("saturation=" + ",".join(["inf", *map(repr, bounds)])) == ("saturation", (math.inf, *bounds))
+    if len(values) > 1:
+        with pytest.raises(ValueError, match="strictly increasing"):
+            check_levels("noise", inc[::-1])
+
+
+@pytest.mark.parametrize(
+    "text, excerpt",
+    [
+        ("noise=0,-1", "finite std >= 0"),
+        ("bogus=1", "unknown effect 'bogus'"),
+        ("delay=0,1.5", "whole number"),
+        ("dropout=0,1", "probability in [0, 1)"),
+        ("saturation=1,inf", "strictly decreasing"),
+        ("noise", "expected EFFECT=V1,V2"),
+        ("noise=0,x", "'x' is not a number"),
+        ("saturation=inf,0", "bound > 0"),
+    ],
+)
+def test_bad_levels_are_named(text, excerpt):
+    with pytest.raises(ValueError, match="--levels") as exc:
+        parse_levels(text)
+    assert excerpt in str(exc.value)
+
+
+def test_effect_kwargs_scale_with_the_formation():
+    assert effect_kwargs("noise", 0.01, "double_tetrahedron", 1.0) == {"sensing_noise": pytest.approx(0.02)}
+    assert effect_kwargs("saturation", 0.5, "double_tetrahedron", 90.0) == {"input_bound": 45.0}
+    assert effect_kwargs("delay", 5, "double_tetrahedron", 1.0) == {"actuation_delay": 5}
+    assert all(effect_kwargs(e, lv, "double_tetrahedron", 1.0) == {} for e, lv in OFF_LEVEL.items())
+    assert reference_input(RobustnessArgs()) == (pytest.approx(93.92, abs=0.01), "the paper's start")
+    u, where = reference_input(RobustnessArgs(formation="hexagon"))  # (no initial positions: the first start)
+    assert where == f"the first evaluation start (seed {RobustnessArgs().seed})" and 0 < u < 100
+
+
+def test_the_cli_writes_the_table_and_the_plot(tmp_path, capsys):
+    import matplotlib.image
+
+    md, png, js = tmp_path / "r.md", tmp_path / "r.png", tmp_path / "r.json"
+    argv = [
+        "robustness",
+        "--episodes",
+        "2",
+        "--max-cycles",
+        "300",
+        "--policy",
+        "paper",
+        "--quiet",
+        *[w for e, lv in OFF_LEVEL.items() if e != "saturation" for w in ("--levels", f"{e}={lv:g}")],
+        "--levels",
+        "saturation=inf,0.5",
+        "--markdown",
+        str(md),
+        "--plot",
+        str(png),
+        "--json",
+        str(js),
+    ]
+    assert main(argv) == 0
+    text = md.read_text()
+    command = json.loads(js.read_text())["protocol"]["command"]
+    assert command.startswith("formation-env robustness ") and f"```bash\n{command}\n```" in text
+    assert main(command.split()[1:]) == 0 and md.read_text() == text  # the command shown writes this table
+    assert "| none (the paper's setting) | - | 0.001 | paper | 100% |" in text
+    rows = [line for line in text.splitlines() if line.startswith("| ")]
+    assert any(line.startswith("| saturation | 0.5 ") for line in rows)
+    assert len({line.count("|") for line in rows}) == 1  # (no '|' inside a cell: every row has its columns)
+    assert matplotlib.image.imread(png).shape[2] in (3, 4)
+
+
+@pytest.mark.parametrize(
+    "levels, excerpt",
+    [("noise=0,-1", "finite std >= 0"), ("dropout=0.5,0.1", "strictly"), ("speed=1", "unknown effect 'speed'")],
+)
+def test_the_cli_refuses_bad_levels_in_one_line(levels, excerpt, tmp_path, capsys):
+    out = tmp_path / "out" / "r.md"
+    assert main(["robustness", "--levels", levels, "--markdown", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("formation-env robustness: error: --levels") and excerpt in err and err.count("\n") == 1
+    assert not out.parent.exists()  # refused before any work or output
+
+
+@pytest.fixture(scope="module")
+def severe():
+    """Each effect off and at one severe level, the paper's rule, a few starts (one sweep for the tests below)."""
+    return sweep(
+        _args(
+            policies=("paper",),
+            noise_levels=(0.0, 1e-3),
+            delay_levels=(0, 10),
+            dropout_levels=(0.0, 0.5),
+            saturation_levels=(math.inf, 0.01),
+        )
+    )
+
+
+def test_noise_makes_the_paper_rule_fire_most_steps_after_convergence(severe):
+    clean, noisy = _row(severe, "noise", 0.0), _row(severe, "noise", 1e-3)
+    assert clean["converged_fraction"] == noisy["converged_fraction"] == 1
+    fires = [r["fire_fraction_after_convergence"]["mean"] for r in (clean, noisy)]
+    assert fires[0] < 0.2 < 0.6 < fires[1]
+    r = noisy["events_per_second_after_convergence"]["mean"]
+    assert r == pytest.approx(noisy["fire_fraction_after_convergence"]["mean"] / 0.01)  # per second = per step / dt
+    assert noisy["env"] == {"sensing_noise": pytest.approx(2e-3)}  # 1e-3 of the mean desired distance, 2
+
+
+def test_the_tolerance_under_noise_is_the_factor_times_the_floor(severe):
+    (t,) = severe["tolerances"].values()
+    assert t["convergence_tol"] == pytest.approx(3 * t["floor"]) and t["convergence_tol"] > 1e-3
+    assert _row(severe, "noise", 1e-3)["convergence_tol"] == t["convergence_tol"]
+    assert t["floor"] < t["floor_p99"] < 3 * t["floor"]  # the factor covers the floor's fluctuations
+    # The paper's rule holds the shape about as well as the continuous law under the same noise.
+    assert _row(severe, "noise", 1e-3)["steady_error"]["median"] < 1.5 * t["floor"]
+
+
+def test_dropout_costs_events_and_delay_and_saturation_cost_time(severe):
+    off = _row(severe, "dropout", 0.0)
+    drop = _row(severe, "dropout", 0.5)
+    assert drop["events_to_convergence"]["mean"] > 1.5 * off["events_to_convergence"]["mean"]
+    assert 0.4 < drop["dropped_fraction"]["mean"] < 0.6 and "dropped_fraction" not in off
+    assert _row(severe, "delay", 10)["converged_fraction"] == 0  # 0.1 s late: the law oscillates or diverges
+    sat = _row(severe, "saturation", 0.01)  # (0.94 length/s: a tenth of the median start's initial |u|)
+    assert sat["converged_fraction"] == 1 and sat["convergence_time"]["mean"] > 1.3 * off["convergence_time"]["mean"]
+
+
+def test_the_noise_floor_is_linear_in_the_noise():
+    """A linear system driven by additive noise: the floor scales with sigma (about 0.87 sigma / mean d here)."""
+    kw = env_kwargs_for(EvalArgs(max_cycles=300, init_noise=0.0), "double_tetrahedron")  # (start on the shape)
+    lo, hi = (noise_floor([5, 6], 100, **kw, sensing_noise=s)["median"] for s in (2e-5, 2e-3))
+    assert hi / lo == pytest.approx(100, rel=0.1)
+    assert hi / 1e-3 == pytest.approx(0.87, rel=0.2)
