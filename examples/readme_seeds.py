@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.formatting import format_value
+
 ROOT = Path(__file__).resolve().parent.parent
 #: First held-out start of the table: starts used for nothing before it. (Starts from 3,000,000 chose the
 #: block's settings among the candidates of docs/learning/experiments.md, and the README-verbatim test draws its
@@ -81,10 +83,6 @@ def train_seed(block: str, seed: int, out: Path) -> float:
     return wall
 
 
-def _fmt(x, spec: str) -> str:
-    return "–" if x is None else format(x, spec)
-
-
 def table(rows: list[dict], episodes: int) -> str:
     """The markdown table of ``rows`` (one per seed) and a one-line summary under it."""
     lines = [
@@ -93,8 +91,8 @@ def table(rows: list[dict], episodes: int) -> str:
     ]
     for r in rows:
         lines.append(
-            f"| {r['seed']} | {r['converged']:.0%} | {r['diverged']:.0%} | {_fmt(r['events'], '.3f')} | "
-            f"{_fmt(r['time'], '.3f')} | {r['wall']:.0f} |"
+            f"| {r['seed']} | {r['converged']:.0%} | {r['diverged']:.0%} | {format_value(r['events'], '.3f')} | "
+            f"{format_value(r['time'], '.3f')} | {r['wall']:.0f} |"
         )
     every = sum(r["converged"] == 1.0 for r in rows)
     ev = [r["events"] for r in rows if r["events"] is not None]
@@ -173,7 +171,7 @@ def main(argv=None) -> int:
         )
         print(
             f"seed {seed}: trained in {wall:.0f} s; converged {rows[-1]['converged']:.0%}, diverged "
-            f"{rows[-1]['diverged']:.0%}, events / paper {_fmt(rows[-1]['events'], '.3f')}",
+            f"{rows[-1]['diverged']:.0%}, events / paper {format_value(rows[-1]['events'], '.3f')}",
             file=sys.stderr,
             flush=True,
         )

@@ -22,6 +22,8 @@ from formation_env.config import perturbed_start
 from formation_env.core import make_formation, normalized_errors, simulate
 from formation_env.core.dynamics import DAMPING_MODES, default_damping, double_time_scale, resolve_damping
 
+from .formatting import format_value
+
 __all__ = [
     "SweepArgs",
     "SweepRow",
@@ -202,10 +204,6 @@ def run_sweep(args: SweepArgs = SweepArgs(), progress=None) -> list[SweepRow]:
     return rows
 
 
-def _fmt(x, spec):
-    return "–" if x is None else format(x, spec)
-
-
 def sweep_markdown(rows: list[SweepRow], args: SweepArgs) -> str:
     """The sweep's tables (one per damping mode) as markdown."""
     out = [
@@ -236,7 +234,7 @@ def sweep_markdown(rows: list[SweepRow], args: SweepArgs) -> str:
             statuses = ", ".join(f"{k} {v}" for k, v in sorted(r.statuses.items()))
             out.append(
                 f"| {r.damping:g} | {rule} | {r.converged}/{r.runs} | {r.stays_converged}/{r.runs} | "
-                f"{_fmt(r.events_to_convergence, '.0f')} | {_fmt(r.convergence_time, '.2f')} | "
+                f"{format_value(r.events_to_convergence, '.0f')} | {format_value(r.convergence_time, '.2f')} | "
                 f"{r.events:.0f} | {statuses} | {r.mean_velocity_drift:.3g} |"
             )
         out.append("")

@@ -61,6 +61,7 @@ from experiments.evaluation.stats import mean_ci
 from formation_env.core import distance_errors, local_gradients, normalized_errors, resolve_formation
 
 from .figures import figure, require_matplotlib, save
+from .formatting import format_stat
 
 __all__ = [
     "RobustnessArgs",
@@ -542,15 +543,6 @@ def _setting(kwargs: dict) -> str:
 
 
 # ------------------------------------------------------------------ writers
-def _fmt(stat, digits: int, episodes: int | None = None, sig: bool = False) -> str:
-    """``mean ± ci`` (``(n=…)`` when the mean covers fewer than all ``episodes``)."""
-    if stat is None or stat["mean"] is None:
-        return "-"
-    f = (lambda x: f"{x:.{digits}g}") if sig else (lambda x: f"{x:.{digits}f}")
-    out = f(stat["mean"]) + ("" if stat["ci95"] is None else f" ± {f(stat['ci95'])}")
-    return out + (f" (n={stat['n']})" if episodes is not None and stat["n"] < episodes else "")
-
-
 def _steady(r: dict) -> str:
     st = r["steady_error"]
     return "-" if st is None else f"{st['median']:.2g}"
@@ -674,9 +666,9 @@ def markdown(report: dict, command: str | None = None, image: str | None = None)
         out.append(
             f"| {effect} | {level} | {r['convergence_tol']:.2g} | {r['policy']} | "
             f"{r['converged_fraction']:.0%} | {r['diverged_fraction']:.0%} | "
-            f"{_fmt(r['events_to_convergence'], 1, n)} | {_fmt(r['convergence_time'], 3, n)} | "
-            f"{_fmt(r['events_per_second_after_convergence'], 1, n)} | "
-            f"{_fmt(r['fire_fraction_after_convergence'], 3, n)} | {_steady(r)} |"
+            f"{format_stat(r['events_to_convergence'], 1, n)} | {format_stat(r['convergence_time'], 3, n)} | "
+            f"{format_stat(r['events_per_second_after_convergence'], 1, n)} | "
+            f"{format_stat(r['fire_fraction_after_convergence'], 3, n)} | {_steady(r)} |"
         )
     if report["tolerances"]:
         out += [

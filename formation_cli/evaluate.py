@@ -8,6 +8,8 @@ import json
 import sys
 from pathlib import Path
 
+from experiments.formatting import format_stat
+
 from .common import seed_type
 
 HELP = "compare trigger policies (learned and hand-designed) on events to convergence and convergence time"
@@ -126,15 +128,6 @@ def _write(args, report: dict, say, only_json: bool = False) -> None:
         sys.stdout.write(md)
 
 
-def _fmt(stat, digits=2, episodes=None) -> str:
-    """``mean ± ci``, and ``(n)`` when the mean covers fewer than all ``episodes``."""
-    if stat is None or stat["mean"] is None:
-        return "-"
-    ci = stat["ci95"]
-    out = f"{stat['mean']:.{digits}f}" + ("" if ci is None else f" ± {ci:.{digits}f}")
-    return out + (f" (n={stat['n']})" if episodes is not None and stat["n"] < episodes else "")
-
-
 def markdown(report: dict) -> str:
     p = report["protocol"]
     out = [
@@ -159,9 +152,10 @@ def markdown(report: dict) -> str:
         out.append(
             f"| {r['formation']} | {r['policy']} | {r['converged_fraction']:.0%} | "
             f"{r['stays_converged_fraction']:.0%} | {r['diverged_fraction']:.0%} | "
-            f"{_fmt(r['events_to_convergence'], 1, n)} | {_fmt(r['convergence_time'], 3, n)} | "
-            f"{_fmt(r['ratio_events_to_convergence'], 3, n)} | {_fmt(r['ratio_convergence_time'], 3, n)} | "
-            f"{_fmt(r['events_per_agent'], 1, n)} | {'-' if gap is None else f'{gap:.2g}'} |"
+            f"{format_stat(r['events_to_convergence'], 1, n)} | {format_stat(r['convergence_time'], 3, n)} | "
+            f"{format_stat(r['ratio_events_to_convergence'], 3, n)} | "
+            f"{format_stat(r['ratio_convergence_time'], 3, n)} | "
+            f"{format_stat(r['events_per_agent'], 1, n)} | {'-' if gap is None else f'{gap:.2g}'} |"
         )
     for note in p.get("warnings", ()):
         out += ["", f"**Warning:** {note}."]
