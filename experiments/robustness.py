@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -123,45 +123,98 @@ FLOOR_START_FRACTION = 0.5
 
 @dataclass
 class RobustnessArgs:
-    """Arguments of ``formation-env robustness`` (CleanRL style: one field per flag)."""
+    """Arguments of ``formation-env robustness`` (each field is a flag; the command line is generated from them,
+    except the four ``*_levels`` fields, which it takes as ``--levels EFFECT=V1,V2,...``). Checked at
+    construction (:meth:`validate`)."""
 
-    policies: tuple[str, ...] = DEFAULT_POLICIES
-    """policy specs (``baselines.specs.policy_from_spec``), each run at every level of every effect"""
-    effects: tuple[str, ...] = EFFECTS
-    """effects to sweep, each alone (a subset of EFFECTS)"""
-    noise_levels: tuple[float, ...] = DEFAULT_LEVELS["noise"]
-    """sensing-noise std per offset component, as a fraction of the mean desired distance (0 = off)"""
-    delay_levels: tuple[int, ...] = DEFAULT_LEVELS["delay"]
-    """actuation delay in steps of dt (0 = off)"""
-    dropout_levels: tuple[float, ...] = DEFAULT_LEVELS["dropout"]
-    """probability in [0, 1) that a trigger fails (0 = off)"""
-    saturation_levels: tuple[float, ...] = DEFAULT_LEVELS["saturation"]
-    """bound on each agent's applied |u|, as a fraction of the largest |u| at the paper's start (or, for a
-    formation without one, the first evaluation start; inf = off)"""
-    formation: str = "double_tetrahedron"
-    """formation (the saturation reference is its own initial positions, else the first evaluation start)"""
-    init: str = "perturbed"
-    """starts: the formation's initial positions ("formation") or "perturbed" """
-    init_noise: float = 0.3
-    """perturbation of the starts, fraction of the mean desired distance"""
-    episodes: int = 100
-    """episodes (starts) per policy and level; episode k uses seed + k at every level (paired)"""
-    seed: int = EVAL_SEED
-    """first evaluation seed (disjoint from training seeds)"""
-    dt: float = 0.01
-    """sampling period (s), the same for every policy and level"""
-    max_cycles: int | None = None
-    """horizon in steps; default HORIZON_UNITS of dimensionless time (12 s on the paper's scenario)"""
-    convergence_tol: float = 1e-3
-    """tolerance without noise (docs/model.md's), and the least tolerance under noise"""
-    tol_factor: float = TOL_FACTOR
-    """tolerance under noise: this many times the continuous-update law's noise floor"""
+    policies: tuple[str, ...] = field(
+        default=DEFAULT_POLICIES,
+        metadata={
+            "flag": "--policy",
+            "repeatable": True,
+            "metavar": "SPEC",
+            "help": "a policy spec (any of `formation-env evaluate --policy`, baselines.specs.policy_from_spec), "
+            "run at every level of every effect",
+        },
+    )
+    effects: tuple[str, ...] = field(
+        default=EFFECTS,
+        metadata={
+            "flag": "--effect",
+            "repeatable": True,
+            "choices": EFFECTS,
+            "help": "an effect to sweep, each alone",
+        },
+    )
+    noise_levels: tuple[float, ...] = field(
+        default=DEFAULT_LEVELS["noise"],
+        metadata={"cli": False, "help": "sensing-noise std per offset component / mean desired distance (0: off)"},
+    )
+    delay_levels: tuple[int, ...] = field(
+        default=DEFAULT_LEVELS["delay"], metadata={"cli": False, "help": "actuation delay in steps of dt (0: off)"}
+    )
+    dropout_levels: tuple[float, ...] = field(
+        default=DEFAULT_LEVELS["dropout"],
+        metadata={"cli": False, "help": "probability in [0, 1) that a trigger fails (0: off)"},
+    )
+    saturation_levels: tuple[float, ...] = field(
+        default=DEFAULT_LEVELS["saturation"],
+        metadata={
+            "cli": False,
+            "help": "bound on each agent's applied |u| / the largest |u| at the paper's start (or, for a formation "
+            "without one, at the first evaluation start; inf: off)",
+        },
+    )
+    formation: str = field(
+        default="double_tetrahedron",
+        metadata={
+            "help": "library name or formation JSON (the saturation reference is its own initial positions, "
+            "else the first evaluation start)"
+        },
+    )
+    init: str = field(
+        default="perturbed",
+        metadata={
+            "choices": ("formation", "perturbed"),
+            "help": "starts: the formation's initial positions or perturbed",
+        },
+    )
+    init_noise: float = field(default=0.3, metadata={"help": "perturbation, fraction of the mean desired distance"})
+    episodes: int = field(
+        default=100,
+        metadata={"help": "starts per policy and level; episode k uses seed + k at every level (paired)"},
+    )
+    seed: int = field(default=EVAL_SEED, metadata={"help": "first evaluation seed (disjoint from training seeds)"})
+    dt: float = field(default=0.01, metadata={"help": "sampling period (s), the same for every policy and level"})
+    max_cycles: int | None = field(
+        default=None,
+        metadata={
+            "type": int,
+            "help": f"horizon in steps; default: {HORIZON_UNITS:g} units of dimensionless time (12 s on the "
+            "paper's scenario)",
+        },
+    )
+    convergence_tol: float = field(
+        default=1e-3, metadata={"help": "tolerance without noise (docs/model.md's), and the least one under noise"}
+    )
+    tol_factor: float = field(
+        default=TOL_FACTOR,
+        metadata={"help": "tolerance under noise: this many times the continuous-update law's noise floor"},
+    )
+
+    def __post_init__(self) -> None:
+        for name in ("policies", "effects"):
+            value = getattr(self, name)
+            setattr(self, name, (value,) if isinstance(value, str) else tuple(value))
+        self.validate()
 
     def levels(self, effect: str) -> tuple:
         return getattr(self, f"{effect}_levels")
 
     def validate(self) -> None:
         """Check every field; levels are checked by :func:`check_levels`."""
+        if self.init not in ("formation", "perturbed"):
+            raise ValueError(f"init must be 'formation' or 'perturbed', got {self.init!r}")
         if not self.policies:
             raise ValueError("policies must name at least one policy")
         bad = [e for e in self.effects if e not in EFFECTS]

@@ -166,37 +166,54 @@ def name_flags(text: str, args: argparse.Namespace, cls) -> str:
     return word.sub(lambda m: flags[m.group(1)], text)
 
 
-def add_dataclass_arguments(parser: argparse.ArgumentParser, cls) -> None:
+def add_dataclass_arguments(parser: argparse.ArgumentParser, cls, types: dict | None = None) -> None:
     """One flag per field of a dataclass (``--snake-case``), typed from its default, help from ``metadata``.
 
     Tuples take one or more values (of the type of their first default, or ``metadata["type"]`` when the
-    default is empty); booleans take ``--flag`` / ``--no-flag``.
+    default is empty); booleans take ``--flag`` / ``--no-flag``; a field whose default is None needs
+    ``metadata["type"]``. Further ``metadata`` keys: ``flag`` (another flag name, e.g. ``--policy`` for
+    ``policies``), ``repeatable`` (a tuple given one value per flag, ``--policy a --policy b``), ``metavar``,
+    ``choices``, and ``cli=False`` for a field that is not a flag. ``types`` overrides the argparse ``type`` of
+    some fields (e.g. ``{"seed": seed_type}``: argparse then names the flag in the message).
     """
+    types = types or {}
 
     for f in dataclasses.fields(cls):
-        flag = "--" + f.name.replace("_", "-")
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        help_ = f.metadata.get("help", "")
+        meta = f.metadata
+        if not meta.get("cli", True):
+            continue
+        flag = meta.get("flag", "--" + f.name.replace("_", "-"))
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        help_ = meta.get("help", "")
+        extra = {k: meta[k] for k in ("metavar", "choices") if k in meta}
         if isinstance(default, bool):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_)
-        elif isinstance(default, tuple):
-            kind = f.metadata.get("type") or (type(default[0]) if default else str)
-            parser.add_argument(
-                flag,
-                nargs="+",
-                type=kind,
-                default=default,
-                dest=f.name,
-                help=f"{help_} (default: {' '.join(map(str, default)) or 'none'})",
-            )
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, dest=f.name, help=help_)
+            continue
+        shown = " ".join(map(str, default)) if isinstance(default, tuple) else default
+        help_ = f"{help_} (default: {shown if shown not in ('', None) else 'none'})"
+        if isinstance(default, tuple):
+            kind = types.get(f.name) or meta.get("type") or (type(default[0]) if default else str)
+            if meta.get("repeatable"):  # (None when not given: dataclass_from_args takes the field's default)
+                parser.add_argument(
+                    flag, action="append", type=kind, default=None, dest=f.name, help=f"repeatable: {help_}", **extra
+                )
+            else:
+                parser.add_argument(flag, nargs="+", type=kind, default=default, dest=f.name, help=help_, **extra)
         else:
-            parser.add_argument(
-                flag, type=type(default), default=default, dest=f.name, help=f"{help_} (default: {default})"
-            )
+            kind = types.get(f.name) or meta.get("type") or type(default)
+            parser.add_argument(flag, type=kind, default=default, dest=f.name, help=help_, **extra)
 
 
 def dataclass_from_args(cls, args: argparse.Namespace):
     """The dataclass ``cls`` built from the parsed flags of :func:`add_dataclass_arguments` (its messages name
-    the flags: :func:`flags_in_errors`)."""
+    the flags: :func:`flags_in_errors`); a repeatable flag never given takes the field's default."""
+    values = {}
+    for f in dataclasses.fields(cls):
+        if not f.metadata.get("cli", True):
+            continue
+        value = getattr(args, f.name)
+        if value is None and f.metadata.get("repeatable"):
+            continue
+        values[f.name] = tuple(value) if isinstance(value, list) else value
     with flags_in_errors(args, cls):
-        return cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(cls)})
+        return cls(**values)

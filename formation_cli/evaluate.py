@@ -10,7 +10,7 @@ from pathlib import Path
 
 from experiments.formatting import format_stat
 
-from .common import seed_type
+from .common import add_dataclass_arguments, dataclass_from_args, seed_type
 
 HELP = "compare trigger policies (learned and hand-designed) on events to convergence and convergence time"
 
@@ -23,46 +23,9 @@ EXACT_EPISODES = 20
 
 
 def add_arguments(p) -> None:
-    from experiments.evaluation.protocol import DEFAULT_POLICIES, EVAL_SEED
+    from experiments.evaluation.protocol import EvalArgs
 
-    p.add_argument(
-        "--policy",
-        action="append",
-        dest="policies",
-        metavar="SPEC",
-        help="repeatable: paper, modified, centralized, distributed:GAMMA, threshold:C, descent, "
-        "periodic:PERIOD, always, never, learned (the shipped model), learned:PATH "
-        f"(default: {' '.join(DEFAULT_POLICIES)})",
-    )
-    p.add_argument(
-        "--formation",
-        action="append",
-        dest="formations",
-        metavar="NAME",
-        help="repeatable: library name, random_3d:N[:SEED] or JSON (default: double_tetrahedron)",
-    )
-    p.add_argument("--init", choices=["formation", "perturbed"], default="perturbed")
-    p.add_argument("--init-noise", type=float, default=0.3, help="perturbation, fraction of the mean desired distance")
-    p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--seed", type=seed_type, default=EVAL_SEED, help="first evaluation seed (disjoint from training)")
-    p.add_argument("--dt", type=float, default=0.01)
-    p.add_argument(
-        "--max-cycles",
-        type=int,
-        default=None,
-        help="horizon in steps (default: 48 units of dimensionless time t * mean(d_k^2), 12 s on the "
-        "paper's double tetrahedron)",
-    )
-    p.add_argument(
-        "--env-option",
-        action="append",
-        dest="env_options",
-        metavar="KEY=VALUE",
-        default=[],
-        help="repeatable: an environment option beyond the paper, the same for every policy (dynamics, "
-        "damping, damping_mode, init_velocity_noise, sensing_noise, actuation_delay, event_dropout, "
-        "input_bound), e.g. --env-option sensing_noise=0.002",
-    )
+    add_dataclass_arguments(p, EvalArgs, types={"seed": seed_type})
     p.add_argument("--json", metavar="FILE", help="write the results as JSON ('-' for stdout)")
     p.add_argument("--csv", metavar="FILE", help="write one CSV row per policy and formation ('-' for stdout)")
     p.add_argument("--markdown", metavar="FILE", help="write the results table as markdown ('-' for stdout)")
@@ -73,22 +36,11 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     import warnings
 
-    from experiments.evaluation.protocol import DEFAULT_POLICIES, EvalArgs, evaluate, plan_evaluation
+    from experiments.evaluation.protocol import EvalArgs, evaluate, plan_evaluation
 
     from .common import check_output_dir, check_output_file, flags_in_errors
 
-    with flags_in_errors(args, EvalArgs):  # (--episodes, --seed, --dt, --max-cycles: before anything else)
-        ev = EvalArgs(
-            policies=tuple(args.policies or DEFAULT_POLICIES),
-            formations=tuple(args.formations or ("double_tetrahedron",)),
-            init=args.init,
-            init_noise=args.init_noise,
-            episodes=args.episodes,
-            seed=args.seed,
-            dt=args.dt,
-            max_cycles=args.max_cycles,
-            env_options=tuple(args.env_options),
-        )
+    ev = dataclass_from_args(EvalArgs, args)  # (--episodes, --seed, --dt, --max-cycles: before anything else)
     for flag in ("json", "csv", "markdown"):  # (checked before the evaluation, not after)
         check_output_file(getattr(args, flag), f"--{flag}")
     if args.plot:

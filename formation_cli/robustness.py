@@ -19,48 +19,20 @@ HELP = (
 
 
 def add_arguments(p) -> None:
-    from experiments.robustness import DEFAULT_LEVELS, DEFAULT_POLICIES, EFFECTS, EVAL_SEED, TOL_FACTOR
+    from experiments.robustness import DEFAULT_LEVELS, RobustnessArgs
 
-    p.add_argument(
-        "--policy",
-        action="append",
-        dest="policies",
-        metavar="SPEC",
-        help=f"repeatable: any spec of `formation-env evaluate --policy` (default: {' '.join(DEFAULT_POLICIES)})",
-    )
-    p.add_argument(
-        "--effect",
-        action="append",
-        dest="effects",
-        choices=EFFECTS,
-        help=f"repeatable: the effects to sweep (default: all of {', '.join(EFFECTS)})",
-    )
+    from .common import add_dataclass_arguments
+
+    add_dataclass_arguments(p, RobustnessArgs, types={"seed": seed_type})
     defaults = "; ".join(f"{e}={','.join(f'{v:g}' for v in lv)}" for e, lv in DEFAULT_LEVELS.items())
     p.add_argument(
         "--levels",
         action="append",
         default=[],
         metavar="EFFECT=V1,V2,...",
-        help="repeatable: one effect's levels, from off to most severe (noise: std / mean desired "
-        "distance; delay: steps; dropout: probability; saturation: bound / largest |u| at the "
+        help="repeatable: one effect's levels (RobustnessArgs' EFFECT_levels), from off to most severe (noise: "
+        "std / mean desired distance; delay: steps; dropout: probability; saturation: bound / largest |u| at the "
         f"paper's start, inf = none, decreasing). Defaults: {defaults}",
-    )
-    p.add_argument("--formation", default="double_tetrahedron", help="library name or formation JSON")
-    p.add_argument("--init-noise", type=float, default=0.3, help="perturbation, fraction of the mean desired distance")
-    p.add_argument("--episodes", type=int, default=100, help="starts per policy and level (the same at every level)")
-    p.add_argument("--seed", type=seed_type, default=EVAL_SEED, help="first evaluation seed")
-    p.add_argument("--dt", type=float, default=0.01)
-    p.add_argument(
-        "--max-cycles",
-        type=int,
-        default=None,
-        help="horizon in steps (default: 48 units of dimensionless time, 12 s on the paper's scenario)",
-    )
-    p.add_argument(
-        "--tol-factor",
-        type=float,
-        default=TOL_FACTOR,
-        help="tolerance under noise: this many times the continuous-update law's noise floor",
     )
     p.add_argument(
         "--markdown",
@@ -73,7 +45,12 @@ def add_arguments(p) -> None:
 
 
 def _robustness_args(args):
-    from experiments.robustness import DEFAULT_POLICIES, EFFECTS, RobustnessArgs, parse_levels
+    """The :class:`RobustnessArgs` of the parsed flags: every field's flag, and ``--levels`` for the levels."""
+    from dataclasses import fields
+
+    from experiments.robustness import EFFECTS, RobustnessArgs, parse_levels
+
+    from .common import flags_in_errors
 
     levels = {}
     effects = tuple(dict.fromkeys(args.effects)) if args.effects else EFFECTS
@@ -89,20 +66,12 @@ def _robustness_args(args):
         levels[f"{effect}_levels"] = values
     if args.max_cycles is not None and args.max_cycles < 1:
         raise ValueError(f"--max-cycles must be at least 1, got {args.max_cycles}")
-    ra = RobustnessArgs(
-        policies=tuple(args.policies or DEFAULT_POLICIES),
-        effects=effects,
-        formation=args.formation,
-        init_noise=args.init_noise,
-        episodes=args.episodes,
-        seed=args.seed,
-        dt=args.dt,
-        max_cycles=args.max_cycles,
-        tol_factor=args.tol_factor,
-        **levels,
-    )
-    ra.validate()
-    return ra
+    values = {f.name: getattr(args, f.name) for f in fields(RobustnessArgs) if f.metadata.get("cli", True)}
+    values = {
+        k: tuple(v) if isinstance(v, list) else v for k, v in values.items() if v is not None or k == "max_cycles"
+    }
+    with flags_in_errors(args, RobustnessArgs):
+        return RobustnessArgs(**{**values, "effects": effects, **levels})
 
 
 def command_line(ra, outputs: dict) -> str:
@@ -120,7 +89,7 @@ def command_line(ra, outputs: dict) -> str:
         if e in ra.effects and ra.levels(e) != default.levels(e):
             words += ["--levels", f"{e}=" + ",".join("inf" if math.isinf(v) else f"{v:g}" for v in ra.levels(e))]
     for f in fields(RobustnessArgs):
-        if f.name in ("policies", "effects", "init", "convergence_tol") or f.name.endswith("_levels"):
+        if f.name in ("policies", "effects") or f.name.endswith("_levels"):
             continue
         value = getattr(ra, f.name)
         if value != getattr(default, f.name):

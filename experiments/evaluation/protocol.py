@@ -105,29 +105,56 @@ _MEMORY_SHARE = 0.5
 
 @dataclass
 class EvalArgs:
-    """Arguments of ``formation-env evaluate``."""
+    """Arguments of ``formation-env evaluate`` (each field is a flag; the command line is generated from them)."""
 
     policies: tuple[str, ...] = field(
-        default=DEFAULT_POLICIES, metadata={"help": "policy specs (see policy_from_spec)"}
+        default=DEFAULT_POLICIES,
+        metadata={
+            "flag": "--policy",
+            "repeatable": True,
+            "metavar": "SPEC",
+            "help": "a policy spec: paper, modified, centralized, distributed:GAMMA, threshold:C, descent, "
+            "periodic:PERIOD, always, never, learned (the shipped model), learned:PATH (a run folder, or a folder "
+            "of seed runs)",
+        },
     )
-    formations: tuple[str, ...] = field(default=("double_tetrahedron",), metadata={"help": "formations"})
-    init: str = field(default="perturbed", metadata={"help": "formation (its initial positions) or perturbed"})
+    formations: tuple[str, ...] = field(
+        default=("double_tetrahedron",),
+        metadata={
+            "flag": "--formation",
+            "repeatable": True,
+            "metavar": "NAME",
+            "help": "a formation: library name, random_3d:N[:SEED] or JSON",
+        },
+    )
+    init: str = field(
+        default="perturbed",
+        metadata={"choices": ("formation", "perturbed"), "help": "formation (its initial positions) or perturbed"},
+    )
     init_noise: float = field(default=0.3, metadata={"help": "perturbation, fraction of the mean desired distance"})
     episodes: int = field(default=100, metadata={"help": "episodes (starts) per policy and formation"})
-    seed: int = field(default=EVAL_SEED, metadata={"help": "first evaluation seed (episode k uses seed + k)"})
+    seed: int = field(
+        default=EVAL_SEED, metadata={"help": "first evaluation seed, disjoint from training (episode k uses seed + k)"}
+    )
     dt: float = field(default=0.01, metadata={"help": "sampling period (s), the same for every policy"})
     max_cycles: int | None = field(
         default=None,
         metadata={
-            "help": "horizon in steps; default: HORIZON_UNITS of dimensionless time (12 s on the paper's scenario)"
+            "type": int,
+            "help": f"horizon in steps; default: {HORIZON_UNITS:g} units of dimensionless time t * mean(d_k^2) "
+            "(12 s on the paper's double tetrahedron)",
         },
     )
     local_frames: bool = field(default=True, metadata={"help": "each agent observes in its own random frame"})
     env_options: tuple[str, ...] = field(
         default=(),
         metadata={
-            "help": "KEY=VALUE environment options beyond the paper (formation_env.config.OPTION_FIELDS), the same "
-            "for every policy"
+            "flag": "--env-option",
+            "repeatable": True,
+            "metavar": "KEY=VALUE",
+            "help": "an environment option beyond the paper, the same for every policy (dynamics, damping, "
+            "damping_mode, init_velocity_noise, sensing_noise, actuation_delay, event_dropout, input_bound), "
+            "e.g. --env-option sensing_noise=0.002",
         },
     )
 

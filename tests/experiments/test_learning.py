@@ -373,9 +373,10 @@ def _learned_against_paper(run, starts=20) -> dict:
 
 def _assert_learned_the_recipe(s: dict) -> None:
     """The README's promise for its 2 M-step recipes, not one seed's exact outcome: converged on all but at most
-    one start in 20 (so one start near a roundoff-sensitive edge cannot fail it; the worst of five seeds converged
-    on 97 of 100), with at most 0.9x the paper's events to convergence (paired per start; five seeds gave
-    0.707-0.752x on 100 starts, docs/learning/experiments.md, so 0.9 leaves room for another CPU's seed)."""
+    one start in 20 (every one of five seeds converged on 100 of 100 here, and two seeds retrained under other
+    CPU kernels too; the one-start slack is for a start near a roundoff-sensitive edge on another machine), with
+    at most 0.9x the paper's events to convergence (paired per start; the five seeds gave 0.684-0.757x on 100
+    starts and the retrained two 0.749 and 0.761x, docs/learning/experiments.md: 0.9 is well clear of them)."""
     assert s["converged_fraction"] >= 0.95, s["converged_fraction"]
     assert s["ratio_events_to_convergence"]["mean"] <= 0.9, s
 
