@@ -28,7 +28,7 @@ class EngineView:
 
     The environment's arguments are read-only after construction: assigning one (``env.dt = 0.02``) raises
     ``AttributeError`` saying how to change it (:meth:`set_argument` for :data:`SETTABLE_FIELDS`, else a new
-    environment), where it used to make a new attribute that changed nothing. ``max_cycles`` stays
+    environment), where a plain attribute would silently change nothing. ``max_cycles`` stays
     assignable (PettingZoo's API test sets it), through :meth:`set_argument`.
     """
 

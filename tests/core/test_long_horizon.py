@@ -2,8 +2,8 @@
 
 After convergence the paper's triggers fire at a constant rate at any size of
 the errors (docs/model.md); the errors are carried exactly, and past 2^-400 of
-d_k^2 in power-of-two units so nothing underflows (once a false "zeno" near
-t = 60 s). A start that the positions cannot tell from the target is at rest.
+d_k^2 in power-of-two units so nothing underflows (in plain float64, |g|^2 underflows near
+t = 60 s and the run would stop with a false "zeno"). A start that the positions cannot tell from the target is at rest.
 """
 
 import functools
@@ -20,7 +20,7 @@ from formation_env.core.simulator.loop import RESCALE_EXPONENT, roundoff_floor
 
 PAPER = ("centralized", "distributed", "modified", "threshold")
 #: Past the first rescale (max |e_k| / d_k^2 < 2^-400 from about t = 45 s on)
-#: and past where |g|^2 used to underflow (t = 60-67 s).
+#: and past where |g|^2 would underflow in plain float64 (t = 60-67 s).
 LONG = 100.0
 
 
@@ -69,7 +69,7 @@ def test_a_2d_formation_runs_long_past_several_rescales(trigger):
     f = make_formation("square")
     r = simulate(f, trigger, 300.0, f.perturbed_positions(np.random.default_rng(0), 0.2))
     assert r.status == "ok" and r.end_time == 300.0, r.message
-    # past the first rescale, and past where |g|^2 ~ e^2 d^2 used to underflow (e ~ 1e-154)
+    # past the first rescale, and past where |g|^2 ~ e^2 d^2 would underflow in plain float64 (e ~ 1e-154)
     assert np.abs(r.final_errors).max() < min(2.0**-RESCALE_EXPONENT, 1e-160)
     assert _rate(r, 250, 300) == pytest.approx(_rate(r, 20, 70), rel=0.1)
 

@@ -454,6 +454,7 @@ def test_train_refuses_seed_and_seeds_also_at_seed_0(tmp_path, capsys, monkeypat
 def test_evaluate_plans_once_and_loads_each_policy_once(capsys, monkeypatch):
     """The command line planned (every policy loaded) and then evaluate() planned again."""
     import baselines.learned as bl
+    import baselines.specs as bs
     import experiments.evaluation.protocol as be
 
     plans, loads = [], []
@@ -469,7 +470,7 @@ def test_evaluate_plans_once_and_loads_each_policy_once(capsys, monkeypatch):
             super().__init__(*a, **k)
 
     monkeypatch.setattr(be, "plan_evaluation", plan)
-    monkeypatch.setattr(bl, "LearnedPolicy", Counted)
+    monkeypatch.setattr(bs, "LearnedPolicy", Counted)  # (policy specs build the learned policies)
     assert (
         main(
             [
