@@ -15,6 +15,17 @@ from pathlib import Path
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tiff", ".webp", ".pdf", ".svg", ".eps", ".ps")
 
 
+def need_matplotlib(what: str) -> None:
+    """Refuse now, before any work, a command that will draw (``what``) when matplotlib is missing: a
+    ``ValueError`` the command line prints as one line, naming the extra to install."""
+    from experiments.figures import require_matplotlib
+
+    try:
+        require_matplotlib()
+    except ImportError as exc:
+        raise ValueError(f"{what} draws figures: {exc}") from None
+
+
 def seed_type(text: str) -> int:
     """argparse ``type`` of a seed: a non-negative integer (argparse names the flag in its error)."""
     try:

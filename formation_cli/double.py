@@ -26,7 +26,9 @@ def run(args) -> int:
     from experiments.double_integrator import SweepArgs, figure_runs, run_sweep, sweep_markdown
     from experiments.paper import figures as plots
 
-    from .common import check_output_dir, check_positive, dataclass_from_args
+    from .common import check_output_dir, check_positive, dataclass_from_args, need_matplotlib
+
+    need_matplotlib("double")
 
     check_positive(figure_horizon=args.figure_horizon)
     sweep_args = dataclass_from_args(SweepArgs, args)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from experiments.formatting import format_stat
 
-from .common import add_dataclass_arguments, dataclass_from_args, seed_type
+from .common import add_dataclass_arguments, dataclass_from_args, need_matplotlib, seed_type
 
 HELP = "compare trigger policies (learned and hand-designed) on events to convergence and convergence time"
 
@@ -44,6 +44,7 @@ def run(args) -> int:
     for flag in ("json", "csv", "markdown"):  # (checked before the evaluation, not after)
         check_output_file(getattr(args, flag), f"--{flag}")
     if args.plot:
+        need_matplotlib("--plot")
         check_output_dir(args.plot, "--plot")
     with flags_in_errors(args, EvalArgs):
         plan = plan_evaluation(ev)  # (horizon steps, environments, memory, policies: before any work)

@@ -25,7 +25,9 @@ def run(args) -> int:
     from experiments.paper.sampled import compare_sampled, sampled_markdown
     from formation_env.core import simulate
 
-    from .common import check_output_dir, check_positive
+    from .common import check_output_dir, check_positive, need_matplotlib
+
+    need_matplotlib("reproduce")
 
     check_positive(horizon=args.horizon)
     if args.horizon > MAX_HORIZON:

@@ -9,7 +9,7 @@ import shlex
 import sys
 from dataclasses import fields
 
-from .common import check_output_file, seed_type
+from .common import check_output_file, need_matplotlib, seed_type
 
 HELP = (
     "the paper's distributed and modified triggers and a periodic one under increasing sensing noise, "
@@ -114,6 +114,8 @@ def run(args) -> int:
         plan = plan_sweep(ra)  # (every setting, the memory, the policies: before any output file or run)
     for flag in ("json", "markdown"):  # (checked before the sweep, not after)
         check_output_file(getattr(args, flag), f"--{flag}")
+    if args.plot:
+        need_matplotlib("--plot")
     check_output_file(args.plot, "--plot", (".png",))
     say = (
         (lambda text: None) if args.quiet else (lambda text: print(f"robustness: {text}", file=sys.stderr, flush=True))

@@ -36,9 +36,9 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from experiments.figures import require_matplotlib
+    from .common import need_matplotlib
 
-    require_matplotlib()
+    need_matplotlib("rollout")
     import matplotlib.image
 
     from formation_env import parallel_env
