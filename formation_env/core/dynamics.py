@@ -181,6 +181,7 @@ def damping_velocity(
         return velocities
     if mode != "relative":
         raise ValueError(f"unknown damping mode {mode!r}; expected one of {DAMPING_MODES}")
+    assert velocity_offsets is not None  # (the relative mode's callers pass them)
     m = np.asarray(mask, dtype=np.float64)
     if batch_last:  # (n, D, d, ...): slots on axis 1, the mask broadcast over d and the batch
         return -(velocity_offsets * m.reshape(m.shape[:2] + (1,) * (velocity_offsets.ndim - 2))).sum(axis=1)

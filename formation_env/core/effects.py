@@ -91,11 +91,11 @@ class DelayLine:
                 f"{size / 2**30:.1f} GiB (at most {MAX_DELAY_BYTES / 2**30:g} GiB): shorten the delay or "
                 "use fewer copies"
             )
-        self._buf = np.zeros((self.steps, *shape)) if self.steps else None
+        self._buf = np.zeros((self.steps, *shape)) if self.steps else None  # (steps, *shape); None: no delay
         self._head = 0
 
     def push(self, x: np.ndarray) -> np.ndarray:
-        if not self.steps:
+        if self._buf is None:
             return x
         out = self._buf[self._head].copy()
         self._buf[self._head] = x
@@ -103,5 +103,5 @@ class DelayLine:
         return out
 
     def reset(self, index) -> None:
-        if self.steps:
+        if self._buf is not None:
             self._buf[..., index] = 0.0

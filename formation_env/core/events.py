@@ -24,6 +24,7 @@ polynomial coefficients the exact simulator builds.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -144,7 +145,7 @@ class EventRule:
         out = delta_sq - c * grad_sq
         return out.sum(axis=axis, keepdims=True) if self.team else out
 
-    def decay(self, t, per_agent: bool = False) -> np.ndarray:
+    def decay(self, t, per_agent: bool = False) -> np.ndarray | float:
         """``b exp(-theta t)`` (zero for rules without the decay term).
 
         ``t`` is ``(...)`` (one time for all agents), or ``(..., n)`` with
@@ -171,7 +172,8 @@ class EventRule:
         """
         decay = self.decay(t, per_agent)
         if self.team and self.has_decay:  # pragma: no cover - no team rule has a decay term
-            decay = decay.sum(axis=-1, keepdims=True)
+            # (with a decay term, decay() gives an array or a numpy scalar, never the float 0.0)
+            decay = decay.sum(axis=-1, keepdims=True)  # type: ignore[union-attr]
         return self.combine(np.asarray(delta_sq), np.asarray(grad_sq)) - decay
 
     def fires(self, delta: np.ndarray, grad: np.ndarray, t, per_agent: bool = False) -> np.ndarray:
@@ -252,7 +254,7 @@ def periodic(period: float = PAPER_PARAMETERS["periodic"]["period"]) -> Periodic
     return PeriodicRule(float(p))
 
 
-_BUILDERS = {
+_BUILDERS: dict[str, Callable[..., EventRule | PeriodicRule]] = {
     "centralized": centralized,
     "distributed": distributed,
     "modified": modified,
@@ -261,7 +263,7 @@ _BUILDERS = {
 }
 
 
-def make_trigger(name: str, **params) -> EventRule | PeriodicRule:
+def make_trigger(name: str | EventRule | PeriodicRule, **params) -> EventRule | PeriodicRule:
     """A trigger by name, the paper's parameters filling whatever is not given (a parameter given as None
     counts as not given: that is how the command line passes a flag left out)."""
     if isinstance(name, (EventRule, PeriodicRule)):

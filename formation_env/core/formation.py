@@ -15,6 +15,7 @@ import warnings
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -28,6 +29,9 @@ from .rigidity import (
     rigid_rank,
     rigidity_rank,
 )
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 __all__ = ["UnrealisedDistancesWarning", "Formation", "check_positions"]
 
@@ -362,6 +366,8 @@ class Formation:
     says so.
     """
 
+    # The fields' types are those of a constructed formation (what __post_init__ stores); the constructor
+    # takes array-likes and ``n=None``, as the signature below says.
     dim: int
     edges: np.ndarray
     distances: np.ndarray
@@ -369,10 +375,24 @@ class Formation:
     initial_positions: np.ndarray | None = None
     name: str = "formation"
     allow_redundant: bool = False
-    n: int | None = None
+    n: int = None  # type: ignore[assignment]  # None asks __post_init__ to infer it: an int on every instance
     graph: Graph = field(init=False, repr=False)
 
     realization: np.ndarray | None = field(init=False, repr=False, default=None)
+
+    if TYPE_CHECKING:  # the dataclass's own __init__ at run time; this only types its arguments
+
+        def __init__(
+            self,
+            dim: int,
+            edges: ArrayLike,
+            distances: ArrayLike,
+            target_positions: ArrayLike | None = None,
+            initial_positions: ArrayLike | None = None,
+            name: str = "formation",
+            allow_redundant: bool = False,
+            n: int | None = None,
+        ) -> None: ...
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__

@@ -75,7 +75,7 @@ class Graph:
     neighbours: np.ndarray = field(repr=False)
     neighbour_edges: np.ndarray = field(repr=False)
     mask: np.ndarray = field(repr=False)
-    offset_matrix: np.ndarray = field(repr=False)
+    offset_matrix: np.ndarray | None = field(repr=False)
     edge_slots: np.ndarray = field(repr=False)
 
     @classmethod
@@ -102,7 +102,7 @@ class Graph:
                 neighbours[i, slot] = j
                 neighbour_edges[i, slot] = k
                 mask[i, slot] = True
-                if dense:
+                if offset_matrix is not None:
                     offset_matrix[i * width + slot, j] = 1.0
                     offset_matrix[i * width + slot, i] = -1.0
                 if edges[k, 0] == i:

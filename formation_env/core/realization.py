@@ -189,11 +189,11 @@ def search_solves(unknowns: int) -> int:
 
 def find_realization(
     n: int, dim: int, edges, distances, rng: np.random.Generator, starts: int = REALIZATION_STARTS, accept=None
-) -> tuple[np.ndarray, float, bool]:
+) -> tuple[np.ndarray | None, float, bool]:
     """Search for positions ``(n, dim)`` realising the distances.
 
-    Returns ``(positions, residual, accepted)``: the best positions found, their
-    residual ``max_k |e_k| / d_k^2``, and whether they realise the distances
+    Returns ``(positions, residual, accepted)``: the best positions found (None when no start gave a
+    finite residual), their residual ``max_k |e_k| / d_k^2``, and whether they realise the distances
     (residual at most :data:`REALIZATION_RTOL`) and pass ``accept(positions)``
     (e.g. infinitesimal rigidity; a degenerate solution sends the search on to
     the next start). Starts are drawn from ``rng`` at the formation's own scale.
