@@ -92,8 +92,9 @@ class DoubleSimulationResult(SimulationResult):
         status: also ``"underflow"`` (see :func:`simulate_double`).
     """
 
-    velocities: np.ndarray = None
-    final_velocities: np.ndarray = None
+    # (None only as the defaults that fields after the base's need: simulate_double sets both)
+    velocities: np.ndarray = None  # type: ignore[assignment]
+    final_velocities: np.ndarray = None  # type: ignore[assignment]
     damping: float = DEFAULT_DAMPING
     damping_mode: str = "absolute"
     k_v: float = 0.0
@@ -128,11 +129,12 @@ class DoubleSimulationResult(SimulationResult):
         ``|mean v(end) - mean v(0)|``, ``final_velocity_spread`` ``max_i |v_i - mean v|`` and
         ``final_speed`` ``max_i |v_i|`` at the end."""
         if self._metrics is None:
-            m = SimulationResult.metrics.fget(self)
+            m = super().metrics  # (computed and kept in _metrics, which these keys join)
             vbar = self.final_velocities.mean(0)
             m["mean_velocity_drift"] = float(np.linalg.norm(vbar - self.velocities[0].mean(0)))
             m["final_velocity_spread"] = float(np.linalg.norm(self.final_velocities - vbar, axis=-1).max())
             m["final_speed"] = float(np.linalg.norm(self.final_velocities, axis=-1).max())
+            return m
         return self._metrics
 
 

@@ -155,7 +155,7 @@ class SimulationResult:
     status: str = "ok"
     message: str = ""
     at_rest_from: float | None = None
-    _metrics: dict = field(default=None, repr=False)
+    _metrics: dict | None = field(default=None, repr=False)
     #: ``"single"`` here; ``"double"`` for :class:`~formation_env.core.simulator.double.DoubleSimulationResult`.
     dynamics: ClassVar[str] = "single"
 
@@ -533,6 +533,7 @@ class Dynamics(abc.ABC):
     first_window: float  # (s) the first search window
     max_window: float  # (s) the longest search window (a quiet stretch this long is split there)
     window_units: float  # max_window in the dynamics' time units
+    held: np.ndarray  # (n, d) the held inputs (carried, times 2^k), set by the subclass
 
     k = 0  # the carried errors and inputs are 2^k times the true ones (the single integrator rescales)
     log_gain = 0.0  # the decay term's log factor (the single integrator's rescaling sets it)
@@ -545,7 +546,7 @@ class Dynamics(abc.ABC):
         self.at_rest = bool(np.all(np.abs(self.e) <= roundoff_floor(p, f.graph, f.distances)) and still)
         if self.at_rest:
             self.e = np.zeros_like(self.e)
-        self.records = {}
+        self.records: dict[str, list[np.ndarray]] = {}
 
     def _true(self, x: np.ndarray) -> np.ndarray:
         """A carried quantity in true units, as a new array."""
@@ -654,7 +655,7 @@ def run_segments(dyn: Dynamics, args: SimulationArguments) -> dict:
             run.t = args.horizon  # the horizon itself: t + (horizon - t) can round off it
             break
         run.t = run.t + s
-        go_on = _quiet_split(dyn, run, args) if quiet else _fire(dyn, run, fire, args, search is not None)
+        go_on = _quiet_split(dyn, run, args) if quiet else _fire(dyn, run, fire, args)
         if not go_on:
             break
     message = dyn.at_rest_message if dyn.at_rest else run.message
@@ -690,7 +691,7 @@ def _segment_polynomials(dyn: Dynamics, run: _Run, rule: EventRule | PeriodicRul
     they overflow float64 (the run stops as ``"diverged"``)."""
     with np.errstate(over="ignore", invalid="ignore"):  # (an overflow is caught just below)
         e_coef, dd, gg = dyn.segment(run.fresh, polynomials=search is not None)
-        F = None if search is None else rule.combine(dd, gg, axis=-2)
+        F = rule.combine(dd, gg, axis=-2) if isinstance(rule, EventRule) else None
     if not (np.isfinite(e_coef).all() and (F is None or np.isfinite(F).all())):
         # A state so large that the segment's polynomials overflow float64: no event search (NaN would
         # read as "no event") and no convergence test can run on them.
@@ -723,13 +724,15 @@ def _segment_end(
     - at the horizon, ``s = upper`` (the time left): ``fire`` None, ``quiet`` False;
     - at a quiet split, ``s = max_window < upper`` without an event: ``fire`` None, ``quiet`` True.
     """
-    if search is None:  # periodic: everybody at the next sampling instant
+    if isinstance(rule, PeriodicRule):  # everybody at the next sampling instant
         s = rule.period * (run.periods_done + 1) - run.t
         fire = None
         if s <= upper:
             fire = np.ones(run.n, bool)
             run.periods_done += 1
     else:
+        # (an event rule: run_segments built its search, and segment() gave the polynomials)
+        assert search is not None and dd is not None and F is not None
         idle = ~dd.any(axis=1)  # staleness identically zero: an update would change nothing
         if rule.team:
             idle = np.array([idle.all()])
@@ -776,12 +779,12 @@ def _quiet_split(dyn: Dynamics, run: _Run, args: SimulationArguments) -> bool:
     return True
 
 
-def _fire(dyn: Dynamics, run: _Run, fire: np.ndarray, args: SimulationArguments, event_rule: bool) -> bool:
-    """The event at ``run.t``: the agents in ``fire`` ``(n,)`` and, under a per-agent event rule
-    (``event_rule`` and not team), those at their threshold take ``-G``, and the instant is recorded. False
-    if the run stops there instead: ``"zeno"`` (one of them fired within the floor) or ``"event_budget"``."""
+def _fire(dyn: Dynamics, run: _Run, fire: np.ndarray, args: SimulationArguments) -> bool:
+    """The event at ``run.t``: the agents in ``fire`` ``(n,)`` and, under a per-agent event rule (not
+    team), those at their threshold take ``-G``, and the instant is recorded. False if the run stops there
+    instead: ``"zeno"`` (one of them fired within the floor) or ``"event_budget"``."""
     G_now = dyn.law()
-    if event_rule and not args.rule.team:
+    if isinstance(args.rule, EventRule) and not args.rule.team:
         fire = fire | at_threshold(args.rule, dyn.held, G_now, run.t, dyn.log_gain)
     message = zeno_message(fire, run.t - run.last, run.t, args.min_inter_event_time, dyn.held)
     if message:
@@ -886,6 +889,7 @@ def check_arguments(
     rule.check_agents(f.n)
     if isinstance(horizon, bool) or not isinstance(horizon, (int, float, np.floating, np.integer)):
         raise TypeError(f"horizon must be a number of seconds, got {horizon!r}")
+    shown: object  # (the horizon, or a short form of an int too large to print)
     try:
         finite, shown = math.isfinite(horizon), horizon
     except OverflowError:  # an int too large for a float
