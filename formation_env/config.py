@@ -25,6 +25,7 @@ import os
 import sys
 import warnings
 from dataclasses import dataclass, fields
+from types import FrameType
 
 import numpy as np
 
@@ -213,7 +214,8 @@ def _positive(name: str, value, *, integer: bool = False, allow_zero: bool = Fal
         raise ValueError(f"{name} must be {'non-negative' if allow_zero else 'positive'} and finite, got {value!r}")
     if maximum is not None and value > maximum:
         raise ValueError(f"{name} must be at most {maximum:g}, got {value!r}")
-    return int(value) if integer else float(value)
+    # (an Integral when integer; typeshed's numbers.Real declares no __int__)
+    return int(value) if integer else float(value)  # type: ignore[call-overload]
 
 
 def _choice(name: str, value, options: tuple) -> None:
@@ -233,6 +235,7 @@ def _flag(name: str, value) -> None:
 def _caller_stacklevel() -> int:
     """The ``stacklevel`` of the first frame outside this package (and dataclass-made code): a warning points
     at the user's line, however deep the construction path."""
+    frame: FrameType | None
     level, frame = 1, sys._getframe(1)
     while frame is not None and (
         frame.f_globals.get("__name__", "").startswith("formation_env") or frame.f_code.co_filename.startswith("<")
@@ -288,7 +291,8 @@ def perturbed_start(formation: Formation, rng: np.random.Generator, noise: float
 class EnvConfig:
     """Every argument of the environment, validated. See ``FormationParallelEnv``."""
 
-    formation: Formation | str = "double_tetrahedron"
+    # A Formation, a library name or a JSON path as an argument; validate() resolves it to the Formation.
+    formation: Formation = "double_tetrahedron"  # type: ignore[assignment]
     dt: float = 0.01
     max_cycles: int = 600
     init: str | np.ndarray | None = None
@@ -411,6 +415,7 @@ class EnvConfig:
             self.init = check_positions(self.init, f.n, f.dim, "init", f.graph)
         if not isinstance(self.init, str) or self.init != "perturbed":
             start = f.initial_positions if isinstance(self.init, str) else self.init
+            assert start is not None  # (init="formation" / "paper" were refused above without them)
             worst = np.abs(normalized_errors(distance_errors(start, f.graph, f.distances), f.distances)).max()
             if worst > self.divergence_bound:
                 raise ValueError(

@@ -55,7 +55,10 @@ class FormationEngine:
         self.graph = f.graph
         self.n, self.dim = f.n, f.dim
         self.double = config.double
-        self.k_v = damping_gain(f.time_unit, config.damping) if self.double else 0.0
+        self.k_v = 0.0
+        if self.double:
+            assert config.damping is not None  # (validate() sets it for the double integrator)
+            self.k_v = damping_gain(f.time_unit, config.damping)
         self.layout = ObservationLayout(
             f.dim,
             f.graph.max_degree,
@@ -158,6 +161,7 @@ class FormationEngine:
     def _initial_positions(self, rng: np.random.Generator) -> np.ndarray:
         cfg, f = self.config, self.formation
         if not isinstance(cfg.init, str):
+            assert cfg.init is not None  # (validate() replaces None by a mode)
             return cfg.init.copy()
         if cfg.init in ("formation", "paper"):
             return np.array(f.initial_positions)
@@ -179,6 +183,7 @@ class FormationEngine:
             if self.config.local_frames:
                 self.frames[b] = random_rotations(rng, (self.n,), self.dim)
             if self.double:
+                assert self.velocities is not None
                 self.velocities[b] = self._initial_velocities(rng)
         idx = np.atleast_1d(indices)
         if not self._ready:
@@ -224,6 +229,7 @@ class FormationEngine:
             self._slot_errors[..., idx] = slot_errors
             self._e[:, idx] = edge_errors
         if self.double:  # relative velocities v_j - v_i: the observation's and the relative-damping law's
+            assert self._v is not None and self._velocity_offsets is not None
             sel = slice(None) if idx is None else idx
             self._velocity_offsets[..., sel] = neighbour_offsets(self._v[..., sel], self.graph, batch_last=True)
 
@@ -245,7 +251,7 @@ class FormationEngine:
             self._measured_offsets, self._measured_slot_errors = self._offsets, self._slot_errors
             return
         sel = slice(None) if idx is None else np.atleast_1d(idx)
-        rngs = self.rngs if idx is None else [self.rngs[b] for b in sel]
+        rngs = self.rngs if isinstance(sel, slice) else [self.rngs[b] for b in sel]
         offsets = self._offsets[..., sel] + sensing_noise(rngs, self._offsets.shape[:3], std, self.graph.mask)
         self._measured_offsets[..., sel] = offsets
         self._measured_slot_errors[..., sel] = self._slot_errors_of(offsets)
@@ -259,6 +265,7 @@ class FormationEngine:
         )
         if not self.double:
             return g
+        assert self._v is not None and self._velocity_offsets is not None and self.config.damping_mode is not None
         nu = damping_velocity(
             self._v[..., sel],
             self._velocity_offsets[..., sel],
@@ -450,6 +457,7 @@ class FormationEngine:
         offsets = self._measured_offsets[..., sel].transpose(3, 0, 1, 2)  # (b, n, D, d) views
         held = self._u[..., sel].transpose(2, 0, 1)
         if self.double:
+            assert self._v is not None and self._velocity_offsets is not None
             vel = self._v[..., sel].transpose(2, 0, 1)
             voff = self._velocity_offsets[..., sel].transpose(3, 0, 1, 2)
         if self.config.local_frames:
@@ -497,6 +505,7 @@ class FormationEngine:
         B = self.num_envs
         parts = [self.positions.reshape(B, -1), self.held.reshape(B, -1)]
         if self.double:
+            assert self.velocities is not None
             parts.append(self.velocities.reshape(B, -1))
         out = np.concatenate([*parts, (self.steps * self.config.dt)[:, None]], axis=1)
         return np.nan_to_num(out, nan=0.0, posinf=np.finfo(np.float64).max, neginf=np.finfo(np.float64).min)

@@ -180,8 +180,8 @@ class FormationVecEnv(EngineView):
             saved = {int(b): eng.rngs[b].bit_generator.state for b in idx}
             with np.errstate(over="ignore", invalid="ignore"):
                 rewards, terminated, truncated = eng.step(a)
-            for b, state in saved.items():
-                eng.rngs[b].bit_generator.state = state
+            for i, state in saved.items():
+                eng.rngs[i].bit_generator.state = state
             eng.reset(idx)
             rewards[idx] = 0.0
             terminated[idx] = False
@@ -191,7 +191,7 @@ class FormationVecEnv(EngineView):
         self._last_fired = a.astype(bool)
         self._last_fired[idx] = True
         done = terminated | truncated
-        metrics = [None] * self.num_envs
+        metrics: list[dict | None] = [None] * self.num_envs
         for b in np.flatnonzero(done):
             metrics[b] = eng.metrics(int(b))
         self._pending = done.copy()

@@ -9,6 +9,7 @@ holds only numpy arrays and needs no Gymnasium.
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING
 
 import numpy as np
 from gymnasium import spaces
@@ -16,6 +17,9 @@ from gymnasium import spaces
 from .config import SETTABLE_FIELDS, EnvConfig, read_only_message
 from .core import FEATURE_HIGH, FEATURE_LOW
 from .engine import FormationEngine
+
+if TYPE_CHECKING:  # (the environments import the renderer only once they render)
+    from .render import FormationRenderer
 
 __all__ = ["EngineView"]
 
@@ -31,6 +35,9 @@ class EngineView:
     environment), where it used to make a new attribute that changed nothing. ``max_cycles`` stays
     assignable (PettingZoo's API test sets it), through :meth:`set_argument`.
     """
+
+    #: Each environment sets it (None without a render_mode, or until the vector env first renders).
+    _renderer: FormationRenderer | None
 
     def _bind_engine(self, num_envs: int, kwargs: dict) -> None:
         self.config = EnvConfig.from_kwargs(**kwargs)
