@@ -88,7 +88,8 @@ def write_run(
         raise ValueError(f"the model reads {weights['W0'].shape[1]} inputs, but features lists {len(features)}")
     hidden = [weights[f"W{k}"].shape[0] for k in range(len(weights) // 2 - 1)]
     out = Path(out)
-    np.savez(out / "policy.npz", **weights)
+    # (numpy's stubs take a ** of arrays for its allow_pickle keyword too)
+    np.savez(out / "policy.npz", **weights)  # type: ignore[arg-type]
     config = {
         "format": RUN_FORMAT,
         "env_kwargs": env_kwargs,
@@ -297,13 +298,13 @@ def _load_layers(
                         f"at most MAX_PARAMETERS = {MAX_PARAMETERS} are loaded"
                     )
                 width = w_shape[0]
-            layers = []
+            layers: list[tuple[np.ndarray, np.ndarray]] = []
             for i in range(k):  # (every header checked: now the arrays, each its header's size)
                 pair = []
                 for p in "Wb":
                     with zf.open(by_name[f"{p}{i}.npy"]) as fp:
                         pair.append(np.asarray(np.lib.format.read_array(fp, allow_pickle=False), np.float64))
-                layers.append(tuple(pair))
+                layers.append((pair[0], pair[1]))
     except ValueError as exc:
         text = str(exc)
         raise ValueError(

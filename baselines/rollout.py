@@ -63,4 +63,4 @@ def run_batch(policy: Policy, seeds, *, on_step=None, **env_kwargs) -> list[dict
             results[b] = {**infos["episode_metrics"][b], "return": float(returns[b]), "seed": seeds[b]}
         live &= ~infos["done"]
     env.close()
-    return results
+    return results  # type: ignore[return-value]  # (every copy's episode has ended: no None is left)

@@ -248,7 +248,7 @@ class FormationParallelEnv(EngineView, ParallelEnv):
         "is_parallelizable": True,
     }
 
-    def __init__(self, **kwargs):
+    def __init__(self, **kwargs) -> None:
         self._bind_engine(1, kwargs)
         self.possible_agents = [f"agent_{i}" for i in range(self.formation.n)]
         self.agents: list[str] = []

@@ -125,7 +125,7 @@ def _make_slot_class():
                 features = (features,) if isinstance(features, str) else tuple(features)
                 if first.config.observation != "invariant":
                     raise ValueError("features selects invariant features: it needs observation='invariant'")
-                self._columns = feature_columns(features)
+                self._columns: list[int] | None = feature_columns(features)
                 box = spaces.Box(box.low[self._columns], box.high[self._columns], dtype=box.dtype)
             else:
                 self._columns = None

@@ -26,7 +26,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvStepReturn
 
 from .config import SETTABLE_FIELDS
 from .observation import check_same_observations
@@ -55,8 +55,8 @@ class SB3FormationVecEnv(VecEnv):
         self.n_agents = self.venv.n_agents
         self.render_mode = "rgb_array" if env_kwargs.get("render_mode") else None
         super().__init__(self.copies * self.n_agents, self.venv.observation_space, self.venv.action_space)
-        self._actions = None
-        self._seed = None
+        self._actions: np.ndarray | None = None  # (copies, n), set by step_async
+        self._seed: int | None = None
 
     # ------------------------------------------------------------------ core
     def reset(self):
@@ -76,7 +76,7 @@ class SB3FormationVecEnv(VecEnv):
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = _slot_actions(actions, self.num_envs).reshape(self.copies, self.n_agents)
 
-    def step_wait(self):
+    def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, terms, truncs, info = self.venv.step(self._actions)
         n = self.n_agents
         dones = (terms | truncs).reshape(-1)
@@ -158,7 +158,7 @@ class SB3ConcatVecEnv(VecEnv):
         self._bounds = np.cumsum([0] + [p.num_envs for p in parts])
         self.render_mode = first.render_mode
         super().__init__(int(self._bounds[-1]), first.observation_space, first.action_space)
-        self._actions = None
+        self._actions: np.ndarray | None = None  # (num_envs,), set by step_async
 
     def _part_slots(self, indices):
         """``(part, local slot)`` of each requested slot."""
