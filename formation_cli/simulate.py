@@ -21,6 +21,7 @@ def add_arguments(p) -> None:
     p.add_argument("--v", type=float, default=None, help="v > 0 of the modified trigger (paper: 1)")
     p.add_argument("--theta", type=float, default=None, help="theta > 0 of the modified trigger (paper: 10)")
     p.add_argument("--period", type=float, default=None, help="period (s) of the periodic trigger (default 0.01)")
+    p.add_argument("--sigma", type=float, default=None, help="sigma in (0, 1) of the margin trigger (default 0.14)")
     p.add_argument("--horizon", type=float, default=3.0, help="end time (s)")
     p.add_argument(
         "--init",
@@ -39,7 +40,9 @@ def trigger_params(args) -> dict:
     from formation_env.core import PAPER_PARAMETERS
 
     given = {k: getattr(args, k) for k in PAPER_PARAMETERS[args.trigger]}
-    stray = [k for k in ("gamma", "a", "v", "theta", "period") if k not in given and getattr(args, k) is not None]
+    stray = [
+        k for k in ("gamma", "a", "v", "theta", "period", "sigma") if k not in given and getattr(args, k) is not None
+    ]
     if stray:
         raise ValueError(f"the {args.trigger} trigger takes {sorted(given)}, not --{', --'.join(stray)}")
     return {k: v for k, v in given.items() if v is not None}

@@ -1,6 +1,6 @@
 """The paper's event functions, written once, batched over leading axes.
 
-Every rule is ``f = |delta|^2 - c |g|^2 - b exp(-theta t)`` with the staleness
+Every rule is ``f = |delta|^2 - c |g|^2 - w |u|^2 - b exp(-theta t)`` with the staleness
 ``delta_i = g_i(t_h) - g_i(t)`` (``= -u_i - g_i(t)``) and the local gradient
 ``g_i``; an agent fires when ``f >= 0`` and ``delta_i != 0``. The second
 condition changes nothing where ``g != 0`` (``f >= 0`` then forces
@@ -15,6 +15,16 @@ continuous time accumulate at once). See docs/simulator.md.
 | distributed(gamma, a) | each agent alone | gamma a (2 - a) | 0 | 0 |
 | modified(gamma, a, v, theta) | each agent alone | gamma a (2 - a) | 2 a v | theta |
 | threshold(c) | each agent alone | c^2 (any c > 0, no guarantee past the paper's bound) | 0 | 0 |
+| margin(sigma) | each agent alone | 1 - 2 sigma (and w = 1) | 0 | 0 |
+
+``w`` (``u_weight``) is zero except for the margin rule, where ``u_i`` is the held input. The margin rule
+fires when the held input no longer descends by a margin, ``-g_i . u_i <= sigma |g_i|^2``: with
+``delta_i = -u_i - g_i``, ``g_i . u_i = (|delta_i|^2 - |g_i|^2 - |u_i|^2) / 2``, so that condition is
+``|delta_i|^2 - (1 - 2 sigma) |g_i|^2 - |u_i|^2 >= 0``, a rule of the same form (``|u_i|^2`` is constant
+between agent i's events). While no agent fires, ``dV/dt = sum_i g_i . u_i <= -sigma sum_i |g_i|^2``;
+``sigma = (1 - gamma)(2 - a) / 2`` is the bound the paper's proof gives its distributed rule, whose
+condition implies the margin's (so at that sigma the margin rule never fires before the paper's): see
+docs/margin.md.
 
 The centralized rule is the paper's ``||delta|| >= gamma ||R^T e||`` squared
 (both sides are non-negative). Since ``f`` is linear in ``|delta|^2`` and
@@ -25,7 +35,7 @@ polynomial coefficients the exact simulator builds.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -37,6 +47,8 @@ __all__ = [
     "modified",
     "periodic",
     "threshold",
+    "margin",
+    "paper_margin",
     "make_trigger",
     "check_real",
     "PAPER_PARAMETERS",
@@ -50,6 +62,8 @@ PAPER_PARAMETERS = {
     "modified": {"gamma": 0.8, "a": 0.6, "v": 1.0, "theta": 10.0},
     "periodic": {"period": 0.01},  # not in the paper: the environment's default dt
     "threshold": {"c": 0.6},  # not in the paper: c is free (the paper's rule is c^2 = gamma a (2 - a) < 1)
+    # not in the paper: the margin of its proof, sigma = (1 - gamma)(2 - a) / 2 at its gamma = 0.8, a = 0.6
+    "margin": {"sigma": 0.14},
 }
 TRIGGER_NAMES = tuple(PAPER_PARAMETERS)
 
@@ -108,14 +122,16 @@ def _param(name: str, value, low: float | None, high: float | None) -> np.ndarra
 
 @dataclass(frozen=True)
 class EventRule:
-    """``f = |delta|^2 - c |g|^2 - b exp(-theta t)``; see the module docstring.
+    """``f = |delta|^2 - c |g|^2 - w |u|^2 - b exp(-theta t)``; see the module docstring.
 
     Attributes:
-        name: ``"centralized"``, ``"distributed"`` or ``"modified"``.
+        name: the trigger's name (``"centralized"``, ``"distributed"``, ``"modified"``, ``"threshold"``,
+            ``"margin"``).
         team: True when the rule is evaluated on the stacked vectors and fires
             every agent at once (the centralized rule).
         c, b, theta: scalars or ``(n,)`` per-agent arrays.
-        params: the paper's parameters the rule was built from.
+        params: the parameters the rule was built from.
+        u_weight: ``w``, the weight of the held input's ``|u|^2`` (the margin rule's 1; else 0).
     """
 
     name: str
@@ -124,10 +140,15 @@ class EventRule:
     b: np.ndarray
     theta: np.ndarray
     params: dict
+    u_weight: np.ndarray = field(default_factory=lambda: np.zeros(()))
 
     @property
     def has_decay(self) -> bool:
         return bool(np.any(self.b != 0))
+
+    @property
+    def has_input_term(self) -> bool:
+        return bool(np.any(self.u_weight != 0))
 
     def check_agents(self, n: int) -> None:
         for key, value in self.params.items():
@@ -135,14 +156,23 @@ class EventRule:
             if arr.ndim == 1 and len(arr) != n:
                 raise ValueError(f"{self.name} trigger: {key} has {len(arr)} entries, the formation has {n} agents")
 
-    def combine(self, delta_sq: np.ndarray, grad_sq: np.ndarray, axis: int = -1) -> np.ndarray:
-        """The part of ``f`` that is linear in ``|delta|^2`` and ``|g|^2``.
+    def combine(
+        self, delta_sq: np.ndarray, grad_sq: np.ndarray, axis: int = -1, input_sq: np.ndarray | None = None
+    ) -> np.ndarray:
+        """The part of ``f`` that is linear in ``|delta|^2``, ``|g|^2`` and ``|u|^2``.
 
         ``axis`` is the agent axis of the inputs (e.g. ``-2`` for ``(n, K)``
         polynomial coefficients). Team rules sum over it, keeping it as length 1.
+        ``input_sq`` (``|u|^2``, shaped as ``grad_sq``) is needed by a rule with an input term only.
         """
         c = np.expand_dims(np.asarray(self.c), tuple(range(1, -axis))) if np.ndim(self.c) else self.c
         out = delta_sq - c * grad_sq
+        if self.has_input_term:
+            if input_sq is None:
+                raise ValueError(f"the {self.name} trigger needs the held inputs' |u|^2 (input_sq)")
+            w = self.u_weight
+            w = np.expand_dims(np.asarray(w), tuple(range(1, -axis))) if np.ndim(w) else w
+            out = out - w * input_sq
         return out.sum(axis=axis, keepdims=True) if self.team else out
 
     def decay(self, t, per_agent: bool = False) -> np.ndarray | float:
@@ -165,16 +195,18 @@ class EventRule:
         theta = np.broadcast_to(self.theta, (n,))[:, None]
         return b * np.exp(-theta * t + log_gain)
 
-    def value(self, delta_sq: np.ndarray, grad_sq: np.ndarray, t, per_agent: bool = False) -> np.ndarray:
+    def value(self, delta_sq: np.ndarray, grad_sq: np.ndarray, t, per_agent: bool = False, input_sq=None) -> np.ndarray:
         """``f`` for ``(..., n)`` squared norms at times ``t``; ``(..., n)``, or ``(..., 1)`` for team rules.
 
-        ``t`` is ``(...)``, or ``(..., n)`` with ``per_agent=True``.
+        ``t`` is ``(...)``, or ``(..., n)`` with ``per_agent=True``; ``input_sq`` is ``|u|^2`` ``(..., n)``
+        (needed by a rule with an input term only).
         """
         decay = self.decay(t, per_agent)
         if self.team and self.has_decay:  # pragma: no cover - no team rule has a decay term
             # (with a decay term, decay() gives an array or a numpy scalar, never the float 0.0)
             decay = decay.sum(axis=-1, keepdims=True)  # type: ignore[union-attr]
-        return self.combine(np.asarray(delta_sq), np.asarray(grad_sq)) - decay
+        usq = None if input_sq is None else np.asarray(input_sq)
+        return self.combine(np.asarray(delta_sq), np.asarray(grad_sq), input_sq=usq) - decay
 
     def fires(self, delta: np.ndarray, grad: np.ndarray, t, per_agent: bool = False) -> np.ndarray:
         """Which agents fire, from ``(..., n, d)`` staleness and gradients: ``(..., n)`` bool.
@@ -186,7 +218,9 @@ class EventRule:
         """
         delta_sq = np.einsum("...d,...d->...", delta, delta)
         grad_sq = np.einsum("...d,...d->...", grad, grad)
-        f = self.value(delta_sq, grad_sq, t, per_agent)
+        held = -(delta + grad) if self.has_input_term else None  # (delta = -u - g)
+        input_sq = None if held is None else np.einsum("...d,...d->...", held, held)
+        f = self.value(delta_sq, grad_sq, t, per_agent, input_sq=input_sq)
         stale = delta_sq.sum(axis=-1, keepdims=True) > 0 if self.team else delta_sq > 0
         return np.broadcast_to((f >= 0) & stale, delta_sq.shape)
 
@@ -246,6 +280,26 @@ def threshold(c: float = 0.6) -> EventRule:
     return EventRule("threshold", False, c_**2, np.zeros(()), np.zeros(()), {"c": c_.tolist()})
 
 
+def margin(sigma: float = PAPER_PARAMETERS["margin"]["sigma"]) -> EventRule:
+    """Fire when the held input no longer descends by a margin: ``-g_i . u_i <= sigma_i |g_i|^2``,
+    sigma in (0, 1); as ``f`` (module docstring) ``|delta_i|^2 - (1 - 2 sigma_i) |g_i|^2 - |u_i|^2``.
+
+    While no agent fires ``dV/dt <= -sigma sum_i |g_i|^2`` (single integrator; docs/margin.md). The default
+    is the paper's sigma, :func:`paper_margin` of its gamma = 0.8, a = 0.6.
+    """
+    s = _param("sigma", sigma, 0.0, 1.0)
+    return EventRule(
+        "margin", False, 1.0 - 2.0 * s, np.zeros(()), np.zeros(()), {"sigma": s.tolist()}, u_weight=np.ones(())
+    )
+
+
+def paper_margin(gamma: float = 0.8, a: float = 0.6) -> float:
+    """``sigma = (1 - gamma)(2 - a) / 2``: the margin the paper's proof guarantees its distributed rule at
+    ``gamma``, ``a`` (Young's inequality with weight ``a`` and ``|delta_i|^2 < gamma a (2 - a) |g_i|^2``)."""
+    g, a_ = _param("gamma", gamma, 0.0, 1.0), _param("a", a, 0.0, 1.0)
+    return float((1.0 - g) * (2.0 - a_) / 2.0)
+
+
 def periodic(period: float = PAPER_PARAMETERS["periodic"]["period"]) -> PeriodicRule:
     """Every agent updates every ``period`` seconds (default: the one ``make_trigger("periodic")`` uses)."""
     p = _param("period", period, 0.0, None)
@@ -260,6 +314,7 @@ _BUILDERS: dict[str, Callable[..., EventRule | PeriodicRule]] = {
     "modified": modified,
     "periodic": periodic,
     "threshold": threshold,
+    "margin": margin,
 }
 
 

@@ -691,7 +691,7 @@ def _segment_polynomials(dyn: Dynamics, run: _Run, rule: EventRule | PeriodicRul
     they overflow float64 (the run stops as ``"diverged"``)."""
     with np.errstate(over="ignore", invalid="ignore"):  # (an overflow is caught just below)
         e_coef, dd, gg = dyn.segment(run.fresh, polynomials=search is not None)
-        F = rule.combine(dd, gg, axis=-2) if isinstance(rule, EventRule) else None
+        F = rule.combine(dd, gg, axis=-2, input_sq=_held_sq(dyn, rule, gg)) if isinstance(rule, EventRule) else None
     if not (np.isfinite(e_coef).all() and (F is None or np.isfinite(F).all())):
         # A state so large that the segment's polynomials overflow float64: no event search (NaN would
         # read as "no event") and no convergence test can run on them.
@@ -812,6 +812,16 @@ def _fire(dyn: Dynamics, run: _Run, fire: np.ndarray, args: SimulationArguments)
     return True
 
 
+def _held_sq(dyn: Dynamics, rule: EventRule | PeriodicRule, gg: np.ndarray | None) -> np.ndarray | None:
+    """``|u_i|^2`` as polynomials shaped like ``gg`` ``(n, K)`` (constant on the segment: column 0), for a rule
+    with an input term (the margin rule); else None. In carried units, as ``|delta|^2`` and ``|g|^2``."""
+    if gg is None or not isinstance(rule, EventRule) or not rule.has_input_term:
+        return None
+    out = np.zeros_like(gg)
+    out[:, 0] = np.einsum("nd,nd->n", dyn.held, dyn.held)
+    return out
+
+
 def at_threshold(rule: EventRule, held: np.ndarray, grad: np.ndarray, t: float, log_gain: float = 0.0) -> np.ndarray:
     """``(n,)`` agents at their threshold at an event instant, who fire too (a relative test).
 
@@ -824,8 +834,11 @@ def at_threshold(rule: EventRule, held: np.ndarray, grad: np.ndarray, t: float, 
     dsq = np.einsum("nd,nd->n", delta, delta)
     gsq = np.einsum("nd,nd->n", grad, grad)
     decay = rule.decay_rows(np.full((n, 1), t), n, log_gain)[:, 0]
-    fval = rule.combine(dsq, gsq) - decay
-    size = dsq + np.broadcast_to(rule.c, (n,)) * gsq + decay
+    usq = np.einsum("nd,nd->n", held, held)
+    fval = rule.combine(dsq, gsq, input_sq=usq) - decay
+    size = (
+        dsq + np.abs(np.broadcast_to(rule.c, (n,))) * gsq + np.abs(np.broadcast_to(rule.u_weight, (n,))) * usq + decay
+    )
     return (fval >= -THRESHOLD_RTOL * size) & (dsq > 0)
 
 
