@@ -13,6 +13,7 @@ from .policies import (  # noqa: F401  (re-exported)
     DescentTrigger,
     DistributedEventTrigger,
     EventTriggerPolicy,
+    MarginTrigger,
     ModifiedEventTrigger,
     NeverTrigger,
     PeriodicTrigger,

@@ -29,6 +29,7 @@ __all__ = [
     "ModifiedEventTrigger",
     "ThresholdTrigger",
     "DescentTrigger",
+    "MarginTrigger",
     "CentralizedEventTrigger",
     "PeriodicTrigger",
     "AlwaysTrigger",
@@ -139,6 +140,19 @@ class DescentTrigger(Policy):
         return (np.einsum("...d,...d->...", held, -g) <= 0).astype(np.int64)
 
 
+class MarginTrigger(EventTriggerPolicy):
+    """Fire when the held input no longer descends by a margin: ``-g_i . u_i <= sigma |g_i|^2``.
+
+    The descent rule with a margin ``sigma`` in (0, 1): it keeps ``dV/dt <= -sigma sum_i |g_i|^2`` in
+    continuous time (single integrator), the kind of bound the paper proves for its distributed trigger;
+    at the paper's ``sigma = (1 - gamma)(2 - a) / 2 = 0.14`` it never fires before the paper's rule does
+    (docs/margin.md). It reads the agent's own row only.
+    """
+
+    def __init__(self, sigma=0.14):
+        super().__init__(make_trigger("margin", sigma=sigma))
+
+
 class CentralizedEventTrigger(Policy):
     """The paper's centralized trigger: everyone fires when ``||delta|| >= gamma ||R^T e||``.
 
@@ -226,6 +240,7 @@ _POLICIES = {
     "centralized": CentralizedEventTrigger,
     "threshold": ThresholdTrigger,
     "descent": DescentTrigger,
+    "margin": MarginTrigger,
     "periodic": PeriodicTrigger,
     "always": AlwaysTrigger,
     "never": NeverTrigger,

@@ -14,7 +14,7 @@ def policy_from_spec(spec: str) -> Policy:
     """A policy from ``name`` or ``name:PARAM``.
 
     ``paper`` (= ``distributed``, the paper's defaults), ``modified``,
-    ``centralized``, ``distributed:GAMMA``, ``threshold:C``, ``descent``,
+    ``centralized``, ``distributed:GAMMA``, ``threshold:C``, ``descent``, ``margin:SIGMA``,
     ``periodic:PERIOD``, ``always``, ``never``, ``learned`` (the shipped model)
     and ``learned:PATH`` (a run folder).
     """
@@ -31,7 +31,7 @@ def policy_from_spec(spec: str) -> Policy:
         )
     if name == "learned":
         return LearnedPolicy(arg, name=f"learned:{arg}") if arg else LearnedPolicy()
-    params = {"distributed": "gamma", "threshold": "c", "periodic": "period", "centralized": "gamma"}
+    params = {"distributed": "gamma", "threshold": "c", "periodic": "period", "centralized": "gamma", "margin": "sigma"}
     if name == "paper":
         if arg:
             raise ValueError("'paper' takes no parameter; use distributed:GAMMA")

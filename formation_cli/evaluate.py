@@ -18,6 +18,8 @@ HELP = "compare trigger policies (learned and hand-designed) on events to conver
 GAMMA_SWEEP = (0.05, 0.2, 0.4, 0.6, 0.8, 0.95, 0.999)
 C_SWEEP = (0.3, 0.6, 0.9, 1.1, 1.3, 1.5, 1.7)
 PERIOD_SWEEP = (0.01, 0.02, 0.03, 0.04, 0.06)
+#: ... and the margin rule's sigma (the paper's guarantee is sigma = 0.14 at its gamma and a).
+SIGMA_SWEEP = (0.02, 0.05, 0.1, 0.14, 0.2, 0.3, 0.45, 0.6)
 #: Starts of the exact simulator's reference front (each a full exact run per gamma).
 EXACT_EPISODES = 20
 
@@ -235,6 +237,7 @@ def _plots(ev, report: dict, references: dict, out: Path, say) -> list[Path]:
             ("gamma", "distributed", GAMMA_SWEEP),
             ("c", "threshold", C_SWEEP),
             ("period", "periodic", PERIOD_SWEEP),
+            ("sigma", "margin", SIGMA_SWEEP),
         ):
             rows = []
             for v in values:
@@ -274,7 +277,7 @@ def _plots(ev, report: dict, references: dict, out: Path, say) -> list[Path]:
         )
         written.append(
             plot_pareto(
-                {k: fronts[k] for k in ("exact_gamma", "gamma", "c", "period")},
+                {k: fronts[k] for k in ("exact_gamma", "gamma", "c", "period", "sigma")},
                 points,
                 out / f"pareto_{_slug(f.name)}.png",
                 title,

@@ -18,13 +18,14 @@ _FRONT_STYLE = {
     "c": ("threshold |δ| ≥ c|g|, c sweep (sampled)", "C1", "s-"),
     "period": ("periodic, period sweep (sampled)", "C2", "^-"),
     "exact_gamma": ("distributed, γ sweep (exact simulator)", "C0", "x--"),
+    "sigma": ("margin −g·u ≤ σ|g|², σ sweep (sampled)", "C4", "D-"),
 }
 
 
 def plot_pareto(fronts: dict, points: list[dict], path, title: str = "") -> Path:
     """Events to convergence (per agent) against convergence time.
 
-    ``fronts``: ``{kind: [row, ...]}`` with ``kind`` in ``gamma``, ``c``,
+    ``fronts``: ``{kind: [row, ...]}`` with ``kind`` in ``gamma``, ``c``, ``sigma``,
     ``period``, ``exact_gamma``; each row has ``param``, ``events_to_convergence``
     and ``convergence_time`` (``{"mean", "ci95"}`` objects) and
     ``converged_fraction``. ``points``: single policies (the descent rule,

@@ -114,6 +114,7 @@ class EvalArgs:
             "repeatable": True,
             "metavar": "SPEC",
             "help": "a policy spec: paper, modified, centralized, distributed:GAMMA, threshold:C, descent, "
+            "margin:SIGMA, "
             "periodic:PERIOD, always, never, learned (the shipped model), learned:PATH (a run folder, or a folder "
             "of seed runs)",
         },
