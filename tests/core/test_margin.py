@@ -1,0 +1,125 @@
+"""The margin rule: fire when the held input no longer descends by a margin, ``-g_i . u_i <= sigma |g_i|^2``.
+
+Its law (docs/margin.md): while no agent fires, ``dV/dt = sum_i g_i . u_i <= -sigma sum_i |g_i|^2``
+(single integrator); at the paper's ``sigma = (1 - gamma)(2 - a) / 2`` its condition is implied by the
+paper's distributed one, so it never fires before the paper's rule.
+"""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from baselines import MarginTrigger
+from baselines.specs import policy_from_spec
+from formation_env import parallel_env, simulate
+from formation_env.core import make_formation, make_trigger
+from formation_env.core.events import paper_margin
+from formation_env.core.geometry import edge_vectors, gradient_from_edge_errors
+
+vectors = st.lists(st.floats(-10, 10, allow_nan=False), min_size=3, max_size=3).map(np.array)
+
+
+def test_the_papers_margin_is_its_proofs_constant():
+    assert paper_margin(0.8, 0.6) == pytest.approx(0.14, abs=1e-15)
+    assert paper_margin(0.5, 0.5) == pytest.approx(0.375, abs=1e-15)
+    assert make_trigger("margin").params["sigma"] == pytest.approx(paper_margin())
+
+
+@settings(max_examples=300, deadline=None)
+@given(g=vectors, u=vectors, sigma=st.floats(0.01, 0.99))
+def test_the_rule_is_the_margin_condition(g, u, sigma):
+    """``f = |delta|^2 - (1 - 2 sigma)|g|^2 - |u|^2 >= 0`` with ``delta = -u - g`` is ``-g . u <= sigma |g|^2``
+    (wherever the two sides are not within roundoff of each other)."""
+    delta = -u - g
+    lhs, rhs = -g @ u, sigma * (g @ g)
+    scale = (g @ g) + (u @ u)
+    if abs(lhs - rhs) <= 1e-9 * scale or not delta.any():
+        return
+    fires = make_trigger("margin", sigma=sigma).fires(delta[None], g[None], 0.0)[0]
+    assert fires == (lhs <= rhs)
+
+
+@settings(max_examples=300, deadline=None)
+@given(g=vectors, u=vectors, gamma=st.floats(0.05, 0.95), a=st.floats(0.05, 0.95))
+def test_at_the_papers_margin_it_never_fires_before_the_papers_rule(g, u, gamma, a):
+    """Where the paper's distributed rule holds (``|delta|^2 < gamma a (2 - a) |g|^2``), so does the margin
+    rule at ``paper_margin(gamma, a)``: the margin rule holds at least as long."""
+    delta = -u - g
+    paper = make_trigger("distributed", gamma=gamma, a=a).fires(delta[None], g[None], 0.0)[0]
+    margin = make_trigger("margin", sigma=paper_margin(gamma, a)).fires(delta[None], g[None], 0.0)[0]
+    if (delta @ delta) > (1 - 1e-9) * gamma * a * (2 - a) * (g @ g):  # (at the paper's threshold: roundoff)
+        return
+    assert not paper and not margin
+
+
+@pytest.mark.parametrize("sigma", [0.0, 1.0, -0.1, float("nan")])
+def test_a_sigma_outside_the_open_unit_interval_is_refused(sigma):
+    with pytest.raises(ValueError, match="sigma"):
+        make_trigger("margin", sigma=sigma)
+    with pytest.raises(ValueError, match="sigma|not finite"):
+        policy_from_spec(f"margin:{sigma}")
+
+
+@settings(max_examples=12, deadline=None)
+@given(
+    shape=st.sampled_from(["triangle", "square", "hexagon", "tetrahedron", "double_tetrahedron", "octahedron"]),
+    seed=st.integers(0, 2**16),
+    sigma=st.floats(0.02, 0.9),
+)
+def test_v_decreases_at_the_margins_rate_along_exact_trajectories(shape, seed, sigma):
+    """``dV/dt = sum_i g_i . u_i <= -sigma sum_i |g_i|^2`` at dense times between the exact simulator's
+    events (the inputs are held, so ``dV/dt`` is exact there), up to roundoff of the sums. ``g`` is built from
+    the simulator's exact errors (``errors_at``), not from positions, whose squared distances lose the errors
+    to roundoff once they near 1e-16."""
+    f = make_formation(shape)
+    p0 = f.perturbed_positions(np.random.default_rng(seed), 0.3)
+    horizon = 8.0 / f.time_unit  # 8 time units: well past convergence
+    r = simulate(f, "margin", horizon, p0=p0, sigma=sigma)
+    assert r.status == "ok", r.message
+    ts = np.linspace(0.0, r.end_time, 1501)
+    k = np.searchsorted(r.times, ts, side="right") - 1
+    for t, kk in zip(ts, k):
+        g = gradient_from_edge_errors(edge_vectors(r.positions_at(t), f.graph), r.errors_at(t), f.graph)
+        u = r.inputs[kk]
+        gg = np.sum(g * g)
+        vdot = np.sum(g * u)
+        assert vdot <= -sigma * gg + 1e-9 * (gg + np.sum(u * u)), (t, vdot, -sigma * gg)
+
+
+def test_the_exact_run_converges_with_fewer_events_than_the_paper_on_its_scenario():
+    """On the paper's scenario over 3 s: converged, and (a property of this start, not a law) fewer events than
+    the paper's distributed rule at the same guarantee."""
+    margin = simulate("double_tetrahedron", "margin", 3.0)
+    paper = simulate("double_tetrahedron", "distributed", 3.0)
+    assert margin.status == paper.status == "ok"
+    assert margin.metrics["convergence_time"] is not None
+    assert sum(margin.metrics["events_per_agent"]) < sum(paper.metrics["events_per_agent"])
+
+
+def test_the_sampled_policy_acts_as_the_rule_from_each_agents_row():
+    env = parallel_env(local_frames=True, init="perturbed")
+    policy = MarginTrigger(sigma=0.2).bind(env)
+    fired = checked = 0
+    for seed in range(10):
+        obs, _ = env.reset(seed=seed)
+        for _ in range(60):  # hold: the inputs go stale until some lose their margin
+            o = np.stack([obs[a] for a in env.possible_agents])
+            held = env.layout.split(o.astype(np.float64))["held_input"]
+            g = env.layout.gradient(o)
+            lhs, rhs = (held * -g).sum(-1), 0.2 * (g * g).sum(-1)
+            clear = np.abs(lhs - rhs) > 1e-6 * (np.abs(lhs) + rhs)  # (float32 observations: skip the boundary)
+            np.testing.assert_array_equal(policy.act(o)[clear], (lhs <= rhs)[clear])
+            fired, checked = fired + (lhs <= rhs).sum(), checked + lhs.size
+            obs, *_ = env.step(dict.fromkeys(env.agents, 0))
+            if not env.agents:
+                break
+    assert 0 < fired < checked  # both branches exercised
+
+
+def test_the_margin_rule_runs_on_the_double_integrator():
+    """For the double integrator the rule is applied to the law's ``G_i`` (``-G_i . u_i <= sigma |G_i|^2``); no
+    bound on the energy follows from it (docs/margin.md), but it runs and, here, converges."""
+    r = simulate("double_tetrahedron", "margin", 20.0, dynamics="double")  # (13.6 s here; the paper's 7.8 s)
+    assert r.status == "ok", r.message
+    assert r.metrics["convergence_time"] is not None
