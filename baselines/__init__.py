@@ -18,6 +18,7 @@ from .policies import (  # noqa: F401  (re-exported)
     NeverTrigger,
     PeriodicTrigger,
     Policy,
+    Shielded,
     ThresholdTrigger,
     make_policy,
 )

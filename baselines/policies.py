@@ -30,11 +30,13 @@ __all__ = [
     "ThresholdTrigger",
     "DescentTrigger",
     "MarginTrigger",
+    "Shielded",
     "CentralizedEventTrigger",
     "PeriodicTrigger",
     "AlwaysTrigger",
     "NeverTrigger",
     "make_policy",
+    "certificate",
     "POLICY_NAMES",
 ]
 
@@ -153,6 +155,47 @@ class MarginTrigger(EventTriggerPolicy):
         super().__init__(make_trigger("margin", sigma=sigma))
 
 
+class Shielded(Policy):
+    """``policy``, with the margin rule as a shield: an agent fires when ``policy`` says so **or**
+    ``-g_i . u_i <= sigma |g_i|^2``.
+
+    Firing more than the margin rule asks never breaks its bound, so whatever ``policy`` does the shielded
+    one keeps ``dV/dt <= -sigma sum_i |g_i|^2`` between samples in continuous time (single integrator;
+    docs/margin.md): at the default, the paper's sigma = 0.14, the paper's guarantee. In the sampled
+    environment the shield looks at the state every ``dt``, so the bound holds at the sampling instants'
+    decisions, not between them (as for every rule there). Needs raw observations (the shield computes
+    ``g_i`` and reads ``u_i`` from them); any ``policy``, learned or a rule, acts on the same rows.
+
+    ``forced(obs)`` says which agents the shield made fire that ``policy`` would have held.
+    """
+
+    def __init__(self, policy: Policy, sigma: float = 0.14):
+        self.policy = policy
+        self.shield = MarginTrigger(sigma)
+        self.sigma = float(self.shield.rule.params["sigma"])
+        self.needs_state = policy.needs_state
+        self.name = f"shielded:{policy.name}"
+
+    def bind(self, env) -> Shielded:
+        super().bind(env)
+        self.policy.bind(env)
+        self.shield.bind(env)
+        return self
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    def act(self, observations, state=None) -> np.ndarray:
+        return self.policy.act(observations, state) | self.shield.act(observations)
+
+    def forced(self, observations, state=None) -> np.ndarray:
+        """``(..., n)`` bool: the agents the shield makes fire where ``policy`` would hold."""
+        return (self.shield.act(observations) == 1) & (self.policy.act(observations, state) == 0)
+
+    def __repr__(self) -> str:
+        return f"Shielded({self.policy!r}, sigma={self.sigma})"
+
+
 class CentralizedEventTrigger(Policy):
     """The paper's centralized trigger: everyone fires when ``||delta|| >= gamma ||R^T e||``.
 
@@ -253,3 +296,20 @@ def make_policy(name: str, **params) -> Policy:
     if name not in _POLICIES:
         raise ValueError(f"unknown policy {name!r}; expected one of {', '.join(POLICY_NAMES)}")
     return _POLICIES[name](**params)
+
+
+def certificate(policy: Policy) -> float | None:
+    """The sigma of the bound ``dV/dt <= -sigma sum_i |g_i|^2`` that ``policy``'s firing guarantees in continuous
+    time (single integrator; docs/margin.md), or None where no such bound is known: the margin rule's sigma,
+    a shielded policy's (at least its shield's), and the paper's distributed rule's ``(1 - gamma)(2 - a) / 2``
+    (its proof's constant; the smallest over agents). The modified rule's decay term and everything else
+    (threshold past the bound, periodic, learned) carry none."""
+    if isinstance(policy, Shielded):
+        inner = certificate(policy.policy)
+        return policy.sigma if inner is None else max(policy.sigma, inner)
+    if isinstance(policy, EventTriggerPolicy) and policy.rule.name == "margin":
+        return float(np.min(policy.rule.params["sigma"]))
+    if isinstance(policy, EventTriggerPolicy) and policy.rule.name == "distributed":
+        gamma, a = np.asarray(policy.rule.params["gamma"]), np.asarray(policy.rule.params["a"])
+        return float(np.min((1.0 - gamma) * (2.0 - a) / 2.0))
+    return None

@@ -5,9 +5,12 @@ from __future__ import annotations
 import math
 
 from .learned import LearnedPolicy
-from .policies import POLICY_NAMES, Policy, make_policy
+from .policies import POLICY_NAMES, Policy, Shielded, make_policy
 
-__all__ = ["policy_from_spec"]
+__all__ = ["policy_from_spec", "SHIELD_PREFIX"]
+
+#: ``shielded:SPEC``: the policy of SPEC with the margin rule at the paper's sigma as a shield.
+SHIELD_PREFIX = "shielded:"
 
 
 def policy_from_spec(spec: str) -> Policy:
@@ -16,14 +19,22 @@ def policy_from_spec(spec: str) -> Policy:
     ``paper`` (= ``distributed``, the paper's defaults), ``modified``,
     ``centralized``, ``distributed:GAMMA``, ``threshold:C``, ``descent``, ``margin:SIGMA``,
     ``periodic:PERIOD``, ``always``, ``never``, ``learned`` (the shipped model)
-    and ``learned:PATH`` (a run folder).
+    and ``learned:PATH`` (a run folder); ``shielded:SPEC`` is any of these with the margin rule at the paper's
+    sigma as a shield (:class:`~baselines.policies.Shielded`: it fires also where the margin rule does).
     """
     if not isinstance(spec, str):
         raise TypeError(f"a policy spec is a string such as 'paper' or 'threshold:1.2', got {spec!r}")
+    if spec.startswith(SHIELD_PREFIX):
+        inner = spec[len(SHIELD_PREFIX) :]
+        if not inner or inner.startswith(SHIELD_PREFIX):
+            raise ValueError(f"policy spec {spec!r}: shielded: takes one policy spec, e.g. shielded:learned")
+        shielded = Shielded(policy_from_spec(inner))
+        shielded.name = spec
+        return shielded
     name, colon, arg = spec.partition(":")
     if colon and not arg:
         raise ValueError(f"policy spec {spec!r} ends with ':'; give a parameter or drop the colon")
-    known = ("paper", "learned", *POLICY_NAMES)
+    known = ("paper", "learned", *POLICY_NAMES, "shielded:SPEC")
     if name not in known:
         raise ValueError(
             f"unknown policy {spec!r}; expected one of {', '.join(known)} (some take ':PARAM', e.g. "

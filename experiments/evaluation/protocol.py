@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from baselines.policies import Policy
+from baselines.policies import Policy, certificate
 from baselines.rollout import run_batch
 from baselines.specs import policy_from_spec
 from formation_env._memory import available_memory
@@ -461,6 +461,8 @@ def evaluate(args: EvalArgs, progress=None, references: dict | None = None, plan
                     "formation": f.name,
                     "horizon_s": round(kwargs["max_cycles"] * args.dt, 9),
                     **summarize(eps, ref),
+                    # (the sigma of the dV/dt bound its firing guarantees in continuous time, or None)
+                    "certified": certificate(policies[spec]),
                 }
             )
     across = []

@@ -123,3 +123,106 @@ def test_the_margin_rule_runs_on_the_double_integrator():
     r = simulate("double_tetrahedron", "margin", 20.0, dynamics="double")  # (13.6 s here; the paper's 7.8 s)
     assert r.status == "ok", r.message
     assert r.metrics["convergence_time"] is not None
+
+
+# ------------------------------------------------------------------ the shield
+def test_a_shielded_policy_fires_where_it_would_or_where_the_margin_rule_does():
+    from baselines import AlwaysTrigger, NeverTrigger, Shielded, ThresholdTrigger
+    from formation_env.vector import FormationVecEnv
+
+    env = FormationVecEnv(6, init="perturbed", local_frames=True)
+    obs, _ = env.reset(seed=list(range(6)))
+    margin = MarginTrigger().bind(env)
+    inner = ThresholdTrigger(c=1.5).bind(env)  # (past the paper's bound: it holds inputs too long)
+    shielded = Shielded(ThresholdTrigger(c=1.5)).bind(env)
+    forced_seen = 0
+    for _ in range(80):
+        want = shielded.act(obs)
+        np.testing.assert_array_equal(want, inner.act(obs) | margin.act(obs))
+        np.testing.assert_array_equal(shielded.forced(obs), (margin.act(obs) == 1) & (inner.act(obs) == 0))
+        forced_seen += shielded.forced(obs).sum()
+        obs, *_ = env.step(want)
+    assert forced_seen > 0  # (the shield fired where the threshold rule held too long)
+    np.testing.assert_array_equal(Shielded(AlwaysTrigger()).bind(env).act(obs), np.ones_like(want))
+    np.testing.assert_array_equal(Shielded(NeverTrigger()).bind(env).act(obs), margin.act(obs))
+
+
+def test_shielding_never_is_the_margin_rule_episode_for_episode():
+    from baselines.rollout import run_batch
+
+    kw = dict(init="perturbed", local_frames=True, max_cycles=300)
+    a = run_batch(policy_from_spec("shielded:never"), range(5), **kw)
+    b = run_batch(policy_from_spec("margin"), range(5), **kw)
+    assert [m["events_per_agent"] for m in a] == [m["events_per_agent"] for m in b]
+    assert all(m["convergence_time"] is not None for m in a)
+
+
+@pytest.mark.parametrize(
+    "spec, match",
+    [
+        ("shielded:", "takes one policy spec"),
+        ("shielded:shielded:paper", "takes one policy spec"),
+        ("shielded:nope", "unknown"),
+    ],
+)
+def test_bad_shielded_specs_are_refused(spec, match):
+    with pytest.raises(ValueError, match=match):
+        policy_from_spec(spec)
+
+
+def test_shielded_specs_wrap_any_policy_and_keep_their_name():
+    from baselines import LearnedPolicy, Shielded
+
+    p = policy_from_spec("shielded:learned")
+    assert isinstance(p, Shielded) and isinstance(p.policy, LearnedPolicy) and p.name == "shielded:learned"
+    assert p.sigma == pytest.approx(paper_margin())
+
+
+@pytest.mark.parametrize(
+    "spec, sigma",
+    [
+        ("margin", 0.14),
+        ("margin:0.3", 0.3),
+        ("shielded:learned", 0.14),
+        ("shielded:never", 0.14),
+        ("paper", 0.14),  # (1 - 0.8)(2 - 0.6)/2: the proof's constant
+        ("distributed:0.5", 0.5 * 1.4 / 2),
+        ("modified", None),
+        ("threshold:1.5", None),
+        ("learned", None),
+        ("periodic:0.02", None),
+    ],
+)
+def test_which_policies_carry_the_certificate(spec, sigma):
+    from baselines.policies import certificate
+
+    got = certificate(policy_from_spec(spec))
+    assert got == (None if sigma is None else pytest.approx(sigma, abs=1e-12))
+
+
+def test_evaluate_reports_the_certificate_per_policy(capsys):
+    import json
+
+    from formation_cli import main
+
+    assert (
+        main(
+            [
+                "evaluate",
+                "--policy",
+                "shielded:learned",
+                "--policy",
+                "paper",
+                "--policy",
+                "learned",
+                "--episodes",
+                "3",
+                "--json",
+                "-",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    rows = {r["policy"]: r["certified"] for r in json.loads(capsys.readouterr().out)["results"]}
+    assert rows == {"shielded:learned": pytest.approx(0.14), "paper": pytest.approx(0.14), "learned": None}
