@@ -162,6 +162,7 @@ OPTION_FIELDS = (
     "actuation_delay",
     "event_dropout",
     "input_bound",
+    "shield_margin",
 )
 
 
@@ -318,6 +319,9 @@ class EnvConfig:
     actuation_delay: int = 0  # steps from an event to its input acting on the agent
     event_dropout: float = 0.0  # probability that a trigger fails (the input stays as it was)
     input_bound: float | None = None  # largest applied input norm (length/s; length/s^2 for "double")
+    # The margin rule as a shield (docs/margin.md): 0 = off; sigma in (0, 1) forces a trigger whenever an agent's
+    # held input no longer descends by that margin, -G_i . u_i <= sigma |G_i|^2, from what it measures.
+    shield_margin: float = 0.0
 
     def __post_init__(self) -> None:
         self.validate()
@@ -461,6 +465,11 @@ class EnvConfig:
             )
         if self.input_bound is not None:
             self.input_bound = _positive("input_bound", self.input_bound)
+        self.shield_margin = _positive("shield_margin", self.shield_margin, allow_zero=True)
+        if not self.shield_margin < 1.0:
+            raise ValueError(
+                f"shield_margin must be a margin sigma in (0, 1) (0: no shield), got {self.shield_margin!r}"
+            )
 
     def _check_reward_range(self) -> None:
         """Refuse reward coefficients whose worst one-step reward exceeds :data:`MAX_STEP_REWARD`."""

@@ -81,6 +81,8 @@ class FormationEngine:
         self._delay = DelayLine(config.actuation_delay, (n, d, B))
         self.dropped = np.zeros((B, n), dtype=np.int64)  # triggers that did not go through (event dropout)
         self.last_ok = np.ones((B, n), dtype=bool)  # whether each agent's last trigger went through
+        self.forced = np.zeros((B, n), dtype=np.int64)  # triggers the shield forced (shield_margin)
+        self.last_forced = np.zeros((B, n), dtype=bool)  # which agents the shield forced at the last step
         self.frames = np.broadcast_to(np.eye(d), (B, n, d, d)).copy()
         self.initial_centroid = np.zeros((B, d))
         self.steps = np.zeros(B, dtype=np.int64)
@@ -198,6 +200,8 @@ class FormationEngine:
         self.control_effort[idx] = 0.0
         self.dropped[idx] = 0
         self.last_ok[idx] = True
+        self.forced[idx] = 0
+        self.last_forced[idx] = False
         self._delay.reset(idx)
         self._refresh(idx)
         self._measure(idx)
@@ -288,10 +292,25 @@ class FormationEngine:
         event dropout; with it, every copy draws its outcomes here, first in the step)."""
         # An agent that already fired at this instant (every agent at t = 0,
         # by reset) has u = -g(p(t)) already: a trigger adds no event.
-        fire = actions.astype(bool) & (self.last_event_step != self.steps[:, None])
+        fresh = self.last_event_step != self.steps[:, None]
+        fire = actions.astype(bool) & fresh
+        if self.config.shield_margin:
+            self.last_forced[...] = self._shield_fires() & fresh & ~fire
+            self.forced += self.last_forced
+            fire |= self.last_forced
         dropout = self.config.event_dropout
         went = trigger_outcomes(self.rngs, fire, dropout) if dropout else fire
         return fire, went
+
+    def _shield_fires(self) -> np.ndarray:
+        """``(B, n)``: the agents whose held input no longer descends by the shield's margin, from what they
+        measure: ``-G_i . u_i <= sigma |G_i|^2`` with a non-zero staleness ``-u_i - G_i`` (the margin rule of
+        :func:`formation_env.core.events.margin`, in the same form)."""
+        g = self._law_gradients()  # (n, d, B)
+        gu = np.einsum("ndb,ndb->bn", g, self._u)
+        gg = np.einsum("ndb,ndb->bn", g, g)
+        stale = np.any(self._u + g != 0, axis=1).T  # (the staleness is -u - G)
+        return (-gu <= self.config.shield_margin * gg) & stale
 
     def _set_held_inputs(self, went: np.ndarray) -> None:
         """The agents in ``went`` ``(B, n)`` set ``u_i := -G_i`` from what they measure (a masked write, no
@@ -517,10 +536,14 @@ class FormationEngine:
         worst = float(self.worst[b])
         converged = worst <= self.config.convergence_tol
         t = float(self.steps[b] * self.config.dt)
-        return [
+        out = [
             {"events": ev, "error_norm": norm, "max_normalized_error": worst, "converged": converged, "time": t}
             for ev in self.events[b].tolist()
         ]
+        if self.config.shield_margin:  # (whether the shield forced this agent's trigger at the last step)
+            for info, forced in zip(out, self.last_forced[b].tolist()):
+                info["forced"] = forced
+        return out
 
     def _error_norm(self, b: int) -> float:
         """``||e||`` of copy b, summed over a contiguous copy (the same for any B)."""
@@ -553,4 +576,5 @@ class FormationEngine:
             "converged_at_end": bool(self.worst[b] <= self.config.convergence_tol),
             "diverged": bool(not np.isfinite(self.worst[b]) or self.worst[b] > self.config.divergence_bound),
             **({"dropped_events": self.dropped[b].tolist()} if self.config.event_dropout else {}),
+            **({"forced_events": self.forced[b].tolist()} if self.config.shield_margin else {}),
         }

@@ -80,6 +80,14 @@ class FormationParallelEnv(EngineView, ParallelEnv):
       acts on each agent has its norm clipped to this (direction kept); the
       commanded ``held_input`` is not clipped. ``control_effort`` is that of
       the applied input.
+    - ``shield_margin`` (sigma in (0, 1); 0 = off): the margin rule as a
+      shield. An agent whose held input no longer descends by that margin,
+      ``-G_i . u_i <= sigma |G_i|^2`` from what it measures, fires whatever its
+      action (docs/margin.md: in continuous time this keeps ``dV/dt <= -sigma
+      sum_i |g_i|^2``; 0.14 is the paper's guarantee). ``infos[agent]["forced"]``
+      says whether the shield forced its trigger at the last step (the vector
+      env: ``infos["forced"]`` ``(B, n)``), and ``episode_metrics`` gain
+      ``forced_events``. Forced triggers are events: they count and cost as any.
 
     ``state()`` holds neither the inputs still in the delay line nor the
     dropout flags: under ``actuation_delay`` it is not the whole state.
@@ -234,6 +242,7 @@ class FormationParallelEnv(EngineView, ParallelEnv):
     | actuation_delay | 0 | steps from an event to its input acting |
     | event_dropout | 0.0 | probability that a trigger fails |
     | input_bound | None | largest norm of the input acting on an agent |
+    | shield_margin | 0.0 | the margin rule as a shield: sigma in (0, 1), 0 = off |
 
     Unknown arguments raise ``TypeError``; bad values raise ``ValueError``.
     ``step`` before the first ``reset`` raises ``RuntimeError``. The env can

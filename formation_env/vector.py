@@ -213,11 +213,14 @@ class FormationVecEnv(EngineView):
     def _current_infos(self) -> dict:
         """The current-episode keys (for a copy just reset: its new episode's)."""
         eng = self._engine
-        return {
+        out = {
             "events": eng.events.copy(),
             "error_norm": eng.error_norms(),
             "converged": eng.worst <= self.config.convergence_tol,
         }
+        if self.config.shield_margin:  # (B, n): the triggers the shield forced at the last step
+            out["forced"] = eng.last_forced.copy()
+        return out
 
     # ----------------------------------------------------------------- views
     def state(self) -> np.ndarray:

@@ -226,3 +226,54 @@ def test_evaluate_reports_the_certificate_per_policy(capsys):
     )
     rows = {r["policy"]: r["certified"] for r in json.loads(capsys.readouterr().out)["results"]}
     assert rows == {"shielded:learned": pytest.approx(0.14), "paper": pytest.approx(0.14), "learned": None}
+
+
+# ------------------------------------------------------------------ the shield in the environment
+def test_the_environments_shield_forces_the_margin_rules_triggers():
+    """``shield_margin=sigma``: with every agent holding, every event after t = 0 is forced by the shield, and
+    the episodes are the margin rule's (decided from the float32 observations: equal here; on another CPU a
+    decision at the rule's boundary may differ, hence the 2% slack); with every agent firing, none is forced."""
+    from baselines import AlwaysTrigger, NeverTrigger
+    from baselines.rollout import run_batch
+
+    kw = dict(init="perturbed", local_frames=True, max_cycles=300)
+    shielded = run_batch(NeverTrigger(), range(6), shield_margin=0.14, **kw)
+    margin = run_batch(MarginTrigger(0.14), range(6), **kw)
+    for s, m in zip(shielded, margin):
+        assert [e - 1 for e in s["events_per_agent"]] == s["forced_events"]  # (t = 0 is every agent's first event)
+        assert s["convergence_time"] is not None
+        assert abs(sum(s["events_per_agent"]) - sum(m["events_per_agent"])) <= 0.02 * sum(m["events_per_agent"])
+    always = run_batch(AlwaysTrigger(), range(2), shield_margin=0.14, **kw)
+    assert all(sum(m["forced_events"]) == 0 for m in always)
+
+
+def test_the_shield_says_which_triggers_it_forced():
+    from formation_env.vector import FormationVecEnv
+
+    env = FormationVecEnv(3, shield_margin=0.3, init="perturbed")
+    env.reset(seed=[0, 1, 2])
+    forced = 0
+    for _ in range(50):
+        _, _, _, _, infos = env.step(np.zeros((3, env.n_agents), dtype=np.int64))
+        assert infos["forced"].shape == (3, env.n_agents) and infos["forced"].dtype == bool
+        forced += int(infos["forced"].sum())
+        np.testing.assert_array_equal(infos["events"] - 1, env._engine.forced)
+    assert forced > 0
+    par = parallel_env(shield_margin=0.3)
+    _, infos = par.reset(seed=0)
+    assert all(info["forced"] is False for info in infos.values())
+    assert "forced" not in parallel_env().reset(seed=0)[1]["agent_0"]
+
+
+@pytest.mark.parametrize(
+    "value, error", [(1.0, ValueError), (-0.1, ValueError), (float("nan"), ValueError), ("x", TypeError)]
+)
+def test_a_bad_shield_margin_is_refused(value, error):
+    with pytest.raises(error, match="shield_margin"):
+        parallel_env(shield_margin=value)
+
+
+def test_the_shield_is_an_environment_option_of_train_and_evaluate():
+    from formation_env.config import parse_env_options
+
+    assert parse_env_options(["shield_margin=0.14"]) == {"shield_margin": 0.14}
