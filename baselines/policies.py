@@ -159,11 +159,12 @@ class Shielded(Policy):
     """``policy``, with the margin rule as a shield: an agent fires when ``policy`` says so **or**
     ``-g_i . u_i <= sigma |g_i|^2``.
 
-    Firing more than the margin rule asks never breaks its bound, so whatever ``policy`` does the shielded
-    one keeps ``dV/dt <= -sigma sum_i |g_i|^2`` between samples in continuous time (single integrator;
-    docs/margin.md): at the default, the paper's sigma = 0.14, the paper's guarantee. In the sampled
-    environment the shield looks at the state every ``dt``, so the bound holds at the sampling instants'
-    decisions, not between them (as for every rule there). Needs raw observations (the shield computes
+    Firing more than the margin rule asks never breaks its bound, so in continuous time (the rule checked at
+    every instant, single integrator, no sensing or actuation effects; docs/margin.md) whatever ``policy``
+    does the shielded one keeps ``dV/dt <= -sigma sum_i |g_i|^2``: at the default, the paper's sigma = 0.14,
+    the paper's guarantee. In the sampled environment the shield decides every ``dt`` only, so between
+    decisions an input may lose its margin for up to one step (as every rule's may there): the certificate
+    is the continuous-time rule's, not a property of a sampled run. Needs raw observations (the shield computes
     ``g_i`` and reads ``u_i`` from them); any ``policy``, learned or a rule, acts on the same rows.
 
     ``forced(obs)`` says which agents the shield made fire that ``policy`` would have held.
@@ -181,6 +182,12 @@ class Shielded(Policy):
         self.policy.bind(env)
         self.shield.bind(env)
         return self
+
+    @property
+    def config(self) -> dict:
+        """The wrapped policy's run configuration, if any (a learned policy's ``config.json``): what evaluate
+        checks a policy's training seeds and conditions against."""
+        return getattr(self.policy, "config", {})
 
     def reset(self) -> None:
         self.policy.reset()
@@ -299,17 +306,36 @@ def make_policy(name: str, **params) -> Policy:
 
 
 def certificate(policy: Policy) -> float | None:
-    """The sigma of the bound ``dV/dt <= -sigma sum_i |g_i|^2`` that ``policy``'s firing guarantees in continuous
-    time (single integrator; docs/margin.md), or None where no such bound is known: the margin rule's sigma,
-    a shielded policy's (at least its shield's), and the paper's distributed rule's ``(1 - gamma)(2 - a) / 2``
-    (its proof's constant; the smallest over agents). The modified rule's decay term and everything else
-    (threshold past the bound, periodic, learned) carry none."""
+    """The largest sigma of a bound ``dV/dt <= -sigma sum_i |g_i|^2`` that ``policy``'s firing guarantees, or None.
+
+    The bound is a property of the rule in continuous time for the single integrator without sensing or
+    actuation effects (docs/margin.md); :func:`experiments.evaluation.protocol.evaluate` reports it only under
+    those conditions. While a rule holds, ``-g_i . u_i = |g_i|^2 + g_i . delta_i``, so:
+
+    - ``margin:SIGMA``: sigma (its definition);
+    - the paper's ``distributed`` rule, ``|delta_i| < sqrt(c) |g_i|`` with ``c = gamma a (2 - a)``, and
+      ``threshold:C`` with ``C < 1`` (``sqrt(c) = C``): ``1 - sqrt(c)`` by Cauchy-Schwarz (0.180 at the paper's
+      parameters; the paper's proof, through Young's inequality, states the weaker ``(1 - gamma)(2 - a) / 2``
+      = 0.14, the margin rule's default); the smallest over agents;
+    - ``centralized``, ``||delta|| < gamma ||g||`` stacked: ``1 - gamma`` for the team sum;
+    - ``always`` (``u = -g`` at every decision): 1;
+    - a shielded policy: the larger of its shield's and its own.
+
+    The modified rule (its decay term lets ``delta`` exceed any multiple of ``g`` near the target), a threshold
+    at ``C >= 1``, periodic, descent (sigma = 0) and learned policies carry none.
+    """
     if isinstance(policy, Shielded):
         inner = certificate(policy.policy)
         return policy.sigma if inner is None else max(policy.sigma, inner)
-    if isinstance(policy, EventTriggerPolicy) and policy.rule.name == "margin":
-        return float(np.min(policy.rule.params["sigma"]))
-    if isinstance(policy, EventTriggerPolicy) and policy.rule.name == "distributed":
-        gamma, a = np.asarray(policy.rule.params["gamma"]), np.asarray(policy.rule.params["a"])
-        return float(np.min((1.0 - gamma) * (2.0 - a) / 2.0))
+    if isinstance(policy, AlwaysTrigger):
+        return 1.0
+    if isinstance(policy, CentralizedEventTrigger):
+        return 1.0 - float(policy.rule.params["gamma"])
+    if isinstance(policy, EventTriggerPolicy):
+        rule = policy.rule
+        if rule.name == "margin":
+            return float(np.min(rule.params["sigma"]))
+        if rule.name in ("distributed", "threshold") and not rule.has_decay:
+            bound = 1.0 - float(np.max(np.sqrt(rule.c)))
+            return bound if bound > 0 else None
     return None

@@ -3,7 +3,7 @@
 Training runs for hours; the faults that matter then (a NaN that appears once in
 ten million steps, memory that creeps up, an auto-reset that fails on the
 thousandth episode) never show in a unit test. :func:`soak` steps a
-:class:`~formation_env.FormationVecEnv` with random actions, auto-reset,
+:class:`~formation_env.vector.FormationVecEnv` with random actions, auto-reset,
 perturbed starts and local frames for a wall-clock budget and counts them.
 
 Each copy triggers with its own probability, drawn uniformly from [0, 1] when

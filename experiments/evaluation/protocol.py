@@ -28,7 +28,7 @@ import numpy as np
 
 from baselines.policies import Policy, certificate
 from baselines.rollout import run_batch
-from baselines.specs import policy_from_spec
+from baselines.specs import SHIELD_PREFIX, policy_from_spec
 from formation_env._memory import available_memory
 from formation_env.config import parse_env_options
 from formation_env.core import resolve_formation
@@ -39,6 +39,7 @@ __all__ = [
     "EvalArgs",
     "summarize",
     "evaluate",
+    "certified",
     "check_disjoint_seeds",
     "horizon_steps",
     "env_kwargs_for",
@@ -286,6 +287,23 @@ def env_kwargs_for(args: EvalArgs, formation) -> dict:
     )
 
 
+#: Environment options under which no continuous-time bound on dV/dt holds (a policy's certificate is void).
+_VOIDING_OPTIONS = {"sensing_noise": 0.0, "actuation_delay": 0, "event_dropout": 0.0, "input_bound": None}
+
+
+def certified(policy: Policy, env_kwargs: dict) -> float | None:
+    """The sigma of the bound ``dV/dt <= -sigma sum_i |g_i|^2`` that ``policy`` carries in this evaluation
+    (:func:`baselines.policies.certificate`, or the environment's ``shield_margin``, whichever is larger), or
+    None: the bound is a continuous-time property of the single integrator without sensing or actuation
+    effects, so under the double integrator, noise, delay, dropout or saturation nothing is certified."""
+    if env_kwargs.get("dynamics", "single") != "single":
+        return None
+    if any(env_kwargs.get(k, off) != off for k, off in _VOIDING_OPTIONS.items()):
+        return None
+    sigmas = [s for s in (certificate(policy), env_kwargs.get("shield_margin") or None) if s is not None]
+    return max(sigmas) if sigmas else None
+
+
 def check_disjoint_seeds(policy: Policy, seeds: list[int]) -> None:
     """Refuse to evaluate a learned policy on the seeds it was trained on (its ``config.json`` says which)."""
     rng = getattr(policy, "config", {}).get("training_seeds")
@@ -390,10 +408,11 @@ def plan_evaluation(args: EvalArgs) -> dict:
         EnvConfig.from_kwargs(**kwargs[f.name])
     specs, groups = [], {}
     for spec in dict.fromkeys(args.policies):
-        name, _, path = spec.partition(":") if isinstance(spec, str) else ("", "", "")
+        shield = SHIELD_PREFIX if isinstance(spec, str) and spec.startswith(SHIELD_PREFIX) else ""
+        name, _, path = spec[len(shield) :].partition(":") if isinstance(spec, str) else ("", "", "")
         runs = seed_runs(path) if name == "learned" and path else []
         if runs:
-            groups[spec] = {f"learned:{d}": s for s, d in runs}
+            groups[spec] = {f"{shield}learned:{d}": s for s, d in runs}
             specs += [x for x in groups[spec] if x not in specs]
         elif spec not in specs:
             specs.append(spec)
@@ -461,8 +480,7 @@ def evaluate(args: EvalArgs, progress=None, references: dict | None = None, plan
                     "formation": f.name,
                     "horizon_s": round(kwargs["max_cycles"] * args.dt, 9),
                     **summarize(eps, ref),
-                    # (the sigma of the dV/dt bound its firing guarantees in continuous time, or None)
-                    "certified": certificate(policies[spec]),
+                    "certified": certified(policies[spec], kwargs),
                 }
             )
     across = []

@@ -132,7 +132,8 @@ def _event_functions(rule, rows, held, law):
         def event(s, y):
             G = law(y)
             delta = -held - G
-            val = rule.value(np.einsum("nd,nd->n", delta, delta), np.einsum("nd,nd->n", G, G), s)
+            usq = np.einsum("nd,nd->n", held, held)  # (|u|^2: the margin rule's term, constant on the segment)
+            val = rule.value(np.einsum("nd,nd->n", delta, delta), np.einsum("nd,nd->n", G, G), s, input_sq=usq)
             return float(val[row])
 
         event.terminal = True

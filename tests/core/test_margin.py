@@ -40,17 +40,48 @@ def test_the_rule_is_the_margin_condition(g, u, sigma):
     assert fires == (lhs <= rhs)
 
 
+unit = (
+    st.lists(st.floats(-1, 1, allow_nan=False), min_size=3, max_size=3)
+    .map(np.array)
+    .filter(lambda v: np.linalg.norm(v) > 1e-3)
+)
+
+
 @settings(max_examples=300, deadline=None)
-@given(g=vectors, u=vectors, gamma=st.floats(0.05, 0.95), a=st.floats(0.05, 0.95))
-def test_at_the_papers_margin_it_never_fires_before_the_papers_rule(g, u, gamma, a):
-    """Where the paper's distributed rule holds (``|delta|^2 < gamma a (2 - a) |g|^2``), so does the margin
-    rule at ``paper_margin(gamma, a)``: the margin rule holds at least as long."""
-    delta = -u - g
+@given(
+    g=vectors.filter(lambda v: np.linalg.norm(v) > 1e-3),
+    direction=unit,
+    r=st.floats(0.0, 0.999),
+    gamma=st.floats(0.05, 0.95),
+    a=st.floats(0.05, 0.95),
+)
+def test_where_the_papers_rule_holds_the_margin_rule_holds_too(g, direction, r, gamma, a):
+    """Inside the paper's region, ``|delta| = r sqrt(c) |g|`` with ``c = gamma a (2 - a)`` and r < 1 (so the
+    paper's rule does not fire), the margin rule does not fire at the proof's sigma* = (1 - gamma)(2 - a)/2, nor
+    at the Cauchy-Schwarz bound 1 - sqrt(c) (>= sigma*): the margin rule at sigma* holds at least as long."""
+    c = gamma * a * (2 - a)
+    delta = r * np.sqrt(c) * np.linalg.norm(g) * direction / np.linalg.norm(direction)
+    u = -g - delta
     paper = make_trigger("distributed", gamma=gamma, a=a).fires(delta[None], g[None], 0.0)[0]
-    margin = make_trigger("margin", sigma=paper_margin(gamma, a)).fires(delta[None], g[None], 0.0)[0]
-    if (delta @ delta) > (1 - 1e-9) * gamma * a * (2 - a) * (g @ g):  # (at the paper's threshold: roundoff)
-        return
-    assert not paper and not margin
+    assert not paper
+    assert 1 - np.sqrt(c) >= paper_margin(gamma, a) - 1e-12
+    for sigma in (paper_margin(gamma, a), (1 - np.sqrt(c)) * (1 - 1e-9)):
+        lhs, rhs = -g @ u, sigma * (g @ g)
+        if lhs - rhs <= 1e-9 * (g @ g):  # (within roundoff of the boundary: r near 1 at the tight sigma)
+            continue
+        assert not make_trigger("margin", sigma=sigma).fires(delta[None], g[None], 0.0)[0]
+
+
+def test_the_exact_event_times_are_scipys():
+    """The margin rule's |u|^2 term in the exact simulator against solve_ivp with the rule's event functions
+    (the independent implementation every rule is checked against): the same events over 1.5 s."""
+    scipy_reference = pytest.importorskip("experiments.paper.scipy_reference")
+    r = simulate("double_tetrahedron", "margin", 1.5)
+    ref, _ = scipy_reference.simulate_scipy("double_tetrahedron", "margin", 1.5)
+    ours = [t[t <= 1.5] for t in r.event_times]
+    assert [len(t) for t in ours] == [len(t) for t in ref]
+    for a, b in zip(ours, ref):
+        np.testing.assert_allclose(a, b, atol=1e-6, rtol=0)
 
 
 @pytest.mark.parametrize("sigma", [0.0, 1.0, -0.1, float("nan")])
@@ -185,12 +216,17 @@ def test_shielded_specs_wrap_any_policy_and_keep_their_name():
         ("margin:0.3", 0.3),
         ("shielded:learned", 0.14),
         ("shielded:never", 0.14),
-        ("paper", 0.14),  # (1 - 0.8)(2 - 0.6)/2: the proof's constant
-        ("distributed:0.5", 0.5 * 1.4 / 2),
+        ("paper", 1 - np.sqrt(0.8 * 0.6 * 1.4)),  # Cauchy-Schwarz: 0.180 (the proof's Young bound: 0.14)
+        ("distributed:0.5", 1 - np.sqrt(0.5 * 0.6 * 1.4)),
+        ("threshold:0.5", 0.5),
+        ("centralized", 0.4),
+        ("always", 1.0),
+        ("shielded:paper", 1 - np.sqrt(0.8 * 0.6 * 1.4)),
         ("modified", None),
         ("threshold:1.5", None),
         ("learned", None),
         ("periodic:0.02", None),
+        ("descent", None),
     ],
 )
 def test_which_policies_carry_the_certificate(spec, sigma):
@@ -225,7 +261,31 @@ def test_evaluate_reports_the_certificate_per_policy(capsys):
         == 0
     )
     rows = {r["policy"]: r["certified"] for r in json.loads(capsys.readouterr().out)["results"]}
-    assert rows == {"shielded:learned": pytest.approx(0.14), "paper": pytest.approx(0.14), "learned": None}
+    assert rows == {"shielded:learned": pytest.approx(0.14), "paper": pytest.approx(0.18, abs=0.001), "learned": None}
+
+
+def test_nothing_is_certified_where_the_bound_does_not_hold():
+    from experiments.evaluation.protocol import certified
+
+    margin = policy_from_spec("margin")
+    assert certified(margin, {}) == pytest.approx(0.14)
+    for kw in (
+        {"dynamics": "double"},
+        {"sensing_noise": 0.01},
+        {"actuation_delay": 2},
+        {"event_dropout": 0.3},
+        {"input_bound": 1.0},
+    ):
+        assert certified(margin, kw) is None, kw
+    assert certified(policy_from_spec("learned"), {"shield_margin": 0.2}) == pytest.approx(0.2)
+
+
+def test_shielded_learned_policies_keep_the_training_seed_check():
+    """A shielded learned policy is still refused on its own training seeds (evaluate reads its config)."""
+    from experiments.evaluation.protocol import check_disjoint_seeds
+
+    with pytest.raises(ValueError, match="training"):
+        check_disjoint_seeds(policy_from_spec("shielded:learned"), [5])
 
 
 # ------------------------------------------------------------------ the shield in the environment

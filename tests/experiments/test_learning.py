@@ -17,6 +17,8 @@ from baselines import (
     DescentTrigger,
     DistributedEventTrigger,
     LearnedPolicy,
+    MarginTrigger,
+    Shielded,
     ThresholdTrigger,
 )
 from baselines.rollout import run_batch
@@ -94,13 +96,19 @@ def test_descent_rule_fires_exactly_when_the_held_input_stops_descending():
 
 
 @settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 10_000), agent=st.integers(0, 4), which=st.sampled_from(["threshold", "descent", "learned"]))
+@given(
+    seed=st.integers(0, 10_000),
+    agent=st.integers(0, 4),
+    which=st.sampled_from(["threshold", "descent", "learned", "margin", "shielded"]),
+)
 def test_new_local_policies_read_only_their_own_row(seed, agent, which, random_policy_dir):
     """Permute or corrupt the other rows: the agent's action does not change."""
     policy = {
         "threshold": ThresholdTrigger(1.2),
         "descent": DescentTrigger(),
         "learned": LearnedPolicy(random_policy_dir),
+        "margin": MarginTrigger(0.14),
+        "shielded": Shielded(LearnedPolicy(random_policy_dir)),
     }[which]
     env = parallel_env(local_frames=True, init="perturbed")
     policy.bind(env)
