@@ -29,7 +29,7 @@ import numpy as np
 
 from formation_env.core import INVARIANT_FEATURES
 
-from .policies import Policy
+from .policies import MarginTrigger, Policy
 
 __all__ = [
     "LearnedPolicy",
@@ -335,7 +335,9 @@ class LearnedPolicy(Policy):
 
     needs_raw = False
 
-    def __init__(self, path: str | os.PathLike = SHIPPED_MODEL, name: str | None = None):
+    def __init__(self, path: str | os.PathLike = SHIPPED_MODEL, name: str | None = None, shield: float | None = None):
+        """``shield``: the margin of the margin-rule shield to act with (docs/margin.md); None (default) takes
+        the one the run was trained with (its env's ``shield_margin``, 0 when none), 0 acts without."""
         self.path = _run_folder(Path(path))
         cfg_file, weights_file = self.path / "config.json", self.path / "policy.npz"
         for f in (cfg_file, weights_file):
@@ -350,8 +352,20 @@ class LearnedPolicy(Policy):
         self.columns = [INVARIANT_FEATURES.index(f) for f in names]
         self.layers = _load_layers(weights_file, len(names), hidden, f"policy.hidden of {cfg_file}")
         self.name = name or "learned"
+        trained = [kw.get("shield_margin", 0.0) for kw in self.config.get("env_kwargs") or [] if isinstance(kw, dict)]
+        self.shield_margin = float(max(trained, default=0.0) if shield is None else shield)
+        #: The margin rule the policy fires with as well (None without a shield).
+        self.shield: MarginTrigger | None = MarginTrigger(self.shield_margin) if self.shield_margin else None
 
     def bind(self, env) -> LearnedPolicy:
+        if self.shield is not None:
+            if env.config.observation != "raw":
+                raise ValueError(
+                    f"{self.path} acts with a margin shield (shield_margin={self.shield_margin:g}, as trained), which "
+                    f"reads raw observations; the env has observation={env.config.observation!r} (pass shield=0 to "
+                    "act without it)"
+                )
+            self.shield.bind(env)
         super().bind(env)
         self._invariant_input = env.config.observation == "invariant"
         self._size = env.obs_size
@@ -379,7 +393,8 @@ class LearnedPolicy(Policy):
 
     def act(self, observations, state=None) -> np.ndarray:
         z = self.logits(self.features(observations))
-        return (z[..., 1] > z[..., 0]).astype(np.int64)
+        actions = (z[..., 1] > z[..., 0]).astype(np.int64)
+        return actions if self.shield is None else actions | self.shield.act(observations)
 
     def __repr__(self) -> str:
         return f"LearnedPolicy({str(self.path)!r})"

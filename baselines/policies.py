@@ -327,6 +327,9 @@ def certificate(policy: Policy) -> float | None:
     if isinstance(policy, Shielded):
         inner = certificate(policy.policy)
         return policy.sigma if inner is None else max(policy.sigma, inner)
+    shield = getattr(policy, "shield", None)  # (a learned policy acting with the margin shield it was trained with)
+    if isinstance(shield, MarginTrigger):
+        return float(np.min(shield.rule.params["sigma"]))
     if isinstance(policy, AlwaysTrigger):
         return 1.0
     if isinstance(policy, CentralizedEventTrigger):

@@ -344,6 +344,11 @@ def option_mismatch(policy: Policy, env_kwargs: dict) -> str | None:
     base = EnvConfig()
     keys = ("dt", *OPTION_FIELDS)
     now = {k: env_kwargs.get(k, getattr(base, k)) for k in keys}
+    # A policy that acts with the shield itself (a learned one, as trained; or wrapped in Shielded) meets the
+    # trained shield_margin without the environment's.
+    own = getattr(policy, "shield_margin", None) or getattr(policy, "sigma", None)
+    if own and not now["shield_margin"]:
+        now["shield_margin"] = own
     diffs = []
     for k in keys:
         was = sorted({json_key(kw.get(k, getattr(base, k))) for kw in trained if isinstance(kw, dict)})

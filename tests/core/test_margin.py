@@ -337,3 +337,44 @@ def test_the_shield_is_an_environment_option_of_train_and_evaluate():
     from formation_env.config import parse_env_options
 
     assert parse_env_options(["shield_margin=0.14"]) == {"shield_margin": 0.14}
+
+
+def _random_run(path, shield_margin):
+    """A run folder with random actor weights trained (as config.json says) with ``shield_margin``."""
+    import json
+
+    from formation_env.core import INVARIANT_FEATURES
+
+    rng = np.random.default_rng(0)
+    sizes = [len(INVARIANT_FEATURES), 8, 2]
+    weights = {}
+    for k in range(len(sizes) - 1):
+        weights[f"W{k}"] = rng.normal(size=(sizes[k + 1], sizes[k]))
+        weights[f"b{k}"] = rng.normal(size=sizes[k + 1])
+    path.mkdir(parents=True)
+    np.savez(path / "policy.npz", **weights)
+    config = {"features": list(INVARIANT_FEATURES), "env_kwargs": [{"shield_margin": shield_margin}]}
+    (path / "config.json").write_text(json.dumps(config))
+    return path
+
+
+def test_a_learned_policy_acts_with_the_shield_it_was_trained_with(tmp_path):
+    from baselines import LearnedPolicy
+    from baselines.policies import certificate
+
+    run = _random_run(tmp_path / "run", 0.2)
+    env = parallel_env(local_frames=True, init="perturbed")
+    shielded, bare = LearnedPolicy(run).bind(env), LearnedPolicy(run, shield=0).bind(env)
+    margin = MarginTrigger(0.2).bind(env)
+    assert certificate(shielded) == pytest.approx(0.2) and certificate(bare) is None
+    obs, _ = env.reset(seed=3)
+    for _ in range(40):
+        o = np.stack([obs[a] for a in env.possible_agents])
+        np.testing.assert_array_equal(shielded.act(o), bare.act(o) | margin.act(o))
+        obs, *_ = env.step(dict.fromkeys(env.agents, 0))
+        if not env.agents:
+            break
+    with pytest.raises(ValueError, match="reads raw observations"):
+        LearnedPolicy(run).bind(parallel_env(observation="invariant"))
+    LearnedPolicy(run, shield=0).bind(parallel_env(observation="invariant"))  # (without it: fine)
+    assert LearnedPolicy().shield is None  # (the shipped policy was trained without a shield)
