@@ -21,7 +21,7 @@ import numbers
 import numpy as np
 
 from .config import EnvConfig, _positive, perturbed_start
-from .core import INVARIANT_FEATURES, gradient_from_errors, neighbour_offsets, random_rotations
+from .core import INVARIANT_FEATURES, gradient_from_errors, make_trigger, neighbour_offsets, random_rotations
 from .core.dynamics import damping_gain, damping_velocity, integrate, law_gradient
 from .core.effects import DelayLine, saturate, sensing_noise, trigger_outcomes
 from .observation import ObservationLayout
@@ -83,6 +83,8 @@ class FormationEngine:
         self.last_ok = np.ones((B, n), dtype=bool)  # whether each agent's last trigger went through
         self.forced = np.zeros((B, n), dtype=np.int64)  # triggers the shield forced (shield_margin)
         self.last_forced = np.zeros((B, n), dtype=bool)  # which agents the shield forced at the last step
+        #: The margin rule the shield applies (shield_margin), or None.
+        self._shield = make_trigger("margin", sigma=config.shield_margin) if config.shield_margin else None
         self.frames = np.broadcast_to(np.eye(d), (B, n, d, d)).copy()
         self.initial_centroid = np.zeros((B, d))
         self.steps = np.zeros(B, dtype=np.int64)
@@ -287,37 +289,38 @@ class FormationEngine:
         """``(B, n, d)`` local gradients at the current positions (world frame)."""
         return self._local_gradients().transpose(2, 0, 1)
 
-    def _triggers(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Which agents fire an event now, ``(B, n)`` bool, and which of those go through (all of them without
-        event dropout; with it, every copy draws its outcomes here, first in the step)."""
+    def _triggers(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Which agents fire an event now, ``(B, n)`` bool, which of those go through (all of them without
+        event dropout; with it, every copy draws its outcomes here, first in the step), and the law's ``G``
+        ``(n, d, B)`` when the shield computed it (else None)."""
         # An agent that already fired at this instant (every agent at t = 0,
         # by reset) has u = -g(p(t)) already: a trigger adds no event.
         fresh = self.last_event_step != self.steps[:, None]
         fire = actions.astype(bool) & fresh
-        if self.config.shield_margin:
-            self.last_forced[...] = self._shield_fires() & fresh & ~fire
+        law = None
+        if self._shield is not None:
+            law = self._law_gradients()
+            self.last_forced[...] = self._shield_fires(law) & fresh & ~fire
             self.forced += self.last_forced
             fire |= self.last_forced
         dropout = self.config.event_dropout
         went = trigger_outcomes(self.rngs, fire, dropout) if dropout else fire
-        return fire, went
+        return fire, went, law
 
-    def _shield_fires(self) -> np.ndarray:
+    def _shield_fires(self, law: np.ndarray) -> np.ndarray:
         """``(B, n)``: the agents whose held input no longer descends by the shield's margin, from what they
-        measure: ``-G_i . u_i <= sigma |G_i|^2`` with a non-zero staleness ``-u_i - G_i`` (the margin rule of
-        :func:`formation_env.core.events.margin`, in the same form)."""
-        g = self._law_gradients()  # (n, d, B)
-        gu = np.einsum("ndb,ndb->bn", g, self._u)
-        gg = np.einsum("ndb,ndb->bn", g, g)
-        stale = np.any(self._u + g != 0, axis=1).T  # (the staleness is -u - G)
-        return (-gu <= self.config.shield_margin * gg) & stale
+        measure (``law``: the law's ``G`` ``(n, d, B)``): the core's margin rule
+        (:func:`formation_env.core.events.margin`) on ``(delta, G)``, ``delta = -u - G``."""
+        grad = law.transpose(2, 0, 1)  # (B, n, d)
+        delta = -self._u.transpose(2, 0, 1) - grad
+        return self._shield.fires(delta, grad, 0.0)  # (the margin rule has no decay term: t plays no part)
 
-    def _set_held_inputs(self, went: np.ndarray) -> None:
+    def _set_held_inputs(self, went: np.ndarray, law: np.ndarray | None = None) -> None:
         """The agents in ``went`` ``(B, n)`` set ``u_i := -G_i`` from what they measure (a masked write, no
-        fancy indexing)."""
+        fancy indexing); ``law`` is ``G`` ``(n, d, B)`` when already computed this step."""
         if not went.any():
             return
-        g = self._law_gradients()
+        g = self._law_gradients() if law is None else law.copy()
         np.negative(g, out=g)
         # (np.where then one plain copy is several times faster than copyto(where=))
         self._u[...] = np.where(np.ascontiguousarray(went.T)[:, None, :], g, self._u)
@@ -434,8 +437,8 @@ class FormationEngine:
         """
         self.require_reset("step()")
         # At t: the events (their inputs from what the agents measured at t), then the motion to t + dt.
-        fire, went = self._triggers(actions)
-        self._set_held_inputs(went)
+        fire, went, law = self._triggers(actions)
+        self._set_held_inputs(went, law)
         self._record_events(fire, went)
         applied = self._advance_plant()
         self._charge_control_effort(applied)
