@@ -353,6 +353,12 @@ class LearnedPolicy(Policy):
         self.layers = _load_layers(weights_file, len(names), hidden, f"policy.hidden of {cfg_file}")
         self.name = name or "learned"
         trained = [kw.get("shield_margin", 0.0) for kw in self.config.get("env_kwargs") or [] if isinstance(kw, dict)]
+        if shield is not None and (
+            isinstance(shield, bool)
+            or not isinstance(shield, (int, float, np.integer, np.floating))
+            or not 0.0 <= shield < 1.0
+        ):
+            raise ValueError(f"shield must be None (the run's own), 0 (none) or a margin in (0, 1), got {shield!r}")
         self.shield_margin = float(max(trained, default=0.0) if shield is None else shield)
         #: The margin rule the policy fires with as well (None without a shield).
         self.shield: MarginTrigger | None = MarginTrigger(self.shield_margin) if self.shield_margin else None

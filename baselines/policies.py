@@ -171,6 +171,8 @@ class Shielded(Policy):
     """
 
     def __init__(self, policy: Policy, sigma: float = 0.14):
+        if not isinstance(policy, Policy):
+            raise TypeError(f"Shielded wraps a baselines Policy, got {type(policy).__name__}: {policy!r:.80}")
         self.policy = policy
         self.shield = MarginTrigger(sigma)
         self.sigma = float(self.shield.rule.params["sigma"])

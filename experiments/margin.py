@@ -117,6 +117,10 @@ def main(argv=None) -> int:
     parser.add_argument("--starts", type=int, default=ZenoArgs.starts)
     parser.add_argument("--out", help="write the markdown here (default: stdout)")
     cli = parser.parse_args(argv)
+    if not 0.0 < cli.sigma < 1.0:
+        parser.error(f"--sigma must be a margin in (0, 1), got {cli.sigma}")
+    if cli.starts < 1:
+        parser.error(f"--starts must be a positive integer, got {cli.starts}")
     args = ZenoArgs(sigma=cli.sigma, starts=cli.starts)
     begun = time.perf_counter()
     rows = survey(args, progress=lambda text: print(text, file=sys.stderr, flush=True))

@@ -7,6 +7,7 @@ paper's distributed one, so it never fires before the paper's rule.
 
 import numpy as np
 import pytest
+from conftest import random_run_folder
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -339,30 +340,11 @@ def test_the_shield_is_an_environment_option_of_train_and_evaluate():
     assert parse_env_options(["shield_margin=0.14"]) == {"shield_margin": 0.14}
 
 
-def _random_run(path, shield_margin):
-    """A run folder with random actor weights trained (as config.json says) with ``shield_margin``."""
-    import json
-
-    from formation_env.core import INVARIANT_FEATURES
-
-    rng = np.random.default_rng(0)
-    sizes = [len(INVARIANT_FEATURES), 8, 2]
-    weights = {}
-    for k in range(len(sizes) - 1):
-        weights[f"W{k}"] = rng.normal(size=(sizes[k + 1], sizes[k]))
-        weights[f"b{k}"] = rng.normal(size=sizes[k + 1])
-    path.mkdir(parents=True)
-    np.savez(path / "policy.npz", **weights)
-    config = {"features": list(INVARIANT_FEATURES), "env_kwargs": [{"shield_margin": shield_margin}]}
-    (path / "config.json").write_text(json.dumps(config))
-    return path
-
-
 def test_a_learned_policy_acts_with_the_shield_it_was_trained_with(tmp_path):
     from baselines import LearnedPolicy
     from baselines.policies import certificate
 
-    run = _random_run(tmp_path / "run", 0.2)
+    run = random_run_folder(tmp_path / "run", hidden=(8,), env_kwargs=[{"shield_margin": 0.2}])
     env = parallel_env(local_frames=True, init="perturbed")
     shielded, bare = LearnedPolicy(run).bind(env), LearnedPolicy(run, shield=0).bind(env)
     margin = MarginTrigger(0.2).bind(env)
@@ -378,3 +360,18 @@ def test_a_learned_policy_acts_with_the_shield_it_was_trained_with(tmp_path):
         LearnedPolicy(run).bind(parallel_env(observation="invariant"))
     LearnedPolicy(run, shield=0).bind(parallel_env(observation="invariant"))  # (without it: fine)
     assert LearnedPolicy().shield is None  # (the shipped policy was trained without a shield)
+
+
+@pytest.mark.parametrize("shield", [-0.1, 1.0, float("nan"), "0.2", True])
+def test_a_bad_learned_shield_is_refused(shield):
+    from baselines import LearnedPolicy
+
+    with pytest.raises(ValueError, match="shield must be"):
+        LearnedPolicy(shield=shield)
+
+
+def test_shielded_needs_a_policy():
+    from baselines import Shielded
+
+    with pytest.raises(TypeError, match="Shielded wraps a baselines Policy, got str"):
+        Shielded("paper")
