@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import random_run_folder
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
@@ -46,23 +47,9 @@ def _obs_after(env, steps, seed=0):
     return np.stack([obs[a] for a in env.possible_agents])
 
 
-def _random_run_folder(path: Path, seed=0, hidden=(16, 16)) -> Path:
-    """A run folder with random actor weights (what LearnedPolicy reads; no training needed)."""
-    rng = np.random.default_rng(seed)
-    sizes = [len(INVARIANT_FEATURES), *hidden, 2]
-    weights = {}
-    for k in range(len(sizes) - 1):
-        weights[f"W{k}"] = rng.normal(size=(sizes[k + 1], sizes[k]))
-        weights[f"b{k}"] = rng.normal(size=sizes[k + 1])
-    path.mkdir(parents=True, exist_ok=True)
-    np.savez(path / "policy.npz", **weights)
-    (path / "config.json").write_text(json.dumps({"features": list(INVARIANT_FEATURES)}))
-    return path
-
-
 @pytest.fixture(scope="module")
 def random_policy_dir(tmp_path_factory):
-    return _random_run_folder(tmp_path_factory.mktemp("random_policy"))
+    return random_run_folder(tmp_path_factory.mktemp("random_policy"))
 
 
 def test_threshold_rule_is_the_paper_rule_at_the_same_constant():
