@@ -73,6 +73,7 @@ def test_where_the_papers_rule_holds_the_margin_rule_holds_too(g, direction, r, 
         assert not make_trigger("margin", sigma=sigma).fires(delta[None], g[None], 0.0)[0]
 
 
+@pytest.mark.numerics
 def test_the_exact_event_times_are_scipys():
     """The margin rule's |u|^2 term in the exact simulator against solve_ivp with the rule's event functions
     (the independent implementation every rule is checked against): the same events over 1.5 s."""
@@ -93,6 +94,7 @@ def test_a_sigma_outside_the_open_unit_interval_is_refused(sigma):
         policy_from_spec(f"margin:{sigma}")
 
 
+@pytest.mark.numerics
 @settings(max_examples=12, deadline=None)
 @given(
     shape=st.sampled_from(["triangle", "square", "hexagon", "tetrahedron", "double_tetrahedron", "octahedron"]),
@@ -119,6 +121,7 @@ def test_v_decreases_at_the_margins_rate_along_exact_trajectories(shape, seed, s
         assert vdot <= -sigma * gg + 1e-9 * (gg + np.sum(u * u)), (t, vdot, -sigma * gg)
 
 
+@pytest.mark.numerics
 def test_the_exact_run_converges_with_fewer_events_than_the_paper_on_its_scenario():
     """On the paper's scenario over 3 s: converged, and (a property of this start, not a law) fewer events than
     the paper's distributed rule at the same guarantee."""
@@ -149,6 +152,7 @@ def test_the_sampled_policy_acts_as_the_rule_from_each_agents_row():
     assert 0 < fired < checked  # both branches exercised
 
 
+@pytest.mark.numerics
 def test_the_margin_rule_runs_on_the_double_integrator():
     """For the double integrator the rule is applied to the law's ``G_i`` (``-G_i . u_i <= sigma |G_i|^2``); no
     bound on the energy follows from it (docs/margin.md), but it runs and, here, converges."""
@@ -290,6 +294,7 @@ def test_shielded_learned_policies_keep_the_training_seed_check():
 
 
 # ------------------------------------------------------------------ the shield in the environment
+@pytest.mark.numerics
 def test_the_environments_shield_forces_the_margin_rules_triggers():
     """``shield_margin=sigma``: with every agent holding, every event after t = 0 is forced by the shield, and
     the episodes are the margin rule's (decided from the float32 observations: equal here; on another CPU a
