@@ -21,9 +21,10 @@ import numbers
 import numpy as np
 
 from .config import EnvConfig, _positive, perturbed_start
-from .core import INVARIANT_FEATURES, gradient_from_errors, make_trigger, neighbour_offsets, random_rotations
+from .core import INVARIANT_FEATURES, EventRule, gradient_from_errors, neighbour_offsets, random_rotations
 from .core.dynamics import damping_gain, damping_velocity, integrate, law_gradient
 from .core.effects import DelayLine, saturate, sensing_noise, trigger_outcomes
+from .core.events import margin
 from .observation import ObservationLayout
 
 __all__ = ["FormationEngine"]
@@ -84,7 +85,7 @@ class FormationEngine:
         self.forced = np.zeros((B, n), dtype=np.int64)  # triggers the shield forced (shield_margin)
         self.last_forced = np.zeros((B, n), dtype=bool)  # which agents the shield forced at the last step
         #: The margin rule the shield applies (shield_margin), or None.
-        self._shield = make_trigger("margin", sigma=config.shield_margin) if config.shield_margin else None
+        self._shield: EventRule | None = margin(config.shield_margin) if config.shield_margin else None
         self.frames = np.broadcast_to(np.eye(d), (B, n, d, d)).copy()
         self.initial_centroid = np.zeros((B, d))
         self.steps = np.zeros(B, dtype=np.int64)
@@ -311,6 +312,7 @@ class FormationEngine:
         """``(B, n)``: the agents whose held input no longer descends by the shield's margin, from what they
         measure (``law``: the law's ``G`` ``(n, d, B)``): the core's margin rule
         (:func:`formation_env.core.events.margin`) on ``(delta, G)``, ``delta = -u - G``."""
+        assert self._shield is not None  # (called only with a shield)
         grad = law.transpose(2, 0, 1)  # (B, n, d)
         delta = -self._u.transpose(2, 0, 1) - grad
         return self._shield.fires(delta, grad, 0.0)  # (the margin rule has no decay term: t plays no part)
