@@ -96,11 +96,13 @@ def markdown(report: dict) -> str:
             f" Environment options: {', '.join(f'{k}={v}' for k, v in p['env_options'].items())}."
             if p.get("env_options")
             else ""
-        ),
+        )
+        + " certified: the sigma of the continuous-time bound dV/dt <= -sigma sum_i |g_i|^2 the policy carries in "
+        "this evaluation (docs/margin.md), none without one.",
         "",
         "| formation | policy | converged | stays converged | diverged | events to convergence | convergence "
-        "time (s) | events / paper | time / paper | events over horizon | min inter-event (s) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "time (s) | events / paper | time / paper | events over horizon | min inter-event (s) | certified |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in report["results"]:
         gap, n = r["min_inter_event_time"], r["episodes"]
@@ -110,7 +112,8 @@ def markdown(report: dict) -> str:
             f"{format_stat(r['events_to_convergence'], 1, n)} | {format_stat(r['convergence_time'], 3, n)} | "
             f"{format_stat(r['ratio_events_to_convergence'], 3, n)} | "
             f"{format_stat(r['ratio_convergence_time'], 3, n)} | "
-            f"{format_stat(r['events_per_agent'], 1, n)} | {'-' if gap is None else f'{gap:.2g}'} |"
+            f"{format_stat(r['events_per_agent'], 1, n)} | {'-' if gap is None else f'{gap:.2g}'} | "
+            f"{_certified(r.get('certified'))} |"
         )
     for note in p.get("warnings", ()):
         out += ["", f"**Warning:** {note}."]
@@ -163,6 +166,11 @@ def _across_markdown(report: dict) -> list[str]:
                 f"{m['worst']:.{d}f} ({m['worst_seed']}) | {m['n']} |"
             )
     return out
+
+
+def _certified(sigma) -> str:
+    """``sigma 0.14`` for a certified row, ``none`` for one without a bound."""
+    return "none" if sigma is None else f"sigma {sigma:.3g}"
 
 
 def _horizon(report: dict) -> str:

@@ -67,6 +67,7 @@ class FormationEngine:
             config.damping_mode or "absolute",
             self.k_v,
             config.event_dropout > 0,
+            config.shield_margin > 0,
         )
         B, n, d = self.num_envs, self.n, self.dim
         self._desired_slots = np.where(self.graph.mask, f.distances[self.graph.neighbour_edges], 0.0)
@@ -505,6 +506,8 @@ class FormationEngine:
                 np.copyto(obs[..., s["velocity_offsets"]].reshape(voff.shape), voff, casting="same_kind")
         if self.config.event_dropout:
             obs[..., s["trigger_ok"]] = self.last_ok[sel][..., None]
+        if self.config.shield_margin:
+            obs[..., s["forced"]] = self.last_forced[sel][..., None]
         dt = self.config.dt
         steps = self.steps[sel]
         obs[..., s["time_since_event"]] = ((steps[:, None] - self.last_event_step[sel]) * dt)[..., None]

@@ -5,7 +5,7 @@ the rows, and every policy, which parses them (the paper's rules through
 :meth:`ObservationLayout.gradient` / :meth:`ObservationLayout.staleness`, the
 invariant features through :meth:`ObservationLayout.invariant`). It knows the
 formation's dimension and largest degree, the dynamics, and whether event
-dropout adds its flag; nothing of the env API.
+dropout or the margin shield adds its flag; nothing of the env API.
 """
 
 from __future__ import annotations
@@ -39,7 +39,9 @@ class ObservationLayout:
     With ``dynamics="double"`` two parts follow: ``velocity (d)``, the agent's
     own velocity, and ``velocity_offsets (D*d)``, ``v_j - v_i`` per slot (both
     in its frame); with event dropout one more, ``trigger_ok (1)``: 1 if the
-    agent's last trigger went through. The paper's row is unchanged.
+    agent's last trigger went through; with the margin shield (``shield_margin``)
+    one more, ``forced (1)``: 1 if the shield forced the agent's trigger at the
+    last step. The paper's row is unchanged.
     ``k_v`` and ``damping_mode`` are the double-integrator law's
     (:mod:`formation_env.core.dynamics`), so that :meth:`gradient` gives the
     law's ``G_i`` (``g_i`` for the single integrator).
@@ -51,17 +53,21 @@ class ObservationLayout:
     damping_mode: str = "absolute"
     k_v: float = 0.0
     dropout: bool = False
+    shield: bool = False
 
     @property
     def size(self) -> int:
         D, d = self.max_degree, self.dim
-        return D * (d + 3) + d + 2 + (d + D * d if self.dynamics == "double" else 0) + int(self.dropout)
+        flags = int(self.dropout) + int(self.shield)
+        return D * (d + 3) + d + 2 + (d + D * d if self.dynamics == "double" else 0) + flags
 
     def slices(self) -> dict[str, slice]:
-        return _layout_slices(self.max_degree, self.dim, self.dynamics == "double", self.dropout)
+        return _layout_slices(self.max_degree, self.dim, self.dynamics == "double", self.dropout, self.shield)
 
     @staticmethod
-    def _compute_slices(D: int, d: int, double: bool = False, dropout: bool = False) -> dict[str, slice]:
+    def _compute_slices(
+        D: int, d: int, double: bool = False, dropout: bool = False, shield: bool = False
+    ) -> dict[str, slice]:
         bounds = {
             "offsets": D * d,
             "desired": D,
@@ -75,6 +81,8 @@ class ObservationLayout:
             bounds.update(velocity=d, velocity_offsets=D * d)
         if dropout:
             bounds["trigger_ok"] = 1
+        if shield:
+            bounds["forced"] = 1
         out, start = {}, 0
         for name, width in bounds.items():
             out[name] = slice(start, start + width)
@@ -109,8 +117,8 @@ class ObservationLayout:
         if obs.shape[-1] != self.size:
             raise ValueError(
                 f"observation has last axis {obs.shape[-1]}, expected {self.size} (a layout of "
-                f"dynamics={self.dynamics!r}, dropout={self.dropout}; split an env's rows with its own "
-                "env.layout.split)"
+                f"dynamics={self.dynamics!r}, dropout={self.dropout}, shield={self.shield}; split an env's rows "
+                "with its own env.layout.split)"
             )
         s = self.slices()
         lead = obs.shape[:-1]
@@ -128,6 +136,8 @@ class ObservationLayout:
             out["velocity_offsets"] = obs[..., s["velocity_offsets"]].reshape(*lead, self.max_degree, self.dim)
         if "trigger_ok" in s:  # (...)
             out["trigger_ok"] = obs[..., s["trigger_ok"]][..., 0]
+        if "forced" in s:  # (...)
+            out["forced"] = obs[..., s["forced"]][..., 0]
         return out
 
     def gradient(self, obs: np.ndarray) -> np.ndarray:
@@ -166,8 +176,10 @@ class ObservationLayout:
 
 
 @functools.cache
-def _layout_slices(D: int, d: int, double: bool = False, dropout: bool = False) -> dict[str, slice]:
-    return ObservationLayout._compute_slices(D, d, double, dropout)
+def _layout_slices(
+    D: int, d: int, double: bool = False, dropout: bool = False, shield: bool = False
+) -> dict[str, slice]:
+    return ObservationLayout._compute_slices(D, d, double, dropout, shield)
 
 
 def split_observation(obs: np.ndarray, formation: Formation | str = "double_tetrahedron") -> dict[str, np.ndarray]:

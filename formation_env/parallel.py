@@ -86,8 +86,12 @@ class FormationParallelEnv(EngineView, ParallelEnv):
       action (docs/margin.md: in continuous time this keeps ``dV/dt <= -sigma
       sum_i |g_i|^2``; 0.14 is the paper's guarantee). ``infos[agent]["forced"]``
       says whether the shield forced its trigger at the last step (the vector
-      env: ``infos["forced"]`` ``(B, n)``), and ``episode_metrics`` gain
+      env: ``infos["forced"]`` ``(B, n)``), the raw observation gains a last
+      entry, ``forced`` (the same flag), and ``episode_metrics`` gain
       ``forced_events``. Forced triggers are events: they count and cost as any.
+      The invariant observation is unchanged: whether the shield fires now is a
+      function of its ``descent_cosine`` and ``log_input_ratio``
+      (``cos(u_i, -G_i) |u_i| / |G_i| <= sigma``).
 
     ``state()`` holds neither the inputs still in the delay line nor the
     dropout flags: under ``actuation_delay`` it is not the whole state.
@@ -116,8 +120,9 @@ class FormationParallelEnv(EngineView, ParallelEnv):
     | ``d`` | velocity | ``dynamics="double"`` only: agent i's own velocity ``v_i`` (length/s) |
     | ``D*d`` | velocity_offsets | ``dynamics="double"`` only: ``v_j - v_i`` per slot; 0 for padding |
     | 1 | trigger_ok | ``event_dropout > 0`` only: 1 if agent i's last trigger went through |
+    | 1 | forced | ``shield_margin > 0`` only: 1 if the shield forced agent i's trigger at the last step |
 
-    (``obs_dim`` grows by ``d + D d`` for the double integrator, by 1 with dropout.)
+    (``obs_dim`` grows by ``d + D d`` for the double integrator, by 1 with dropout, by 1 with the shield.)
 
     From this alone the agent can compute ``g_i`` (the law's ``G_i`` for the
     double integrator) and the staleness ``delta_i = -u_i - G_i``, so the paper's

@@ -265,8 +265,17 @@ def test_evaluate_reports_the_certificate_per_policy(capsys):
         )
         == 0
     )
-    rows = {r["policy"]: r["certified"] for r in json.loads(capsys.readouterr().out)["results"]}
+    report = json.loads(capsys.readouterr().out)
+    rows = {r["policy"]: r["certified"] for r in report["results"]}
     assert rows == {"shielded:learned": pytest.approx(0.14), "paper": pytest.approx(0.18, abs=0.001), "learned": None}
+    from formation_cli.evaluate import markdown
+
+    table = {
+        line.split(" | ")[1]: line.rstrip(" |").split(" | ")[-1]
+        for line in markdown(report).splitlines()
+        if line.startswith("| double_tetrahedron")
+    }
+    assert table == {"shielded:learned": "sigma 0.14", "paper": "sigma 0.18", "learned": "none"}
 
 
 def test_nothing_is_certified_where_the_bound_does_not_hold():
@@ -380,3 +389,50 @@ def test_shielded_needs_a_policy():
 
     with pytest.raises(TypeError, match="Shielded wraps a baselines Policy, got str"):
         Shielded("paper")
+
+
+def test_the_raw_observation_carries_the_forced_flag():
+    """With ``shield_margin`` the raw row gains one last column, ``forced``, equal to ``infos["forced"]``; the
+    rest of the row keeps the paper's layout (one column wider, nothing moved); the invariant row is unchanged."""
+    from formation_env.vector import FormationVecEnv
+
+    env = FormationVecEnv(3, shield_margin=0.3, init="perturbed")
+    plain = FormationVecEnv(1, init="perturbed")
+    assert env.layout.size == plain.layout.size + 1
+    assert env.layout.slices()["forced"] == slice(plain.layout.size, plain.layout.size + 1)
+    assert env.layout.columns()[:-1] == plain.layout.columns() and env.layout.columns()[-1] == "forced"
+    obs, _ = env.reset(seed=[0, 1, 2])
+    assert not env.layout.split(obs)["forced"].any()
+    seen = 0
+    for _ in range(50):
+        obs, _, _, _, infos = env.step(np.zeros((3, env.n_agents), dtype=np.int64))
+        np.testing.assert_array_equal(env.layout.split(obs)["forced"].astype(bool), infos["forced"])
+        seen += int(infos["forced"].sum())
+    assert seen > 0
+    invariant = FormationVecEnv(1, shield_margin=0.3, observation="invariant")
+    assert invariant.observation_space.shape == FormationVecEnv(1, observation="invariant").observation_space.shape
+
+
+@pytest.mark.numerics
+@settings(max_examples=20, deadline=None)
+@given(sigma=st.floats(0.05, 0.6), seed=st.integers(0, 2**31 - 1))
+def test_the_invariant_features_tell_when_the_shield_fires(sigma, seed):
+    """The shield's condition ``-G . u <= sigma |G|^2`` is ``cos(u, -G) |u| / |G| <= sigma``: a function of the
+    invariant features 0 and 2, so a policy on invariant observations knows when the shield will fire. Checked
+    on the features of the row before each step against the agents the shield forced (away from the boundary
+    and from the log-ratio clip, where float32 and the clip blur it)."""
+    from formation_env.core import INVARIANT_FEATURES
+    from formation_env.vector import FormationVecEnv
+
+    env = FormationVecEnv(2, shield_margin=sigma, init="perturbed")
+    obs, _ = env.reset(seed=[seed, seed + 1])
+    cos, ratio = INVARIANT_FEATURES.index("descent_cosine"), INVARIANT_FEATURES.index("log_input_ratio")
+    checked = 0
+    for _ in range(60):
+        f = env.layout.invariant(obs)
+        score = f[..., cos] * 10.0 ** f[..., ratio]  # cos(u, -G) |u| / |G|
+        clear = (np.abs(score - sigma) > 1e-3) & (np.abs(f[..., ratio]) < 1.9)
+        obs, _, _, _, infos = env.step(np.zeros((2, env.n_agents), dtype=np.int64))
+        np.testing.assert_array_equal(infos["forced"][clear], (score <= sigma)[clear])
+        checked += int(clear.sum())
+    assert checked > 0
