@@ -130,7 +130,9 @@ class DescentTrigger(Policy):
     """Fire when the held input is no longer a descent direction: ``u_i . (-g_i) <= 0``.
 
     Not from the paper: the simplest rule that never holds an input that
-    increases V locally. It reads the agent's own row only.
+    increases V locally. It reads the agent's own row only. As the core's
+    event rules, it never fires with a zero staleness (``u_i = -g_i``
+    already: at the target, where ``u_i = g_i = 0``, there is nothing to update).
     """
 
     name = "descent"
@@ -139,7 +141,9 @@ class DescentTrigger(Policy):
         obs = self._check(observations)
         held = self.layout.split(obs)["held_input"]
         g = self.layout.gradient(obs)
-        return (np.einsum("...d,...d->...", held, -g) <= 0).astype(np.int64)
+        delta = -held - g
+        stale = np.einsum("...d,...d->...", delta, delta) > 0
+        return ((np.einsum("...d,...d->...", held, -g) <= 0) & stale).astype(np.int64)
 
 
 class MarginTrigger(EventTriggerPolicy):

@@ -107,3 +107,17 @@ def test_local_frames_do_not_change_what_the_paper_triggers_do(policy):
     local = run_episode(make_policy(policy), seed=0, local_frames=True)
     assert abs(sum(world["events_per_agent"]) - sum(local["events_per_agent"])) <= 0.02 * sum(world["events_per_agent"])
     assert local["convergence_time"] == pytest.approx(world["convergence_time"], abs=0.02)
+
+
+@pytest.mark.parametrize("name", ["descent", "margin", "distributed"])
+def test_a_rule_never_fires_at_the_target_where_there_is_nothing_to_update(name):
+    """Started exactly at the target (``g_i = u_i = 0``), no rule fires after t = 0: the descent rule's
+    ``u . (-g) <= 0`` holds there with equality, and a zero staleness is no reason for an event."""
+    from baselines import make_policy
+    from baselines.rollout import run_episode
+    from formation_env.core import Formation, make_formation
+
+    f = make_formation("square")
+    at_target = Formation(f.dim, f.edges, f.distances, f.target_positions, f.target_positions, name="square_at_target")
+    m = run_episode(make_policy(name), seed=0, formation=at_target, init="formation", max_cycles=50)
+    assert m["events_per_agent"] == [1] * f.n  # (the t = 0 update only)
