@@ -126,6 +126,7 @@ def markdown(report: dict) -> str:
 _ACROSS_ROWS = (
     ("converged_fraction", "converged", 3),
     ("diverged_fraction", "diverged", 3),
+    ("missed_fraction", "not converged where the paper converges", 3),
     ("events_to_convergence", "events to convergence", 2),
     ("convergence_time", "convergence time (s)", 3),
     ("ratio_events_to_convergence", "events / paper", 3),

@@ -88,6 +88,7 @@ ACROSS_SEED_METRICS = {
     "events_per_agent": "max",
     "return": "min",
     "control_effort": "max",
+    "missed_fraction": "max",
 }
 #: The seed of the bootstrap over seeds (the report is reproducible; the resample count: stats.BOOTSTRAP_RESAMPLES).
 BOOTSTRAP_SEED = 0
@@ -208,7 +209,9 @@ def summarize(episodes: list[dict], reference: list[dict] | None = None) -> dict
     ``control_effort`` over the episodes that did not diverge; ``return`` over
     all. ``reference`` (the paper's episodes from the same seeds) adds the
     paired per-seed ratios ``ratio_events_to_convergence`` and
-    ``ratio_convergence_time`` (over the seeds where both converged).
+    ``ratio_convergence_time`` (over the seeds where both converged), and
+    ``missed_fraction``: the fraction of starts where the reference converged
+    and this policy did not (0: it converges on every start the paper does).
     """
     conv = [m["convergence_time"] is not None for m in episodes]
     etc = _events_to_convergence(episodes)
@@ -229,6 +232,10 @@ def summarize(episodes: list[dict], reference: list[dict] | None = None) -> dict
         if [m["seed"] for m in reference] != [m["seed"] for m in episodes]:
             raise ValueError("paired ratios need the reference's episodes from the same seeds")
         ref_etc = _events_to_convergence(reference)
+        missed = [
+            b["convergence_time"] is not None and a["convergence_time"] is None for a, b in zip(episodes, reference)
+        ]
+        out["missed_fraction"] = float(np.mean(missed))
         out["ratio_events_to_convergence"] = mean_ci(
             [a / b if a is not None and b else None for a, b in zip(etc, ref_etc)]
         )

@@ -436,3 +436,26 @@ def test_the_invariant_features_tell_when_the_shield_fires(sigma, seed):
         np.testing.assert_array_equal(infos["forced"][clear], (score <= sigma)[clear])
         checked += int(clear.sum())
     assert checked > 0
+
+
+def test_missed_fraction_counts_the_starts_the_reference_converges_on_and_the_policy_does_not():
+    from experiments.evaluation.protocol import summarize
+
+    def episode(seed, t):
+        return {
+            "seed": seed,
+            "convergence_time": t,
+            "events_to_convergence": None if t is None else [3, 3],
+            "min_inter_event_time": 0.01,
+            "diverged": False,
+            "converged_at_end": t is not None,
+            "events_per_agent": [5, 5],
+            "return": -1.0,
+            "control_effort": 1.0,
+        }
+
+    ref = [episode(0, 1.0), episode(1, 1.0), episode(2, None), episode(3, 2.0)]
+    pol = [episode(0, None), episode(1, 0.5), episode(2, None), episode(3, None)]
+    assert summarize(pol, ref)["missed_fraction"] == 0.5
+    assert summarize(ref, ref)["missed_fraction"] == 0.0
+    assert "missed_fraction" not in summarize(pol)
