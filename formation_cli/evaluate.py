@@ -8,18 +8,13 @@ import json
 import sys
 from pathlib import Path
 
+from experiments.evaluation.protocol import C_SWEEP, GAMMA_SWEEP, PERIOD_SWEEP, SIGMA_SWEEP  # the Pareto sweeps
 from experiments.formatting import format_stat
 
 from .common import add_dataclass_arguments, dataclass_from_args, need_matplotlib, seed_type
 
 HELP = "compare trigger policies (learned and hand-designed) on events to convergence and convergence time"
 
-#: Sweeps drawn on the Pareto plot (``--plot``): the paper's gamma (a = 0.6), the threshold c, the period.
-GAMMA_SWEEP = (0.05, 0.2, 0.4, 0.6, 0.8, 0.95, 0.999)
-C_SWEEP = (0.3, 0.6, 0.9, 1.1, 1.3, 1.5, 1.7)
-PERIOD_SWEEP = (0.01, 0.02, 0.03, 0.04, 0.06)
-#: ... and the margin rule's sigma (the paper's guarantee is sigma = 0.14 at its gamma and a).
-SIGMA_SWEEP = (0.02, 0.05, 0.1, 0.14, 0.2, 0.3, 0.45, 0.6)
 #: Starts of the exact simulator's reference front (each a full exact run per gamma).
 EXACT_EPISODES = 20
 

@@ -90,6 +90,12 @@ ACROSS_SEED_METRICS = {
     "control_effort": "max",
     "missed_fraction": "max",
 }
+#: Sweeps drawn on the Pareto plot (``formation-env evaluate --plot``): the paper's gamma (a = 0.6), the
+#: threshold c, the period, and the margin rule's sigma (the paper's guarantee is sigma = 0.14 at its gamma, a).
+GAMMA_SWEEP = (0.05, 0.2, 0.4, 0.6, 0.8, 0.95, 0.999)
+C_SWEEP = (0.3, 0.6, 0.9, 1.1, 1.3, 1.5, 1.7)
+PERIOD_SWEEP = (0.01, 0.02, 0.03, 0.04, 0.06)
+SIGMA_SWEEP = (0.02, 0.05, 0.1, 0.14, 0.2, 0.3, 0.45, 0.6)
 #: The seed of the bootstrap over seeds (the report is reproducible; the resample count: stats.BOOTSTRAP_RESAMPLES).
 BOOTSTRAP_SEED = 0
 #: A seed-runs folder's subfolders: ``seed_<s>``.

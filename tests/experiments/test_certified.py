@@ -1,0 +1,70 @@
+"""experiments.certified: the bar's table and verdicts follow from the evaluation's numbers."""
+
+from __future__ import annotations
+
+import pytest
+from conftest import random_run_folder
+
+from experiments.certified import BarArgs, _eval_args, check_bar, main, markdown
+from experiments.evaluation.protocol import evaluate
+
+
+def _ratios(report, formation, policy):
+    r = next(x for x in report["results"] if x["formation"] == formation and x["policy"] == policy)
+    return r["ratio_events_to_convergence"]["mean"], r["ratio_convergence_time"]["mean"], r["missed_fraction"]
+
+
+@pytest.mark.parametrize("candidate", ["periodic:0.03", "margin:0.3"])
+def test_dominance_is_exactly_the_front_points_below_and_left_of_the_candidate(candidate):
+    args = BarArgs(
+        policy=candidate,
+        trained=("double_tetrahedron",),
+        unseen=("square",),
+        episodes=3,
+        sigmas=(0.05, 0.3, 0.6),
+        eval_options=("max_cycles=400",),  # (4 s on both: every policy here converges within it)
+    )
+    report = evaluate(_eval_args(args))
+    result = check_bar(report, args)
+    assert [r["formation"] for r in result["rows"]] == ["double_tetrahedron", "square"]
+    for row in result["rows"]:
+        ce, ct, _ = _ratios(report, row["formation"], candidate)
+        assert (row["events"], row["time"]) == (ce, ct)
+        for s in args.sigmas:
+            e, t, missed = _ratios(report, row["formation"], f"margin:{s:g}")
+            assert (s in row["dominated_by_sigma"]) == (e < ce and t < ct and missed == 0.0)
+    if candidate == "margin:0.3":  # (a point of the front never dominates itself)
+        assert all(0.3 not in r["dominated_by_sigma"] for r in result["rows"])
+    bars = [v["bar"] for v in result["verdicts"]]
+    assert sum("<= 0.55x" in b for b in bars) == 1  # the strict bar: the double tetrahedron only
+    assert sum("(unseen)" in b for b in bars) == 1
+    text = markdown(result, report, 1.0)
+    assert f"of {len(bars)} lines met" in text and "| square | unseen |" in text
+
+
+def test_a_folder_of_seed_runs_is_judged_by_its_mean_and_its_worst_seed(tmp_path):
+    for s in (0, 1):
+        random_run_folder(tmp_path / "runs" / f"seed_{s}", seed=s, hidden=(8,))
+    spec = f"shielded:learned:{tmp_path / 'runs'}"  # (the shield makes the random actors converge)
+    args = BarArgs(
+        policy=spec, trained=("square",), unseen=(), episodes=3, sigmas=(0.14,), eval_options=("max_cycles=400",)
+    )
+    report = evaluate(_eval_args(args))
+    (row,) = check_bar(report, args)["rows"]
+    assert row["seeds"] == [0, 1]
+    per_seed = [_ratios(report, "square", f"{spec}/seed_{s}") for s in (0, 1)]
+    events = [e for e, _, _ in per_seed]
+    assert row["events_worst"] == pytest.approx(max(events))
+    assert row["events"] == pytest.approx(sum(events) / len(events))
+    assert row["certified"] == pytest.approx(0.14)
+    assert row["missed_worst"] == max(m for _, _, m in per_seed)
+
+
+def test_the_command_writes_markdown_and_json(tmp_path, capsys):
+    out = tmp_path / "bar"
+    assert main(["--policy", "margin:0.3", "--trained", "square", "--unseen", "triangle", "--episodes", "2",
+                 "--eval-option", "max_cycles=300", "--out", str(out)]) == 0  # fmt: skip
+    assert (tmp_path / "bar.md").read_text().startswith("# The bar of certified learned triggering: `margin:0.3`")
+    assert '"verdicts"' in (tmp_path / "bar.json").read_text()
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        _eval_args(BarArgs(eval_options=("dt",)))
