@@ -17,7 +17,8 @@ One iteration, CleanRL style, top to bottom:
    network (the same 128x128 tanh MLP, started from the current weights) by cross-entropy weighted by
    ``|Q(fire) - Q(hold)|``: the greedy policy of ``Q_pi`` is the one-step improvement of ``pi``.
 4. **Check.** Evaluate the new policy on selection starts (never trained on, never reported on) against the
-   paper's trigger; keep every iteration's run folder and copy the best by mean return to ``OUT``.
+   paper's trigger; keep every iteration's run folder and copy the best (by the training reward's return on
+   those starts) to ``OUT``.
 
 Needs the ``train`` extra (torch)::
 
@@ -239,7 +240,9 @@ def fit(weights: dict, x: np.ndarray, y: np.ndarray, w: np.ndarray, args: Iterat
 def _selection(path: Path, args: IterationArgs, kwargs: dict[str, dict]) -> dict:
     """Per formation on the selection starts, as ``formation-env evaluate --policy learned:PATH --seed
     SELECTION_SEED`` runs it (the protocol's environment; the run acts with the shield it records): events and
-    time ratios to the paper, converged and missed fractions, return."""
+    time ratios to the paper, converged and missed fractions, the protocol's return; and ``objective``, the
+    mean return of the training environment (its reward, ending at convergence) on the same starts: what the
+    iterations optimise, and what chooses among them."""
     from experiments.evaluation.protocol import EvalArgs, env_kwargs_for, summarize
 
     ev = EvalArgs(formations=tuple(kwargs), episodes=args.selection_episodes, seed=SELECTION_SEED)
@@ -255,6 +258,9 @@ def _selection(path: Path, args: IterationArgs, kwargs: dict[str, dict]) -> dict
             "converged": s["converged_fraction"],
             "missed": s["missed_fraction"],
             "return": s["return"]["mean"],
+            "objective": float(
+                np.mean([m["return"] for m in run_batch(LearnedPolicy(path, shield=0.0), seeds, **kwargs[name])])
+            ),
         }
     return out
 
@@ -339,12 +345,16 @@ def iterate(args: IterationArgs, say=print) -> Path:
         history.append(row)
         say(f"iteration: {k + 1}: {_show(row)}")
         _write_progress(out / "progress.csv", history)
-    best = max(history, key=lambda r: r["mean_return"])
+    best = max(history, key=lambda r: r["mean_objective"])
     chosen = out / f"iter_{best['iteration']}"
     for name in ("policy.npz", "config.json"):
         shutil.copy(chosen / name, out / name)
-    (out / "chosen.json").write_text(json.dumps({"iteration": best["iteration"], "by": "mean selection return"}) + "\n")
-    say(f"iteration: chose iteration {best['iteration']} (best mean return on the selection starts) -> {out}")
+    (out / "chosen.json").write_text(
+        json.dumps({"iteration": best["iteration"], "by": "mean training-reward return on the selection starts"}) + "\n"
+    )
+    say(
+        f"iteration: chose iteration {best['iteration']} (best training-reward return on the selection starts) -> {out}"
+    )
     return out
 
 
@@ -353,7 +363,7 @@ def _flat(selection: dict) -> dict:
     for name, m in selection.items():
         for key, v in m.items():
             row[f"{name}/{key}"] = v
-    row["mean_return"] = float(np.mean([m["return"] for m in selection.values()]))
+    row["mean_objective"] = float(np.mean([m["objective"] for m in selection.values()]))
     return row
 
 
