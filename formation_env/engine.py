@@ -214,6 +214,119 @@ class FormationEngine:
         self.events[idx] = 1
         self._note_convergence(idx)
 
+    # ---------------------------------------------------------------- copies
+    #: Every per-copy array of the engine, by attribute name, with its batch axis. The list is complete because
+    #: it is every array ``__init__`` allocates with a ``num_envs``-long axis (the rest are per-formation
+    #: constants: ``_desired_slots``, ``_degree``, ``_inv_d2``, ``_slot_desired_sq``, ``_slot_mask``), and
+    #: ``reset`` and ``step`` write no other per-copy attribute except the delay line's buffer, the generators
+    #: and ``_started`` (copied apart in :meth:`copy_state`). ``_all`` is ``arange(B)``, an index, not state.
+    #: tests/envs/test_copies.py finds the per-copy arrays afresh (every attribute whose shape changes with B)
+    #: and fails on one this list forgets.
+    _PER_COPY = {
+        "_p": -1,
+        "_u": -1,
+        "_v": -1,
+        "_e": -1,
+        "_offsets": -1,
+        "_slot_errors": -1,
+        "_measured_offsets": -1,
+        "_measured_slot_errors": -1,
+        "_velocity_offsets": -1,
+        "frames": 0,
+        "initial_centroid": 0,
+        "steps": 0,
+        "last_event_step": 0,
+        "events": 0,
+        "events_to_convergence": 0,
+        "min_gap_steps": 0,
+        "convergence_step": 0,
+        "control_effort": 0,
+        "worst": 0,
+        "dropped": 0,
+        "last_ok": 0,
+        "forced": 0,
+        "last_forced": 0,
+        "_obs": 0,
+        "_features": 0,
+        "_started": 0,
+    }
+
+    def copy_indices(self, src, dst, source: FormationEngine | None = None) -> tuple[int, np.ndarray]:
+        """``src`` and ``dst`` checked as :meth:`copy_state` takes them: ``(src, dst as an int64 array)``."""
+
+        def index(value, what: str, size: int) -> int:
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
+                raise TypeError(f"{what} must be an integer copy index, got {value!r}")
+            if not 0 <= value < size:
+                raise ValueError(f"{what} {value!r} is not a copy index: expected 0 <= {what} < {size}")
+            return int(value)
+
+        src = index(src, "src", (source or self).num_envs)
+        items = [dst] if isinstance(dst, numbers.Integral) or isinstance(dst, (bool, np.bool_)) else dst
+        if isinstance(items, (str, bytes)) or not hasattr(items, "__iter__"):
+            raise TypeError(f"dst must be a copy index or a sequence of copy indices, got {dst!r}")
+        out = np.array([index(v, "dst", self.num_envs) for v in items], dtype=np.int64)
+        if source is None and src in out:
+            raise ValueError(f"dst {out.tolist()} contains src {src}: a copy cannot be copied into itself")
+        return src, out
+
+    def copy_state(self, src, dst, source: FormationEngine | None = None) -> None:
+        """Make the copies ``dst`` (an index or a sequence of them, not ``src``) exact copies of copy ``src``.
+
+        Every per-copy array (:attr:`_PER_COPY`), the actuation delay line's buffer and the random generator
+        (each ``rngs[k]`` for k in ``dst`` becomes an independent generator in ``rngs[src]``'s exact state) are
+        copied, so from now on each copy in ``dst`` gives bit for bit what ``src`` gives for the same actions,
+        through episode ends (the generators draw the same next starts). ``source``: another engine of the
+        same configuration to copy ``src`` from (default: this one); bad indices or a different configuration
+        raise ValueError / TypeError naming them.
+        """
+        import copy as _copy
+
+        if source is not None:
+            if not isinstance(source, FormationEngine):
+                raise TypeError(f"source must be a FormationEngine, got {type(source).__name__}")
+            if source is self:
+                source = None
+            else:
+                self._check_same_setup(source)
+        src, idx = self.copy_indices(src, dst, source)
+        origin = source or self
+        if not idx.size:
+            return
+        for name, axis in self._PER_COPY.items():
+            to, frm = getattr(self, name), getattr(origin, name)
+            if to is None:
+                continue  # (the single integrator has no velocities)
+            if axis == 0:
+                to[idx] = frm[src]
+            else:
+                to[..., idx] = frm[..., src : src + 1]
+        self._delay.copy_from(origin._delay, src, idx)
+        for k in idx.tolist():
+            self.rngs[k] = _copy.deepcopy(origin.rngs[src])
+        self._ready = bool(self._started.all())
+
+    def _check_same_setup(self, other: FormationEngine) -> None:
+        """Refuse to copy from an engine whose configuration differs from this one's (naming the field)."""
+        from dataclasses import fields
+
+        for fld in fields(self.config):
+            if fld.name == "render_mode":
+                continue
+            a, b = getattr(self.config, fld.name), getattr(other.config, fld.name)
+            if fld.name == "formation":
+                same = a is b or (
+                    a.name == b.name
+                    and np.array_equal(a.distances, b.distances)
+                    and np.array_equal(a.graph.neighbours, b.graph.neighbours)
+                )
+            elif isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+                same = isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and np.array_equal(a, b)
+            else:
+                same = a == b
+            if not same:
+                raise ValueError(f"source engine has {fld.name}={b!r}, this one {a!r}: copies need one configuration")
+
     # --------------------------------------------------------------- physics
     def _refresh(self, idx=None) -> None:
         """Recompute the cached geometry at the current positions (all copies, or ``idx``).

@@ -222,6 +222,35 @@ class FormationVecEnv(EngineView):
             out["forced"] = eng.last_forced.copy()
         return out
 
+    # ---------------------------------------------------------------- copies
+    def copy_state(self, src, dst, source: FormationVecEnv | None = None) -> None:
+        """Make the copies ``dst`` (an index or a sequence of indices, not ``src``) exact copies of copy ``src``.
+
+        After the copy, each copy in ``dst`` is indistinguishable from ``src``: for the same actions it gives
+        bit for bit the same observations, rewards, flags, infos, metrics and ``state()``, through episode ends
+        (its generator is an independent one in ``src``'s exact state, so it draws the same next start). The
+        engine's state (:meth:`FormationEngine.copy_state`) and this env's own per-copy arrays (the last
+        triggers and, in ``"next_step"`` mode, the pending resets) are copied; copy 0's render trail restarts
+        when copy 0 is overwritten. ``source``: another ``FormationVecEnv`` of the same configuration and
+        autoreset mode to copy ``src`` from (default: this one), so that a batch can hold scratch copies of
+        episodes that run elsewhere. Bad indices raise ValueError (out of range, or ``dst`` containing
+        ``src``) or TypeError (not integers), naming them.
+        """
+        origin = self if source is None else source
+        if not isinstance(origin, FormationVecEnv):
+            raise TypeError(f"source must be a FormationVecEnv, got {type(origin).__name__}")
+        if origin.autoreset != self.autoreset:
+            raise ValueError(f"source has autoreset={origin.autoreset!r}, this env {self.autoreset!r}")
+        eng = self._engine
+        other = None if origin is self else origin._engine
+        src, idx = eng.copy_indices(src, dst, other)
+        eng.copy_state(src, idx, other)
+        # (this env's per-copy arrays: every (B, ...) array __init__ allocates)
+        self._last_fired[idx] = origin._last_fired[src]
+        self._pending[idx] = origin._pending[src]
+        if 0 in idx:
+            self._trail_restart()
+
     # ----------------------------------------------------------------- views
     def state(self) -> np.ndarray:
         """``(B, 2 n d + 1)`` float64 global states (``3 n d + 1`` for the double integrator; see the engine's ``state``)."""

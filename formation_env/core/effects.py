@@ -105,3 +105,15 @@ class DelayLine:
     def reset(self, index) -> None:
         if self._buf is not None:
             self._buf[..., index] = 0.0
+
+    def copy_from(self, other: DelayLine, src: int, index) -> None:
+        """Copy the inputs waiting for copy ``src`` (along the last, batch axis) of ``other`` (this line, or
+        another of the same delay and shape) into the copies ``index`` of this line, in the order they will
+        come out (the two lines' heads may differ: they were pushed a different number of times)."""
+        if self._buf is None:
+            return
+        if other._buf is None or other._buf.shape[:-1] != self._buf.shape[:-1]:
+            raise ValueError("copy_from needs a delay line of the same delay and per-copy shape")
+        for k in range(self.steps):  # (the k-th next push returns slot head + k)
+            here, there = (self._head + k) % self.steps, (other._head + k) % self.steps
+            self._buf[here][..., index] = other._buf[there][..., src : src + 1]

@@ -371,3 +371,159 @@ def test_plain_id_in_a_fresh_process_needs_the_module_prefix():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert "module: ok" in out
     assert "plain: NamespaceNotFound" in out or "plain: ok" in out  # "ok" once a plugin mechanism exists
+
+
+# ------------------------------------------------------ copies inside one batch
+# FormationVecEnv.copy_state(src, dst): copy dst becomes an exact copy of copy src of the same batch (or of
+# another env's copy src), generator included, so the planner can play out alternatives in scratch copies.
+COPY_KW = dict(formation="square", init="perturbed", local_frames=True, max_cycles=20)
+COPY_DYNAMICS = {"single": {}, "double": dict(dynamics="double", init_velocity_noise=0.2)}
+COPY_EFFECTS = {
+    "no_effects": {},
+    "sensing_noise": dict(sensing_noise=0.01),
+    "actuation_delay": dict(actuation_delay=3),
+    "event_dropout": dict(event_dropout=0.3),
+    "shield_margin": dict(shield_margin=0.14),
+}
+#: Per-copy arrays that are not state: the engine's ``arange(B)`` index.
+NOT_STATE = {"engine._all"}
+
+
+def _objects(env) -> dict:
+    """The objects whose attributes may hold per-copy arrays: the vector env, its engine, the delay line."""
+    return {"env": env, "engine": env._engine, "delay": env._engine._delay}
+
+
+def _per_copy_arrays(kw: dict) -> dict[str, int]:
+    """``{"owner.attribute": batch axis}`` of every ndarray attribute whose shape follows the batch size,
+    found afresh from two envs of 3 and 5 copies (whatever the engine's own list says)."""
+    small, big = FormationVecEnv(3, **kw), FormationVecEnv(5, **kw)
+    small.reset(seed=0)
+    big.reset(seed=0)
+    found = {}
+    for owner, obj in _objects(small).items():
+        other = _objects(big)[owner]
+        for name, value in vars(obj).items():
+            twin = vars(other).get(name)
+            if isinstance(value, np.ndarray) and isinstance(twin, np.ndarray) and value.shape != twin.shape:
+                axes = [k for k, (a, b) in enumerate(zip(value.shape, twin.shape)) if a != b]
+                assert len(axes) == 1 and value.shape[axes[0]] == 3, (owner, name, value.shape, twin.shape)
+                found[f"{owner}.{name}"] = axes[0]
+    return found
+
+
+def _copy_snapshot(env, b: int, arrays: dict[str, int]) -> dict:
+    """Copy ``b``'s slice of every per-copy array and its generator's state."""
+    objs = _objects(env)
+    out = {
+        key: np.take(getattr(objs[key.split(".")[0]], key.split(".")[1]), b, axis=ax).copy()
+        for key, ax in arrays.items()
+    }
+    out["rng"] = env._engine.rngs[b].bit_generator.state
+    return out
+
+
+def _assert_same_copies(env, src: int, dst, arrays: dict[str, int]) -> None:
+    ref = _copy_snapshot(env, src, arrays)
+    for b in dst:
+        np.testing.assert_equal(_copy_snapshot(env, b, arrays), ref, err_msg=f"copy {b} differs from copy {src}")
+
+
+def _step_rows(out, b: int):
+    """Copy ``b``'s row of everything ``FormationVecEnv.step`` returns."""
+    obs, rewards, term, trunc, infos = out
+    rows = {k: (v[b] if isinstance(v, (np.ndarray, list)) else v) for k, v in infos.items()}
+    if not infos["done"][b]:  # (the final_* keys are there when any copy ended; their rows mean nothing else)
+        rows = {k: v for k, v in rows.items() if not k.startswith("final_")}
+    return obs[b], rewards[b], term[b], trunc[b], rows
+
+
+def _row_record(env, out, b: int):
+    return _step_rows(out, b), env.state()[b], env.metrics(b), env._engine.rngs[b].bit_generator.state
+
+
+@pytest.mark.parametrize("effect", COPY_EFFECTS)
+@pytest.mark.parametrize("dynamics", COPY_DYNAMICS)
+def test_copy_state_makes_copies_indistinguishable(dynamics, effect):
+    kw = {**COPY_KW, **COPY_DYNAMICS[dynamics], **COPY_EFFECTS[effect]}
+    arrays = _per_copy_arrays(kw)
+    engine_list = {f"engine.{k}" for k in FormationVecEnv(1, **kw)._engine._PER_COPY}
+    # Every per-copy array is in the engine's list, the delay buffer, or the env's own two (a new one must be
+    # added to copy_state); the listed ones not found here are None in this configuration.
+    own = {"env._last_fired", "env._pending", "delay._buf"}
+    assert set(arrays) - NOT_STATE <= engine_list | own, set(arrays) - NOT_STATE - engine_list - own
+    env = FormationVecEnv(3, **kw)
+    missing = {k for k in engine_list - set(arrays) if getattr(env._engine, k.split(".")[1]) is not None}
+    assert not missing, missing
+    del arrays["engine._all"]
+    n = env.n_agents
+    rng = np.random.default_rng(1)
+    env.reset(seed=[21, 22, 23])
+    for _ in range(7):
+        env.step(rng.integers(0, 2, (3, n)))
+    twin = copy.deepcopy(env)  # never copied into: copy 0 must go on exactly as there
+    before = _copy_snapshot(env, 0, arrays)
+    assert not np.array_equal(env.positions[0], env.positions[1])  # (the copy has something to change)
+    env.copy_state(0, [1, 2])
+    np.testing.assert_equal(_copy_snapshot(env, 0, arrays), before)  # src undisturbed
+    _assert_same_copies(env, 0, [1, 2], arrays)
+    assert env._engine.rngs[1] is not env._engine.rngs[0]  # independent generators in one state
+    ends = 0
+    for _ in range(45):
+        a = np.repeat(rng.integers(0, 2, (1, n)), 3, axis=0)
+        out = env.step(a)
+        ref = _row_record(env, out, 0)
+        for b in (1, 2):
+            np.testing.assert_equal(_row_record(env, out, b), ref)
+        np.testing.assert_equal(_step_rows(twin.step(a), 0), _step_rows(out, 0))
+        ends += int(out[4]["done"][0])
+    assert ends >= 2  # through episode ends: the copies' generators drew the same new starts
+    _assert_same_copies(env, 0, [1, 2], arrays)
+
+
+@pytest.mark.parametrize("effect", ["no_effects", "actuation_delay", "sensing_noise"])
+def test_copy_state_from_another_env_continues_like_it(effect):
+    """A copy taken from another env (stepped a different number of times: the delay lines' heads differ)
+    continues exactly as the copy it was taken from."""
+    kw = {**COPY_KW, **COPY_EFFECTS[effect]}
+    rng = np.random.default_rng(2)
+    home, scratch = FormationVecEnv(2, **kw), FormationVecEnv(4, **kw)
+    home.reset(seed=5)
+    scratch.reset(seed=50)
+    for _ in range(4):
+        home.step(rng.integers(0, 2, (2, 4)))
+    for _ in range(6):
+        scratch.step(rng.integers(0, 2, (4, 4)))
+    scratch.copy_state(1, [0, 3], source=home)
+    for _ in range(30):
+        a = rng.integers(0, 2, (1, 4))
+        ref = _row_record(home, home.step(np.repeat(a, 2, axis=0)), 1)
+        out = scratch.step(np.repeat(a, 4, axis=0))
+        for b in (0, 3):
+            np.testing.assert_equal(_row_record(scratch, out, b), ref)
+
+
+def test_copy_state_refuses_bad_indices_and_sources():
+    env = FormationVecEnv(3, **COPY_KW)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="src 3 is not a copy index"):
+        env.copy_state(3, [1])
+    with pytest.raises(ValueError, match="dst -1 is not a copy index"):
+        env.copy_state(0, [1, -1])
+    with pytest.raises(ValueError, match=r"dst \[1, 0\] contains src 0"):
+        env.copy_state(0, [1, 0])
+    with pytest.raises(ValueError, match="contains src 2"):
+        env.copy_state(2, 2)
+    with pytest.raises(TypeError, match="src must be an integer copy index, got True"):
+        env.copy_state(True, [1])
+    with pytest.raises(TypeError, match="dst must be an integer copy index, got 1.0"):
+        env.copy_state(0, [1.0])
+    with pytest.raises(TypeError, match="dst must be a copy index or a sequence"):
+        env.copy_state(0, "12")
+    with pytest.raises(ValueError, match="max_cycles=21"):
+        env.copy_state(0, [1], source=FormationVecEnv(3, **{**COPY_KW, "max_cycles": 21}))
+    with pytest.raises(TypeError, match="source must be a FormationVecEnv"):
+        env.copy_state(0, [1], source=parallel_env(**COPY_KW))
+    state = env.state()
+    env.copy_state(0, [])  # nothing to copy
+    np.testing.assert_array_equal(env.state(), state)
