@@ -257,9 +257,10 @@ class FormationEngine:
         def index(value, what: str, size: int) -> int:
             if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
                 raise TypeError(f"{what} must be an integer copy index, got {value!r}")
-            if not 0 <= value < size:
-                raise ValueError(f"{what} {value!r} is not a copy index: expected 0 <= {what} < {size}")
-            return int(value)
+            k = int(value)
+            if not 0 <= k < size:
+                raise ValueError(f"{what} {k} is not a copy index: expected 0 <= {what} < {size}")
+            return k
 
         src = index(src, "src", (source or self).num_envs)
         items = [dst] if isinstance(dst, numbers.Integral) or isinstance(dst, (bool, np.bool_)) else dst
