@@ -6,6 +6,7 @@ the other way round.
 
 from . import policies
 from .learned import SHIPPED_MODEL, LearnedPolicy
+from .planner import RolloutTrigger, run_planner
 from .policies import (  # noqa: F401  (re-exported)
     POLICY_NAMES,
     AlwaysTrigger,
@@ -24,4 +25,4 @@ from .policies import (  # noqa: F401  (re-exported)
 )
 from .rollout import run_episode
 
-__all__ = [*policies.__all__, "LearnedPolicy", "SHIPPED_MODEL", "run_episode"]
+__all__ = [*policies.__all__, "LearnedPolicy", "SHIPPED_MODEL", "RolloutTrigger", "run_episode", "run_planner"]

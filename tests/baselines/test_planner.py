@@ -1,0 +1,118 @@
+"""The rollout planner: its episodes are ordinary runs of the actions it chose, it never does worse than its base
+over the full episode (one-step policy improvement with exact copies), and it refuses what it cannot plan with."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from baselines import LearnedPolicy, Policy, Shielded, make_policy
+from baselines.planner import RolloutTrigger, is_memoryless, planning_env_kwargs, run_planner
+from baselines.rollout import run_batch
+from formation_env import parallel_env
+
+#: Short episodes (truncated at MAX_CYCLES steps when not converged), so a planned episode takes seconds.
+KW = dict(formation="triangle", init="perturbed", local_frames=True, max_cycles=80)
+
+
+def _replay(actions: np.ndarray, seed: int, **env_kwargs) -> dict:
+    """The metrics and return of ``actions`` ``(steps, n)`` played in a fresh parallel env seeded ``seed``."""
+    env = parallel_env(**env_kwargs)
+    env.reset(seed=seed)
+    total, infos = 0.0, {}
+    for a in actions:
+        assert env.agents, "the replayed episode ended before the planner's"
+        _, rewards, _, _, infos = env.step({agent: int(a[i]) for i, agent in enumerate(env.possible_agents)})
+        total += rewards[env.possible_agents[0]]
+    assert not env.agents, "the replayed episode goes on after the planner's ended"
+    return {**infos[env.possible_agents[0]]["episode_metrics"], "return": total}
+
+
+@pytest.mark.parametrize(
+    "base, horizon, extra",
+    [("distributed", None, {}), ("always", 4, {}), ("margin", None, dict(event_dropout=0.2, sensing_noise=0.01))],
+)
+def test_planned_episode_is_an_ordinary_run_of_its_actions(base, horizon, extra):
+    kw = {**KW, **extra}
+    seeds = [3, 4]
+    planned = RolloutTrigger(make_policy(base), horizon).run(seeds, record_actions=True, **kw)
+    for seed, m in zip(seeds, planned):
+        actions = m.pop("actions")
+        assert actions.shape == (m["steps"], 3) and set(np.unique(actions)) <= {0, 1}
+        assert m.pop("seed") == seed
+        np.testing.assert_equal(_replay(actions, seed, **planning_env_kwargs(**kw)), m)
+
+
+@pytest.mark.numerics
+@settings(max_examples=6, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    formation=st.sampled_from(["triangle", "square"]),
+    base=st.sampled_from(["always", "distributed", "margin"]),
+)
+def test_planner_never_returns_less_than_its_base(seed, formation, base):
+    """One-step rollout over the full episode compares the base's own choice too, with exact copies: its
+    return is at least the base's on the same start (up to the roundoff of summing in another order)."""
+    kw = {**KW, "formation": formation, "max_cycles": 60}
+    planned = run_planner(make_policy(base), [seed], **kw)[0]
+    ref = run_batch(make_policy(base), [seed], **planning_env_kwargs(**kw))[0]
+    assert planned["return"] >= ref["return"] - 1e-9, (planned["return"], ref["return"])
+
+
+@pytest.mark.numerics
+def test_planner_improves_on_always_trigger_by_firing_less():
+    """Against the sampled law (every agent fires every step), the planner holds most of the time."""
+    planned = run_planner(make_policy("always"), [0, 1], **KW)
+    ref = run_batch(make_policy("always"), [0, 1], **planning_env_kwargs(**KW))
+    for p, r in zip(planned, ref):
+        assert p["return"] > r["return"]
+        assert np.mean(p["events_per_agent"]) < 0.5 * np.mean(r["events_per_agent"])
+
+
+def test_planning_env_takes_the_shipped_policys_training_reward():
+    kw = planning_env_kwargs(formation="square")
+    trained = LearnedPolicy().config["env_kwargs"][0]
+    for key in ("trigger_cost", "time_cost", "error_weight", "divergence_penalty", "reward_mode"):
+        assert kw[key] == trained[key]
+    assert kw["terminate_on_convergence"] is True
+    assert planning_env_kwargs(trigger_cost=0.5)["trigger_cost"] == 0.5  # the caller's wins
+
+
+class _Counting(Policy):
+    """A policy with per-episode memory (the planner cannot restart it from a copied state)."""
+
+    def reset(self):
+        self.count = 0
+
+    def act(self, observations, state=None):
+        return np.zeros(np.shape(observations)[:-1], dtype=np.int64)
+
+
+def test_memoryless_bases():
+    assert is_memoryless(LearnedPolicy())
+    assert is_memoryless(Shielded(make_policy("distributed")))
+    assert is_memoryless(make_policy("margin"))
+    assert not is_memoryless(_Counting())
+    assert not is_memoryless(Shielded(_Counting()))
+
+
+def test_planner_refuses_bad_arguments():
+    with pytest.raises(TypeError, match="base must be a baselines Policy"):
+        RolloutTrigger("paper")
+    with pytest.raises(TypeError, match="base must be a baselines Policy"):
+        RolloutTrigger(RolloutTrigger(make_policy("always")))
+    with pytest.raises(ValueError, match="keeps per-episode memory"):
+        RolloutTrigger(Shielded(_Counting()))
+    for bad in (0, -3, 2.5, True, "10"):
+        with pytest.raises(ValueError, match=f"horizon must be None .* got {bad!r}"):
+            RolloutTrigger(make_policy("always"), bad)
+    planner = RolloutTrigger(make_policy("always"))
+    with pytest.raises(ValueError, match="seeds must name at least one start"):
+        planner.run([], **KW)
+    with pytest.raises(ValueError, match="reward_mode must be 'team', got 'local'"):
+        planner.run([0], reward_mode="local", **KW)
+    env = parallel_env(**KW)
+    obs, _ = env.reset(seed=0)
+    planner.bind(env)
+    with pytest.raises(TypeError, match="not from observations: run it with RolloutTrigger.run"):
+        planner.act(np.stack(list(obs.values())))
