@@ -216,10 +216,11 @@ class FormationEngine:
 
     # ---------------------------------------------------------------- copies
     #: Every per-copy array of the engine, by attribute name, with its batch axis. The list is complete because
-    #: it is every array ``__init__`` allocates with a ``num_envs``-long axis (the rest are per-formation
-    #: constants: ``_desired_slots``, ``_degree``, ``_inv_d2``, ``_slot_desired_sq``, ``_slot_mask``), and
-    #: ``reset`` and ``step`` write no other per-copy attribute except the delay line's buffer, the generators
-    #: and ``_started`` (copied apart in :meth:`copy_state`). ``_all`` is ``arange(B)``, an index, not state.
+    #: it is every array ``__init__`` allocates with a ``num_envs``-long axis (the other arrays are
+    #: per-formation constants: ``_desired_slots``, ``_degree``, ``_inv_d2``, ``_slot_desired_sq``,
+    #: ``_slot_mask``), and ``reset`` and ``step`` write no other per-copy state than these, the delay line's
+    #: buffer and the generators ``rngs`` (both copied apart in :meth:`copy_state`); ``_ready`` follows from
+    #: ``_started``. ``_all`` is ``arange(B)``, an index, not state.
     #: tests/envs/test_copies.py finds the per-copy arrays afresh (every attribute whose shape changes with B)
     #: and fails on one this list forgets.
     _PER_COPY = {
