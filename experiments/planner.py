@@ -154,16 +154,20 @@ def markdown(report: dict, command: str) -> str:
         + f"; episode horizon {report['horizon_steps']} steps.",
         "",
         "| policy | events to convergence | convergence time (s) | converged | events / paper | time / paper "
-        "| return (planning reward) | wall s / start |",
-        "|---|---|---|---|---|---|---|---|",
+        "| return (planning reward) | starts above / below base | wall s / start | CPU s / start |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in report["rows"]:
-        wall = r.get("wall_s_per_start")
+        timing = (
+            f"{r['starts_above_base']} / {r['starts_below_base']} | {r['wall_s_per_start']:.1f} | "
+            f"{r['cpu_s_per_start']:.1f}"
+            if "wall_s_per_start" in r
+            else " | | "
+        )
         out.append(
             f"| {r['policy']} | {format_stat(r['events_to_convergence'])} | {format_stat(r['convergence_time'])} | "
             f"{r['converged_fraction']:.2f} | {format_stat(r['ratio_events_to_convergence'], 3)} | "
-            f"{format_stat(r['ratio_convergence_time'], 3)} | {format_stat(r['planning_return'], 3)} | "
-            f"{'' if wall is None else f'{wall:.1f}'} |"
+            f"{format_stat(r['ratio_convergence_time'], 3)} | {format_stat(r['planning_return'], 3)} | {timing} |"
         )
     return "\n".join(out) + "\n"
 
