@@ -28,7 +28,14 @@ import numpy as np
 from baselines.planner import PLANNING_KEYS, RolloutTrigger, planning_env_kwargs
 from baselines.rollout import run_batch
 from baselines.specs import policy_from_spec
-from experiments.evaluation.protocol import EVAL_SEED, REFERENCE, EvalArgs, env_kwargs_for, summarize
+from experiments.evaluation.protocol import (
+    EVAL_SEED,
+    REFERENCE,
+    EvalArgs,
+    env_kwargs_for,
+    summarize,
+)
+from experiments.evaluation.stats import mean_ci
 from experiments.formatting import format_stat
 from formation_env.core import resolve_formation
 
@@ -73,6 +80,26 @@ def _row(name: str, episodes: list[dict], reference: list[dict], planning: list[
             for m, p in zip(episodes, planning)
         ],
         **extra,
+    }
+
+
+def _base_over_planner(base: list[dict], planned: list[dict]) -> dict:
+    """The base's events to convergence and convergence time over the planner's on the same starts: the mean of
+    per-start ratios (over the starts where both converged), as the protocol's ratios to the paper."""
+    etc_b, etc_p = (
+        [None if m["events_to_convergence"] is None else float(np.mean(m["events_to_convergence"])) for m in eps]
+        for eps in (base, planned)
+    )
+    return {
+        "base_over_planner_events": mean_ci([a / b if a is not None and b else None for a, b in zip(etc_b, etc_p)]),
+        "base_over_planner_time": mean_ci(
+            [
+                a["convergence_time"] / b["convergence_time"]
+                if a["convergence_time"] is not None and b["convergence_time"]
+                else None
+                for a, b in zip(base, planned)
+            ]
+        ),
     }
 
 
@@ -128,6 +155,9 @@ def measure(formation: str, episodes: int, seed: int, bases, horizon: int | None
                     cpu_s_per_start=cpu / episodes,
                     starts_above_base=int(sum(m["return"] > base_return[m["seed"]] for m in eps)),
                     starts_below_base=int(sum(m["return"] < base_return[m["seed"]] for m in eps)),
+                    **_base_over_planner(
+                        runs[base] if base in runs else run_batch(policy_from_spec(base), seeds, **eval_kwargs), eps
+                    ),
                 )
             )
     return {
@@ -154,15 +184,16 @@ def markdown(report: dict, command: str) -> str:
         + f"; episode horizon {report['horizon_steps']} steps.",
         "",
         "| policy | events to convergence | convergence time (s) | converged | events / paper | time / paper "
-        "| return (planning reward) | starts above / below base | wall s / start | CPU s / start |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| return (planning reward) | starts above / below base | base / planner: events | base / planner: time "
+        "| wall s / start | CPU s / start |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in report["rows"]:
         timing = (
-            f"{r['starts_above_base']} / {r['starts_below_base']} | {r['wall_s_per_start']:.1f} | "
-            f"{r['cpu_s_per_start']:.1f}"
+            f"{r['starts_above_base']} / {r['starts_below_base']} | {format_stat(r['base_over_planner_events'], 3)} | "
+            f"{format_stat(r['base_over_planner_time'], 3)} | {r['wall_s_per_start']:.1f} | {r['cpu_s_per_start']:.1f}"
             if "wall_s_per_start" in r
-            else " | | "
+            else " | | | | "
         )
         out.append(
             f"| {r['policy']} | {format_stat(r['events_to_convergence'])} | {format_stat(r['convergence_time'])} | "
