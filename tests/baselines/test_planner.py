@@ -1,6 +1,8 @@
 """The rollout planner: its episodes are ordinary runs of the actions it chose, it never does worse than its base
 over the full episode (one-step policy improvement with exact copies), and it refuses what it cannot plan with."""
 
+import copy
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -41,6 +43,44 @@ def test_planned_episode_is_an_ordinary_run_of_its_actions(base, horizon, extra)
         assert actions.shape == (m["steps"], 3) and set(np.unique(actions)) <= {0, 1}
         assert m.pop("seed") == seed
         np.testing.assert_equal(_replay(actions, seed, **planning_env_kwargs(**kw)), m)
+
+
+def _naive_plan(base, seed: int, **env_kwargs) -> np.ndarray:
+    """The agent-by-agent rollout the plain way, one candidate at a time in deep copies of one parallel env
+    (the issue's first measurement): the actions it takes ``(steps, n)``."""
+    env = parallel_env(**env_kwargs)
+    base.bind(env)
+    obs, _ = env.reset(seed=seed)
+    agents = env.possible_agents
+
+    def play(first: np.ndarray) -> float:
+        sim = copy.deepcopy(env)
+        a, total = first, 0.0
+        while sim.agents:
+            o, rewards, _, _, _ = sim.step({agent: int(a[i]) for i, agent in enumerate(agents)})
+            total += rewards[agents[0]]
+            if sim.agents:
+                a = base.act(np.stack([o[agent] for agent in agents]))
+        return total
+
+    taken = []
+    while env.agents:
+        decided = base.act(np.stack([obs[a] for a in agents])).copy()
+        for i in range(len(agents)):
+            fire, hold = decided.copy(), decided.copy()
+            fire[i], hold[i] = 1, 0
+            decided[i] = int(play(fire) > play(hold))
+        taken.append(decided)
+        obs, *_ = env.step({agent: int(decided[i]) for i, agent in enumerate(agents)})
+    return np.array(taken)
+
+
+@pytest.mark.parametrize("base", ["distributed", "always"])
+def test_batched_speculative_planner_takes_the_plain_planners_actions(base):
+    """The planner's batched, speculative rounds decide exactly what the plain sequential algorithm does."""
+    kw = planning_env_kwargs(**{**KW, "max_cycles": 30})
+    planned = RolloutTrigger(make_policy(base)).run([7], record_actions=True, **kw)
+    np.testing.assert_array_equal(planned[0]["actions"], _naive_plan(make_policy(base), 7, **kw))
 
 
 @pytest.mark.numerics
