@@ -103,8 +103,8 @@ class RolloutTrigger(Policy):
 
         The environment is ``FormationVecEnv(len(seeds), **planning_env_kwargs(**env_kwargs))``, stepped only
         with the chosen actions, so the metrics are those of an ordinary run of those actions. The alternatives
-        are played in a second env of ``(n + 1) len(seeds)`` scratch copies. ``progress(k, metrics)``, if given, is
-        called when start ``k``'s episode ends.
+        are played in a second env of ``(n + 1) len(seeds)`` scratch copies. ``progress(k, metrics)``, if
+        given, is called when start ``k``'s episode ends.
         """
         seeds = [int(s) for s in seeds]
         if not seeds:
@@ -115,9 +115,9 @@ class RolloutTrigger(Policy):
                 f"the planner compares team returns: reward_mode must be 'team', got {kwargs['reward_mode']!r}"
             )
         S = len(seeds)
-        with warnings.catch_warnings():  # (the two envs warn alike about their reward; the caller's env decides)
+        real = FormationVecEnv(S, **kwargs)
+        with warnings.catch_warnings():  # (the scratch env would repeat the real one's warnings about its reward)
             warnings.simplefilter("ignore", UserWarning)
-            real = FormationVecEnv(S, **kwargs)
             scratch = FormationVecEnv((real.n_agents + 1) * S, **kwargs)
         self.bind(real)
         obs, _ = real.reset(seed=seeds)
