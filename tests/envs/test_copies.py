@@ -503,6 +503,33 @@ def test_copy_state_from_another_env_continues_like_it(effect):
             np.testing.assert_equal(_row_record(scratch, out, b), ref)
 
 
+def test_copy_state_in_next_step_mode_copies_a_pending_reset():
+    """Copied at the step an episode ended (its reset pending, as ``autoreset="next_step"`` does it) into copies
+    in mid-episode, the copies reset at the next step like the original and go on identically."""
+    kw = {**COPY_KW, **COPY_EFFECTS["event_dropout"]}
+    home, scratch = (FormationVecEnv(3, autoreset="next_step", **kw) for _ in range(2))
+    home.reset(seed=[1, 2, 3])
+    scratch.reset(seed=[4, 5, 6])
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        scratch.step(rng.integers(0, 2, (3, 4)))
+    done = False
+    while not done:
+        done = bool(home.step(rng.integers(0, 2, (3, 4)))[4]["done"][0])
+    assert home._pending[0] and not scratch._pending.any()
+    scratch.copy_state(0, [1, 2], source=home)
+    resets = 0
+    for _ in range(30):
+        a = np.repeat(rng.integers(0, 2, (1, 4)), 3, axis=0)
+        out = home.step(a)
+        resets += int(out[4]["autoreset"][0])
+        ref = _row_record(home, out, 0)
+        theirs = scratch.step(a)
+        for b in (1, 2):
+            np.testing.assert_equal(_row_record(scratch, theirs, b), ref)
+    assert resets >= 2
+
+
 def test_copy_state_refuses_bad_indices_and_sources():
     env = FormationVecEnv(3, **COPY_KW)
     env.reset(seed=0)
