@@ -96,10 +96,17 @@ class RolloutTrigger(Policy):
         return f"RolloutTrigger({self.base!r}, horizon={self.horizon})"
 
     # ------------------------------------------------------------- episodes
-    def run(self, seeds, *, record_actions: bool = False, progress=None, **env_kwargs) -> list[dict]:
+    def run(
+        self, seeds, *, record_actions: bool = False, progress=None, behaviour: Policy | None = None, **env_kwargs
+    ) -> list[dict]:
         """One planned episode per seed, all at once: docs/model.md's metrics of each, plus ``return`` (the team
         return, agent 0's reward summed, as :func:`baselines.rollout.run_batch` reports it) and ``seed``; with
         ``record_actions`` also ``actions`` ``(steps, n)`` int64, the actions taken.
+
+        ``behaviour`` (a policy, e.g. a student being taught): it drives the real episodes instead, and the
+        planner only says at each state what it would do (its decision there, as above, in ``actions``; what
+        ``behaviour`` did in ``driven``, with ``record_actions``): the labels of DAgger. The metrics and
+        return are then ``behaviour``'s episode's.
 
         The environment is ``FormationVecEnv(len(seeds), **planning_env_kwargs(**env_kwargs))``, stepped only
         with the chosen actions, so the metrics are those of an ordinary run of those actions. The alternatives
@@ -120,11 +127,14 @@ class RolloutTrigger(Policy):
             warnings.simplefilter("ignore", UserWarning)
             scratch = FormationVecEnv((real.n_agents + 1) * S, **kwargs)
         self.bind(real)
+        if behaviour is not None:
+            behaviour.bind(real).reset()
         obs, _ = real.reset(seed=seeds)
         scratch.reset(seed=0)  # (every scratch copy is overwritten before use; reset makes the env steppable)
         live = np.ones(S, dtype=bool)
         returns = np.zeros(S)
         taken: list[list[np.ndarray]] = [[] for _ in range(S)]
+        driven: list[list[np.ndarray]] = [[] for _ in range(S)]
         results: list[dict | None] = [None] * S
         while live.any():
             starts = np.flatnonzero(live)
@@ -132,14 +142,21 @@ class RolloutTrigger(Policy):
             decided = np.asarray(self.base.act(obs, state), dtype=np.int64).copy()
             decided = self._decide(real, scratch, starts, decided)
             decided[~live] = 0
-            obs, rewards, _, _, infos = real.step(decided)
+            acting = decided
+            if behaviour is not None:
+                acting = np.asarray(behaviour.act(obs, real.state() if behaviour.needs_state else None), np.int64)
+                acting[~live] = 0
+            obs, rewards, _, _, infos = real.step(acting)
             returns[live] += rewards[live, 0]
             for s in starts:
                 taken[s].append(decided[s].copy())
+                driven[s].append(acting[s].copy())
             for s in np.flatnonzero(infos["done"] & live):
                 m = {**infos["episode_metrics"][s], "return": float(returns[s]), "seed": seeds[s]}
                 if record_actions:
                     m["actions"] = np.array(taken[s], dtype=np.int64)
+                    if behaviour is not None:
+                        m["driven"] = np.array(driven[s], dtype=np.int64)
                 results[s] = m
                 if progress is not None:
                     progress(int(s), m)

@@ -156,3 +156,22 @@ def test_planner_refuses_bad_arguments():
     planner.bind(env)
     with pytest.raises(TypeError, match="not from observations: run it with RolloutTrigger.run"):
         planner.act(np.stack(list(obs.values())))
+
+
+@pytest.mark.parametrize("driver", ["distributed", "always"])
+def test_a_behaviour_drives_the_episodes_and_the_planner_labels_the_states_it_visits(driver):
+    """With ``behaviour``, the episodes are the behaviour's (its metrics, bit for bit, and its actions in
+    ``driven``), and ``actions`` holds the planner's decision at each of those states; at t = 0, where both
+    runs stand in the same state, that decision is the one the planner takes driving itself."""
+    base, seeds = make_policy("margin"), [5, 6]
+    planner = RolloutTrigger(base)
+    led = planner.run(seeds, record_actions=True, behaviour=make_policy(driver), **KW)
+    alone = planner.run(seeds, record_actions=True, **KW)
+    plain = run_batch(make_policy(driver), seeds, **planning_env_kwargs(**KW))
+    for m, solo, ref in zip(led, alone, plain):
+        actions, driven = m.pop("actions"), m.pop("driven")
+        assert actions.shape == driven.shape == (m["steps"], 3)
+        np.testing.assert_array_equal(actions[0], solo["actions"][0])
+        np.testing.assert_equal(m, ref)
+        np.testing.assert_array_equal(_replay(driven, m["seed"], **planning_env_kwargs(**KW))["events_per_agent"],
+                                      m["events_per_agent"])  # fmt: skip
