@@ -43,6 +43,7 @@ __all__ = [
     "check_disjoint_seeds",
     "horizon_steps",
     "env_kwargs_for",
+    "step_for",
     "seed_runs",
     "across_seeds",
     "check_eval_fields",
@@ -139,6 +140,13 @@ class EvalArgs:
         default=EVAL_SEED, metadata={"help": "first evaluation seed, disjoint from training (episode k uses seed + k)"}
     )
     dt: float = field(default=0.01, metadata={"help": "sampling period (s), the same for every policy"})
+    dtau: float = field(
+        default=0.0,
+        metadata={
+            "help": "step in dimensionless time t * mean(d_k^2), the same for every policy: each formation's dt is "
+            "dtau / mean(d_k^2) (0.04 gives the double tetrahedron's 0.01 s); 0: every formation at --dt seconds"
+        },
+    )
     max_cycles: int | None = field(
         default=None,
         metadata={
@@ -184,6 +192,13 @@ def check_eval_fields(args) -> None:
         raise TypeError(f"dt must be a number, got {args.dt!r}")
     if not (math.isfinite(args.dt) and args.dt > 0):
         raise ValueError(f"dt must be positive and finite, got {args.dt!r}")
+    dtau = getattr(args, "dtau", 0.0)
+    if isinstance(dtau, bool) or not isinstance(dtau, (int, float, np.floating, np.integer)):
+        raise TypeError(f"dtau must be a number (0: every formation at dt), got {dtau!r}")
+    if not (math.isfinite(dtau) and dtau >= 0):
+        raise ValueError(f"dtau must be non-negative and finite (0: every formation at dt), got {dtau!r}")
+    if dtau > 0 and args.dt != EvalArgs.dt:
+        raise ValueError(f"give dt ({args.dt!r}) or dtau ({dtau!r}), not both: dtau sets each formation's dt")
     if args.max_cycles is not None and (not integer(args.max_cycles) or not 1 <= args.max_cycles <= MAX_CYCLES):
         raise ValueError(
             f"max_cycles must be an integer from 1 to the environment's MAX_CYCLES = "
@@ -248,16 +263,24 @@ def horizon_steps(args: EvalArgs, formation) -> int:
     return _horizon_steps(args, formation)
 
 
+def step_for(args: EvalArgs, formation) -> float:
+    """The ``dt`` every policy runs ``formation`` at: ``args.dtau / time_unit`` when ``args.dtau`` > 0 (a step of
+    ``dtau`` in dimensionless time), else ``args.dt``."""
+    dtau = getattr(args, "dtau", 0.0)
+    return dtau / resolve_formation(formation).time_unit if dtau > 0 else args.dt
+
+
 def _horizon_steps(args: EvalArgs, formation) -> int:
     from formation_env.config import MAX_CYCLES
 
     if args.max_cycles is not None:
         return args.max_cycles
     f = resolve_formation(formation)
-    steps = HORIZON_UNITS / (f.time_unit * args.dt)
+    dt = step_for(args, f)
+    steps = HORIZON_UNITS / (f.time_unit * dt)
     if not steps <= MAX_CYCLES:  # (also NaN; ceil would overflow or fail there)
         raise ValueError(
-            f"dt {args.dt:g} makes the default horizon ({HORIZON_UNITS:g} units of "
+            f"dt {dt:g} makes the default horizon ({HORIZON_UNITS:g} units of "
             f"dimensionless time on {f.name}) {steps:.3g} steps, more than the environment's "
             f"MAX_CYCLES = {MAX_CYCLES:.0e}; use a larger dt or set max_cycles"
         )
@@ -273,12 +296,13 @@ def env_kwargs_for(args: EvalArgs, formation) -> dict:
     f = resolve_formation(formation)
     steps = _horizon_steps(args, f)
     base = EnvConfig()
-    penalty = max(base.divergence_penalty, base.time_cost * f.time_unit * args.dt * steps)
+    dt = step_for(args, f)
+    penalty = max(base.divergence_penalty, base.time_cost * f.time_unit * dt * steps)
     return dict(
         formation=f,
         init=args.init,
         init_noise=args.init_noise,
-        dt=args.dt,
+        dt=dt,
         max_cycles=steps,
         local_frames=args.local_frames,
         terminate_on_convergence=False,
@@ -338,11 +362,17 @@ def option_mismatch(policy: Policy, env_kwargs: dict) -> str | None:
     None. The defaults fill what either side leaves out (a run trained without options trained at them)."""
     from formation_env.config import OPTION_FIELDS, EnvConfig
 
-    trained = getattr(policy, "config", {}).get("env_kwargs")
+    config = getattr(policy, "config", {})
+    trained = config.get("env_kwargs")
     if not isinstance(trained, list) or not trained:
         return None
     base = EnvConfig()
-    keys = ("dt", *OPTION_FIELDS)
+    # A run trained in dimensionless time (dtau > 0: each formation at dt = dtau / time_unit) is compared by its
+    # step in dimensionless time, dt * time_unit here, not by one formation's dt.
+    args = config.get("args")
+    dtau = args.get("dtau") if isinstance(args, dict) else None
+    dtau = float(dtau) if isinstance(dtau, (int, float)) and not isinstance(dtau, bool) and dtau > 0 else None
+    keys = ("dt", *OPTION_FIELDS) if dtau is None else OPTION_FIELDS
     now = {k: env_kwargs.get(k, getattr(base, k)) for k in keys}
     # A policy that acts with the shield itself (a learned one, as trained; or wrapped in Shielded) meets the
     # trained shield_margin without the environment's.
@@ -350,6 +380,10 @@ def option_mismatch(policy: Policy, env_kwargs: dict) -> str | None:
     if own and not now["shield_margin"]:
         now["shield_margin"] = own
     diffs = []
+    if dtau is not None:
+        here = env_kwargs.get("dt", base.dt) * resolve_formation(env_kwargs.get("formation", base.formation)).time_unit
+        if not math.isclose(here, dtau, rel_tol=1e-9):
+            diffs.append(f"dtau={json_key(dtau)} (here dt * mean(d_k^2) = {json_key(here)})")
     for k in keys:
         was = sorted({json_key(kw.get(k, getattr(base, k))) for kw in trained if isinstance(kw, dict)})
         if was and was != [json_key(now[k])]:
@@ -358,7 +392,7 @@ def option_mismatch(policy: Policy, env_kwargs: dict) -> str | None:
         return None
     return (
         f"{policy.name} was trained with {', '.join(diffs)}: this evaluation runs it off its training "
-        "conditions (pass the same --env-option / --dt to evaluate it as trained)"
+        "conditions (pass the same --env-option / --dt / --dtau to evaluate it as trained)"
     )
 
 
@@ -483,7 +517,7 @@ def evaluate(args: EvalArgs, progress=None, references: dict | None = None, plan
                 {
                     "policy": spec,
                     "formation": f.name,
-                    "horizon_s": round(kwargs["max_cycles"] * args.dt, 9),
+                    "horizon_s": round(kwargs["max_cycles"] * kwargs["dt"], 9),
                     **summarize(eps, ref),
                     "certified": certified(policies[spec], kwargs),
                 }
@@ -495,6 +529,7 @@ def evaluate(args: EvalArgs, progress=None, references: dict | None = None, plan
             across.append({"policy": group, "formation": f.name, **across_seeds(rows)})
     protocol = {
         "dt": args.dt,
+        "dtau": args.dtau,
         "max_cycles": args.max_cycles,
         "horizon_units": HORIZON_UNITS,
         "init": args.init,

@@ -11,12 +11,17 @@ from pathlib import Path
 import numpy as np
 
 from formation_env.config import parse_env_options
-from formation_env.core import INVARIANT_FEATURES
+from formation_env.core import INVARIANT_FEATURES, resolve_formation
 from formation_env.core.features import feature_columns
+from formation_env.core.library import random_family
 
 __all__ = [
     "TrainArgs",
     "env_kwargs_of",
+    "training_formations",
+    "step_of",
+    "TRAIN_FORMATION_SEEDS",
+    "MIX_SIZE_RANGE",
     "args_from_config",
     "recorded_args",
     "seed_folder",
@@ -28,6 +33,13 @@ __all__ = [
 
 #: The episode metrics logged during training, as ``trigger/<name>``.
 EPISODE_METRICS = ("events_to_convergence", "convergence_time", "converged_fraction", "diverged_fraction")
+
+#: Formation seeds (first, last; inclusive) the training's random formations are drawn from (``random_2d:N:*``):
+#: random formations from seeds outside it (1,000,000 on) were never trained on.
+TRAIN_FORMATION_SEEDS = (0, 999_999)
+#: Agents (first, last; inclusive) of a family trained on (``--mix-sizes``, ``random_2d:N:*``): the issue's
+#: training distribution is n = 4..16, and its evaluation goes up to n = 20.
+MIX_SIZE_RANGE = (4, 20)
 
 #: Training libraries ``train`` can run on.
 BACKENDS = ("sb3", "rllib")
@@ -65,7 +77,8 @@ class TrainArgs:
     formations: tuple[str, ...] = field(
         default=("double_tetrahedron",),
         metadata={
-            "help": "formations trained on together, 2-D and 3-D mixed (library names, random_3d:N[:SEED], or JSON)"
+            "help": "formations trained on together, 2-D and 3-D mixed (library names, random_3d:N[:SEED], JSON, "
+            "or random_2d:N:* / random_3d:N:*: a new random formation each episode)"
         },
     )
     features: tuple[str, ...] = field(
@@ -77,6 +90,25 @@ class TrainArgs:
     )
     init_noise: float = field(default=0.3, metadata={"help": "perturbation, fraction of the mean desired distance"})
     dt: float = field(default=0.01, metadata={"help": "sampling period (s)"})
+    dtau: float = field(
+        default=0.0,
+        metadata={
+            "help": "step in dimensionless time t * mean(d_k^2): each formation's dt is dtau / mean(d_k^2) (0.04 "
+            "gives the double tetrahedron's 0.01 s); 0: every formation at --dt seconds"
+        },
+    )
+    mix_sizes: tuple[int, ...] = field(
+        default=(),
+        metadata={
+            "type": int,
+            "help": f"train also on random_2d:N:* and random_3d:N:* (a new random N-agent formation each episode, "
+            f"formation seeds {TRAIN_FORMATION_SEEDS[0]}..{TRAIN_FORMATION_SEEDS[1]}) for each N given "
+            f"({MIX_SIZE_RANGE[0]}..{MIX_SIZE_RANGE[1]})",
+        },
+    )
+    mix_copies: int = field(
+        default=2, metadata={"help": "environment copies per random family (random_2d:N:*; slots: copies x N)"}
+    )
     trigger_cost: float = field(default=0.15, metadata={"help": "reward: cost of one event (team mean per step)"})
     time_cost: float = field(
         default=0.25,
@@ -176,6 +208,7 @@ class TrainArgs:
         if not arch or not all(isinstance(h, (int, np.integer)) and not isinstance(h, bool) and h > 0 for h in arch):
             raise ValueError(f"net_arch must be positive integer layer sizes, got {self.net_arch!r}")
         self.net_arch = tuple(int(h) for h in arch)
+        self._check_mix()
         for name in ("timesteps", "copies", "n_steps", "batch_size", "n_epochs", "torch_threads", "max_cycles"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
@@ -246,18 +279,89 @@ class TrainArgs:
         parse_env_options(self.env_options)  # (names and syntax; EnvConfig below checks the values)
         if self.init not in ("perturbed", "formation"):
             raise ValueError(f"init must be 'perturbed' or 'formation', got {self.init!r}")
-        for spec in self.formations:  # the environment's own checks, now rather than after a minute of setup
-            EnvConfig.from_kwargs(**env_kwargs_of(self, spec))
+        if self.backend != "sb3" and any(random_family(spec) for spec in training_formations(self)):
+            raise ValueError(
+                f"random formation families (random_2d:N:*, mix_sizes) train on backend='sb3' only, got "
+                f"backend={self.backend!r}"
+            )
+        for spec in training_formations(self):  # the environment's own checks, now rather than after setup
+            family = random_family(spec)
+            if family is None:
+                EnvConfig.from_kwargs(**env_kwargs_of(self, spec))
+            else:  # (one member stands for the family: the same n, dimension and options)
+                member = resolve_formation(f"{spec.split(':')[0]}:{family[1]}:{TRAIN_FORMATION_SEEDS[0]}")
+                kwargs = env_kwargs_of(self, spec)
+                EnvConfig.from_kwargs(**{**kwargs, "formation": member, "dt": step_of(self, member)})
+
+    def _check_mix(self) -> None:
+        """``dtau``, ``mix_sizes``, ``mix_copies`` and the families among ``formations``."""
+        if isinstance(self.dtau, bool) or not isinstance(self.dtau, (int, float, np.integer, np.floating)):
+            raise TypeError(f"dtau must be a number (0: every formation at dt), got {self.dtau!r}")
+        if not (np.isfinite(self.dtau) and self.dtau >= 0):
+            raise ValueError(f"dtau must be non-negative and finite (0: every formation at dt), got {self.dtau!r}")
+        self.dtau = float(self.dtau)
+        default_dt = next(f.default for f in fields(TrainArgs) if f.name == "dt")
+        if self.dtau > 0 and self.dt != default_dt:
+            raise ValueError(f"give dt ({self.dt!r}) or dtau ({self.dtau!r}), not both: dtau sets each formation's dt")
+        if (
+            isinstance(self.mix_copies, bool)
+            or not isinstance(self.mix_copies, (int, np.integer))
+            or self.mix_copies < 1
+        ):
+            raise ValueError(f"mix_copies must be a positive integer, got {self.mix_copies!r}")
+        self.mix_copies = int(self.mix_copies)
+        sizes = (self.mix_sizes,) if isinstance(self.mix_sizes, (int, np.integer)) else tuple(self.mix_sizes)
+        low, high = MIX_SIZE_RANGE
+        for n in sizes:
+            if isinstance(n, bool) or not isinstance(n, (int, np.integer)):
+                raise TypeError(f"mix_sizes must be integers (agents per formation), got {n!r} in {list(sizes)}")
+            if not low <= n <= high:
+                raise ValueError(f"mix_sizes must be from {low} to {high} agents, got {n} in {list(sizes)}")
+        self.mix_sizes = tuple(int(n) for n in sizes)
+        if len(set(self.mix_sizes)) != len(self.mix_sizes):
+            raise ValueError(f"mix_sizes must all differ, got {list(self.mix_sizes)}")
+        for spec in self.formations:
+            family = random_family(spec)  # (a malformed family spec is refused here, naming it)
+            if family is not None and not low <= family[1] <= high:
+                raise ValueError(
+                    f"formation family {spec!r} must have from {low} to {high} agents (the training distribution), "
+                    f"got {family[1]}"
+                )
+        specs = training_formations(self)
+        repeated = sorted({s for s in specs if specs.count(s) > 1})
+        if repeated:
+            raise ValueError(
+                f"formations are trained on once each: {', '.join(repeated)} is given twice (in formations, or by "
+                "formations and mix_sizes)"
+            )
+
+
+def training_formations(args: TrainArgs) -> list[str]:
+    """Every part a training runs on, in order: ``args.formations``, then ``random_2d:N:*`` and ``random_3d:N:*``
+    for each N of ``args.mix_sizes``."""
+    return [*args.formations, *(f"random_{d}d:{n}:*" for n in args.mix_sizes for d in (2, 3))]
+
+
+def step_of(args, formation) -> float:
+    """The ``dt`` of ``formation`` (a Formation or a spec naming one) under ``args``' ``dt`` and ``dtau``:
+    ``dtau / time_unit`` when ``dtau`` > 0, else ``dt``."""
+    if args.dtau > 0:
+        return args.dtau / resolve_formation(formation).time_unit
+    return args.dt
 
 
 def env_kwargs_of(args: TrainArgs, formation: str) -> dict:
-    """The environment arguments a training copy of ``formation`` runs with."""
+    """The environment arguments a training copy of ``formation`` runs with. For a family ``random_2d:N:*``
+    (``formation`` is the spec) under ``dtau`` there is no one ``dt``: each member's is ``dtau / time_unit``,
+    and the key is left out."""
+    family = random_family(formation)
+    step = {} if family is not None and args.dtau > 0 else {"dt": args.dt if family else step_of(args, formation)}
     return dict(
         formation=formation,
         observation="invariant",
         init=args.init,
         init_noise=args.init_noise,
-        dt=args.dt,
+        **step,
         trigger_cost=args.trigger_cost,
         time_cost=args.time_cost,
         error_weight=0.0,

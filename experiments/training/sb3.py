@@ -30,13 +30,19 @@ from baselines.learned import write_run
 from formation_env.core import INVARIANT_FEATURES
 from formation_env.core.features import feature_columns
 
-from .args import TrainArgs, env_kwargs_of, recorded_args
+from .args import TRAIN_FORMATION_SEEDS, TrainArgs, env_kwargs_of, recorded_args, training_formations
 from .export import tanh_mlp_weights
 
 __all__ = ["train_sb3", "save_run", "export_actor"]
 
 #: Progress lines per seed when several seeds train (one at each tenth of the budget).
 _PROGRESS_LINES = 10
+
+
+def family_of(formation: str) -> str:
+    """The family an episode's formation is logged under: ``random_2d`` / ``random_3d`` for any random one
+    (``random_3d:12:7``, or a member of ``random_3d:12:*``), else the formation's own name."""
+    return formation.split(":")[0]
 
 
 def _episode_callback():
@@ -52,8 +58,8 @@ def _episode_callback():
             seen = {}
             for info in self.locals["infos"]:
                 m = info.get("episode_metrics")
-                if m is not None:
-                    seen[id(m)] = m  # every agent slot of a copy carries the same dict
+                if m is not None:  # every agent slot of a copy carries the same dict
+                    seen[id(m)] = (m, family_of(info.get("formation", "")), info.get("time_unit"))
             self._episodes.extend(seen.values())
             return True
 
@@ -61,15 +67,30 @@ def _episode_callback():
             eps = self._episodes
             if not eps:
                 return
-            conv = [m for m in eps if m["convergence_time"] is not None]
-            self.logger.record("trigger/converged_fraction", len(conv) / len(eps))
-            self.logger.record("trigger/diverged_fraction", float(np.mean([m["diverged"] for m in eps])))
+            metrics = [m for m, _, _ in eps]
+            conv = [m for m in metrics if m["convergence_time"] is not None]
+            self.logger.record("trigger/converged_fraction", len(conv) / len(metrics))
+            self.logger.record("trigger/diverged_fraction", float(np.mean([m["diverged"] for m in metrics])))
             if conv:
                 self.logger.record(
                     "trigger/events_to_convergence", float(np.mean([np.mean(m["events_to_convergence"]) for m in conv]))
                 )
                 self.logger.record("trigger/convergence_time", float(np.mean([m["convergence_time"] for m in conv])))
-            self.logger.record("trigger/episodes", len(eps))
+            self.logger.record("trigger/episodes", len(metrics))
+            # Per family, in dimensionless time (seconds of different formations are not comparable).
+            for family in sorted({f for _, f, _ in eps if f}):
+                mine = [(m, unit) for m, f, unit in eps if f == family]
+                done = [(m, unit) for m, unit in mine if m["convergence_time"] is not None]
+                key = f"trigger/{family}"
+                self.logger.record(f"{key}/converged_fraction", len(done) / len(mine))
+                if done:
+                    self.logger.record(
+                        f"{key}/events_to_convergence",
+                        float(np.mean([np.mean(m["events_to_convergence"]) for m, _ in done])),
+                    )
+                    self.logger.record(
+                        f"{key}/convergence_time_units", float(np.mean([m["convergence_time"] * u for m, u in done]))
+                    )
             self._episodes = []
 
     return EpisodeMetrics()
@@ -145,14 +166,28 @@ def train_sb3(args: TrainArgs, label: str = "") -> Path:
     from stable_baselines3.common.logger import configure
 
     from formation_env.core import resolve_formation
-    from formation_env.sb3 import SB3ConcatVecEnv, SB3FormationVecEnv
+    from formation_env.core.library import random_family
+    from formation_env.sb3 import SB3ConcatVecEnv, SB3FormationVecEnv, SB3ResampledVecEnv
 
     torch.set_num_threads(args.torch_threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    formations = [resolve_formation(f) for f in args.formations]
-    kwargs = [env_kwargs_of(args, spec) for spec in args.formations]
-    parts = [SB3FormationVecEnv(args.copies, **kw) for kw in kwargs]
+    specs = training_formations(args)
+    kwargs = [env_kwargs_of(args, spec) for spec in specs]
+    parts: list[SB3FormationVecEnv | SB3ResampledVecEnv] = []
+    names = []
+    for spec, kw in zip(specs, kwargs):
+        family = random_family(spec)
+        if family is None:
+            f = resolve_formation(spec)
+            parts.append(SB3FormationVecEnv(args.copies, **kw))
+            names.append(f"{f.name} (n={f.n}, {f.dim}-D)")
+        else:
+            rest = {k: v for k, v in kw.items() if k != "formation"}
+            parts.append(
+                SB3ResampledVecEnv(spec, args.mix_copies, TRAIN_FORMATION_SEEDS, seed=args.seed, dtau=args.dtau, **rest)
+            )
+            names.append(f"{spec} (a new formation each episode)")
     venv = parts[0] if len(parts) == 1 else SB3ConcatVecEnv(parts)
     if args.features != INVARIANT_FEATURES:
         venv = _select_features(venv, feature_columns(args.features))
@@ -160,9 +195,10 @@ def train_sb3(args: TrainArgs, label: str = "") -> Path:
     rollout = args.n_steps * venv.num_envs
     prefix = f"train [{label}]" if label else "train"
     if args.verbose:
-        names = ", ".join(f"{f.name} (n={f.n}, {f.dim}-D)" for f in formations)
+        step = f"dtau {args.dtau:g} (dt = dtau / mean(d_k^2))" if args.dtau > 0 else f"dt {args.dt:g} s"
         print(
-            f"{prefix}: {names}; {venv.num_envs} slots, rollout {rollout} agent-steps, {args.timesteps} timesteps",
+            f"{prefix}: {', '.join(names)}; {step}; {venv.num_envs} slots, rollout {rollout} agent-steps, "
+            f"{args.timesteps} timesteps",
             flush=True,
         )
 
@@ -204,7 +240,13 @@ def train_sb3(args: TrainArgs, label: str = "") -> Path:
         kwargs,
         features=args.features,
         args=recorded_args(args),
-        training_seeds={"first": args.seed, "last": args.seed + args.copies * len(parts) - 1},
+        training_seeds={"first": args.seed, "last": args.seed + sum(p.copies for p in parts) - 1},
+        dtau=args.dtau,
+        **(
+            {"formation_seeds": {"first": TRAIN_FORMATION_SEEDS[0], "last": TRAIN_FORMATION_SEEDS[1]}}
+            if any(isinstance(p, SB3ResampledVecEnv) for p in parts)
+            else {}
+        ),
         wall_time_s=round(wall, 1),
         fps=round(model.num_timesteps / wall),
     )

@@ -13,7 +13,14 @@ import numpy as np
 
 from .formation import Formation, _is_int
 
-__all__ = ["FORMATION_NAMES", "MAX_RANDOM_AGENTS", "make_formation", "resolve_formation"]
+__all__ = [
+    "FORMATION_NAMES",
+    "MAX_RANDOM_AGENTS",
+    "RANDOM_FAMILY_SEED",
+    "make_formation",
+    "random_family",
+    "resolve_formation",
+]
 
 
 # ---------------------------------------------------------------- named shapes
@@ -272,14 +279,50 @@ def _random_spec(text: str) -> Formation:
     return f
 
 
+#: The seed of a family spec ``random_2d:N:*``: a new random formation each episode (training only).
+RANDOM_FAMILY_SEED = "*"
+
+
+def random_family(spec) -> tuple[int, int] | None:
+    """``(dim, n)`` of a family spec ``"random_2d:N:*"`` / ``"random_3d:N:*"`` (a new random N-agent formation
+    each episode, as training's resampled parts draw them), or None for anything that is not such a spec.
+
+    A spec whose seed is ``*`` but whose kind or ``N`` is wrong is a ``ValueError`` naming what is expected."""
+    if not isinstance(spec, str) or not spec.endswith(":" + RANDOM_FAMILY_SEED):
+        return None
+    kind, *rest = spec.split(":")
+    if kind not in _RANDOM or len(rest) != 2:
+        raise ValueError(
+            f"bad formation family {spec!r}; expected random_2d:N:{RANDOM_FAMILY_SEED} or "
+            f"random_3d:N:{RANDOM_FAMILY_SEED} with an integer N"
+        )
+    dim, text = _RANDOM[kind], rest[0].strip()
+    if not text.isdigit():
+        raise ValueError(f"bad formation family {spec!r}; N must be an integer, got {rest[0]!r}")
+    n = int(text)
+    if not dim + 1 <= n <= MAX_RANDOM_AGENTS:
+        raise ValueError(
+            f"bad formation family {spec!r}; {kind} needs N from {dim + 1} to MAX_RANDOM_AGENTS = "
+            f"{MAX_RANDOM_AGENTS}, got {n}"
+        )
+    return dim, n
+
+
 def resolve_formation(spec) -> Formation:
-    """A :class:`Formation` from a Formation, a library name, ``"random_2d:N[:SEED]"``, or a JSON path."""
+    """A :class:`Formation` from a Formation, a library name, ``"random_2d:N[:SEED]"``, or a JSON path.
+
+    A family ``"random_2d:N:*"`` (:func:`random_family`) is refused: it names a formation per episode, not one."""
     if isinstance(spec, Formation):
         return spec
     if isinstance(spec, (str, os.PathLike)):
         text = os.fspath(spec)
         if text in FORMATION_NAMES:
             return make_formation(text)
+        if random_family(text) is not None:
+            raise ValueError(
+                f"{text!r} is a family of formations (a new random one each episode, for training), not one "
+                f"formation: give a seed ({text[: -len(RANDOM_FAMILY_SEED)]}SEED) for one of them"
+            )
         if text.split(":")[0] in _RANDOM and ":" in text:
             return _random_spec(text)
         if text.endswith(".json") or os.path.exists(text):
