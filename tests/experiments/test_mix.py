@@ -11,7 +11,7 @@ from conftest import random_run_folder
 from baselines import LearnedPolicy
 from baselines.rollout import run_batch
 from experiments.evaluation.protocol import EvalArgs, env_kwargs_for, evaluate, option_mismatch, step_for
-from experiments.training import TrainArgs, env_kwargs_of
+from experiments.training import TrainArgs, args_from_config, env_kwargs_of
 from experiments.training.args import MIX_SIZE_RANGE, TRAIN_FORMATION_SEEDS, training_formations
 from formation_cli import main
 from formation_env.core import resolve_formation
@@ -163,6 +163,8 @@ def test_a_mix_run_records_its_formation_seeds_dtau_and_per_family_logs(mix_run)
     assert [kw["formation"] for kw in cfg["env_kwargs"]] == list(MIX)
     assert cfg["env_kwargs"][1]["dt"] == pytest.approx(0.01) and "dt" not in cfg["env_kwargs"][2]
     assert cfg["training_seeds"] == {"first": 0, "last": 7}  # (2 copies of each of the 4 parts)
+    again = args_from_config(mix_run)  # (what a retrain from the folder trains)
+    assert again.formations == MIX and again.dtau == 0.04 and again.mix_sizes == ()
     header = set((mix_run / "progress.csv").read_text().splitlines()[0].split(","))
     for family in ("square", "double_tetrahedron", "random_2d", "random_3d"):
         assert f"trigger/{family}/converged_fraction" in header, family
