@@ -82,7 +82,7 @@ def markdown(report: dict) -> str:
     p = report["protocol"]
     out = [
         f"{p['episodes']} episodes per row (seeds {p['seeds'][0]}–{p['seeds'][1]}), init `{p['init']}` "
-        f"(noise {p['init_noise']}), dt = {p['dt']} s (sampled: no inter-event time below dt), horizon "
+        f"(noise {p['init_noise']}), {_step(p)} (sampled: no inter-event time below dt), horizon "
         f"{_horizon(report)}, no termination at convergence. Events per agent (t = 0 included); "
         f"± is a {p['ci']}; ratios are per-seed against `{p['reference']}` (the paper's distributed trigger). "
         "(n=…): a mean over "
@@ -162,6 +162,14 @@ def _across_markdown(report: dict) -> list[str]:
                 f"{m['worst']:.{d}f} ({m['worst_seed']}) | {m['n']} |"
             )
     return out
+
+
+def _step(protocol: dict) -> str:
+    """The sampling period as the evaluation set it: one ``dt`` in seconds, or a step ``dtau`` in dimensionless
+    time that gives each formation its own ``dt = dtau / mean(d_k^2)``."""
+    if protocol.get("dtau"):
+        return f"dtau = {protocol['dtau']:g} (dimensionless: each formation at dt = dtau / mean(d_k^2) s)"
+    return f"dt = {protocol['dt']} s"
 
 
 def _certified(sigma) -> str:
@@ -258,7 +266,8 @@ def _plots(ev, report: dict, references: dict, out: Path, say) -> list[Path]:
         rows = []
         for g in GAMMA_SWEEP:
             say(f"{f.name}: exact simulator, gamma {g:g}")
-            ms = [simulate(f, "distributed", ev.dt * kwargs["max_cycles"], p0=p0, gamma=g).metrics for p0 in starts]
+            horizon = kwargs["dt"] * kwargs["max_cycles"]  # (the formation's own dt: under --dtau, dtau / time_unit)
+            ms = [simulate(f, "distributed", horizon, p0=p0, gamma=g).metrics for p0 in starts]
             conv = [m for m in ms if m["convergence_time"] is not None]
             rows.append(
                 {
@@ -276,7 +285,8 @@ def _plots(ev, report: dict, references: dict, out: Path, say) -> list[Path]:
             if r["policy"].startswith("learned"):
                 report["dominated_by"][f"{f.name}/{r['policy']}"] = dominating(r, fronts, points)
         title = (
-            f"{f.name}: {ev.episodes} {ev.init} starts (noise {ev.init_noise}), sampled at dt = {ev.dt} s; bars: 95% "
+            f"{f.name}: {ev.episodes} {ev.init} starts (noise {ev.init_noise}), sampled at dt = {kwargs['dt']:.4g} s; "
+            "bars: 95% "
             f"intervals of the means\nexact front: the first {len(starts)} starts in continuous time (no dt floor)"
         )
         written.append(

@@ -212,3 +212,13 @@ def test_a_mix_run_moved_and_evaluates_on_an_unseen_formation_at_its_dtau(mix_ru
     assert row["formation"] == UNSEEN and row["horizon_s"] == pytest.approx(
         1200 * step_for(EvalArgs(dtau=0.04), UNSEEN)
     )
+
+
+def test_the_markdown_states_the_dimensionless_step_not_a_dt_it_did_not_use():
+    from experiments.evaluation.protocol import EvalArgs, evaluate
+    from formation_cli.evaluate import markdown
+
+    report = evaluate(EvalArgs(policies=("paper",), formations=("hexagon",), episodes=2, dtau=0.08, max_cycles=50))
+    text = markdown(report)
+    assert "dtau = 0.08" in text and "dt = 0.01 s" not in text
+    assert "dt = 0.01 s" in markdown(evaluate(EvalArgs(policies=("paper",), episodes=2, max_cycles=50)))
