@@ -11,7 +11,9 @@ met or not with its numbers::
     python -m experiments.certified --policy shielded:learned:runs/mix --trained double_tetrahedron \\
         --unseen hexagon --unseen icosahedron --out docs/certified
 
-writes ``docs/certified.md`` and ``docs/certified.json``.
+writes ``docs/certified.md`` and ``docs/certified.json``. ``--planner FILE`` (a JSON of ``python -m
+experiments.planner`` with the candidate as a base, ``--base CANDIDATE``) adds, on the planner's starts, the
+candidate's events and time over the planner's: the bar's "within 10% of the planner".
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from pathlib import Path
 
 from experiments.evaluation.protocol import EVAL_SEED, REFERENCE, SIGMA_SWEEP, EvalArgs, evaluate
 
-__all__ = ["BarArgs", "check_bar", "markdown", "main"]
+__all__ = ["BarArgs", "check_bar", "markdown", "planner_ratios", "main"]
 
 #: The margin rule at the paper's guarantee, the descent rule: the hand-designed references of the table.
 MARGIN = "margin:0.14"
@@ -48,6 +50,8 @@ class BarArgs:
     """first evaluation seed (the protocol's)"""
     sigmas: tuple[float, ...] = SIGMA_SWEEP
     """the margin rule's sigma-front the candidate must not be dominated by"""
+    planner: str = ""
+    """a JSON of ``python -m experiments.planner`` whose bases include the candidate (empty: no planner line)"""
     eval_options: tuple[str, ...] = field(default=())
     """extra EvalArgs fields as KEY=VALUE (e.g. ``dtau=0.04``), passed to the evaluation as they are"""
 
@@ -229,6 +233,7 @@ def main(argv=None) -> int:
     parser.add_argument("--unseen", action="append", metavar="FORMATION", help="a formation never trained on")
     parser.add_argument("--episodes", type=int, default=BarArgs.episodes)
     parser.add_argument("--seed", type=int, default=BarArgs.seed)
+    parser.add_argument("--planner", default="", help="a JSON of python -m experiments.planner over the candidate")
     parser.add_argument("--eval-option", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--out", help="write OUT.md and OUT.json (default: markdown on stdout)")
     cli = parser.parse_args(argv)
@@ -239,8 +244,9 @@ def main(argv=None) -> int:
         episodes=cli.episodes,
         seed=cli.seed,
         eval_options=tuple(cli.eval_option),
+        planner=cli.planner,
     )
-    planner = None
+    planner = planner_ratios(Path(args.planner), args.policy) if args.planner else None
     begun = time.perf_counter()
     report = evaluate(_eval_args(args), progress=lambda text: print(f"certified: {text}", file=sys.stderr, flush=True))
     result = check_bar(report, args, planner)
@@ -253,6 +259,27 @@ def main(argv=None) -> int:
     else:
         sys.stdout.write(text)
     return 0
+
+
+def planner_ratios(path: Path, candidate: str) -> dict[str, dict]:
+    """Per formation of a planner JSON: the candidate's events and time over the planner's over it (the
+    planner's row ``rollout:CANDIDATE``, per-start ratios on its starts), and on how many starts."""
+    data = json.loads(Path(path).read_text())
+    out = {}
+    for report in data.get("reports", []):
+        rows = {r["policy"]: r for r in report["rows"]}
+        row = rows.get(f"rollout:{candidate}")
+        if row is None:
+            raise ValueError(
+                f"{path}: no planner over {candidate!r} for {report['formation']} (its rows: {', '.join(rows)}); "
+                f"run python -m experiments.planner --base {candidate}"
+            )
+        out[report["formation"]] = {
+            "events_vs_planner": _mean(row, "base_over_planner_events"),
+            "time_vs_planner": _mean(row, "base_over_planner_time"),
+            "episodes": row["episodes"],
+        }
+    return out
 
 
 if __name__ == "__main__":

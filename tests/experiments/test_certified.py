@@ -68,3 +68,27 @@ def test_the_command_writes_markdown_and_json(tmp_path, capsys):
     assert '"verdicts"' in (tmp_path / "bar.json").read_text()
     with pytest.raises(ValueError, match="KEY=VALUE"):
         _eval_args(BarArgs(eval_options=("dt",)))
+
+
+def test_the_planner_line_reads_the_candidates_ratio_over_its_own_planner(tmp_path):
+    import json
+
+    from experiments.certified import planner_ratios
+
+    rows = [
+        {"policy": "shielded:learned", "episodes": 3},
+        {"policy": "rollout:shielded:learned", "episodes": 3, "base_over_planner_events": {"mean": 1.2, "ci95": 0.1},
+         "base_over_planner_time": {"mean": 1.05, "ci95": 0.1}},
+    ]  # fmt: skip
+    path = tmp_path / "p.json"
+    path.write_text(json.dumps({"reports": [{"formation": "square", "rows": rows}]}))
+    got = planner_ratios(path, "shielded:learned")
+    assert got == {"square": {"events_vs_planner": 1.2, "time_vs_planner": 1.05, "episodes": 3}}
+    with pytest.raises(ValueError, match="no planner over 'learned'"):
+        planner_ratios(path, "learned")
+    args = BarArgs(policy="margin:0.3", trained=("square",), unseen=(), episodes=2, sigmas=(0.14,),
+                   eval_options=("max_cycles=1500",))  # fmt: skip
+    report = evaluate(_eval_args(args))
+    verdicts = check_bar(report, args, {"square": got["square"]})["verdicts"]
+    line = [v for v in verdicts if "planner" in v["bar"]]
+    assert len(line) == 1 and line[0]["met"] is False  # (1.2x the planner's events: more than 10% above)
