@@ -24,12 +24,10 @@ Needs the ``train`` extra (torch)::
 
 from __future__ import annotations
 
-import argparse
-import csv
 import json
 import sys
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +36,7 @@ from baselines.learned import LearnedPolicy
 from baselines.planner import RolloutTrigger, planning_env_kwargs
 from baselines.specs import policy_from_spec
 from experiments.iteration import IterationArgs, _selection, _write, fit
+from experiments.scripts import parse_dataclass, write_rows
 from formation_env.core import INVARIANT_FEATURES, resolve_formation
 from formation_env.vector import FormationVecEnv
 
@@ -181,7 +180,7 @@ def distill(args: DistillArgs, say=print) -> Path:
             history.append(row)
             say(f"distill: round {k} fit seed {s}: " + ", ".join(f"{key} {v:.3f}" for key, v in row.items()
                                                                  if isinstance(v, float)))  # fmt: skip
-        _write_progress(out / "progress.csv", history)
+        write_rows(out / "progress.csv", history)
     (out / "args.json").write_text(json.dumps(asdict(args), indent=2) + "\n")
     return out
 
@@ -192,29 +191,8 @@ def _student_env(args: IterationArgs) -> dict:
     return env_kwargs_of(args, args.formations[0])
 
 
-def _write_progress(path: Path, history: list[dict]) -> None:
-    keys = list(dict.fromkeys(k for r in history for k in r))
-    with path.open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, keys)
-        writer.writeheader()
-        writer.writerows(history)
-
-
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    defaults = DistillArgs()
-    for f in fields(DistillArgs):
-        flag = "--" + f.name.replace("_", "-")
-        value = getattr(defaults, f.name)
-        if isinstance(value, tuple):
-            parser.add_argument(flag, nargs="+", type=int, default=value)
-        else:
-            parser.add_argument(flag, type=type(value), default=value)
-    cli = vars(parser.parse_args(argv))
-    try:
-        args = DistillArgs(**cli)
-    except (TypeError, ValueError) as exc:
-        parser.error(str(exc))
+    args = parse_dataclass(DistillArgs, argv, __doc__.splitlines()[0])
     distill(args, say=lambda text: print(text, file=sys.stderr, flush=True))
     return 0
 

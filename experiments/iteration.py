@@ -30,13 +30,11 @@ line of ``OUT/progress.csv``; ``OUT`` itself is the chosen iteration's run folde
 
 from __future__ import annotations
 
-import argparse
-import csv
 import json
 import shutil
 import sys
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +43,7 @@ from baselines.learned import LearnedPolicy, write_run
 from baselines.rollout import run_batch
 from baselines.specs import policy_from_spec
 from experiments.evaluation.protocol import REFERENCE, SELECTION_SEED
+from experiments.scripts import parse_dataclass, write_rows
 from formation_env.core import INVARIANT_FEATURES, resolve_formation
 from formation_env.vector import FormationVecEnv
 
@@ -344,7 +343,7 @@ def iterate(args: IterationArgs, say=print) -> Path:
         row["seconds"] = round(time.perf_counter() - began, 1)
         history.append(row)
         say(f"iteration: {k + 1}: {_show(row)}")
-        _write_progress(out / "progress.csv", history)
+        write_rows(out / "progress.csv", history)
     best = max(history, key=lambda r: r["mean_objective"])
     chosen = out / f"iter_{best['iteration']}"
     for name in ("policy.npz", "config.json"):
@@ -377,33 +376,8 @@ def _show(row: dict) -> str:
     return ", ".join(parts)
 
 
-def _write_progress(path: Path, history: list[dict]) -> None:
-    keys = list(dict.fromkeys(k for r in history for k in r))
-    with path.open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, keys)
-        writer.writeheader()
-        writer.writerows(history)
-
-
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    for f in fields(IterationArgs):
-        if f.metadata.get("cli") is False:
-            continue
-        flag = "--" + f.name.replace("_", "-")
-        default = getattr(IterationArgs, f.name, None) if f.name != "formations" else IterationArgs().formations
-        if f.type in ("bool", bool):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default)
-        elif f.name == "formations":
-            parser.add_argument(flag, nargs="+", default=default)
-        else:
-            kind = {"int": int, "float": float, "str": str}[str(f.type)]
-            parser.add_argument(flag, type=kind, default=default)
-    cli = vars(parser.parse_args(argv))
-    try:
-        args = IterationArgs(**cli)
-    except (TypeError, ValueError) as exc:
-        parser.error(str(exc))
+    args = parse_dataclass(IterationArgs, argv, __doc__.splitlines()[0])
     iterate(args, say=lambda text: print(text, file=sys.stderr, flush=True))
     return 0
 
