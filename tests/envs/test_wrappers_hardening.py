@@ -262,7 +262,14 @@ def test_sb3_done_slots_describe_the_ended_episode_and_obs_the_new_one():
         new_obs, _ = t.reset()
         for i, agent in enumerate(t.possible_agents):
             slot = infos[k * 3 + i]
-            assert set(slot) == {"terminal_observation", "TimeLimit.truncated", "episode_metrics"}
+            assert set(slot) == {
+                "terminal_observation",
+                "TimeLimit.truncated",
+                "episode_metrics",
+                "formation",
+                "time_unit",
+            }
+            assert (slot["formation"], slot["time_unit"]) == (t.formation.name, t.formation.time_unit)
             np.testing.assert_array_equal(slot["terminal_observation"], last_obs[agent])
             assert slot["episode_metrics"] == twin_infos[agent]["episode_metrics"]
             np.testing.assert_array_equal(obs[k * 3 + i], new_obs[agent])
