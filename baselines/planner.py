@@ -128,6 +128,11 @@ class RolloutTrigger(Policy):
             scratch = FormationVecEnv((real.n_agents + 1) * S, **kwargs)
         self.bind(real)
         if behaviour is not None:
+            if not isinstance(behaviour, Policy) or isinstance(behaviour, RolloutTrigger):
+                raise TypeError(
+                    f"behaviour must be a policy that acts from observations (a baseline or LearnedPolicy), got "
+                    f"{behaviour!r}"
+                )
             behaviour.bind(real).reset()
         obs, _ = real.reset(seed=seeds)
         scratch.reset(seed=0)  # (every scratch copy is overwritten before use; reset makes the env steppable)

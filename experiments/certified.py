@@ -5,8 +5,11 @@ For every formation, on the evaluation protocol's held-out starts (:mod:`experim
 the candidate's events and convergence time as ratios to the paper's (the mean over training seeds for a
 folder of seed runs, and its worst seed), the fraction of starts the paper converges on and the candidate does
 not (``missed_fraction``, worst seed), its certificate, and whether some margin rule of the sigma-front
-dominates it (fewer events *and* less time, both as means over the same starts). Then the bar's lines, each
-met or not with its numbers::
+dominates it (fewer events *and* less time, both as means of per-start ratios to the paper on the same starts,
+each over the starts that policy converged on; a front point counts only if it converges wherever the paper
+does, while a candidate that misses starts is judged for that by its own line). Then the bar's lines, each
+met or not with its numbers: the ratio lines judge the mean over training seeds (as the issue's bar does; the
+table shows the worst seed beside it), the convergence line the worst seed::
 
     python -m experiments.certified --policy shielded:learned:runs/mix --trained double_tetrahedron \\
         --unseen hexagon --unseen icosahedron --out docs/certified
@@ -64,12 +67,22 @@ PLANNER = {"events": 1.10, "time": 1.10}
 
 
 def _eval_args(args: BarArgs) -> EvalArgs:
+    from dataclasses import fields as dataclass_fields
+
+    own = {"policies", "formations", "episodes", "seed"}
+    known = {f.name for f in dataclass_fields(EvalArgs)} - own
     extra = {}
     for item in args.eval_options:
         key, eq, value = item.partition("=")
         if not eq:
             raise ValueError(f"eval option {item!r}: expected KEY=VALUE")
-        extra[key] = json.loads(value) if value[:1] in '0123456789-[{"tfn' else value
+        if key not in known:
+            why = "set by the bar's own arguments" if key in own else "not an evaluation argument"
+            raise ValueError(f"eval option {key!r} is {why}; expected one of {', '.join(sorted(known))}")
+        try:
+            extra[key] = json.loads(value)
+        except json.JSONDecodeError:
+            extra[key] = value  # (a bare word such as init=formation)
     formations = tuple(dict.fromkeys((*args.trained, *args.unseen)))
     policies = (args.policy, REFERENCE, MARGIN, DESCENT, *(f"margin:{s:g}" for s in args.sigmas))
     return EvalArgs(
@@ -95,6 +108,8 @@ def _candidate_rows(report: dict, spec: str) -> dict[str, dict]:
         if f in across:
             m = across[f]["metrics"]
             rows = [x for x in report["results"] if x["formation"] == f and x["policy"].startswith(spec + "/")]
+            if not rows:
+                raise ValueError(f"{spec}: the report has its across-seed summary on {f} but none of its seed rows")
             out[f] = {
                 "events": m["ratio_events_to_convergence"]["mean"],
                 "time": m["ratio_convergence_time"]["mean"],
@@ -182,6 +197,8 @@ def check_bar(report: dict, args: BarArgs, planner: dict | None = None) -> dict:
             not r["dominated_by_sigma"],
         )
         p = r["planner"]
+        if planner is not None and not p and r["formation"] == STRICT["formation"]:
+            verdict(f"{r['formation']}: within {PLANNER['events']}x the planner's events: no planner data", False)
         if p:
             verdict(
                 f"{r['formation']}: events {p['events_vs_planner']:.3f}x the planner's <= {PLANNER['events']}x at time "

@@ -35,6 +35,7 @@ import numpy as np
 from baselines.learned import LearnedPolicy
 from baselines.planner import RolloutTrigger, planning_env_kwargs
 from baselines.specs import policy_from_spec
+from experiments.evaluation.protocol import SELECTION_SEED
 from experiments.iteration import IterationArgs, _selection, _write, fit
 from experiments.scripts import parse_dataclass, write_rows
 from formation_env.core import INVARIANT_FEATURES, resolve_formation
@@ -83,6 +84,11 @@ class DistillArgs:
             raise ValueError(f"rounds must be a non-negative integer, got {self.rounds!r}")
         if not self.fit_seeds:
             raise ValueError("fit_seeds must name at least one seed")
+        if FIRST_SEED + (self.rounds + 1) * self.starts > SELECTION_SEED:
+            raise ValueError(
+                f"(rounds + 1) x starts = {(self.rounds + 1) * self.starts} training starts from {FIRST_SEED} would "
+                f"reach the selection starts ({SELECTION_SEED}): use fewer"
+            )
         resolve_formation(self.formation)
 
 
@@ -112,8 +118,13 @@ def planner_rows(planner: RolloutTrigger, seeds, behaviour=None, **env_kwargs) -
             xs.append(obs[b].astype(np.float64))
             ys.append(labels[b][t])
         obs, _, _, _, infos = env.step(act)
-        live &= ~infos["done"]
         t += 1
+        for b in np.flatnonzero(infos["done"] & live):  # (and it must not end before it)
+            if t != len(driven[b]):
+                raise RuntimeError(
+                    f"start {seeds[b]}: the replay ended at step {t}, its recorded episode at {len(driven[b])}"
+                )
+        live &= ~infos["done"]
         for b in np.flatnonzero(live):
             if t >= len(driven[b]):  # (the replay must end where the recorded episode did)
                 raise RuntimeError(f"start {seeds[b]}: the replay outlived its recorded episode")
@@ -147,9 +158,9 @@ def distill(args: DistillArgs, say=print) -> Path:
         **{k: planning_env_kwargs(**env_kwargs)[k] for k in ("trigger_cost", "time_cost", "divergence_penalty")},
     )
     kwargs = {resolve_formation(args.formation).name: _student_env(iteration_args)}
-    seeds_used = {"first": FIRST_SEED, "last": FIRST_SEED}
-    if learned.config.get("training_seeds"):
-        seeds_used = {"first": min(learned.config["training_seeds"]["first"], FIRST_SEED), "last": FIRST_SEED}
+    # The students' training starts: the base's own and this run's (evaluate refuses any start in the range).
+    base_seeds = learned.config.get("training_seeds") or {"first": FIRST_SEED, "last": FIRST_SEED}
+    seeds_used = {"first": min(base_seeds["first"], FIRST_SEED), "last": max(base_seeds["last"], FIRST_SEED)}
     history: list[dict] = []
     xs: list[np.ndarray] = []
     ys: list[np.ndarray] = []
@@ -172,7 +183,8 @@ def distill(args: DistillArgs, say=print) -> Path:
         for s in args.fit_seeds:
             weights, info = fit(start_weights, X, Y, np.ones(len(X)), iteration_args, np.random.default_rng(s))
             path = out / f"round_{k}" / f"seed_{s}"
-            _write(path, weights, iteration_args, kwargs, 0, len(X), seeds_used)
+            method = {**asdict(args), "method": "the planner distilled (experiments.distill)", "round": k}
+            _write(path, weights, iteration_args, kwargs, 0, len(X), seeds_used, method=method)
             students[s] = path
             row = {"round": k, "fit_seed": s, "rows": len(X), **info}
             for name, m in _selection(path, iteration_args, kwargs).items():

@@ -51,6 +51,8 @@ __all__ = ["IterationArgs", "label_twins", "iterate", "main"]
 
 #: First training seed of the iterations (above any PPO run's training seeds, below the selection seeds).
 FIRST_SEED = 100_000
+#: Where the next block of training starts begins (experiments.distill's), which the iterations must not reach.
+NEXT_BLOCK = 200_000
 #: Return differences at or below this are ties (float64 roundoff of returns of order 1).
 TIE = 1e-9
 
@@ -108,6 +110,12 @@ class IterationArgs:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
         if not 0.0 <= self.shield_margin < 1.0:
             raise ValueError(f"shield_margin must be 0 (no shield) or a margin in (0, 1), got {self.shield_margin!r}")
+        last = FIRST_SEED + self.iterations * len(self.formations) * self.episodes - 1
+        if last >= NEXT_BLOCK:
+            raise ValueError(
+                f"iterations x formations x episodes = {last - FIRST_SEED + 1} training starts from {FIRST_SEED} would "
+                f"reach {NEXT_BLOCK} (the distillation's starts, and above them the selection starts): use fewer"
+            )
         if not self.start.startswith("learned"):
             raise ValueError(f"start must be learned or learned:PATH (a run folder), got {self.start!r}")
         for spec in self.formations:
@@ -265,15 +273,28 @@ def _selection(path: Path, args: IterationArgs, kwargs: dict[str, dict]) -> dict
 
 
 def _write(
-    path: Path, weights: dict, args: IterationArgs, kwargs: dict[str, dict], k: int, labels: int, seeds: dict
+    path: Path,
+    weights: dict,
+    args: IterationArgs,
+    kwargs: dict[str, dict],
+    k: int,
+    labels: int,
+    seeds: dict,
+    method: dict | None = None,
 ) -> None:
     """Iteration ``k``'s run folder (``k = -1``: the start's weights); ``seeds``: the start's training seeds,
-    which the recorded range covers beside this method's own (evaluate refuses starts in it)."""
+    which the recorded range covers beside this method's own (evaluate refuses starts in it). ``method``: what
+    ``config.json`` records as the run's arguments (default: this iteration's); ``seeds`` then is the whole
+    range already."""
     import torch
 
     path.mkdir(parents=True, exist_ok=True)
-    last = FIRST_SEED + (k + 1) * len(args.formations) * args.episodes - 1
-    first, last = min(seeds["first"], FIRST_SEED), max(seeds["last"], last)
+    if method is None:
+        last = FIRST_SEED + (k + 1) * len(args.formations) * args.episodes - 1
+        first, last = min(seeds["first"], FIRST_SEED), max(seeds["last"], last)
+        method = {**asdict(args), "method": "rollout policy iteration (experiments.iteration)", "iteration": k}
+    else:
+        first, last = seeds["first"], seeds["last"]
     write_run(
         path,
         weights,
@@ -281,7 +302,7 @@ def _write(
         INVARIANT_FEATURES,
         labels,
         {"torch": torch.__version__},
-        args={**asdict(args), "method": "rollout policy iteration (experiments.iteration)", "iteration": k},
+        args=method,
         training_seeds={"first": first, "last": last},
     )
 

@@ -32,6 +32,7 @@ from experiments.evaluation.protocol import (
     EVAL_SEED,
     REFERENCE,
     EvalArgs,
+    check_disjoint_seeds,
     env_kwargs_for,
     summarize,
 )
@@ -110,6 +111,8 @@ def measure(formation: str, episodes: int, seed: int, bases, horizon: int | None
     eval_kwargs = env_kwargs_for(args, f)
     plan_kwargs = _planning_kwargs(eval_kwargs)
     seeds = list(range(seed, seed + episodes))
+    for spec in dict.fromkeys((*COMPARED, *bases)):  # (as evaluate does: no learned policy on its training starts)
+        check_disjoint_seeds(policy_from_spec(spec), seeds)
     with warnings.catch_warnings():  # (the planning reward's penalty is below a whole horizon's time cost)
         warnings.simplefilter("ignore", UserWarning)
         runs, planned = {}, {}

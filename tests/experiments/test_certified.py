@@ -92,3 +92,37 @@ def test_the_planner_line_reads_the_candidates_ratio_over_its_own_planner(tmp_pa
     verdicts = check_bar(report, args, {"square": got["square"]})["verdicts"]
     line = [v for v in verdicts if "planner" in v["bar"]]
     assert len(line) == 1 and line[0]["met"] is False  # (1.2x the planner's events: more than 10% above)
+
+
+def _row(formation, policy, events, time, missed=0.0):
+    stat = lambda v: {"mean": v, "ci95": 0.0, "n": 10}  # noqa: E731
+    return {"formation": formation, "policy": policy, "ratio_events_to_convergence": stat(events),
+            "ratio_convergence_time": stat(time), "missed_fraction": missed, "converged_fraction": 1.0 - missed,
+            "certified": 0.14}  # fmt: skip
+
+
+def test_dominance_on_a_report_built_by_hand():
+    """sigma 0.1 has fewer events and less time (dominates); 0.2 fewer events but more time (does not); 0.3
+    both fewer but misses a start the paper converges on (does not count)."""
+    args = BarArgs(policy="shielded:learned", trained=("square",), unseen=(), sigmas=(0.1, 0.2, 0.3))
+    results = [
+        _row("square", "shielded:learned", 0.8, 0.9),
+        _row("square", "paper", 1.0, 1.0),
+        _row("square", "margin:0.14", 0.85, 0.95),
+        _row("square", "descent", 0.9, 1.1),
+        _row("square", "margin:0.1", 0.7, 0.85),
+        _row("square", "margin:0.2", 0.6, 0.95),
+        _row("square", "margin:0.3", 0.5, 0.5, missed=0.01),
+    ]
+    (row,) = check_bar({"results": results}, args)["rows"]
+    assert row["dominated_by_sigma"] == [0.1]
+    results[4] = _row("square", "margin:0.1", 0.8, 0.85)  # (equal events: not fewer)
+    assert check_bar({"results": results}, args)["rows"][0]["dominated_by_sigma"] == []
+
+
+def test_eval_options_are_parsed_as_json_or_words_and_checked_by_name():
+    assert _eval_args(BarArgs(eval_options=("init=formation", "max_cycles=300"))).init == "formation"
+    with pytest.raises(ValueError, match="set by the bar's own arguments"):
+        _eval_args(BarArgs(eval_options=("episodes=3",)))
+    with pytest.raises(ValueError, match="not an evaluation argument"):
+        _eval_args(BarArgs(eval_options=("inti=formation",)))

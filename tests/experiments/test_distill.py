@@ -68,3 +68,10 @@ def test_bad_arguments_are_refused():
         DistillArgs(fit_seeds=())
     with pytest.raises(ValueError, match="learned"):
         distill(DistillArgs(base="paper", starts=1), say=lambda text: None)
+
+
+def test_the_training_starts_stay_below_the_selection_starts_and_behaviour_is_a_policy():
+    with pytest.raises(ValueError, match="selection"):
+        DistillArgs(starts=500_000, rounds=1)
+    with pytest.raises(TypeError, match="behaviour"):
+        RolloutTrigger(make_policy("margin")).run([0], behaviour="always", **KW)

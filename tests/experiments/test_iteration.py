@@ -9,6 +9,7 @@ import pytest
 
 pytest.importorskip("torch")
 
+from baselines import make_policy  # noqa: E402
 from baselines.learned import LearnedPolicy  # noqa: E402
 from baselines.rollout import run_batch  # noqa: E402
 from experiments.iteration import (  # noqa: E402
@@ -27,9 +28,11 @@ from formation_env.vector import FormationVecEnv  # noqa: E402
 def test_the_twin_that_takes_the_policys_own_action_replays_its_episode_exactly(formation, shield):
     """Of the two twins, the one whose forced action is what the policy would do anyway *is* the policy's
     episode: its return equals the undisturbed run's to the last bit (same seed, deterministic env); the other
-    twin is the one deviation. A step past the episode's end gives NaN for both."""
-    kw = env_kwargs_of(IterationArgs(shield_margin=shield, max_cycles=200), formation)
-    pi = LearnedPolicy(shield=0.0)
+    twin is the one deviation. A step past the episode's end gives NaN for both. (The paper's rule as the
+    policy: its decision for a row is the same in any batch, where a network's matrix product over another
+    batch size may round differently on another BLAS.)"""
+    kw = {**env_kwargs_of(IterationArgs(shield_margin=shield, max_cycles=200), formation), "observation": "raw"}
+    pi = make_policy("distributed")
     seeds = np.arange(7, 13)
     base = {m["seed"]: m for m in run_batch(pi, seeds, **kw)}
     rng = np.random.default_rng(1)
@@ -100,3 +103,8 @@ def test_one_iteration_writes_run_folders_evaluate_can_load(tmp_path):
 def test_bad_arguments_are_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):
         IterationArgs(**kwargs)
+
+
+def test_the_training_starts_stay_in_their_block():
+    with pytest.raises(ValueError, match="200000"):
+        IterationArgs(iterations=100, episodes=2000)
