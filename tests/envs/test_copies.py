@@ -554,3 +554,48 @@ def test_copy_state_refuses_bad_indices_and_sources():
     state = env.state()
     env.copy_state(0, [])  # nothing to copy
     np.testing.assert_array_equal(env.state(), state)
+
+
+def _shielded_vec():
+    from formation_env.vector import FormationVecEnv
+
+    return FormationVecEnv(COPIES, shield_margin=0.14, **KW)
+
+
+def _resampled():
+    pytest.importorskip("stable_baselines3")
+    from formation_env.sb3 import SB3ResampledVecEnv
+
+    return SB3ResampledVecEnv("random_2d:4:*", 2, formation_seeds=(0, 999), seed=11, observation="invariant",
+                              init="perturbed", max_cycles=MAX_CYCLES)  # fmt: skip
+
+
+def _drive(env, steps):
+    """``steps`` steps of a fixed action pattern: observations, rewards and ends, either kind of vector env."""
+    out = []
+    for t in range(steps):
+        if hasattr(env, "step_async"):  # (an SB3 VecEnv: one action per slot)
+            obs, rewards, dones, infos = env.step(np.array([_action(t, i) for i in range(env.num_envs)]))
+            out.append((obs, rewards, dones, [sorted(i) for i in infos]))
+        else:
+            acts = np.array([[_action(t, i) for i in range(env.n_agents)]] * env.num_envs)
+            obs, rewards, terms, truncs, infos = env.step(acts)
+            out.append((obs, rewards, terms, truncs, infos["forced"]))
+    return out
+
+
+@pytest.mark.parametrize("how", COPIERS)
+@pytest.mark.parametrize("make", [_shielded_vec, _resampled], ids=["shield_margin", "resampled"])
+def test_a_copy_of_a_shielded_or_resampling_env_continues_like_its_original(make, how):
+    """The shield's counters and flags and the resampled env's per-copy generators (its next formations) travel
+    with a copy: mid-episode, the copy goes on step for step like the original, across episode ends (new
+    formations, for the resampled env)."""
+    env = make()
+    if hasattr(env, "step_async"):
+        env.seed(5)
+        env.reset()
+    else:
+        env.reset(seed=5)
+    _drive(env, BEFORE_COPY)
+    twin = COPIERS[how](env)
+    np.testing.assert_equal(_drive(twin, 3 * MAX_CYCLES), _drive(env, 3 * MAX_CYCLES))
