@@ -103,8 +103,7 @@ def _candidate_rows(report: dict, spec: str) -> dict[str, dict]:
     """Per formation: the candidate's ratios (mean over seeds for a folder), worst seed's, missed, certified."""
     out = {}
     across = {a["formation"]: a for a in report.get("across_seeds", []) if a["policy"] == spec}
-    for r in report["results"]:
-        f = r["formation"]
+    for f in dict.fromkeys(r["formation"] for r in report["results"]):  # (the report's formations, in order)
         if f in across:
             m = across[f]["metrics"]
             rows = [x for x in report["results"] if x["formation"] == f and x["policy"].startswith(spec + "/")]
@@ -120,7 +119,9 @@ def _candidate_rows(report: dict, spec: str) -> dict[str, dict]:
                 "seeds": across[f]["seeds"],
                 "certified": min((x["certified"] or 0.0) for x in rows) or None,
             }
-        elif r["policy"] == spec:
+            continue
+        r = next((x for x in report["results"] if x["formation"] == f and x["policy"] == spec), None)
+        if r is not None:
             out[f] = {
                 "events": _mean(r, "ratio_events_to_convergence"),
                 "time": _mean(r, "ratio_convergence_time"),

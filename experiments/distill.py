@@ -36,7 +36,7 @@ from baselines.learned import LearnedPolicy
 from baselines.planner import RolloutTrigger, planning_env_kwargs
 from baselines.specs import policy_from_spec
 from experiments.evaluation.protocol import SELECTION_SEED
-from experiments.iteration import IterationArgs, _selection, _write, fit
+from experiments.iteration import IterationArgs, _selection, _write, env_kwargs_of, fit
 from experiments.scripts import parse_dataclass, write_rows
 from formation_env.core import INVARIANT_FEATURES, resolve_formation
 from formation_env.vector import FormationVecEnv
@@ -75,7 +75,13 @@ class DistillArgs:
     """torch threads (1 is fastest on 2 cores)"""
 
     def __post_init__(self) -> None:
+        if any(isinstance(s, bool) or not isinstance(s, (int, np.integer)) for s in self.fit_seeds):
+            raise ValueError(f"fit_seeds must be integers, got {self.fit_seeds!r}")
         self.fit_seeds = tuple(int(s) for s in self.fit_seeds)
+        if not (
+            isinstance(self.learning_rate, (int, float)) and np.isfinite(self.learning_rate) and self.learning_rate > 0
+        ):
+            raise ValueError(f"learning_rate must be a positive finite number, got {self.learning_rate!r}")
         for name in ("starts", "epochs", "batch_size", "selection_episodes"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -157,7 +163,7 @@ def distill(args: DistillArgs, say=print) -> Path:
         batch_size=args.batch_size,
         **{k: planning_env_kwargs(**env_kwargs)[k] for k in ("trigger_cost", "time_cost", "divergence_penalty")},
     )
-    kwargs = {resolve_formation(args.formation).name: _student_env(iteration_args)}
+    kwargs = {resolve_formation(args.formation).name: env_kwargs_of(iteration_args, args.formation)}
     # The students' training starts: the base's own and this run's (evaluate refuses any start in the range).
     base_seeds = learned.config.get("training_seeds") or {"first": FIRST_SEED, "last": FIRST_SEED}
     seeds_used = {"first": min(base_seeds["first"], FIRST_SEED), "last": max(base_seeds["last"], FIRST_SEED)}
@@ -195,12 +201,6 @@ def distill(args: DistillArgs, say=print) -> Path:
         write_rows(out / "progress.csv", history)
     (out / "args.json").write_text(json.dumps(asdict(args), indent=2) + "\n")
     return out
-
-
-def _student_env(args: IterationArgs) -> dict:
-    from experiments.iteration import env_kwargs_of
-
-    return env_kwargs_of(args, args.formations[0])
 
 
 def main(argv=None) -> int:

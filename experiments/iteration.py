@@ -31,6 +31,7 @@ line of ``OUT/progress.csv``; ``OUT`` itself is the chosen iteration's run folde
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import sys
 import time
@@ -104,7 +105,22 @@ class IterationArgs:
         self.formations = tuple(self.formations)
         if not self.formations:
             raise ValueError("formations must name at least one formation")
-        for name in ("iterations", "episodes", "labels_per_episode", "epochs", "batch_size", "max_cycles"):
+        if not (
+            isinstance(self.learning_rate, (int, float))
+            and math.isfinite(self.learning_rate)
+            and self.learning_rate > 0
+        ):
+            raise ValueError(f"learning_rate must be a positive finite number, got {self.learning_rate!r}")
+        names = (
+            "iterations",
+            "episodes",
+            "labels_per_episode",
+            "epochs",
+            "batch_size",
+            "max_cycles",
+            "selection_episodes",
+        )
+        for name in names:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")

@@ -51,6 +51,10 @@ def test_a_cloning_round_and_a_dagger_round_write_shielded_students(tmp_path):
     out = distill(args, say=lambda text: None)
     rows = (out / "progress.csv").read_text().splitlines()
     assert len(rows) == 1 + 2 * 2 and rows[0].startswith("round,fit_seed,rows")
+    import csv
+
+    for row in csv.DictReader(rows):  # (the fit learned the planner's labels: its loss on them fell)
+        assert float(row["loss"]) < float(row["loss_before"])
     for k in (0, 1):
         for s in (0, 1):
             student = LearnedPolicy(out / f"round_{k}" / f"seed_{s}")
@@ -66,6 +70,10 @@ def test_bad_arguments_are_refused():
         DistillArgs(rounds=-1)
     with pytest.raises(ValueError, match="fit_seeds"):
         DistillArgs(fit_seeds=())
+    with pytest.raises(ValueError, match="fit_seeds must be integers"):
+        DistillArgs(fit_seeds=("x",))
+    with pytest.raises(ValueError, match="learning_rate"):
+        DistillArgs(learning_rate=-1.0)
     with pytest.raises(ValueError, match="learned"):
         distill(DistillArgs(base="paper", starts=1), say=lambda text: None)
 

@@ -23,6 +23,7 @@ from experiments.iteration import (  # noqa: E402
 from formation_env.vector import FormationVecEnv  # noqa: E402
 
 
+@pytest.mark.numerics
 @pytest.mark.parametrize("shield", [0.0, 0.14])
 @pytest.mark.parametrize("formation", ["square", "double_tetrahedron"])
 def test_the_twin_that_takes_the_policys_own_action_replays_its_episode_exactly(formation, shield):
@@ -98,6 +99,8 @@ def test_one_iteration_writes_run_folders_evaluate_can_load(tmp_path):
         ({"start": "paper"}, "start"),
         ({"formations": ()}, "formations"),
         ({"formations": ("nonagon",)}, "nonagon"),
+        ({"learning_rate": float("nan")}, "learning_rate"),
+        ({"selection_episodes": 0}, "selection_episodes"),
     ],
 )
 def test_bad_arguments_are_refused(kwargs, match):
