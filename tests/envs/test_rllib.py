@@ -2,7 +2,7 @@
 
 Needs the ``rllib`` extra (its own virtual environment: RLlib pins gymnasium);
 skipped elsewhere, unless ``FORMATION_ENV_REQUIRE_RLLIB=1`` (CI) makes a
-missing ray a failure. Run as ``pytest -m rllib tests/envs/test_rllib.py``.
+missing ray a failure. Run as ``pytest -n 0 -m rllib tests/envs/test_rllib.py``.
 """
 
 import csv
