@@ -20,6 +20,7 @@ The flow, top to bottom:
 Needs the ``train`` extra (torch)::
 
     python -m experiments.distill --starts 100 --rounds 1 --out runs/distill
+    python -m experiments.distill --starts 100 --rounds 1 --seed 1 --out runs/distill_seeds/seed_1  # other data
 """
 
 from __future__ import annotations
@@ -41,10 +42,12 @@ from experiments.scripts import parse_dataclass, write_rows
 from formation_env.core import INVARIANT_FEATURES, resolve_formation
 from formation_env.vector import FormationVecEnv
 
-__all__ = ["DistillArgs", "planner_rows", "distill", "main"]
+__all__ = ["DistillArgs", "FIRST_SEED", "SEED_BLOCK", "planner_rows", "distill", "main"]
 
 #: First training start of the distillation (apart from PPO's and the iteration's training seeds).
 FIRST_SEED = 200_000
+#: Training starts per training seed: seed ``k`` plays starts from ``FIRST_SEED + k * SEED_BLOCK`` on.
+SEED_BLOCK = 10_000
 
 
 @dataclass
@@ -55,6 +58,9 @@ class DistillArgs:
     """the planner's base policy (its rollouts); the student starts from its network's weights"""
     formation: str = "double_tetrahedron"
     """the formation taught on"""
+    seed: int = 0
+    """training seed: which training starts the planner plays (block ``seed`` of SEED_BLOCK starts from
+    FIRST_SEED), so that seeds 0-4 are five distillations from disjoint data"""
     starts: int = 100
     """training starts the planner plays per round"""
     rounds: int = 1
@@ -90,12 +96,24 @@ class DistillArgs:
             raise ValueError(f"rounds must be a non-negative integer, got {self.rounds!r}")
         if not self.fit_seeds:
             raise ValueError("fit_seeds must name at least one seed")
-        if FIRST_SEED + (self.rounds + 1) * self.starts > SELECTION_SEED:
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+        if (self.rounds + 1) * self.starts > SEED_BLOCK:
             raise ValueError(
-                f"(rounds + 1) x starts = {(self.rounds + 1) * self.starts} training starts from {FIRST_SEED} would "
-                f"reach the selection starts ({SELECTION_SEED}): use fewer"
+                f"(rounds + 1) x starts = {(self.rounds + 1) * self.starts} training starts would reach the next "
+                f"training seed's (SEED_BLOCK = {SEED_BLOCK}): use fewer"
+            )
+        if self.first_start + SEED_BLOCK > SELECTION_SEED:
+            raise ValueError(
+                f"seed {self.seed}'s training starts from {self.first_start} would reach the selection starts "
+                f"({SELECTION_SEED}): use a seed below {(SELECTION_SEED - FIRST_SEED) // SEED_BLOCK}"
             )
         resolve_formation(self.formation)
+
+    @property
+    def first_start(self) -> int:
+        """The first training start of this seed."""
+        return FIRST_SEED + self.seed * SEED_BLOCK
 
 
 def _learned_of(policy):
@@ -166,14 +184,15 @@ def distill(args: DistillArgs, say=print) -> Path:
     kwargs = {resolve_formation(args.formation).name: env_kwargs_of(iteration_args, args.formation)}
     # The students' training starts: the base's own and this run's (evaluate refuses any start in the range).
     base_seeds = learned.config.get("training_seeds") or {"first": FIRST_SEED, "last": FIRST_SEED}
-    seeds_used = {"first": min(base_seeds["first"], FIRST_SEED), "last": max(base_seeds["last"], FIRST_SEED)}
+    first = args.first_start
+    seeds_used = {"first": min(base_seeds["first"], first), "last": max(base_seeds["last"], first)}
     history: list[dict] = []
     xs: list[np.ndarray] = []
     ys: list[np.ndarray] = []
     students = {s: None for s in args.fit_seeds}
     for k in range(args.rounds + 1):
         began = time.perf_counter()
-        seeds = list(range(FIRST_SEED + k * args.starts, FIRST_SEED + (k + 1) * args.starts))
+        seeds = list(range(first + k * args.starts, first + (k + 1) * args.starts))
         seeds_used["last"] = max(seeds_used["last"], seeds[-1])
         behaviour = None
         if k:  # (DAgger: the first fit seed's student drives; the planner labels where it goes)

@@ -13,7 +13,7 @@ pytest.importorskip("torch")
 from baselines import make_policy  # noqa: E402
 from baselines.learned import LearnedPolicy  # noqa: E402
 from baselines.planner import RolloutTrigger, planning_env_kwargs  # noqa: E402
-from experiments.distill import DistillArgs, distill, planner_rows  # noqa: E402
+from experiments.distill import FIRST_SEED, SEED_BLOCK, DistillArgs, distill, planner_rows  # noqa: E402
 from formation_env.vector import FormationVecEnv  # noqa: E402
 
 KW = dict(formation="triangle", init="perturbed", local_frames=True, max_cycles=60)
@@ -45,7 +45,7 @@ def _interleaved(episodes):
 
 def test_a_cloning_round_and_a_dagger_round_write_shielded_students(tmp_path):
     args = DistillArgs(
-        formation="triangle", starts=2, rounds=1, fit_seeds=(0, 1), epochs=2, selection_episodes=3,
+        formation="triangle", starts=2, rounds=1, fit_seeds=(0, 1), epochs=2, selection_episodes=3, seed=1,
         out=str(tmp_path / "d"),
     )  # fmt: skip
     out = distill(args, say=lambda text: None)
@@ -62,7 +62,7 @@ def test_a_cloning_round_and_a_dagger_round_write_shielded_students(tmp_path):
     a, b = (np.load(out / "round_1" / f"seed_{s}" / "policy.npz") for s in (0, 1))
     assert any(not np.array_equal(a[k], b[k]) for k in a.files)  # (two fit seeds, two students)
     config = json.loads((out / "round_1" / "seed_0" / "config.json").read_text())
-    assert config["training_seeds"]["last"] >= 200_000 + 2 * args.starts - 1
+    assert config["training_seeds"]["last"] == FIRST_SEED + SEED_BLOCK + 2 * args.starts - 1  # (seed 1's block)
 
 
 def test_bad_arguments_are_refused():
@@ -72,6 +72,8 @@ def test_bad_arguments_are_refused():
         DistillArgs(fit_seeds=())
     with pytest.raises(ValueError, match="fit_seeds must be integers"):
         DistillArgs(fit_seeds=("x",))
+    with pytest.raises(ValueError, match="seed must be a non-negative integer, got -1"):
+        DistillArgs(seed=-1)
     with pytest.raises(ValueError, match="learning_rate"):
         DistillArgs(learning_rate=-1.0)
     with pytest.raises(ValueError, match="learned"):
@@ -79,7 +81,10 @@ def test_bad_arguments_are_refused():
 
 
 def test_the_training_starts_stay_below_the_selection_starts_and_behaviour_is_a_policy():
-    with pytest.raises(ValueError, match="selection"):
-        DistillArgs(starts=500_000, rounds=1)
+    DistillArgs(seed=(1_000_000 - FIRST_SEED) // SEED_BLOCK - 1)  # (the last seed whose block fits)
+    with pytest.raises(ValueError, match="selection starts"):
+        DistillArgs(seed=(1_000_000 - FIRST_SEED) // SEED_BLOCK)
+    with pytest.raises(ValueError, match="next training seed"):
+        DistillArgs(starts=SEED_BLOCK // 2 + 1, rounds=1)
     with pytest.raises(TypeError, match="behaviour"):
         RolloutTrigger(make_policy("margin")).run([0], behaviour="always", **KW)
