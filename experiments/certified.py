@@ -28,7 +28,10 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from experiments.evaluation.protocol import EVAL_SEED, REFERENCE, SIGMA_SWEEP, EvalArgs, evaluate
+import numpy as np
+
+from baselines.specs import SHIELD_PREFIX
+from experiments.evaluation.protocol import EVAL_SEED, REFERENCE, SIGMA_SWEEP, EvalArgs, evaluate, seed_runs
 
 __all__ = ["BarArgs", "check_bar", "markdown", "planner_ratios", "main"]
 
@@ -201,9 +204,14 @@ def check_bar(report: dict, args: BarArgs, planner: dict | None = None) -> dict:
         if planner is not None and not p and r["formation"] == STRICT["formation"]:
             verdict(f"{r['formation']}: within {PLANNER['events']}x the planner's events: no planner data", False)
         if p:
+            worst = (
+                f"; worst seed {p['events_vs_planner_worst']:.3f}x, {p['time_vs_planner_worst']:.3f}x"
+                if "seeds" in p
+                else ""
+            )
             verdict(
                 f"{r['formation']}: events {p['events_vs_planner']:.3f}x the planner's <= {PLANNER['events']}x at time "
-                f"{p['time_vs_planner']:.3f}x <= {PLANNER['time']}x (on the planner's {p['episodes']} starts)",
+                f"{p['time_vs_planner']:.3f}x <= {PLANNER['time']}x (on the planner's {p['episodes']} starts{worst})",
                 p["events_vs_planner"] <= PLANNER["events"] and p["time_vs_planner"] <= PLANNER["time"],
             )
     return {"args": asdict(args), "rows": rows, "verdicts": verdicts}
@@ -281,11 +289,38 @@ def main(argv=None) -> int:
 
 def planner_ratios(path: Path, candidate: str) -> dict[str, dict]:
     """Per formation of a planner JSON: the candidate's events and time over the planner's over it (the
-    planner's row ``rollout:CANDIDATE``, per-start ratios on its starts), and on how many starts."""
+    planner's row ``rollout:CANDIDATE``, per-start ratios on its starts), and on how many starts.
+
+    For a folder of seed runs (``learned:FOLDER``) the planner plans over each seed's run (rows
+    ``rollout:learned:FOLDER/seed_<s>``, one ``--base`` per seed): the ratios are the mean over those seeds,
+    with the worst seed's (``*_worst``) and the seeds (``seeds``)."""
     data = json.loads(Path(path).read_text())
+    shield = SHIELD_PREFIX if candidate.startswith(SHIELD_PREFIX) else ""
+    name, _, folder = candidate[len(shield) :].partition(":")
+    runs = seed_runs(folder) if name == "learned" and folder else []
     out = {}
     for report in data.get("reports", []):
         rows = {r["policy"]: r for r in report["rows"]}
+        if runs:
+            wanted = {s: f"rollout:{shield}learned:{d}" for s, d in runs}
+            missing = [s for s, key in wanted.items() if key not in rows]
+            if missing:
+                raise ValueError(
+                    f"{path}: no planner over {candidate!r}'s seed(s) {missing} for {report['formation']} (its rows: "
+                    f"{', '.join(rows)}); run python -m experiments.planner with one --base per seed run"
+                )
+            per = [rows[key] for key in wanted.values()]
+            events = [_mean(r, "base_over_planner_events") for r in per]
+            times = [_mean(r, "base_over_planner_time") for r in per]
+            out[report["formation"]] = {
+                "events_vs_planner": float(np.mean(events)),
+                "time_vs_planner": float(np.mean(times)),
+                "events_vs_planner_worst": float(np.max(events)),
+                "time_vs_planner_worst": float(np.max(times)),
+                "episodes": min(r["episodes"] for r in per),
+                "seeds": sorted(wanted),
+            }
+            continue
         row = rows.get(f"rollout:{candidate}")
         if row is None:
             raise ValueError(

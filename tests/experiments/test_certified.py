@@ -94,6 +94,30 @@ def test_the_planner_line_reads_the_candidates_ratio_over_its_own_planner(tmp_pa
     assert len(line) == 1 and line[0]["met"] is False  # (1.2x the planner's events: more than 10% above)
 
 
+def test_the_planner_line_of_a_folder_of_seed_runs_is_the_mean_over_each_seeds_planner(tmp_path):
+    import json
+
+    from experiments.certified import planner_ratios
+
+    for s in (0, 1):
+        random_run_folder(tmp_path / "runs" / f"seed_{s}")
+    folder = tmp_path / "runs"
+    rows = [
+        {"policy": f"rollout:learned:{folder / f'seed_{s}'}", "episodes": 4,
+         "base_over_planner_events": {"mean": e}, "base_over_planner_time": {"mean": t}}
+        for s, e, t in [(0, 1.2, 1.0), (1, 1.4, 1.1)]
+    ]  # fmt: skip
+    path = tmp_path / "p.json"
+    path.write_text(json.dumps({"reports": [{"formation": "square", "rows": rows}]}))
+    got = planner_ratios(path, f"learned:{folder}")["square"]
+    assert got["events_vs_planner"] == pytest.approx(1.3) and got["events_vs_planner_worst"] == pytest.approx(1.4)
+    assert got["time_vs_planner"] == pytest.approx(1.05) and got["time_vs_planner_worst"] == pytest.approx(1.1)
+    assert got["seeds"] == [0, 1] and got["episodes"] == 4
+    path.write_text(json.dumps({"reports": [{"formation": "square", "rows": rows[:1]}]}))
+    with pytest.raises(ValueError, match=r"seed\(s\) \[1\]"):
+        planner_ratios(path, f"learned:{folder}")
+
+
 def _row(formation, policy, events, time, missed=0.0):
     stat = lambda v: {"mean": v, "ci95": 0.0, "n": 10}  # noqa: E731
     return {"formation": formation, "policy": policy, "ratio_events_to_convergence": stat(events),
