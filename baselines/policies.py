@@ -21,6 +21,7 @@ import numpy as np
 
 from formation_env.core import EventRule, Formation, local_gradients, make_trigger
 from formation_env.core.dynamics import damping_velocity_edges, law_gradient
+from formation_env.core.events import DEADBAND_KAPPA, check_real, deadband_eps
 
 __all__ = [
     "Policy",
@@ -30,6 +31,8 @@ __all__ = [
     "ThresholdTrigger",
     "DescentTrigger",
     "MarginTrigger",
+    "DeadbandTrigger",
+    "MarginDeadbandTrigger",
     "Shielded",
     "CentralizedEventTrigger",
     "PeriodicTrigger",
@@ -157,6 +160,73 @@ class MarginTrigger(EventTriggerPolicy):
 
     def __init__(self, sigma=0.14):
         super().__init__(make_trigger("margin", sigma=sigma))
+
+
+class _OffsetTrigger(EventTriggerPolicy):
+    """A rule with the offset ``eps`` (the core's deadband and margin rules), fixed or set from the noise.
+
+    ``eps="auto"``: at :meth:`bind`, ``eps = kappa * noise_floor(formation, std)`` per agent
+    (:func:`formation_env.core.events.deadband_eps`), with ``std`` the environment's ``sensing_noise`` (length
+    units): without noise ``eps = 0``, the homogeneous rule exactly. A number or ``(n,)`` vector: that ``eps``.
+    """
+
+    _rule_name = ""
+
+    def __init__(self, eps="auto", kappa=DEADBAND_KAPPA, **params):
+        if isinstance(eps, str) and eps != "auto":
+            raise ValueError(f"eps must be 'auto' or a number >= 0 (or per-agent vector), got {eps!r}")
+        self.auto = isinstance(eps, str)
+        self.kappa = check_real("kappa", kappa, low=0.0, inclusive=True)
+        self._params = params
+        super().__init__(make_trigger(self._rule_name, **params, eps=0.0 if self.auto else eps))
+
+    def bind(self, env) -> _OffsetTrigger:
+        super().bind(env)
+        if self.auto:
+            eps = deadband_eps(self.formation, float(env.config.sensing_noise or 0.0), self.kappa)
+            self.rule = make_trigger(self._rule_name, **self._params, eps=eps)
+        self.rule.check_agents(self.formation.n)
+        return self
+
+    @property
+    def offset_free(self) -> bool:
+        """True when ``eps = 0`` for every agent is known (fixed, or auto and bound): the homogeneous rule."""
+        return (not self.auto or hasattr(self, "layout")) and not np.any(self.rule.b)
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v}" for k, v in self._params.items())
+        eps = f"eps='auto', kappa={self.kappa:g}" if self.auto else f"eps={self.rule.params['eps']}"
+        return f"{type(self).__name__}({args}, {eps})"
+
+
+class DeadbandTrigger(_OffsetTrigger):
+    """The paper's distributed trigger plus an offset: ``|delta_i|^2 >= gamma a (2 - a) |g_i|^2 + eps_i``.
+
+    ``eps="auto"`` (the default) sets ``eps_i = kappa * noise_floor_i`` from the environment's sensing noise at
+    :meth:`bind` (docs/noise.md: at the target a false fire has probability at most ``P(chi^2_1 >= kappa)``, 1e-3
+    at the default kappa); without noise that is ``eps = 0``, the paper's rule exactly. Reads the agent's own
+    row only.
+    """
+
+    _rule_name = "deadband"
+
+    def __init__(self, gamma=0.8, a=0.6, eps="auto", kappa=DEADBAND_KAPPA):
+        super().__init__(eps, kappa, gamma=gamma, a=a)
+
+
+class MarginDeadbandTrigger(_OffsetTrigger):
+    """The margin rule with an offset: fire when ``-g_i . u_i <= sigma |g_i|^2 - eps_i / 2``.
+
+    ``eps`` as :class:`DeadbandTrigger`'s (the same bound on a false fire at the target holds: the margin's
+    event function is at most ``|delta_i|^2``). With ``eps > 0`` the margin's certificate does not hold near
+    the target (:func:`formation_env.core.events.margin`); without noise, ``eps="auto"`` is the margin rule.
+    """
+
+    _rule_name = "margin"
+
+    def __init__(self, sigma=0.14, eps="auto", kappa=DEADBAND_KAPPA):
+        super().__init__(eps, kappa, sigma=sigma)
+        self.name = "margin-deadband"
 
 
 class Shielded(Policy):
@@ -297,6 +367,8 @@ _POLICIES = {
     "threshold": ThresholdTrigger,
     "descent": DescentTrigger,
     "margin": MarginTrigger,
+    "deadband": DeadbandTrigger,
+    "margin-deadband": MarginDeadbandTrigger,
     "periodic": PeriodicTrigger,
     "always": AlwaysTrigger,
     "never": NeverTrigger,
@@ -325,8 +397,13 @@ def certificate(policy: Policy) -> float | None:
       = 0.14, the margin rule's default); the smallest over agents;
     - ``centralized``, ``||delta|| < gamma ||g||`` stacked: ``1 - gamma`` for the team sum;
     - ``always`` (``u = -g`` at every decision): 1;
-    - a shielded policy: the larger of its shield's and its own.
+    - a shielded policy: the larger of its shield's and its own;
+    - ``deadband`` and ``margin-deadband`` with ``eps = 0`` for every agent (fixed, or ``auto`` once bound to an
+      environment without noise): the paper's rule's and the margin's (they are those rules exactly).
 
+    With an offset ``eps > 0`` (or ``auto`` before it is bound) the deadband and margin-deadband rules carry none:
+    near the target they hold inputs that descend by less than any margin (they only keep V decreasing while
+    ``|g_i|^2`` is well above ``eps_i``, docs/noise.md).
     The modified rule (its decay term lets ``delta`` exceed any multiple of ``g`` near the target), a threshold
     at ``C >= 1``, periodic, descent (sigma = 0) and learned policies carry none.
     """
@@ -340,11 +417,13 @@ def certificate(policy: Policy) -> float | None:
         return 1.0
     if isinstance(policy, CentralizedEventTrigger):
         return 1.0 - float(policy.rule.params["gamma"])
+    if isinstance(policy, _OffsetTrigger) and not policy.offset_free:
+        return None
     if isinstance(policy, EventTriggerPolicy):
         rule = policy.rule
-        if rule.name == "margin":
+        if rule.name == "margin" and not rule.has_decay:
             return float(np.min(rule.params["sigma"]))
-        if rule.name in ("distributed", "threshold") and not rule.has_decay:
+        if rule.name in ("distributed", "threshold", "deadband") and not rule.has_decay:
             bound = 1.0 - float(np.max(np.sqrt(rule.c)))
             return bound if bound > 0 else None
     return None

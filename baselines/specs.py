@@ -18,6 +18,10 @@ def policy_from_spec(spec: str) -> Policy:
 
     ``paper`` (= ``distributed``, the paper's defaults), ``modified``,
     ``centralized``, ``distributed:GAMMA``, ``threshold:C``, ``descent``, ``margin:SIGMA``,
+    ``deadband`` / ``deadband:KAPPA`` (the paper's rule plus the offset ``eps = KAPPA x`` the noise floor of the
+    environment's sensing noise, set when bound; default KAPPA 10.83, :data:`formation_env.core.events.DEADBAND_KAPPA`;
+    0 or no noise: the paper's rule), ``margin-deadband`` / ``margin-deadband:KAPPA`` (the margin rule at the
+    paper's sigma with that offset),
     ``periodic:PERIOD``, ``always``, ``never``, ``learned`` (the shipped model)
     and ``learned:PATH`` (a run folder); ``shielded:SPEC`` is any of these with the margin rule at the paper's
     sigma as a shield (:class:`~baselines.policies.Shielded`: it fires also where the margin rule does).
@@ -38,11 +42,19 @@ def policy_from_spec(spec: str) -> Policy:
     if name not in known:
         raise ValueError(
             f"unknown policy {spec!r}; expected one of {', '.join(known)} (some take ':PARAM', e.g. "
-            "threshold:1.2, learned:PATH)"
+            "threshold:1.2, deadband:10, learned:PATH)"
         )
     if name == "learned":
         return LearnedPolicy(arg, name=f"learned:{arg}") if arg else LearnedPolicy()
-    params = {"distributed": "gamma", "threshold": "c", "periodic": "period", "centralized": "gamma", "margin": "sigma"}
+    params = {
+        "distributed": "gamma",
+        "threshold": "c",
+        "periodic": "period",
+        "centralized": "gamma",
+        "margin": "sigma",
+        "deadband": "kappa",
+        "margin-deadband": "kappa",
+    }
     if name == "paper":
         if arg:
             raise ValueError("'paper' takes no parameter; use distributed:GAMMA")

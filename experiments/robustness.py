@@ -26,6 +26,13 @@ level, and its value is in the table. The other effects are deterministic
 (dropout: a failed event keeps the held input, which the next event replaces),
 so their floor is zero and they use ``convergence_tol`` itself.
 
+**Noise-aware rules.** ``deadband`` (the paper's rule plus a constant offset ``eps``) and ``margin-deadband``
+(the margin rule with that offset) read the environment's noise and set ``eps = kappa x`` the noise floor of
+``|delta_i|^2`` at the target (:func:`formation_env.core.events.deadband_eps`; without noise they are the paper's
+and the margin rule exactly). At every noise level the deadband also runs at each of :data:`DEFAULT_KAPPAS`
+(``kappas``): its accuracy-for-events front, which :func:`plot_front` draws beside every policy's point
+(docs/noise.md).
+
 Metrics per (effect, level, policy): converged / diverged fractions, events
 to convergence (per agent, t = 0 included, as ``evaluate`` counts them) and
 convergence time over the converged episodes, and after convergence the
@@ -59,6 +66,7 @@ from experiments.evaluation.protocol import (
 )
 from experiments.evaluation.stats import mean_ci
 from formation_env.core import distance_errors, local_gradients, normalized_errors, resolve_formation
+from formation_env.core.events import DEADBAND_KAPPA
 
 from .figures import figure, require_matplotlib, save
 from .formatting import format_stat
@@ -76,10 +84,12 @@ __all__ = [
     "parse_levels",
     "markdown",
     "plot",
+    "plot_front",
     "EFFECTS",
     "OFF_LEVEL",
     "DEFAULT_LEVELS",
     "DEFAULT_POLICIES",
+    "DEFAULT_KAPPAS",
     "FLOOR_POLICY",
     "TOL_FACTOR",
     "FLOOR_START_FRACTION",
@@ -107,7 +117,13 @@ LEVEL_UNITS = {"noise": "σ / mean d", "delay": "steps", "dropout": "p", "satura
 #: The compared policies: the paper's distributed trigger, its modified form, and the periodic trigger at
 #: 0.02 s, the longest period of evaluate's sweep that converges from every one of the 100 default starts
 #: (0.03 s misses 2%; 0.01 s, every step, is the ``always`` policy that sets the noise floor).
-DEFAULT_POLICIES = ("paper", "modified", "periodic:0.02")
+#: The noise-aware rules (``deadband``, ``margin-deadband``) set their offset from the noise (none without it: there
+#: they are the paper's and the margin rule).
+DEFAULT_POLICIES = ("paper", "modified", "periodic:0.02", "margin", "deadband", "margin-deadband")
+#: The deadband's kappa sweep at every noise level (``deadband:KAPPA``): from an offset of a tenth of the noise
+#: floor to the default's (:data:`formation_env.core.events.DEADBAND_KAPPA`, a false fire at the target at most
+#: once in 1,000 steps) and above.
+DEFAULT_KAPPAS = (0.1, 0.3, 1.0, 3.0, 10.83, 30.0)
 #: The continuous-update law whose noise floor sets the tolerance under noise.
 FLOOR_POLICY = "always"
 #: tol(sigma) = max(convergence_tol, TOL_FACTOR * floor(sigma)). The floor is a median: a factor of 3
@@ -135,6 +151,17 @@ class RobustnessArgs:
             "metavar": "SPEC",
             "help": "a policy spec (any of `formation-env evaluate --policy`, baselines.specs.policy_from_spec), "
             "run at every level of every effect",
+        },
+    )
+    kappas: tuple[float, ...] = field(
+        default=DEFAULT_KAPPAS,
+        metadata={
+            "flag": "--kappa",
+            "repeatable": True,
+            "type": float,
+            "metavar": "KAPPA",
+            "help": "the deadband's offset in noise floors (deadband:KAPPA), swept at every noise level > 0 "
+            "(repeatable; the default sweep unless given)",
         },
     )
     effects: tuple[str, ...] = field(
@@ -203,9 +230,9 @@ class RobustnessArgs:
     )
 
     def __post_init__(self) -> None:
-        for name in ("policies", "effects"):
+        for name in ("policies", "effects", "kappas"):
             value = getattr(self, name)
-            setattr(self, name, (value,) if isinstance(value, str) else tuple(value))
+            setattr(self, name, (value,) if isinstance(value, (str, int, float)) else tuple(value))
         self.validate()
 
     def levels(self, effect: str) -> tuple:
@@ -217,6 +244,13 @@ class RobustnessArgs:
             raise ValueError(f"init must be 'formation' or 'perturbed', got {self.init!r}")
         if not self.policies:
             raise ValueError("policies must name at least one policy")
+        for k in self.kappas:
+            if isinstance(k, (bool, np.bool_)) or not isinstance(k, (int, float, np.integer, np.floating)):
+                raise ValueError(f"kappas must be numbers >= 0, got {k!r}")
+            if not (math.isfinite(k) and k >= 0):
+                raise ValueError(f"kappas must be finite numbers >= 0 (offsets in noise floors), got {k!r}")
+        if len(set(self.kappas)) != len(self.kappas):
+            raise ValueError(f"kappas must be distinct, got {self.kappas!r}")
         bad = [e for e in self.effects if e not in EFFECTS]
         if bad or not self.effects or len(set(self.effects)) != len(self.effects):
             raise ValueError(f"effects must be distinct names among {', '.join(EFFECTS)}, got {self.effects!r}")
@@ -359,19 +393,32 @@ def _base_kwargs(args: RobustnessArgs, formation) -> dict:
 def run_recorded(policy, seeds, start_step: int, **env_kwargs) -> tuple[list[dict], np.ndarray]:
     """:func:`run_batch`, also recording the true ``max_k |e_k| / d_k^2`` of every running episode at every step
     from ``start_step`` on: ``(episodes, errors (samples,))`` (the last step, where every episode ends, is not
-    recorded: its copies are already reset)."""
+    recorded: its copies are already reset). Each episode's metrics get ``events_per_second_steady``: its events
+    per agent and second over the same recorded steps (None if fewer than two were recorded)."""
     f = resolve_formation(env_kwargs["formation"])
     pooled = []
+    first: dict[int, tuple[int, float]] = {}  # copy -> (step, its agents' total events) at its first recorded step
+    last: dict[int, tuple[int, float]] = {}
 
     def record(env, actions, infos, live):
         keep = live & ~infos["done"]
         if record.step >= start_step and keep.any():
             e = distance_errors(env.positions[keep], f.graph, f.distances)
             pooled.append(np.abs(normalized_errors(e, f.distances)).max(axis=-1))
+            totals = infos["events"].sum(axis=-1)
+            for b in np.flatnonzero(keep):
+                first.setdefault(int(b), (record.step, float(totals[b])))
+                last[int(b)] = (record.step, float(totals[b]))
         record.step += 1
 
     record.step = 1  # on_step runs after each step: the first call sees the state at step 1
     episodes = run_batch(policy, seeds, on_step=record, **env_kwargs)
+    dt = float(env_kwargs.get("dt", 0.01))
+    for b, m in enumerate(episodes):
+        rate = None
+        if b in first and last[b][0] > first[b][0]:
+            rate = (last[b][1] - first[b][1]) / (f.n * (last[b][0] - first[b][0]) * dt)
+        m["events_per_second_steady"] = rate
     return episodes, (np.concatenate(pooled) if pooled else np.zeros(0))
 
 
@@ -432,6 +479,9 @@ def _summary(episodes: list[dict], dt: float, errors: np.ndarray) -> dict:
     conv = [r for r, m in zip(rates, episodes) if m["convergence_time"] is not None]
     out["events_per_second_after_convergence"] = mean_ci([r[0] for r in conv])
     out["fire_fraction_after_convergence"] = mean_ci([r[1] for r in conv])
+    out["events_per_second_steady"] = mean_ci(
+        [m["events_per_second_steady"] for m in episodes if m.get("events_per_second_steady") is not None]
+    )
     if all("dropped_events" in m for m in episodes):
         out["dropped_fraction"] = mean_ci(
             [float(np.sum(m["dropped_events"])) / float(np.sum(m["events_per_agent"])) for m in episodes]
@@ -461,6 +511,8 @@ def plan_sweep(args: RobustnessArgs) -> SimpleNamespace:
     seeds = list(range(args.seed, args.seed + args.episodes))
     specs = list(dict.fromkeys(args.policies))
     policies = {spec: policy_from_spec(spec) for spec in specs}
+    kappa_specs = {k: _kappa_spec(k) for k in args.kappas}
+    policies.update({spec: policy_from_spec(spec) for spec in kappa_specs.values() if spec not in policies})
     for p in policies.values():
         check_disjoint_seeds(p, seeds)
     u_ref, u_ref_from = reference_input(args, f) if "saturation" in args.effects else (None, None)
@@ -490,6 +542,7 @@ def plan_sweep(args: RobustnessArgs) -> SimpleNamespace:
         base=base,
         seeds=seeds,
         specs=specs,
+        kappa_specs=kappa_specs,
         policies=policies,
         u_ref=u_ref,
         u_ref_from=u_ref_from,
@@ -501,13 +554,20 @@ def plan_sweep(args: RobustnessArgs) -> SimpleNamespace:
     )
 
 
+def _kappa_spec(kappa: float) -> str:
+    """The policy spec of the deadband at ``kappa`` (``deadband`` itself at the default kappa)."""
+    return "deadband" if kappa == DEADBAND_KAPPA else f"deadband:{kappa:g}"
+
+
 def sweep(args: RobustnessArgs, progress=None, plan: SimpleNamespace | None = None) -> dict:
     """Every policy at every level of every effect; ``{"protocol", "tolerances", "results"}``.
 
     ``results``: one object per (effect, level, policy) with ``effect``, ``level``, ``env`` (the effect's
     environment arguments), ``convergence_tol``, ``policy`` and the summary (evaluate's, plus
-    ``events_per_second_after_convergence`` and ``fire_fraction_after_convergence``). The off level's runs
-    are made once and listed under every effect. ``progress(text)`` is called before each run. ``plan``:
+    ``events_per_second_after_convergence``, ``fire_fraction_after_convergence`` and ``events_per_second_steady``).
+    The off level's runs are made once and listed under every effect. ``kappa_sweep``: the same for
+    ``deadband:KAPPA`` at every noise level > 0 and every ``args.kappas`` (with ``level`` and ``kappa``).
+    ``progress(text)`` is called before each run. ``plan``:
     :func:`plan_sweep` of these ``args``, when the caller has made it already (None: made here).
     """
     if plan is None:
@@ -517,7 +577,8 @@ def sweep(args: RobustnessArgs, progress=None, plan: SimpleNamespace | None = No
     args, f, base, seeds, specs, u_ref = plan.args, plan.formation, plan.base, plan.seeds, plan.specs, plan.u_ref
     noisy, start_step = plan.noisy, plan.start_step
     start_u = _start_input_median(seeds, base) if u_ref is not None else None
-    total = len(noisy) + len(plan.distinct) * len(specs)
+    kappa_runs = {spec for spec in plan.kappa_specs.values() if spec not in specs}
+    total = len(noisy) + len(plan.distinct) * len(specs) + len(noisy) * len(kappa_runs)
     done, started = 0, time.perf_counter()
 
     def say(text):
@@ -559,6 +620,19 @@ def sweep(args: RobustnessArgs, progress=None, plan: SimpleNamespace | None = No
             results.append(
                 {"effect": effect, "level": lv, "env": kw, "convergence_tol": tol, "policy": spec, **cache[key]}
             )
+    front = []  # (the deadband's kappa sweep at every noise level > 0; a spec already run is not run again)
+    for lv in noisy if "noise" in args.effects else ():
+        kw = effect_kwargs("noise", lv, f, u_ref)
+        tol = tolerances[lv]["convergence_tol"]
+        for kappa, spec in plan.kappa_specs.items():
+            key = (spec, _key(kw))
+            if key not in cache:
+                say(f"noise {lv:g} ({_setting(kw)}): {spec} (kappa sweep)")
+                eps, errors = run_recorded(
+                    plan.policies[spec], seeds, start_step, **{**base, "convergence_tol": tol, **kw}
+                )
+                cache[key] = _summary(eps, args.dt, errors)
+            front.append({"level": lv, "kappa": kappa, "env": kw, "convergence_tol": tol, "policy": spec, **cache[key]})
     protocol = {
         "formation": f.name,
         "dt": args.dt,
@@ -571,6 +645,7 @@ def sweep(args: RobustnessArgs, progress=None, plan: SimpleNamespace | None = No
         "seeds": [seeds[0], seeds[-1]],
         "local_frames": True,
         "policies": specs,
+        "kappas": list(args.kappas),
         "effects": list(args.effects),
         "levels": {e: list(args.levels(e)) for e in args.effects},
         "saturation_reference_input": u_ref,
@@ -584,7 +659,12 @@ def sweep(args: RobustnessArgs, progress=None, plan: SimpleNamespace | None = No
         "ci": "95% t interval of the mean",
         "wall_time_s": round(time.perf_counter() - started, 1),
     }
-    return {"protocol": protocol, "tolerances": {str(k): v for k, v in tolerances.items()}, "results": results}
+    return {
+        "protocol": protocol,
+        "tolerances": {str(k): v for k, v in tolerances.items()},
+        "results": results,
+        "kappa_sweep": front,
+    }
 
 
 def _key(kwargs: dict) -> tuple:
@@ -659,8 +739,10 @@ def _reading(report: dict) -> str:
   one level, not levels.
 - **After convergence**: (events over the horizon − events to convergence) / (horizon − convergence time)
   per agent, averaged over the converged episodes; "fires per step" divides the same count by the steps
-  instead (1 = an event every step). **Steady error**: the median true max_k |e_k|/d_k² over every running
-  episode's steps from step {p["floor_from_step"]} on (float64 roundoff, about 1e-16, without noise).
+  instead (1 = an event every step). **Steady window**: events per second per agent over the steps the steady
+  error is measured on (from step {p["floor_from_step"]} on), for every episode, converged or not (a rule whose
+  steady error is above tol has no "after convergence"). **Steady error**: the median true max_k |e_k|/d_k²
+  over every running episode's steps from step {p["floor_from_step"]} on (float64 roundoff, about 1e-16, without noise).
   Without noise, most steps after convergence have the errors at that roundoff (the homogeneous rules
   fire at a constant rate at any error size, but the sampled env's g is then roundoff too): the
   noise-free rate is a lower reference, not the rate of a formation just inside tolerance.
@@ -672,10 +754,10 @@ def _reading(report: dict) -> str:
 """
 
 
-def markdown(report: dict, command: str | None = None, image: str | None = None) -> str:
+def markdown(report: dict, command: str | None = None, image: str | None = None, front_image: str | None = None) -> str:
     """The robustness table (one row per effect, level and policy; the off level once, first), the noise
-    floors, and what the words mean; ``command`` (the command line that wrote it) on top, ``image`` (the plot's
-    path relative to the table) under the tables."""
+    floors, the deadband's kappa sweep, and what the words mean; ``command`` (the command line that wrote it) on
+    top, ``image`` and ``front_image`` (the plots' paths relative to the table) under the tables."""
     p = report["protocol"]
     out = ["# Robustness of the hand-designed triggers", ""]
     if command:
@@ -692,6 +774,12 @@ def markdown(report: dict, command: str | None = None, image: str | None = None)
         f"Steady error: the median true max_k |e_k|/d_k² over every running episode's steps from step "
         f"{p['floor_from_step']} on (float64 roundoff, about 1e-16, without noise)."
     )
+    out.append(
+        "`deadband` and `margin-deadband` are the paper's rule and the margin rule with the offset eps = kappa × "
+        f"the noise floor of |δ_i|² at the target (kappa = {DEADBAND_KAPPA:g} unless named: `deadband:KAPPA`), "
+        "set from each environment's noise (none without noise: there they are the paper's and the margin rule "
+        "exactly); the offset's derivation: [noise.md](noise.md)."
+    )
     if p.get("saturation_reference_input") is not None:
         out.append(
             f"Saturation levels are fractions of {p['saturation_reference_input']:.4g} length/s, the "
@@ -700,8 +788,9 @@ def markdown(report: dict, command: str | None = None, image: str | None = None)
     out += [
         "",
         "| effect | level | tol | policy | converged | diverged | events to convergence | convergence "
-        "time (s) | events/s after convergence | fires per step after convergence | steady error |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "time (s) | events/s after convergence | fires per step after convergence | events/s, steady window | "
+        "steady error |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     shown_off = set()
     for r in report["results"]:
@@ -721,7 +810,8 @@ def markdown(report: dict, command: str | None = None, image: str | None = None)
             f"{r['converged_fraction']:.0%} | {r['diverged_fraction']:.0%} | "
             f"{format_stat(r['events_to_convergence'], 1, n)} | {format_stat(r['convergence_time'], 3, n)} | "
             f"{format_stat(r['events_per_second_after_convergence'], 1, n)} | "
-            f"{format_stat(r['fire_fraction_after_convergence'], 3, n)} | {_steady(r)} |"
+            f"{format_stat(r['fire_fraction_after_convergence'], 3, n)} | "
+            f"{format_stat(r['events_per_second_steady'], 1, n)} | {_steady(r)} |"
         )
     if report["tolerances"]:
         out += [
@@ -733,8 +823,28 @@ def markdown(report: dict, command: str | None = None, image: str | None = None)
         ]
         for lv, t in report["tolerances"].items():
             out.append(f"| {float(lv):g} | {t['floor']:.3g} | {t['floor_p99']:.3g} | {t['convergence_tol']:.3g} |")
+    if report.get("kappa_sweep"):
+        out += [
+            "",
+            "The deadband's kappa sweep (`deadband:KAPPA`, eps = KAPPA × the noise floor of |δ_i|² at the target; "
+            f"`deadband` is KAPPA = {DEADBAND_KAPPA:g}):",
+            "",
+            "| noise (σ / mean d) | kappa | tol | converged | events to convergence | convergence time (s) | "
+            "events/s after convergence | events/s, steady window | steady error |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in report["kappa_sweep"]:
+            n = r["episodes"]
+            out.append(
+                f"| {r['level']:g} | {r['kappa']:g} | {r['convergence_tol']:.2g} | {r['converged_fraction']:.0%} | "
+                f"{format_stat(r['events_to_convergence'], 1, n)} | {format_stat(r['convergence_time'], 3, n)} | "
+                f"{format_stat(r['events_per_second_after_convergence'], 1, n)} | "
+                f"{format_stat(r['events_per_second_steady'], 1, n)} | {_steady(r)} |"
+            )
     if image:
         out += ["", f"![robustness]({image})"]
+    if front_image:
+        out += ["", f"![events against steady error under noise]({front_image})"]
     return "\n".join(out) + "\n\n" + _reading(report)
 
 
@@ -839,4 +949,54 @@ def plot(report: dict, path) -> Path:
         y=0.995,
     )
     fig.tight_layout(rect=(0, 0, 1, 0.975))
+    return save(fig, path)
+
+
+def plot_front(report: dict, path) -> Path:
+    """Events per second per agent in the steady window against the steady error (true, median), one panel per
+    noise level > 0, log axes: each policy of the sweep a point, the deadband's kappa sweep a front (labelled by
+    kappa); dashed: the continuous-update law's floor, dotted: the tolerance."""
+    require_matplotlib()
+    p = report["protocol"]
+    floors = {float(lv): t for lv, t in report["tolerances"].items()}
+    levels = list(floors)
+    if not levels:
+        raise ValueError("the sweep has no noise level > 0: there is no front to plot")
+    fig = figure(figsize=(max(4.2 * len(levels) + 0.8, 10.0), 4.8), dpi=110)
+    axes = fig.subplots(1, len(levels), squeeze=False)[0]
+    markers = "osD^vP<>"
+    for ax, lv in zip(axes, levels):
+        tol = floors[lv]
+        for k, spec in enumerate(p["policies"]):
+            (r,) = [r for r in report["results"] if r["effect"] == "noise" and r["level"] == lv and r["policy"] == spec]
+            x, y = _stat(r, "steady_error")[0], _stat(r, "events_per_second_steady")[0]
+            ax.plot([x], [y], markers[k % len(markers)], color=f"C{k}", ms=7, label=spec, zorder=3)
+        front = sorted((r for r in report.get("kappa_sweep", []) if r["level"] == lv), key=lambda r: r["kappa"])
+        if front:
+            xs = [_stat(r, "steady_error")[0] for r in front]
+            ys = [_stat(r, "events_per_second_steady")[0] for r in front]
+            ax.plot(xs, ys, "-", color="k", lw=1, marker=".", ms=5, label="deadband: kappa sweep", zorder=2)
+            for r, x, y in zip(front, xs, ys):
+                ax.annotate(f"{r['kappa']:g}", (x, y), textcoords="offset points", xytext=(4, 3), fontsize=7)
+        ax.axvline(tol["floor"], color="grey", ls="--", lw=1, label="floor (always)")
+        ax.axvline(tol["convergence_tol"], color="grey", ls=":", lw=1, label="tolerance")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.grid(True, which="major", alpha=0.3)
+        ax.set_title(f"noise {lv:g} σ / mean d", fontsize=10)
+        ax.set_xlabel("steady error (true median max_k |e_k|/d_k²)", fontsize=8)
+    axes[0].set_ylabel(f"events / s per agent\n(steady window, from step {p['floor_from_step']})", fontsize=9)
+    handles, names = [], []
+    for ax in axes:
+        for h, n in zip(*ax.get_legend_handles_labels()):
+            if n not in names:
+                handles.append(h)
+                names.append(n)
+    fig.legend(handles, names, loc="lower center", fontsize=8, ncol=min(len(names), 5), bbox_to_anchor=(0.5, 0.0))
+    fig.suptitle(
+        f"{p['formation']}: {p['episodes']} perturbed starts per point, dt = {p['dt']} s, horizon {p['horizon_s']:g} s"
+        ": lower left is better (fewer events for the same accuracy)",
+        fontsize=9,
+    )
+    fig.tight_layout(rect=(0, 0.12, 1, 0.96))
     return save(fig, path)

@@ -12,7 +12,8 @@ from dataclasses import fields
 from .common import check_output_file, need_matplotlib, seed_type
 
 HELP = (
-    "the paper's distributed and modified triggers and a periodic one under increasing sensing noise, "
+    "the paper's distributed and modified triggers, a periodic one, the margin rule and the noise-aware deadband "
+    "rules under increasing sensing noise, "
     "actuation delay, event dropout and input saturation: converged fraction, events to convergence, events "
     "per second after convergence"
 )
@@ -40,6 +41,12 @@ def add_arguments(p) -> None:
         help="write the table as markdown ('-' for stdout; the default when no output is named)",
     )
     p.add_argument("--plot", metavar="FILE", help="write the plot (PNG)")
+    p.add_argument(
+        "--front",
+        metavar="FILE",
+        help="write the noise front (PNG): events per second in the steady window against the steady error, one "
+        "panel per noise level > 0, each policy a point and the deadband's kappa sweep a line",
+    )
     p.add_argument("--json", metavar="FILE", help="write the results as JSON ('-' for stdout)")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
 
@@ -83,18 +90,20 @@ def command_line(ra, outputs: dict) -> str:
     words = ["formation-env", "robustness"]
     if ra.policies != default.policies:
         words += [w for spec in ra.policies for w in ("--policy", spec)]
+    if ra.kappas != default.kappas:
+        words += [w for k in ra.kappas for w in ("--kappa", f"{k:g}")]
     if ra.effects != default.effects:
         words += [w for e in ra.effects for w in ("--effect", e)]
     for e in EFFECTS:
         if e in ra.effects and ra.levels(e) != default.levels(e):
             words += ["--levels", f"{e}=" + ",".join("inf" if math.isinf(v) else f"{v:g}" for v in ra.levels(e))]
     for f in fields(RobustnessArgs):
-        if f.name in ("policies", "effects") or f.name.endswith("_levels"):
+        if f.name in ("policies", "effects", "kappas") or f.name.endswith("_levels"):
             continue
         value = getattr(ra, f.name)
         if value != getattr(default, f.name):
             words += [f"--{f.name.replace('_', '-')}", str(value)]
-    for flag in ("markdown", "plot", "json"):
+    for flag in ("markdown", "plot", "front", "json"):
         if outputs.get(flag) and outputs[flag] != "-":
             words += [f"--{flag}", str(outputs[flag])]
     return shlex.join(words)
@@ -103,7 +112,7 @@ def command_line(ra, outputs: dict) -> str:
 def run(args) -> int:
     from pathlib import Path
 
-    from experiments.robustness import RobustnessArgs, markdown, plan_sweep, plot, sweep
+    from experiments.robustness import RobustnessArgs, markdown, plan_sweep, plot, plot_front, sweep
 
     from .common import flags_in_errors
 
@@ -114,24 +123,30 @@ def run(args) -> int:
         plan = plan_sweep(ra)  # (every setting, the memory, the policies: before any output file or run)
     for flag in ("json", "markdown"):  # (checked before the sweep, not after)
         check_output_file(getattr(args, flag), f"--{flag}")
-    if args.plot:
-        need_matplotlib("--plot")
-    check_output_file(args.plot, "--plot", (".png",))
+    for flag in ("plot", "front"):
+        if getattr(args, flag):
+            need_matplotlib(f"--{flag}")
+        check_output_file(getattr(args, flag), f"--{flag}", (".png",))
+    if args.front and not (ra.noise_levels and max(ra.noise_levels) > 0 and "noise" in ra.effects):
+        raise ValueError("--front needs a noise level > 0 (the front is drawn per noise level)")
     say = (
         (lambda text: None) if args.quiet else (lambda text: print(f"robustness: {text}", file=sys.stderr, flush=True))
     )
     with flags_in_errors(args, RobustnessArgs):  # (the tolerances, checked once the floors are measured)
         report = sweep(ra, progress=say, plan=plan)
-    outputs = {"markdown": args.markdown, "plot": args.plot, "json": args.json}
+    outputs = {"markdown": args.markdown, "plot": args.plot, "front": args.front, "json": args.json}
     report["protocol"]["command"] = command_line(ra, outputs)
-    image = None
-    if args.plot and args.markdown and args.markdown != "-":
+    images: dict = {"plot": None, "front": None}
+    if args.markdown and args.markdown != "-":
         import os
 
-        image = os.path.relpath(os.path.abspath(args.plot), os.path.dirname(os.path.abspath(args.markdown)))
-    md = markdown(report, report["protocol"]["command"], image)
+        for flag in images:
+            if getattr(args, flag):
+                here = os.path.dirname(os.path.abspath(args.markdown))
+                images[flag] = os.path.relpath(os.path.abspath(getattr(args, flag)), here)
+    md = markdown(report, report["protocol"]["command"], images["plot"], images["front"])
     targets = [
-        (args.markdown if (args.markdown or args.json or args.plot) else "-", md),
+        (args.markdown if (args.markdown or args.json or args.plot or args.front) else "-", md),
         (args.json, json.dumps(report, indent=2) + "\n"),
     ]
     for target, text in targets:  # (the table first: a plotting failure must not lose it)
@@ -143,4 +158,7 @@ def run(args) -> int:
     if args.plot:
         plot(report, args.plot)
         say(f"wrote {args.plot}")
+    if args.front:
+        plot_front(report, args.front)
+        say(f"wrote {args.front}")
     return 0

@@ -22,6 +22,12 @@ def add_arguments(p) -> None:
     p.add_argument("--theta", type=float, default=None, help="theta > 0 of the modified trigger (paper: 10)")
     p.add_argument("--period", type=float, default=None, help="period (s) of the periodic trigger (default 0.01)")
     p.add_argument("--sigma", type=float, default=None, help="sigma in (0, 1) of the margin trigger (default 0.14)")
+    p.add_argument(
+        "--eps",
+        type=float,
+        default=None,
+        help="offset eps >= 0 of the deadband and margin triggers (default 0: the paper's and the margin rule)",
+    )
     p.add_argument("--horizon", type=float, default=3.0, help="end time (s)")
     p.add_argument(
         "--init",
@@ -41,7 +47,7 @@ def trigger_params(args) -> dict:
 
     given = {k: getattr(args, k) for k in PAPER_PARAMETERS[args.trigger]}
     stray = [
-        k for k in ("gamma", "a", "v", "theta", "period", "sigma") if k not in given and getattr(args, k) is not None
+        k for k in ("gamma", "a", "v", "theta", "period", "sigma", "eps") if k not in given and getattr(args, k) is not None
     ]
     if stray:
         raise ValueError(f"the {args.trigger} trigger takes {sorted(given)}, not --{', --'.join(stray)}")

@@ -15,7 +15,8 @@ continuous time accumulate at once). See docs/simulator.md.
 | distributed(gamma, a) | each agent alone | gamma a (2 - a) | 0 | 0 |
 | modified(gamma, a, v, theta) | each agent alone | gamma a (2 - a) | 2 a v | theta |
 | threshold(c) | each agent alone | c^2 (any c > 0, no guarantee past the paper's bound) | 0 | 0 |
-| margin(sigma) | each agent alone | 1 - 2 sigma (and w = 1) | 0 | 0 |
+| margin(sigma, eps) | each agent alone | 1 - 2 sigma (and w = 1) | eps (0: the margin rule) | 0 |
+| deadband(gamma, a, eps) | each agent alone | gamma a (2 - a) | eps (0: the distributed rule) | 0 |
 
 ``w`` (``u_weight``) is zero except for the margin rule, where ``u_i`` is the held input. The margin rule
 fires when the held input no longer descends by a margin, ``-g_i . u_i <= sigma |g_i|^2``: with
@@ -25,6 +26,12 @@ between agent i's events). While no agent fires, ``dV/dt = sum_i g_i . u_i <= -s
 ``sigma = (1 - gamma)(2 - a) / 2`` is the bound the paper's proof gives its distributed rule, whose
 condition implies the margin's (so at that sigma the margin rule never fires before the paper's): see
 docs/margin.md.
+
+The offset rules (``eps > 0``, with ``theta = 0`` the decay term is the constant ``eps``) are meant for sensing
+noise: the paper's threshold ``c |g_i|^2`` vanishes at the target, but a measured ``|delta_i|^2`` does not
+(two noisy measurements of ``g_i``), so the homogeneous rules fire on most steps there. :func:`noise_floor`
+gives the mean of that ``|delta_i|^2`` at the target per agent, and :func:`deadband_eps` the offset that makes a
+false fire at the target rare (docs/noise.md). With ``eps = 0`` each is its homogeneous rule exactly.
 
 The centralized rule is the paper's ``||delta|| >= gamma ||R^T e||`` squared
 (both sides are non-negative). Since ``f`` is linear in ``|delta|^2`` and
@@ -49,6 +56,11 @@ __all__ = [
     "threshold",
     "margin",
     "paper_margin",
+    "deadband",
+    "noise_floor",
+    "deadband_eps",
+    "DEADBAND_KAPPA",
+    "FALSE_FIRE_TARGET",
     "make_trigger",
     "check_real",
     "PAPER_PARAMETERS",
@@ -63,7 +75,9 @@ PAPER_PARAMETERS = {
     "periodic": {"period": 0.01},  # not in the paper: the environment's default dt
     "threshold": {"c": 0.6},  # not in the paper: c is free (the paper's rule is c^2 = gamma a (2 - a) < 1)
     # not in the paper: the margin of its proof, sigma = (1 - gamma)(2 - a) / 2 at its gamma = 0.8, a = 0.6
-    "margin": {"sigma": 0.14},
+    "margin": {"sigma": 0.14, "eps": 0.0},
+    # not in the paper: its distributed rule plus a constant offset eps (0: the paper's rule exactly)
+    "deadband": {"gamma": 0.8, "a": 0.6, "eps": 0.0},
 }
 TRIGGER_NAMES = tuple(PAPER_PARAMETERS)
 
@@ -120,13 +134,25 @@ def _param(name: str, value, low: float | None, high: float | None) -> np.ndarra
     return arr
 
 
+def _offset(value) -> np.ndarray:
+    """The offset ``eps`` of the deadband and margin rules: a scalar or per-agent vector, finite, ``>= 0``."""
+    arr = _numeric_array("eps", value)
+    if arr.ndim > 1:
+        raise ValueError(f"eps must be a scalar or a per-agent vector, got shape {arr.shape}")
+    bad = ~np.isfinite(arr) | (arr < 0)
+    if bad.any():
+        shown = value if arr.ndim == 0 else arr[bad][0]
+        raise ValueError(f"eps must be a finite offset >= 0 (squared gradient units), got {shown}")
+    return arr
+
+
 @dataclass(frozen=True)
 class EventRule:
     """``f = |delta|^2 - c |g|^2 - w |u|^2 - b exp(-theta t)``; see the module docstring.
 
     Attributes:
         name: the trigger's name (``"centralized"``, ``"distributed"``, ``"modified"``, ``"threshold"``,
-            ``"margin"``).
+            ``"margin"``, ``"deadband"``).
         team: True when the rule is evaluated on the stacked vectors and fires
             every agent at once (the centralized rule).
         c, b, theta: scalars or ``(n,)`` per-agent arrays.
@@ -280,17 +306,94 @@ def threshold(c: float = 0.6) -> EventRule:
     return EventRule("threshold", False, c_**2, np.zeros(()), np.zeros(()), {"c": c_.tolist()})
 
 
-def margin(sigma: float = PAPER_PARAMETERS["margin"]["sigma"]) -> EventRule:
+def margin(sigma: float = PAPER_PARAMETERS["margin"]["sigma"], eps: float = 0.0) -> EventRule:
     """Fire when the held input no longer descends by a margin: ``-g_i . u_i <= sigma_i |g_i|^2``,
     sigma in (0, 1); as ``f`` (module docstring) ``|delta_i|^2 - (1 - 2 sigma_i) |g_i|^2 - |u_i|^2``.
 
     While no agent fires ``dV/dt <= -sigma sum_i |g_i|^2`` (single integrator; docs/margin.md). The default
     is the paper's sigma, :func:`paper_margin` of its gamma = 0.8, a = 0.6.
+
+    ``eps >= 0`` (scalar or ``(n,)``, squared gradient units) is an offset for sensing noise: the rule fires
+    when ``f >= eps_i``, i.e. when ``-g_i . u_i <= sigma_i |g_i|^2 - eps_i / 2`` (since
+    ``|delta_i|^2 - (1 - 2 sigma) |g_i|^2 - |u_i|^2 = 2 (g_i . u_i + sigma |g_i|^2)``). It holds an input that
+    descends by less than the margin, and, once ``sigma |g_i|^2 < eps_i / 2``, even one that ascends. The
+    certificate ``dV/dt <= -sigma sum_i |g_i|^2`` then no longer holds near the target; what holds while no
+    agent fires (same conditions) is ``dV/dt <= -sum_i (sigma |g_i|^2 - eps_i / 2)``: the margin's decrease as
+    long as ``sum_i |g_i|^2`` is well above ``sum_i eps_i / (2 sigma)`` (at least half of it while
+    ``sum_i |g_i|^2 >= sum_i eps_i / sigma``), an ultimate bound and not convergence below that
+    (docs/noise.md). ``eps = 0`` is the margin rule exactly.
     """
     s = _param("sigma", sigma, 0.0, 1.0)
+    off = _offset(eps)
     return EventRule(
-        "margin", False, 1.0 - 2.0 * s, np.zeros(()), np.zeros(()), {"sigma": s.tolist()}, u_weight=np.ones(())
+        "margin",
+        False,
+        1.0 - 2.0 * s,
+        off,
+        np.zeros(()),
+        {"sigma": s.tolist(), "eps": off.tolist()},
+        u_weight=np.ones(()),
     )
+
+
+def deadband(gamma: float = 0.8, a: float = 0.6, eps: float = 0.0) -> EventRule:
+    """The paper's distributed trigger plus a constant offset: ``|delta_i|^2 >= gamma_i a_i (2 - a_i) |g_i|^2 +
+    eps_i``, ``eps >= 0`` a scalar or ``(n,)`` per agent (squared gradient units).
+
+    The offset is the decay term with ``theta = 0`` and ``b = eps``. Its threshold is never below the paper's,
+    so in the same state it never fires where the paper's rule holds. ``eps = 0`` is the paper's rule exactly
+    (the same rule: no decay term). For sensing noise, :func:`deadband_eps` gives ``eps`` from the noise level
+    and the formation. No guarantee of the paper's carries over near the target: while it holds,
+    ``|delta_i| < sqrt(c) |g_i| + sqrt(eps_i)``, so ``-g_i . u_i >= (1 - sqrt(c)) |g_i|^2 - sqrt(eps_i) |g_i|``:
+    a descent at rate ``(1 - sqrt(c)) |g_i|^2`` only while ``|g_i|`` is well above ``sqrt(eps_i) / (1 - sqrt(c))``.
+    """
+    g, a_ = _param("gamma", gamma, 0.0, 1.0), _param("a", a, 0.0, 1.0)
+    off = _offset(eps)
+    return EventRule(
+        "deadband",
+        False,
+        g * a_ * (2 - a_),
+        off,
+        np.zeros(()),
+        {"gamma": g.tolist(), "a": a_.tolist(), "eps": off.tolist()},
+    )
+
+
+#: The false-fire probability per agent and step at the target that :func:`deadband_eps`'s default aims at.
+FALSE_FIRE_TARGET = 1e-3
+#: ``kappa`` with ``P(chi^2_1 >= kappa) = FALSE_FIRE_TARGET``: the chi-square(1) quantile 10.83 (docs/noise.md).
+DEADBAND_KAPPA = 10.83
+
+
+def noise_floor(formation, std: float) -> np.ndarray:
+    """``(n,)``: the mean of ``|delta_i|^2`` at the target under sensing noise of std ``std`` per coordinate,
+    ``8 std^2 sum_j d_ij^4`` (squared gradient units).
+
+    Agent i measures each neighbour offset as ``r_j + n_j``, ``n_j ~ N(0, std^2 I_d)`` independent over slots
+    and steps, and computes ``g_i = -sum_j (|r_j + n_j|^2 - d_ij^2)(r_j + n_j)``. At the target (``|r_j| =
+    d_ij``), to first order in the noise, ``g_i = -2 sum_j (r_j . n_j) r_j``: Gaussian, mean 0, covariance
+    ``4 std^2 sum_j d_ij^2 rhat_j rhat_j^T d_ij^2``, so ``E |g_i|^2 = 4 std^2 sum_j d_ij^4`` (in any
+    dimension). The staleness ``delta_i = g_i(t_h) - g_i(t)`` differs two independent measurements: twice that.
+    The terms dropped are smaller by a factor of order ``std^2 / d^2`` (docs/noise.md).
+    """
+    s = check_real("std", std, low=0.0, inclusive=True)
+    d = np.asarray(formation.distances, dtype=np.float64)
+    graph = formation.graph
+    d4 = np.where(graph.mask, d[graph.neighbour_edges] ** 4, 0.0)  # (n, D)
+    return 8.0 * s * s * d4.sum(axis=1)
+
+
+def deadband_eps(formation, std: float, kappa: float = DEADBAND_KAPPA) -> np.ndarray:
+    """``(n,)``: ``kappa * noise_floor(formation, std)``, the deadband's offset for sensing noise ``std``.
+
+    At the target ``|delta_i|^2`` is (to first order) a weighted sum of chi-square(1) variables with total weight
+    ``noise_floor``; the weights depend on the formation's directions. Its tail above ``kappa`` times its mean is
+    largest when all the weight is on one direction (for thresholds above about 1.54 times the mean: Szekely
+    and Bakirov 2003), so ``P(fire at the target) <= P(chi^2_1 >= kappa)``, whatever the formation and the
+    dimension: 1e-3 at the default ``kappa`` (:data:`FALSE_FIRE_TARGET`). ``std = 0`` gives ``eps = 0``.
+    """
+    k = check_real("kappa", kappa, low=0.0, inclusive=True)
+    return k * noise_floor(formation, std)
 
 
 def paper_margin(gamma: float = 0.8, a: float = 0.6) -> float:
@@ -315,6 +418,7 @@ _BUILDERS: dict[str, Callable[..., EventRule | PeriodicRule]] = {
     "periodic": periodic,
     "threshold": threshold,
     "margin": margin,
+    "deadband": deadband,
 }
 
 
