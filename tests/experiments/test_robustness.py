@@ -218,3 +218,69 @@ def test_the_noise_floor_is_linear_in_the_noise():
     lo, hi = (noise_floor([5, 6], 100, **kw, sensing_noise=s)["median"] for s in (2e-5, 2e-3))
     assert hi / lo == pytest.approx(100, rel=0.1)
     assert hi / 1e-3 == pytest.approx(0.87, rel=0.2)
+
+
+def test_the_cli_writes_the_noise_aware_rows_the_kappa_sweep_and_the_front(tmp_path):
+    import matplotlib.image
+
+    md, front, js = tmp_path / "r.md", tmp_path / "front.png", tmp_path / "r.json"
+    argv = [
+        "robustness",
+        "--episodes",
+        "2",
+        "--max-cycles",
+        "300",
+        *[w for spec in ("paper", "deadband", "margin-deadband") for w in ("--policy", spec)],
+        "--kappa",
+        "1",
+        "--kappa",
+        "10.83",
+        "--effect",
+        "noise",
+        "--levels",
+        "noise=0,0.001",
+        "--quiet",
+        "--markdown",
+        str(md),
+        "--front",
+        str(front),
+        "--json",
+        str(js),
+    ]
+    assert main(argv) == 0
+    report = json.loads(js.read_text())
+    text = md.read_text()
+    command = report["protocol"]["command"]
+    assert "--kappa 1 --kappa 10.83" in command and "--front" in command
+    assert main(command.split()[1:]) == 0 and md.read_text() == text  # the command shown writes this table
+    rows = [line for line in text.splitlines() if line.startswith("| ")]
+    assert any(line.startswith("| noise | 0.001 σ / mean d | ") and "| deadband |" in line for line in rows)
+    assert any(line.startswith("| 0.001 | 1 | ") for line in rows)  # the sweep's row at kappa = 1
+    assert len({line.count("|") for line in rows if "deadband" in line and line.startswith("| noise")}) == 1
+    assert f"![events against steady error under noise]({front.name})" in text
+    assert matplotlib.image.imread(front).shape[2] in (3, 4)
+    sweep_rows = {r["kappa"]: r for r in report["kappa_sweep"]}
+    assert set(sweep_rows) == {1.0, 10.83}
+    # kappa = 10.83 is the `deadband` spec itself: one run, listed in both places.
+    dead = _row(report, "noise", 0.001, "deadband")
+    assert sweep_rows[10.83]["events_per_agent"] == dead["events_per_agent"]
+    # A larger offset: fewer events in the steady window, a larger steady error (the front's trade).
+    lo, hi = sweep_rows[1.0], sweep_rows[10.83]
+    assert hi["events_per_second_steady"]["mean"] < lo["events_per_second_steady"]["mean"]
+    assert hi["steady_error"]["median"] > lo["steady_error"]["median"]
+    # Without noise the offset rules are the paper's and the margin rule: the same episodes.
+    assert _row(report, "noise", 0.0, "deadband")["events_per_agent"] == _row(report, "noise", 0.0)["events_per_agent"]
+
+
+@pytest.mark.parametrize(
+    "kappas, match", [((-1.0,), "kappas must be finite numbers >= 0"), ((1.0, 1.0), "distinct"), (("1",), "numbers")]
+)
+def test_bad_kappas_are_refused(kappas, match):
+    with pytest.raises(ValueError, match=match):
+        RobustnessArgs(kappas=kappas)
+
+
+def test_the_front_needs_a_noise_level(tmp_path, capsys):
+    argv = ["robustness", "--effect", "delay", "--levels", "delay=0", "--front", str(tmp_path / "f.png")]
+    assert main(argv) == 2
+    assert "--front needs a noise level > 0" in capsys.readouterr().err
