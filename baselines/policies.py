@@ -178,13 +178,18 @@ class _OffsetTrigger(EventTriggerPolicy):
         self.auto = isinstance(eps, str)
         self.kappa = check_real("kappa", kappa, low=0.0, inclusive=True)
         self._params = params
-        super().__init__(make_trigger(self._rule_name, **params, eps=0.0 if self.auto else eps))
+        super().__init__(self._build(eps=0.0 if self.auto else eps))
+
+    def _build(self, eps) -> EventRule:
+        rule = make_trigger(self._rule_name, **self._params, eps=eps)
+        assert isinstance(rule, EventRule)  # (the deadband and margin rules are event rules)
+        return rule
 
     def bind(self, env) -> _OffsetTrigger:
         super().bind(env)
         if self.auto:
             eps = deadband_eps(self.formation, float(env.config.sensing_noise or 0.0), self.kappa)
-            self.rule = make_trigger(self._rule_name, **self._params, eps=eps)
+            self.rule = self._build(eps=eps)
         self.rule.check_agents(self.formation.n)
         return self
 

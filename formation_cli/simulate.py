@@ -46,9 +46,8 @@ def trigger_params(args) -> dict:
     from formation_env.core import PAPER_PARAMETERS
 
     given = {k: getattr(args, k) for k in PAPER_PARAMETERS[args.trigger]}
-    stray = [
-        k for k in ("gamma", "a", "v", "theta", "period", "sigma", "eps") if k not in given and getattr(args, k) is not None
-    ]
+    flags = ("gamma", "a", "v", "theta", "period", "sigma", "eps")
+    stray = [k for k in flags if k not in given and getattr(args, k) is not None]
     if stray:
         raise ValueError(f"the {args.trigger} trigger takes {sorted(given)}, not --{', --'.join(stray)}")
     return {k: v for k, v in given.items() if v is not None}
