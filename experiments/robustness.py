@@ -957,6 +957,8 @@ def plot_front(report: dict, path) -> Path:
     noise level > 0, log axes: each policy of the sweep a point, the deadband's kappa sweep a front (labelled by
     kappa); dashed: the continuous-update law's floor, dotted: the tolerance."""
     require_matplotlib()
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
     p = report["protocol"]
     floors = {float(lv): t for lv, t in report["tolerances"].items()}
     levels = list(floors)
@@ -970,7 +972,10 @@ def plot_front(report: dict, path) -> Path:
         for k, spec in enumerate(p["policies"]):
             (r,) = [r for r in report["results"] if r["effect"] == "noise" and r["level"] == lv and r["policy"] == spec]
             x, y = _stat(r, "steady_error")[0], _stat(r, "events_per_second_steady")[0]
-            ax.plot([x], [y], markers[k % len(markers)], color=f"C{k}", ms=7, label=spec, zorder=3)
+            # (hollow, shrinking markers: a point drawn on an earlier one, e.g. modified on paper, leaves it visible)
+            ms = max(12.0 - 1.5 * k, 4.0)
+            m = markers[k % len(markers)]
+            ax.plot([x], [y], m, color=f"C{k}", ms=ms, mfc="none", mew=1.6, label=spec, zorder=3)
         front = sorted((r for r in report.get("kappa_sweep", []) if r["level"] == lv), key=lambda r: r["kappa"])
         if front:
             xs = [_stat(r, "steady_error")[0] for r in front]
@@ -982,6 +987,11 @@ def plot_front(report: dict, path) -> Path:
         ax.axvline(tol["convergence_tol"], color="grey", ls=":", lw=1, label="tolerance")
         ax.set_xscale("log")
         ax.set_yscale("log")
+        for axis in (ax.xaxis, ax.yaxis):  # (plain numbers at 1, 2, 5 x 10^k, also on a panel under a decade wide)
+            axis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+            axis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+            axis.set_minor_formatter(NullFormatter())
+        ax.tick_params(axis="x", labelsize=7)
         ax.grid(True, which="major", alpha=0.3)
         ax.set_title(f"noise {lv:g} σ / mean d", fontsize=10)
         ax.set_xlabel("steady error (true median max_k |e_k|/d_k²)", fontsize=8)
