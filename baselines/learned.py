@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from formation_env.core import INVARIANT_FEATURES
+from formation_env.core.features import DELAY_FEATURES, FEATURE_NAMES, check_features
 
 from .policies import MarginTrigger, Policy
 
@@ -149,7 +150,8 @@ def check_run_config(config: dict, path) -> list[int] | None:
     """Check every field of a run's config.json that LearnedPolicy or evaluate reads (``path`` names the file in
     the messages); return the ``policy.hidden`` sizes (None when the config does not list them).
 
-    ``features`` (required): distinct names of INVARIANT_FEATURES. When present: ``format`` is RUN_FORMAT;
+    ``features`` (required): distinct names of FEATURE_NAMES (the six INVARIANT_FEATURES and the optional
+    ones of :mod:`formation_env.core.features`). When present: ``format`` is RUN_FORMAT;
     ``observation`` is "invariant"; ``policy`` an object whose ``hidden`` lists positive layer sizes,
     ``activation`` is "tanh" and ``action`` the argmax of the logits; ``normalization`` is null (the actor reads
     the features as they are); ``env_kwargs`` a non-empty list of objects of EnvConfig's arguments (JSON scalars);
@@ -159,7 +161,6 @@ def check_run_config(config: dict, path) -> list[int] | None:
     from dataclasses import fields
 
     from formation_env.config import EnvConfig
-    from formation_env.core.features import feature_columns
 
     def bad(field: str, expected: str, value) -> ValueError:
         return ValueError(f"{path}: field {field!r} must be {expected}, got {_show(value)}")
@@ -168,9 +169,9 @@ def check_run_config(config: dict, path) -> list[int] | None:
     try:
         if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
             raise ValueError
-        feature_columns(names)  # (distinct, known, at least one)
+        check_features(names)  # (distinct, known, at least one)
     except ValueError:
-        raise bad("features", f"a list of distinct names from {list(INVARIANT_FEATURES)}", names) from None
+        raise bad("features", f"a list of distinct names from {list(FEATURE_NAMES)}", names) from None
     if "format" in config and config["format"] != RUN_FORMAT:
         raise bad("format", f"{RUN_FORMAT!r} (the run layout this version reads)", config["format"])
     if "observation" in config and config["observation"] != "invariant":
@@ -348,8 +349,10 @@ class LearnedPolicy(Policy):
         self.config = read_config(cfg_file)
         hidden = check_run_config(self.config, cfg_file)
         names = self.config["features"]
-        #: Columns of the invariant observation the network reads (all six, or the subset it was trained on).
-        self.columns = [INVARIANT_FEATURES.index(f) for f in names]
+        #: The features the network reads, in its input order (config.json's ``features``).
+        self.feature_names: tuple[str, ...] = tuple(names)
+        #: Columns of the env's invariant rows the network reads (set by bind, for an invariant env).
+        self.columns: list[int] = []
         self.layers = _load_layers(weights_file, len(names), hidden, f"policy.hidden of {cfg_file}")
         self.name = name or "learned"
         trained = [kw.get("shield_margin", 0.0) for kw in self.config.get("env_kwargs") or [] if isinstance(kw, dict)]
@@ -372,8 +375,23 @@ class LearnedPolicy(Policy):
                     "act without it)"
                 )
             self.shield.bind(env)
-        super().bind(env)
+        delayed = [f for f in self.feature_names if f in DELAY_FEATURES]
+        if delayed and not env.config.actuation_delay:
+            raise ValueError(
+                f"{self.path} reads {delayed}, which describe an actuation delay, and the env has none "
+                "(actuation_delay=0): act with it under a delay, or with a run that does not read them"
+            )
         self._invariant_input = env.config.observation == "invariant"
+        if self._invariant_input:
+            shown = tuple(getattr(env.config, "features", None) or INVARIANT_FEATURES)
+            missing = [f for f in self.feature_names if f not in shown]
+            if missing:
+                raise ValueError(
+                    f"{self.path} reads {missing}, which the env's invariant rows do not hold (its features: "
+                    f"{list(shown)}): give the env features={list(self.feature_names)}, or raw observations"
+                )
+            self.columns = [shown.index(f) for f in self.feature_names]
+        super().bind(env)
         self._size = env.obs_size
         return self
 
@@ -387,7 +405,7 @@ class LearnedPolicy(Policy):
         if self._invariant_input:
             return obs.astype(np.float64)[..., self.columns]
         # The env casts its features to float32: do the same so both paths act identically.
-        return self.layout.invariant(obs).astype(np.float32).astype(np.float64)[..., self.columns]
+        return self.layout.invariant(obs, features=self.feature_names).astype(np.float32).astype(np.float64)
 
     def logits(self, features: np.ndarray) -> np.ndarray:
         """``(..., 2)`` logits of hold / trigger from ``(..., k)`` features (tanh hidden layers)."""

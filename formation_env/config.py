@@ -31,6 +31,7 @@ import numpy as np
 
 from .core import Formation, check_positions, distance_errors, normalized_errors, resolve_formation
 from .core.dynamics import DAMPING_MODES, DYNAMICS_MODES, MAX_DAMPING, resolve_damping
+from .core.features import check_features
 
 __all__ = [
     "EnvConfig",
@@ -300,6 +301,9 @@ class EnvConfig:
     init_noise: float = 0.3
     local_frames: bool = False
     observation: str = "raw"
+    # The invariant features the rows hold (observation="invariant" only): names from
+    # formation_env.core.features.FEATURE_NAMES, in order; None: the six INVARIANT_FEATURES.
+    features: tuple[str, ...] | None = None
     trigger_cost: float = 0.01
     time_cost: float = 0.25
     error_weight: float = 0.0
@@ -399,6 +403,13 @@ class EnvConfig:
             _flag(flag, getattr(self, flag))
             setattr(self, flag, bool(getattr(self, flag)))  # (np.bool_ -> bool; only booleans get here)
         _choice("observation", self.observation, OBSERVATION_MODES)
+        if self.features is not None:
+            if self.observation != "invariant":
+                raise ValueError(
+                    f"features={self.features!r} selects invariant features: it needs observation='invariant' "
+                    f"(got observation={self.observation!r})"
+                )
+            self.features = check_features(self.features)
         _choice("reward_mode", self.reward_mode, REWARD_MODES)
         _choice("render_mode", self.render_mode, RENDER_MODES)
         self._validate_dynamics_and_effects()

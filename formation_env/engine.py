@@ -68,7 +68,11 @@ class FormationEngine:
             self.k_v,
             config.event_dropout > 0,
             config.shield_margin > 0,
+            config.actuation_delay,
+            config.sensing_noise,
         )
+        #: The invariant features ``observe`` gives with ``observation="invariant"`` (names, in order).
+        self.feature_names: tuple[str, ...] = tuple(config.features or INVARIANT_FEATURES)
         B, n, d = self.num_envs, self.n, self.dim
         self._desired_slots = np.where(self.graph.mask, f.distances[self.graph.neighbour_edges], 0.0)
         self._degree = self.graph.degrees().astype(np.float64)
@@ -85,6 +89,7 @@ class FormationEngine:
         self.last_ok = np.ones((B, n), dtype=bool)  # whether each agent's last trigger went through
         self.forced = np.zeros((B, n), dtype=np.int64)  # triggers the shield forced (shield_margin)
         self.last_forced = np.zeros((B, n), dtype=bool)  # which agents the shield forced at the last step
+        self.last_command_step = np.zeros((B, n), dtype=np.int64)  # the step each agent's u was last set at
         #: The margin rule the shield applies (shield_margin), or None.
         self._shield: EventRule | None = margin(config.shield_margin) if config.shield_margin else None
         self.frames = np.broadcast_to(np.eye(d), (B, n, d, d)).copy()
@@ -125,7 +130,7 @@ class FormationEngine:
         self._obs = np.zeros((B, n, self.layout.size), dtype=np.float32)
         self._obs[..., self.layout.slices()["desired"]] = self._desired_slots
         self._obs[..., self.layout.slices()["mask"]] = self.graph.mask
-        self._features = np.zeros((B, n, len(INVARIANT_FEATURES)), dtype=np.float32)
+        self._features = np.zeros((B, n, len(self.feature_names)), dtype=np.float32)
 
     # Views of the batch-last storage, made on each access: a view kept as an
     # attribute would detach from the storage in a copy (pickle, deepcopy).
@@ -206,6 +211,7 @@ class FormationEngine:
         self.last_ok[idx] = True
         self.forced[idx] = 0
         self.last_forced[idx] = False
+        self.last_command_step[idx] = 0
         self._delay.reset(idx)
         self._refresh(idx)
         self._measure(idx)
@@ -248,6 +254,7 @@ class FormationEngine:
         "last_ok": 0,
         "forced": 0,
         "last_forced": 0,
+        "last_command_step": 0,
         "_obs": 0,
         "_features": 0,
         "_started": 0,
@@ -558,6 +565,8 @@ class FormationEngine:
         fire, went, law = self._triggers(actions)
         self._set_held_inputs(went, law)
         self._record_events(fire, went)
+        if self.config.actuation_delay:  # (what the observation's in_flight counts from)
+            self.last_command_step[...] = np.where(went, self.steps[:, None], self.last_command_step)
         applied = self._advance_plant()
         self._charge_control_effort(applied)
         # At t + dt: the clock, the geometry, what the agents measure (sensing noise draws here), convergence.
@@ -574,7 +583,7 @@ class FormationEngine:
     @property
     def obs_size(self) -> int:
         """Length of one agent's observation: the raw layout's, or one per invariant feature."""
-        return len(INVARIANT_FEATURES) if self.config.observation == "invariant" else self.layout.size
+        return len(self.feature_names) if self.config.observation == "invariant" else self.layout.size
 
     def observe(self, idx=None) -> np.ndarray:
         """``(B, n, obs_size)`` float32 observations (a buffer reused every call: copy to keep).
@@ -588,7 +597,8 @@ class FormationEngine:
         if self.config.observation == "raw":
             return raw
         sel = slice(None) if idx is None else np.atleast_1d(idx)
-        self._features[sel] = self.layout.invariant(raw[sel])
+        names = None if self.config.features is None else self.feature_names
+        self._features[sel] = self.layout.invariant(raw[sel], features=names)
         return self._features
 
     def _observe_raw(self, idx=None) -> np.ndarray:
@@ -600,6 +610,9 @@ class FormationEngine:
             assert self._v is not None and self._velocity_offsets is not None
             vel = self._v[..., sel].transpose(2, 0, 1)
             voff = self._velocity_offsets[..., sel].transpose(3, 0, 1, 2)
+        delay = self.config.actuation_delay
+        if delay:  # the input the plant applies in the coming step: the delay line's next output
+            applied = self._delay.peek()[..., sel].transpose(2, 0, 1)
         if self.config.local_frames:
             frames = self.frames[sel]
             offsets = np.einsum("bnij,bnkj->bnki", frames, offsets)
@@ -607,6 +620,8 @@ class FormationEngine:
             if self.double:
                 vel = np.einsum("bnij,bnj->bni", frames, vel)
                 voff = np.einsum("bnij,bnkj->bnki", frames, voff)
+            if delay:
+                applied = np.einsum("bnij,bnj->bni", frames, applied)
         obs = self._obs[sel]
         # Straight from the (n, ..., B) caches into the (B, n, ...) buffer:
         # one strided cast-copy per part, no intermediate arrays. (Positions running off before the
@@ -619,6 +634,11 @@ class FormationEngine:
             if self.double:
                 np.copyto(obs[..., s["velocity"]], vel, casting="same_kind")
                 np.copyto(obs[..., s["velocity_offsets"]].reshape(voff.shape), voff, casting="same_kind")
+            if delay:
+                np.copyto(obs[..., s["applied_input"]], applied, casting="same_kind")
+        if delay:
+            pending = self.last_command_step[sel] + delay - self.steps[sel][:, None]
+            obs[..., s["in_flight"]] = np.maximum(pending, 0)[..., None]
         if self.config.event_dropout:
             obs[..., s["trigger_ok"]] = self.last_ok[sel][..., None]
         if self.config.shield_margin:

@@ -17,6 +17,7 @@ import numpy as np
 
 from .core import INVARIANT_FEATURES, Formation, gradient_from_errors, invariant_features, resolve_formation
 from .core.dynamics import damping_velocity, law_gradient
+from .core.features import check_features, features_of
 
 __all__ = ["ObservationLayout", "split_observation", "observation_meaning", "check_same_observations"]
 
@@ -38,10 +39,22 @@ class ObservationLayout:
 
     With ``dynamics="double"`` two parts follow: ``velocity (d)``, the agent's
     own velocity, and ``velocity_offsets (D*d)``, ``v_j - v_i`` per slot (both
-    in its frame); with event dropout one more, ``trigger_ok (1)``: 1 if the
-    agent's last trigger went through; with the margin shield (``shield_margin``)
-    one more, ``forced (1)``: 1 if the shield forced the agent's trigger at the
-    last step. The paper's row is unchanged.
+    in its frame); with an actuation delay of ``k > 0`` steps two more (``delay``):
+    ``applied_input (d)``, the input the plant applies to the agent in the coming
+    step (the ``held_input`` it commanded ``k - 1`` steps before this row's, i.e.
+    the input in effect after its event ``k`` steps before the coming one,
+    saturated by ``input_bound`` if any; its frame; zero until the first command
+    arrives), and ``in_flight (1)``, the number of coming steps in which the plant
+    still applies an input older than the agent's latest command (``max(0, t_c + k
+    - t)`` in steps, ``t_c`` the step of its last event that went through: ``k``
+    right after reset, ``k - 1`` in the row after an event, 0 once
+    ``applied_input`` is that command); with event dropout one more, ``trigger_ok
+    (1)``: 1 if the agent's last trigger went through; with the margin shield
+    (``shield_margin``) one more, ``forced (1)``: 1 if the shield forced the
+    agent's trigger at the last step. The paper's row is unchanged.
+    ``noise_std`` (the env's ``sensing_noise``) adds no part: it is the sensor's
+    known spec, which the optional features (:mod:`formation_env.core.features`)
+    measure the row against.
     ``k_v`` and ``damping_mode`` are the double-integrator law's
     (:mod:`formation_env.core.dynamics`), so that :meth:`gradient` gives the
     law's ``G_i`` (``g_i`` for the single integrator).
@@ -54,19 +67,25 @@ class ObservationLayout:
     k_v: float = 0.0
     dropout: bool = False
     shield: bool = False
+    delay: int = 0
+    noise_std: float = 0.0
 
     @property
     def size(self) -> int:
         D, d = self.max_degree, self.dim
         flags = int(self.dropout) + int(self.shield)
-        return D * (d + 3) + d + 2 + (d + D * d if self.dynamics == "double" else 0) + flags
+        return (
+            D * (d + 3) + d + 2 + (d + D * d if self.dynamics == "double" else 0) + (d + 1 if self.delay else 0) + flags
+        )
 
     def slices(self) -> dict[str, slice]:
-        return _layout_slices(self.max_degree, self.dim, self.dynamics == "double", self.dropout, self.shield)
+        return _layout_slices(
+            self.max_degree, self.dim, self.dynamics == "double", self.dropout, self.shield, bool(self.delay)
+        )
 
     @staticmethod
     def _compute_slices(
-        D: int, d: int, double: bool = False, dropout: bool = False, shield: bool = False
+        D: int, d: int, double: bool = False, dropout: bool = False, shield: bool = False, delay: bool = False
     ) -> dict[str, slice]:
         bounds = {
             "offsets": D * d,
@@ -79,6 +98,8 @@ class ObservationLayout:
         }
         if double:
             bounds.update(velocity=d, velocity_offsets=D * d)
+        if delay:
+            bounds.update(applied_input=d, in_flight=1)
         if dropout:
             bounds["trigger_ok"] = 1
         if shield:
@@ -99,7 +120,7 @@ class ObservationLayout:
             width = sl.stop - sl.start
             if part in ("offsets", "velocity_offsets"):
                 names += [f"{part}[{k}].{a}" for k in range(self.max_degree) for a in axes]
-            elif part in ("held_input", "velocity"):
+            elif part in ("held_input", "velocity", "applied_input"):
                 names += [f"{part}.{a}" for a in axes]
             elif width == 1:
                 names.append(part)
@@ -117,7 +138,8 @@ class ObservationLayout:
         if obs.shape[-1] != self.size:
             raise ValueError(
                 f"observation has last axis {obs.shape[-1]}, expected {self.size} (a layout of "
-                f"dynamics={self.dynamics!r}, dropout={self.dropout}, shield={self.shield}; split an env's rows "
+                f"dynamics={self.dynamics!r}, delay={self.delay}, dropout={self.dropout}, shield={self.shield}; "
+                "split an env's rows "
                 "with its own env.layout.split)"
             )
         s = self.slices()
@@ -134,6 +156,9 @@ class ObservationLayout:
         if "velocity" in s:  # velocity (..., d), velocity_offsets (..., D, d)
             out["velocity"] = obs[..., s["velocity"]]
             out["velocity_offsets"] = obs[..., s["velocity_offsets"]].reshape(*lead, self.max_degree, self.dim)
+        if "applied_input" in s:  # applied_input (..., d), in_flight (...)
+            out["applied_input"] = obs[..., s["applied_input"]]
+            out["in_flight"] = obs[..., s["in_flight"]][..., 0]
         if "trigger_ok" in s:  # (...)
             out["trigger_ok"] = obs[..., s["trigger_ok"]][..., 0]
         if "forced" in s:  # (...)
@@ -161,25 +186,38 @@ class ObservationLayout:
         nu = damping_velocity(parts["velocity"], parts["velocity_offsets"], parts["mask"], self.damping_mode)
         return law_gradient(g, nu, self.k_v)
 
-    def invariant(self, obs: np.ndarray) -> np.ndarray:
-        """The frame-invariant, scale-free features of raw observations: ``(..., obs_dim) -> (..., 6)``.
+    def invariant(self, obs: np.ndarray, features=None) -> np.ndarray:
+        """The frame-invariant, scale-free features of raw observations: ``(..., obs_dim) -> (..., k)``.
 
-        Exactly what ``observation="invariant"`` gives (it is computed from the
-        float32 raw row by this same call), so a policy trained on invariant
-        observations acts identically from raw ones.
+        ``features``: names from :data:`formation_env.core.features.FEATURE_NAMES`, in the order wanted;
+        None: the six :data:`INVARIANT_FEATURES` (``k = 6``). The optional ones read this layout's parts
+        (``applied_input``, ``in_flight``, ``trigger_ok``) and constants (``noise_std``, ``delay``), with their
+        neutral values where the row has no such part. Exactly what ``observation="invariant"`` gives (it is
+        computed from the float32 raw row by this same call), so a policy trained on invariant observations
+        acts identically from raw ones.
         """
         p = self.split(np.asarray(obs, dtype=np.float64))
         G = self._law_gradient(p) if self.dynamics == "double" else None
-        return invariant_features(
-            p["offsets"], p["errors"], p["mask"], p["desired"], p["held_input"], p["time_since_event"], law_gradient=G
+        args = (p["offsets"], p["errors"], p["mask"], p["desired"], p["held_input"], p["time_since_event"])
+        if features is None:
+            return invariant_features(*args, law_gradient=G)
+        return features_of(
+            check_features(features),
+            *args,
+            law_gradient=G,
+            noise_std=self.noise_std,
+            applied=p.get("applied_input"),
+            in_flight=p.get("in_flight"),
+            delay=self.delay,
+            trigger_ok=p.get("trigger_ok"),
         )
 
 
 @functools.cache
 def _layout_slices(
-    D: int, d: int, double: bool = False, dropout: bool = False, shield: bool = False
+    D: int, d: int, double: bool = False, dropout: bool = False, shield: bool = False, delay: bool = False
 ) -> dict[str, slice]:
-    return ObservationLayout._compute_slices(D, d, double, dropout, shield)
+    return ObservationLayout._compute_slices(D, d, double, dropout, shield, delay)
 
 
 def split_observation(obs: np.ndarray, formation: Formation | str = "double_tetrahedron") -> dict[str, np.ndarray]:
@@ -193,7 +231,7 @@ def observation_meaning(env) -> tuple:
     ``("invariant", feature names)`` (the same for every formation and dimension), or ``("raw", dim,
     dynamics, column names)``."""
     if env.config.observation == "invariant":
-        return ("invariant", tuple(INVARIANT_FEATURES))
+        return ("invariant", tuple(env.config.features or INVARIANT_FEATURES))
     return ("raw", env.layout.dim, env.layout.dynamics, env.layout.columns())
 
 
@@ -208,6 +246,8 @@ def check_same_observations(envs, what: str = "parts") -> None:
             continue
         if other[0] != first[0]:
             why = f"observation={first[0]!r} and {other[0]!r}"
+        elif first[0] == "invariant":
+            why = f"invariant features {list(first[1])} and {list(other[1])}"
         elif first[1] != other[1]:
             why = f"raw rows of {first[1]}-D and {other[1]}-D formations"
         elif first[2] != other[2]:

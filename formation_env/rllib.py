@@ -31,8 +31,9 @@ Both are built from RLlib's ``env_config``: the environment arguments of
 :func:`formation_env.parallel_env`, plus for the slot env ``copies`` or
 RLlib's ``num_envs`` (slots), ``parts`` (a list of argument dicts, one per
 formation, side by side: their observation spaces must agree, e.g.
-``observation="invariant"``) and ``features`` (a subset of the invariant
-features, in that order).
+``observation="invariant"``) and ``features`` (the invariant features each
+part's rows hold, in that order: EnvConfig's ``features``, the six's subsets
+or the optional ones of :mod:`formation_env.core.features`).
 
 Seeding: RLlib seeds env runner w with ``seed + w``. The slot env seeded with
 ``s`` seeds its copy c (over all parts, in order) with ``s * copies_total + c``,
@@ -81,7 +82,6 @@ def _make_slot_class():
     from gymnasium import spaces
     from gymnasium.vector import AutoresetMode
 
-    from .core.features import feature_columns
     from .observation import check_same_observations
     from .vector import FormationVecEnv
 
@@ -109,6 +109,9 @@ def _make_slot_class():
                 )
             if not isinstance(parts, (list, tuple)) or not parts or not all(isinstance(p, Mapping) for p in parts):
                 raise TypeError(f"parts must be a non-empty list of environment-argument dicts, got {parts!r}")
+            if features is not None:  # (each part computes them: EnvConfig's features, checked by name there)
+                features = (features,) if isinstance(features, str) else tuple(features)
+                parts = [{**dict(p), "features": features} for p in parts]
             self.parts = [FormationVecEnv(copies, autoreset="next_step", **dict(p)) for p in parts]
             first = self.parts[0]
             check_same_observations(self.parts)
@@ -121,14 +124,6 @@ def _make_slot_class():
             self.copies = first.num_envs
             self.copies_total = self.copies * len(self.parts)
             box = first.observation_space
-            if features is not None:
-                features = (features,) if isinstance(features, str) else tuple(features)
-                if first.config.observation != "invariant":
-                    raise ValueError("features selects invariant features: it needs observation='invariant'")
-                self._columns: list[int] | None = feature_columns(features)
-                box = spaces.Box(box.low[self._columns], box.high[self._columns], dtype=box.dtype)
-            else:
-                self._columns = None
             self.features = features
             self._bounds = np.cumsum([0] + [p.num_envs * p.n_agents for p in self.parts])
             self.num_envs = int(self._bounds[-1])
@@ -144,7 +139,7 @@ def _make_slot_class():
 
         def _obs(self, rows: list[np.ndarray]) -> np.ndarray:
             obs = np.concatenate([r.reshape(-1, r.shape[-1]) for r in rows])
-            return obs if self._columns is None else np.ascontiguousarray(obs[:, self._columns])
+            return obs
 
         def _infos(self, infos: list[dict]) -> dict:
             def per_slot(key):

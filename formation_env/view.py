@@ -15,7 +15,7 @@ import numpy as np
 from gymnasium import spaces
 
 from .config import SETTABLE_FIELDS, EnvConfig, read_only_message
-from .core import FEATURE_HIGH, FEATURE_LOW
+from .core.features import feature_bounds
 from .engine import FormationEngine
 
 if TYPE_CHECKING:  # (the environments import the renderer only once they render)
@@ -81,9 +81,10 @@ class EngineView:
         if self.config.observation == "raw":
             return spaces.Box(-np.inf, np.inf, (*lead, self.obs_size), np.float32)
         shape = (*lead, self.obs_size)
+        low, high = feature_bounds(self._engine.feature_names)
         return spaces.Box(
-            np.broadcast_to(FEATURE_LOW, shape).astype(np.float32),
-            np.broadcast_to(FEATURE_HIGH, shape).astype(np.float32),
+            np.broadcast_to(low, shape).astype(np.float32),
+            np.broadcast_to(high, shape).astype(np.float32),
             dtype=np.float32,
         )
 

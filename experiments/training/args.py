@@ -12,7 +12,7 @@ import numpy as np
 
 from formation_env.config import parse_env_options
 from formation_env.core import INVARIANT_FEATURES, resolve_formation
-from formation_env.core.features import feature_columns
+from formation_env.core.features import DELAY_FEATURES, check_features
 from formation_env.core.library import random_family
 
 __all__ = [
@@ -83,7 +83,12 @@ class TrainArgs:
     )
     features: tuple[str, ...] = field(
         default=INVARIANT_FEATURES,
-        metadata={"help": "invariant features the policy reads (a subset of formation_env.core.INVARIANT_FEATURES)"},
+        metadata={
+            "help": "invariant features the policy reads, in order: the six of formation_env.core.INVARIANT_FEATURES "
+            "(the default) and/or the optional ones (formation_env.core.features.OPTIONAL_FEATURES: "
+            "log_staleness_over_floor, log_error_over_floor, applied_descent_cosine, in_flight_fraction, "
+            "last_trigger_ok)"
+        },
     )
     init: str = field(
         default="perturbed", metadata={"help": "starting state: perturbed (fresh each episode) or formation"}
@@ -201,7 +206,7 @@ class TrainArgs:
         if not self.formations:
             raise ValueError("formations must name at least one formation")
         self.features = (self.features,) if isinstance(self.features, str) else tuple(self.features)
-        feature_columns(self.features)  # checks the names
+        self.features = check_features(self.features)  # (names from FEATURE_NAMES, distinct)
         if isinstance(self.net_arch, (int, np.integer)):
             self.net_arch = (self.net_arch,)
         arch = tuple(self.net_arch)
@@ -283,6 +288,12 @@ class TrainArgs:
             raise ValueError(
                 f"random formation families (random_2d:N:*, mix_sizes) train on backend='sb3' only, got "
                 f"backend={self.backend!r}"
+            )
+        delay_features = [f for f in self.features if f in DELAY_FEATURES]
+        if delay_features and not parse_env_options(self.env_options).get("actuation_delay"):
+            raise ValueError(
+                f"features {delay_features} describe an actuation delay, and the training env has none: add "
+                "--env actuation_delay=K (K > 0 steps) or drop them (a policy reading them acts only under a delay)"
             )
         for spec in training_formations(self):  # the environment's own checks, now rather than after setup
             family = random_family(spec)

@@ -28,7 +28,6 @@ import numpy as np
 
 from baselines.learned import write_run
 from formation_env.core import INVARIANT_FEATURES
-from formation_env.core.features import feature_columns
 
 from .args import TRAIN_FORMATION_SEEDS, TrainArgs, env_kwargs_of, recorded_args, training_formations
 from .export import tanh_mlp_weights
@@ -96,29 +95,6 @@ def _episode_callback():
     return EpisodeMetrics()
 
 
-def _select_features(venv, columns: list[int]):
-    """``venv`` showing the policy only the invariant observation's ``columns``."""
-    from gymnasium import spaces
-    from stable_baselines3.common.vec_env import VecEnvWrapper
-
-    class SelectFeatures(VecEnvWrapper):
-        def __init__(self):
-            box = venv.observation_space
-            super().__init__(venv, spaces.Box(box.low[columns], box.high[columns], dtype=box.dtype))
-
-        def reset(self):
-            return self.venv.reset()[:, columns]
-
-        def step_wait(self):
-            obs, rewards, dones, infos = self.venv.step_wait()
-            for info in infos:
-                if "terminal_observation" in info:
-                    info["terminal_observation"] = info["terminal_observation"][columns]
-            return obs[:, columns], rewards, dones, infos
-
-    return SelectFeatures()
-
-
 def export_actor(model) -> dict[str, np.ndarray]:
     """The deterministic actor of an SB3 ``MlpPolicy`` as numpy weights ``W0, b0, ..., W_out, b_out``.
 
@@ -174,9 +150,11 @@ def train_sb3(args: TrainArgs, label: str = "") -> Path:
     out.mkdir(parents=True, exist_ok=True)
     specs = training_formations(args)
     kwargs = [env_kwargs_of(args, spec) for spec in specs]
+    # The envs compute the features the policy reads (config.json records them beside the env kwargs).
+    chosen = {} if args.features == INVARIANT_FEATURES else {"features": tuple(args.features)}
     parts: list[SB3FormationVecEnv | SB3ResampledVecEnv] = []
     names = []
-    for spec, kw in zip(specs, kwargs):
+    for spec, kw in zip(specs, ({**k, **chosen} for k in kwargs)):
         family = random_family(spec)
         if family is None:
             f = resolve_formation(spec)
@@ -189,8 +167,6 @@ def train_sb3(args: TrainArgs, label: str = "") -> Path:
             )
             names.append(f"{spec} (a new formation each episode)")
     venv = parts[0] if len(parts) == 1 else SB3ConcatVecEnv(parts)
-    if args.features != INVARIANT_FEATURES:
-        venv = _select_features(venv, feature_columns(args.features))
     # (SB3's rollout is n_steps per slot: say so, since slots = copies x agents)
     rollout = args.n_steps * venv.num_envs
     prefix = f"train [{label}]" if label else "train"

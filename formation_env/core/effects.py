@@ -102,6 +102,16 @@ class DelayLine:
         self._head = (self._head + 1) % self.steps
         return out
 
+    def peek(self) -> np.ndarray:
+        """The value the next ``push`` returns (a read-only view of the line's shape): what the plant applies in
+        the coming step. A line of 0 steps refuses (its next output is its next input, not known yet)."""
+        if self._buf is None:
+            raise ValueError("a delay line of 0 steps holds nothing: its next output is the next input")
+        out = self._buf[self._head]
+        out = out.view()
+        out.flags.writeable = False
+        return out
+
     def reset(self, index) -> None:
         if self._buf is not None:
             self._buf[..., index] = 0.0

@@ -32,6 +32,38 @@ replaced everywhere by the law's ``G_i = g_i + k_v nu_i`` (what an event sets
 ``-u_i`` to), so the same six features describe the same decision; its law is
 invariant under lengths times ``s`` and time times ``1/s`` (not ``1/s^2``), so
 feature 4 is then ``(t - t_h^i) s_i``.
+
+Optional features (:data:`OPTIONAL_FEATURES`): a run may list any of these after or instead of the six
+(``features=(...)`` of an ``observation="invariant"`` env, ``formation-env train --features``). Each is
+computed from the agent's own (noisy) row and the env's known constants (the sensing noise's std ``sigma``,
+the actuation delay ``k`` in steps), never from the true state; each is defined for every env, with the
+neutral value given where its condition is off:
+
+| name | value | range | neutral value |
+|---|---|---|---|
+| ``log_staleness_over_floor`` | ``log10(|delta_i|^2 / f_i)`` | [-3, 3] | 3 without noise |
+| ``log_error_over_floor`` | ``log10(r_i / r0_i)`` | [-1, 4] | 4 without noise |
+| ``applied_descent_cosine`` | ``cos(a_i, -g_i)`` | [-1, 1] | ``descent_cosine`` without delay |
+| ``in_flight_fraction`` | ``in_flight / k`` | [0, 1] | 0 without delay |
+| ``last_trigger_ok`` | the raw row's ``trigger_ok`` | {0, 1} | 1 without dropout |
+
+with ``f_i = 8 sigma^2 sum_j d_ij^4`` the noise floor of ``|delta_i|^2`` at the target (core
+``noise_floor``), ``r_i`` the local error of feature 5 unclipped and ``r0_i = 2 sigma sqrt(mean_j d_ij^-2)``
+the one noise alone gives at the target, ``a_i`` the input the plant applies in the coming step (the raw
+row's ``applied_input``; ``u_i`` without delay), ``in_flight`` the raw row's count of coming steps before the
+agent's latest command takes effect (so the fraction is the share of the delay it still waits), and
+``trigger_ok`` 1 if the agent's last trigger went through.
+
+``log_staleness_over_floor`` says "this staleness is (or is not) only noise": at the target ``|delta_i|^2``
+has mean ``f_i`` (two independent noisy measurements of ``g_i``), so values near 0 are the floor and the
+deadband rule fires from about ``log10(DEADBAND_KAPPA) = 1``. ``log_error_over_floor`` says "the measured
+error is (or is not) what noise alone would show": at the target each measured ``e_ij / d_ij^2`` is, to first
+order, ``2 r_j . n_j / d_ij^2`` of std ``2 sigma / d_ij``, so the RMS over i's edges is about ``r0_i``; values
+near 0 mean "converged as far as this sensor can tell". A ratio to the floor is chosen over the local error
+with a lower clip because it is the same statement at every noise level (a policy trained at one ``sigma``
+reads it the same at another), and it stays scale-free: under lengths times ``s``, time times ``1 / s^2`` and
+``sigma`` times ``s``, ``|delta_i|^2`` and ``f_i`` both scale by ``s^6`` and ``r_i``, ``r0_i`` not at all.
+The first-order floors are exact up to terms of relative order ``sigma^2 / d^2`` (docs/noise.md).
 """
 
 from __future__ import annotations
@@ -47,6 +79,13 @@ __all__ = [
     "FEATURE_HIGH",
     "invariant_features",
     "feature_columns",
+    "OPTIONAL_FEATURE_RANGES",
+    "OPTIONAL_FEATURES",
+    "FEATURE_NAMES",
+    "DELAY_FEATURES",
+    "check_features",
+    "feature_bounds",
+    "features_of",
 ]
 
 #: Name and clip range of each feature, in order.
@@ -62,6 +101,20 @@ INVARIANT_FEATURES = tuple(FEATURE_RANGES)
 #: ``(6,)`` lower and upper clip bounds, in the order of :data:`INVARIANT_FEATURES`.
 FEATURE_LOW = np.array([lo for lo, _ in FEATURE_RANGES.values()])
 FEATURE_HIGH = np.array([hi for _, hi in FEATURE_RANGES.values()])
+#: Name and clip range of each optional feature (see the module docstring).
+OPTIONAL_FEATURE_RANGES = {
+    "log_staleness_over_floor": (-3.0, 3.0),
+    "log_error_over_floor": (-1.0, 4.0),
+    "applied_descent_cosine": (-1.0, 1.0),
+    "in_flight_fraction": (0.0, 1.0),
+    "last_trigger_ok": (0.0, 1.0),
+}
+OPTIONAL_FEATURES = tuple(OPTIONAL_FEATURE_RANGES)
+#: Every feature a run may read: the six, then the optional ones.
+FEATURE_NAMES = INVARIANT_FEATURES + OPTIONAL_FEATURES
+#: The features that describe an actuation delay: a policy reading them acts only where there is one.
+DELAY_FEATURES = ("applied_descent_cosine", "in_flight_fraction")
+_ALL_RANGES = {**FEATURE_RANGES, **OPTIONAL_FEATURE_RANGES}
 
 
 def _cosine(x: np.ndarray, y: np.ndarray, xn: np.ndarray, yn: np.ndarray) -> np.ndarray:
@@ -137,6 +190,133 @@ def invariant_features(offsets, errors, mask, desired, held, time_since_event, l
         )
     out = np.nan_to_num(out, nan=0.0)  # (only cosines and time can still be NaN: no direction, no time)
     return np.clip(out, FEATURE_LOW, FEATURE_HIGH)
+
+
+def check_features(features) -> tuple[str, ...]:
+    """``features`` (one name, or distinct names of :data:`FEATURE_NAMES`) as a tuple; a ``ValueError`` naming
+    the unknown or repeated ones (and the known names) otherwise, a ``TypeError`` for a non-string."""
+    names = (features,) if isinstance(features, str) else features
+    try:
+        names = tuple(names)
+    except TypeError:
+        raise TypeError(f"features must be a feature name or a sequence of them, got {features!r}") from None
+    odd = [f for f in names if not isinstance(f, str)]
+    if odd:
+        raise TypeError(f"features must be names (strings) from {list(FEATURE_NAMES)}, got {odd[0]!r}")
+    unknown = [f for f in names if f not in _ALL_RANGES]
+    repeated = sorted({f for f in names if names.count(f) > 1})
+    if not names or unknown or repeated:
+        why = f"unknown {unknown}" if unknown else f"repeated {repeated}" if repeated else "none given"
+        raise ValueError(f"features must be distinct names from {list(FEATURE_NAMES)} ({why}), got {list(names)}")
+    return names
+
+
+def feature_bounds(features) -> tuple[np.ndarray, np.ndarray]:
+    """``(k,)`` lower and ``(k,)`` upper clip bounds of ``features`` (checked by :func:`check_features`)."""
+    names = check_features(features)
+    return np.array([_ALL_RANGES[f][0] for f in names]), np.array([_ALL_RANGES[f][1] for f in names])
+
+
+def features_of(
+    features,
+    offsets,
+    errors,
+    mask,
+    desired,
+    held,
+    time_since_event,
+    law_gradient=None,
+    *,
+    noise_std: float = 0.0,
+    applied=None,
+    in_flight=None,
+    delay: int = 0,
+    trigger_ok=None,
+) -> np.ndarray:
+    """The named features (the six of :func:`invariant_features` and any optional ones), in the order given.
+
+    Args:
+        features: distinct names of :data:`FEATURE_NAMES` (:func:`check_features`).
+        offsets, errors, mask, desired, held, time_since_event, law_gradient: as :func:`invariant_features`
+            (``(..., D, d)``, ``(..., D)``, ``(..., D)``, ``(..., D)``, ``(..., d)``, ``(...)``, ``(..., d)``).
+        noise_std: the sensing noise's std per coordinate (length; the env's ``sensing_noise``), 0 without.
+        applied: ``(..., d)`` the input the plant applies next step, agent's frame (the raw row's
+            ``applied_input``); None without delay (then ``held`` is what the plant applies).
+        in_flight: ``(...)`` steps until the agent's latest command takes effect (the raw row's ``in_flight``);
+            None without delay.
+        delay: the actuation delay in steps (the env's ``actuation_delay``), 0 without.
+        trigger_ok: ``(...)`` 1 if the agent's last trigger went through (the raw ``trigger_ok``); None without
+            dropout.
+
+    Returns:
+        ``(..., len(features))`` float64, every entry finite and within its clip range.
+    """
+    names = check_features(features)
+    if delay and (applied is None or in_flight is None):
+        raise ValueError(f"a delay of {delay} steps needs the applied input and in_flight (the raw row's parts)")
+    mask64 = np.asarray(mask, dtype=np.float64)
+    lead = mask64.shape[:-1]
+    six = None
+    out = []
+    for name in names:
+        if name in FEATURE_RANGES:
+            if six is None:
+                six = invariant_features(
+                    offsets, errors, mask, desired, held, time_since_event, law_gradient=law_gradient
+                )
+            out.append(six[..., INVARIANT_FEATURES.index(name)])
+        elif name == "last_trigger_ok":
+            ok = np.ones(lead) if trigger_ok is None else np.asarray(trigger_ok, dtype=np.float64)
+            out.append(np.broadcast_to(np.where(ok > 0.5, 1.0, 0.0), lead))
+        elif name == "in_flight_fraction":
+            frac = np.zeros(lead) if not delay else np.asarray(in_flight, dtype=np.float64) / float(delay)
+            out.append(np.broadcast_to(np.nan_to_num(frac, nan=0.0), lead))
+        else:
+            out.append(
+                _noise_and_delay_feature(
+                    name, offsets, errors, mask64, desired, held, law_gradient, noise_std, applied if delay else None
+                )
+            )
+    f = np.stack(out, axis=-1)
+    low, high = feature_bounds(names)
+    return np.clip(f, low, high)
+
+
+def _noise_and_delay_feature(name, offsets, errors, mask, desired, held, law_gradient, noise_std, applied):
+    """``(...)`` one of log_staleness_over_floor, log_error_over_floor, applied_descent_cosine (unclipped)."""
+    offsets = np.asarray(offsets, dtype=np.float64)
+    errors = np.asarray(errors, dtype=np.float64)
+    desired = np.asarray(desired, dtype=np.float64)
+    held = np.asarray(held, dtype=np.float64)
+    low, high = _ALL_RANGES[name]
+    sigma = float(noise_std)
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):  # non-finite input: clipped by the caller
+        g = (
+            gradient_from_errors(offsets, errors, mask)
+            if law_gradient is None
+            else np.asarray(law_gradient, dtype=np.float64)
+        )
+        if name == "applied_descent_cosine":
+            a = held if applied is None else np.asarray(applied, dtype=np.float64)
+            an = np.sqrt(np.einsum("...d,...d->...", a, a))
+            gn = np.sqrt(np.einsum("...d,...d->...", g, g))
+            return np.nan_to_num(_cosine(a, -g, an, gn), nan=0.0)
+        d2 = np.where(mask > 0, desired * desired, 1.0)  # padding: any positive value, masked below
+        if name == "log_staleness_over_floor":
+            if not sigma:
+                return np.full(mask.shape[:-1], high)
+            delta = -held - g
+            dn2 = np.einsum("...d,...d->...", delta, delta)
+            floor = 8.0 * sigma * sigma * (mask * d2 * d2).sum(axis=-1)  # (core.events.noise_floor, per row)
+            return _log_ratio(dn2, floor, low, high)
+        # log_error_over_floor
+        if not sigma:
+            return np.full(mask.shape[:-1], high)
+        degree = np.maximum(mask.sum(axis=-1), 1.0)
+        rel = mask * errors / d2
+        local_error = np.sqrt((rel * rel).sum(axis=-1) / degree)
+        floor = 2.0 * sigma * np.sqrt((mask / d2).sum(axis=-1) / degree)
+        return _log_ratio(local_error, floor, low, high)
 
 
 def feature_columns(features) -> list[int]:
