@@ -122,7 +122,10 @@ class FormationParallelEnv(EngineView, ParallelEnv):
     | 1 | trigger_ok | ``event_dropout > 0`` only: 1 if agent i's last trigger went through |
     | 1 | forced | ``shield_margin > 0`` only: 1 if the shield forced agent i's trigger at the last step |
 
-    (``obs_dim`` grows by ``d + D d`` for the double integrator, by 1 with dropout, by 1 with the shield.)
+    (``obs_dim`` grows by ``d + D d`` for the double integrator, by ``d + 1`` under an actuation delay
+    (``applied_input``, ``in_flight``: what the plant applies in the coming step and how many steps the
+    latest command still waits; :class:`~formation_env.observation.ObservationLayout`), by 1 with dropout,
+    by 1 with the shield.)
 
     From this alone the agent can compute ``g_i`` (the law's ``G_i`` for the
     double integrator) and the staleness ``delta_i = -u_i - G_i``, so the paper's
@@ -148,7 +151,11 @@ class FormationParallelEnv(EngineView, ParallelEnv):
     Each is invariant to rotations, reflections and translations of the agent's
     frame and to scaling the formation (lengths by s, time by 1/s^2). Below
     ``1e-2`` the local error is clipped, so near the target a policy sees only
-    scale-free ratios and behaves the same at every error level.
+    scale-free ratios and behaves the same at every error level. ``features=(...)``
+    chooses the rows' features by name, in order: any of the six, and the
+    optional ones of :mod:`formation_env.core.features` (where the staleness and
+    error sit against the sensing noise's floor, what is in flight under a
+    delay, whether the last trigger went through), ``Box(low, high, (k,))``.
 
     ``state()``: ``Box(-inf, inf, (2 n d + 1,), float64)``: all positions and
     held inputs in the world frame (then the velocities, ``(3 n d + 1,)``, for
@@ -230,6 +237,7 @@ class FormationParallelEnv(EngineView, ParallelEnv):
     | init_noise | 0.3 | perturbation scale, fraction of the mean desired distance |
     | local_frames | False | each agent observes in its own random frame |
     | observation | ``"raw"`` | ``"raw"`` (the row above) or ``"invariant"`` (6 features, any formation) |
+    | features | None | invariant features the rows hold, in order (invariant only; None: the six; see core.features) |
     | trigger_cost | 0.01 | cost of one event |
     | time_cost | 0.25 | cost per unit of dimensionless time ``t * mean_k d_k^2`` outside tolerance |
     | divergence_penalty | 10.0 | one-off cost of diverging |
