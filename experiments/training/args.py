@@ -293,7 +293,7 @@ class TrainArgs:
         if delay_features and not parse_env_options(self.env_options).get("actuation_delay"):
             raise ValueError(
                 f"features {delay_features} describe an actuation delay, and the training env has none: add "
-                "--env actuation_delay=K (K > 0 steps) or drop them (a policy reading them acts only under a delay)"
+                "--env-options actuation_delay=K (K > 0 steps) or drop them (a policy reading them acts only under one)"
             )
         for spec in training_formations(self):  # the environment's own checks, now rather than after setup
             family = random_family(spec)
