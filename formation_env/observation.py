@@ -41,10 +41,9 @@ class ObservationLayout:
     own velocity, and ``velocity_offsets (D*d)``, ``v_j - v_i`` per slot (both
     in its frame); with an actuation delay of ``k > 0`` steps two more (``delay``):
     ``applied_input (d)``, the input the plant applies to the agent in the coming
-    step (the ``held_input`` it commanded ``k - 1`` steps before this row's, i.e.
-    the input in effect after its event ``k`` steps before the coming one,
-    saturated by ``input_bound`` if any; its frame; zero until the first command
-    arrives), and ``in_flight (1)``, the number of coming steps in which the plant
+    step (what it commanded ``k`` steps before that step, saturated by
+    ``input_bound`` if any: the ``held_input`` of the row ``k - 1`` steps earlier;
+    its frame; zero until the first command arrives), and ``in_flight (1)``, the number of coming steps in which the plant
     still applies an input older than the agent's latest command (``max(0, t_c + k
     - t)`` in steps, ``t_c`` the step of its last event that went through: ``k``
     right after reset, ``k - 1`` in the row after an event, 0 once
