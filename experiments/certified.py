@@ -15,7 +15,7 @@ table shows the worst seed beside it), the convergence line the worst seed::
         --unseen hexagon --unseen icosahedron --out docs/certified
 
 writes ``docs/certified.md`` and ``docs/certified.json``. ``--planner FILE`` (a JSON of ``python -m
-experiments.planner`` with the candidate as a base, ``--base CANDIDATE``) adds, on the planner's starts, the
+experiments.planner`` with the candidate as a base, ``--base CANDIDATE``; repeatable) adds, on the planner's starts, the
 candidate's events and time over the planner's: the bar's "within 10% of the planner".
 """
 
@@ -56,8 +56,10 @@ class BarArgs:
     """first evaluation seed (the protocol's)"""
     sigmas: tuple[float, ...] = SIGMA_SWEEP
     """the margin rule's sigma-front the candidate must not be dominated by"""
-    planner: str = ""
-    """a JSON of ``python -m experiments.planner`` whose bases include the candidate (empty: no planner line)"""
+    planner: tuple[str, ...] = ()
+    """JSONs of ``python -m experiments.planner`` whose bases include the candidate (or, for a folder, each of
+    its seed runs), their reports merged per formation (empty: no planner line); read after the evaluation, so
+    a planner run may finish while it runs"""
     eval_options: tuple[str, ...] = field(default=())
     """extra EvalArgs fields as KEY=VALUE (e.g. ``dtau=0.04``), passed to the evaluation as they are"""
 
@@ -259,7 +261,10 @@ def main(argv=None) -> int:
     parser.add_argument("--unseen", action="append", metavar="FORMATION", help="a formation never trained on")
     parser.add_argument("--episodes", type=int, default=BarArgs.episodes)
     parser.add_argument("--seed", type=int, default=BarArgs.seed)
-    parser.add_argument("--planner", default="", help="a JSON of python -m experiments.planner over the candidate")
+    parser.add_argument(
+        "--planner", action="append", default=[], help="a JSON of python -m experiments.planner over the candidate "
+        "(repeatable: e.g. one per seed run)"
+    )  # fmt: skip
     parser.add_argument("--eval-option", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--out", help="write OUT.md and OUT.json (default: markdown on stdout)")
     cli = parser.parse_args(argv)
@@ -270,11 +275,11 @@ def main(argv=None) -> int:
         episodes=cli.episodes,
         seed=cli.seed,
         eval_options=tuple(cli.eval_option),
-        planner=cli.planner,
+        planner=tuple(cli.planner),
     )
-    planner = planner_ratios(Path(args.planner), args.policy) if args.planner else None
     begun = time.perf_counter()
     report = evaluate(_eval_args(args), progress=lambda text: print(f"certified: {text}", file=sys.stderr, flush=True))
+    planner = planner_ratios(args.planner, args.policy) if args.planner else None
     result = check_bar(report, args, planner)
     text = markdown(result, report, time.perf_counter() - begun)
     if cli.out:
@@ -287,19 +292,26 @@ def main(argv=None) -> int:
     return 0
 
 
-def planner_ratios(path: Path, candidate: str) -> dict[str, dict]:
-    """Per formation of a planner JSON: the candidate's events and time over the planner's over it (the
-    planner's row ``rollout:CANDIDATE``, per-start ratios on its starts), and on how many starts.
+def planner_ratios(paths, candidate: str) -> dict[str, dict]:
+    """Per formation of planner JSONs (one path or several, their rows merged per formation): the candidate's
+    events and time over the planner's over it (the planner's row ``rollout:CANDIDATE``, per-start ratios on its
+    starts), and on how many starts.
 
     For a folder of seed runs (``learned:FOLDER``) the planner plans over each seed's run (rows
     ``rollout:learned:FOLDER/seed_<s>``, one ``--base`` per seed): the ratios are the mean over those seeds,
     with the worst seed's (``*_worst``) and the seeds (``seeds``)."""
-    data = json.loads(Path(path).read_text())
+    paths = [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
+    path = ", ".join(map(str, paths))
+    merged: dict[str, dict] = {}
+    for p in paths:
+        for report in json.loads(p.read_text()).get("reports", []):
+            into = merged.setdefault(report["formation"], {"formation": report["formation"], "rows": []})
+            into["rows"] += report["rows"]
     shield = SHIELD_PREFIX if candidate.startswith(SHIELD_PREFIX) else ""
     name, _, folder = candidate[len(shield) :].partition(":")
     runs = seed_runs(folder) if name == "learned" and folder else []
     out = {}
-    for report in data.get("reports", []):
+    for report in merged.values():
         rows = {r["policy"]: r for r in report["rows"]}
         if runs:
             wanted = {s: f"rollout:{shield}learned:{d}" for s, d in runs}

@@ -113,9 +113,11 @@ def test_the_planner_line_of_a_folder_of_seed_runs_is_the_mean_over_each_seeds_p
     assert got["events_vs_planner"] == pytest.approx(1.3) and got["events_vs_planner_worst"] == pytest.approx(1.4)
     assert got["time_vs_planner"] == pytest.approx(1.05) and got["time_vs_planner_worst"] == pytest.approx(1.1)
     assert got["seeds"] == [0, 1] and got["episodes"] == 4
-    path.write_text(json.dumps({"reports": [{"formation": "square", "rows": rows[:1]}]}))
+    (tmp_path / "a.json").write_text(json.dumps({"reports": [{"formation": "square", "rows": rows[:1]}]}))
+    (tmp_path / "b.json").write_text(json.dumps({"reports": [{"formation": "square", "rows": rows[1:]}]}))
+    assert planner_ratios([tmp_path / "a.json", tmp_path / "b.json"], f"learned:{folder}")["square"] == got
     with pytest.raises(ValueError, match=r"seed\(s\) \[1\]"):
-        planner_ratios(path, f"learned:{folder}")
+        planner_ratios(tmp_path / "a.json", f"learned:{folder}")
 
 
 def _row(formation, policy, events, time, missed=0.0):
