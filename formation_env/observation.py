@@ -43,9 +43,9 @@ class ObservationLayout:
     ``applied_input (d)``, the input the plant applies to the agent in the coming
     step (what it commanded ``k`` steps before that step, saturated by
     ``input_bound`` if any: the ``held_input`` of the row ``k - 1`` steps earlier;
-    its frame; zero until the first command arrives), and ``in_flight (1)``, the number of coming steps in which the plant
-    still applies an input older than the agent's latest command (``max(0, t_c + k
-    - t)`` in steps, ``t_c`` the step of its last event that went through: ``k``
+    its frame; zero until the first command arrives), and ``in_flight (1)``, the number
+    of coming steps in which the plant still applies an input older than the agent's
+    latest command (``max(0, t_c + k - t)`` in steps, ``t_c`` the step of its last event that went through: ``k``
     right after reset, ``k - 1`` in the row after an event, 0 once
     ``applied_input`` is that command); with event dropout one more, ``trigger_ok
     (1)``: 1 if the agent's last trigger went through; with the margin shield
