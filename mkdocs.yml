@@ -1,0 +1,115 @@
+# The documentation site: `pip install -e ".[docs]" && mkdocs serve` (CI: `mkdocs build --strict`).
+# tests/test_docs_site.py checks that every markdown file under docs/ is in the nav or in not_in_nav.
+site_name: formation_env
+site_description: Event-triggered rigid formation control as a PettingZoo environment, with an exact event-driven simulator
+docs_dir: docs
+strict: true
+
+theme:
+  name: material
+  features:
+    - content.code.copy
+    - navigation.sections
+    - navigation.top
+    - navigation.indexes
+    - search.highlight
+    - toc.follow
+  palette:
+    - media: "(prefers-color-scheme: light)"
+      scheme: default
+      toggle:
+        icon: material/weather-night
+        name: Dark mode
+    - media: "(prefers-color-scheme: dark)"
+      scheme: slate
+      toggle:
+        icon: material/weather-sunny
+        name: Light mode
+
+validation:
+  nav:
+    omitted_files: warn
+    not_found: warn
+    absolute_links: warn
+  links:
+    not_found: warn
+    anchors: warn
+    absolute_links: warn
+    unrecognized_links: warn
+
+markdown_extensions:
+  - admonition
+  - attr_list
+  - md_in_html
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.details
+  - pymdownx.highlight:
+      anchor_linenums: true
+  - pymdownx.inlinehilite
+  - pymdownx.superfences
+
+plugins:
+  - search
+  - autorefs
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          paths: [.]
+          options:
+            docstring_style: google
+            extensions:
+              - docs_ext/sphinx_roles.py:SphinxRoles
+            show_source: false
+            show_root_heading: true
+            show_root_full_path: true
+            heading_level: 2
+            members_order: source
+            merge_init_into_class: true
+            separate_signature: true
+            show_signature_annotations: true
+            signature_crossrefs: true
+            filters: ["!^_"]
+            show_if_no_docstring: false
+            show_symbol_type_heading: true
+            show_symbol_type_toc: true
+
+nav:
+  - Home: index.md
+  - The model: model.md
+  - The environment: environment.md
+  - The exact simulator:
+      - After convergence, any horizon: simulator.md
+      - The paper reproduced: paper/claims.md
+      - Sampled against exact: sampled.md
+      - The double integrator: double_integrator.md
+      - "Double integrator: gamma x damping": double/sweep.md
+  - Baselines:
+      - Policies: baselines.md
+      - The margin rule: margin.md
+      - "Margin rule: inter-event times": margin_zeno.md
+      - "Margin rule: first evaluation": margin_eval.md
+      - The rollout planner: planner.md
+  - Learning:
+      - Results: learning/results.md
+      - Development notes: learning/experiments.md
+      - Rollout policy iteration: learning/iteration.md
+      - Certified learned triggering: certified.md
+  - Robustness and noise:
+      - Robustness of the triggers: robustness.md
+      - Sensing noise: noise.md
+      - Bad inputs and faults: hardening.md
+  - Frameworks:
+      - Stable-Baselines3: sb3.md
+      - Ray RLlib: rllib.md
+  - Performance:
+      - performance.md
+      - Benchmarks: bench.md
+      - Soak run: soak.md
+  - API reference:
+      - formation_env: api/formation_env.md
+      - formation_env.core: api/core.md
+      - baselines: api/baselines.md
+      - experiments: api/experiments.md
