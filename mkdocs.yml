@@ -60,6 +60,9 @@ plugins:
           paths: [.]
           options:
             docstring_style: google
+            # the docstrings state types in prose and shapes as (B, n, d), not as Google-style "(type)"
+            docstring_options:
+              warn_missing_types: false
             extensions:
               - docs_ext/sphinx_roles.py:SphinxRoles
             show_source: false

@@ -237,8 +237,13 @@ def features_of(
 
     Args:
         features: distinct names of :data:`FEATURE_NAMES` (:func:`check_features`).
-        offsets, errors, mask, desired, held, time_since_event, law_gradient: as :func:`invariant_features`
-            (``(..., D, d)``, ``(..., D)``, ``(..., D)``, ``(..., D)``, ``(..., d)``, ``(...)``, ``(..., d)``).
+        offsets: ``(..., D, d)``, as :func:`invariant_features`.
+        errors: ``(..., D)``, as :func:`invariant_features`.
+        mask: ``(..., D)``, as :func:`invariant_features`.
+        desired: ``(..., D)``, as :func:`invariant_features`.
+        held: ``(..., d)``, as :func:`invariant_features`.
+        time_since_event: ``(...)``, as :func:`invariant_features`.
+        law_gradient: ``(..., d)``, as :func:`invariant_features`.
         noise_std: the sensing noise's std per coordinate (length; the env's ``sensing_noise``), 0 without.
         applied: ``(..., d)`` the input the plant applies next step, agent's frame (the raw row's
             ``applied_input``); None without delay (then ``held`` is what the plant applies).
