@@ -26,6 +26,9 @@ theme:
         icon: material/weather-sunny
         name: Light mode
 
+extra_css:
+  - stylesheets/extra.css
+
 validation:
   nav:
     omitted_files: warn
