@@ -88,7 +88,8 @@ nav:
   - The environment: environment.md
   - The exact simulator:
       - After convergence, any horizon: simulator.md
-      - The paper reproduced: paper/claims.md
+      - "The paper reproduced: figures": paper/figures.md
+      - "The paper reproduced: claims": paper/claims.md
       - Sampled against exact: sampled.md
       - The double integrator: double_integrator.md
       - "Double integrator: gamma x damping": double/sweep.md
