@@ -5,9 +5,9 @@ wrap the same steps with more options)::
 
     python examples/train_ppo.py --timesteps 2000000 --out runs/example
 
-Needs the ``train`` extra. The settings are the README's SB3 block (the shipped
+Needs the ``train`` extra. The settings are the SB3 block of docs/sb3.md (the shipped
 recipe's reward and network at 2 M steps); how they do across training seeds is
-the README's table written by ``examples/readme_seeds.py``. The shipped policy's
+that page's table written by ``examples/sb3_seeds.py``. The shipped policy's
 recipe (``formation-env train``, 15 M steps) is reported across five seeds in
 the README's results.
 """

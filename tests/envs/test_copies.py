@@ -358,7 +358,7 @@ def test_gymnasium_async_vector_env_in_fresh_processes():
 
 def test_plain_id_in_a_fresh_process_needs_the_module_prefix():
     """Gymnasium 1.x loads no plugin entry points: a fresh process that has not imported formation_env
-    does not know the plain id, and the ``module:id`` form fixes that (what the README tells users)."""
+    does not know the plain id, and the ``module:id`` form fixes that (what docs/environment.md tells users)."""
     import subprocess
     import sys
 

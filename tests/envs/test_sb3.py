@@ -107,8 +107,8 @@ def test_supersuit_path_trains_too():
     assert any(not np.allclose(b.numpy(), p.detach().numpy()) for b, p in zip(before, model.policy.parameters()))
 
 
-def test_supersuit_known_shortcomings_documented_in_readme():
-    """If one of these starts to pass, SuperSuit fixed it: update the README's comparison."""
+def test_supersuit_known_shortcomings_documented_in_the_sb3_page():
+    """If one of these starts to pass, SuperSuit fixed it: update docs/sb3.md's comparison."""
     venv = _supersuit_venv(max_cycles=3)
     with pytest.raises(AttributeError, match="no attribute 'seed'"):
         PPO("MlpPolicy", venv, seed=0, device="cpu")  # PPO(seed=...) calls venv.seed()

@@ -30,7 +30,7 @@ from formation_env import parallel_env
 from formation_env.core import INVARIANT_FEATURES
 
 ROOT = Path(__file__).resolve().parents[2]
-#: First held-out start of the training tests (and of examples/readme_seeds.py): disjoint from training seeds and
+#: First held-out start of the training tests (and of examples/sb3_seeds.py): disjoint from training seeds and
 #: from the README's evaluation seeds (10,000,000 on).
 HELD_OUT_SEED = 3_000_000
 #: The README's quick `formation-env train` line: the shipped recipe (TrainArgs' defaults) at 2 M steps, with a
@@ -367,33 +367,34 @@ def _learned_against_paper(run, starts=20) -> dict:
 
 
 def _assert_learned_the_recipe(s: dict) -> None:
-    """The README's promise for its 2 M-step recipes, not one seed's exact outcome: converged on all but at most
-    one start in 20 (every one of five seeds converged on 100 of 100 here, and two seeds retrained under other
-    CPU kernels too; the one-start slack is for a start near a roundoff-sensitive edge on another machine), with
-    at most 0.9x the paper's events to convergence (paired per start; the five seeds gave 0.684-0.757x on 100
-    starts and the retrained two 0.749 and 0.761x, docs/learning/experiments.md: 0.9 is well clear of them)."""
+    """The promise of the 2 M-step recipes (the README's quick line, docs/sb3.md's block), not one seed's outcome:
+    converged on all but at most one start in 20 (every one of five seeds converged on 100 of 100 here, and two
+    seeds retrained under other CPU kernels too; the one-start slack is for a start near a roundoff-sensitive edge
+    on another machine), with at most 0.9x the paper's events to convergence (paired per start; the five seeds gave
+    0.684-0.757x on 100 starts and the retrained two 0.749 and 0.761x, docs/learning/experiments.md: 0.9 is well
+    clear of them)."""
     assert s["converged_fraction"] >= 0.95, s["converged_fraction"]
     assert s["ratio_events_to_convergence"]["mean"] <= 0.9, s
 
 
 @pytest.fixture(scope="module")
-def readme_block_run(tmp_path_factory):
-    """The README's SB3 block, run verbatim (as examples/readme_seeds.py runs it) for the seed it names: one 2 M-step
+def sb3_block_run(tmp_path_factory):
+    """docs/sb3.md's SB3 block, run verbatim (as examples/sb3_seeds.py runs it) for the seed it names: one 2 M-step
     training shared by the tests below. The quick recipe (`formation-env train --timesteps 2000000`) trains the
-    same weights bit for bit (test_the_quick_recipe_trains_the_readme_blocks_policy_bit_for_bit), so this one run
+    same weights bit for bit (test_the_quick_recipe_trains_the_sb3_blocks_policy_bit_for_bit), so this one run
     stands for both."""
     pytest.importorskip("stable_baselines3")
-    seeds_script = runpy.run_path(str(ROOT / "examples" / "readme_seeds.py"))
-    block = seeds_script["readme_block"]()
+    seeds_script = runpy.run_path(str(ROOT / "examples" / "sb3_seeds.py"))
+    block = seeds_script["sb3_block"]()
     seed = int(re.search(r"\bseed=(\d+)", block).group(1))
-    out = tmp_path_factory.mktemp("readme") / "run"
+    out = tmp_path_factory.mktemp("sb3_block") / "run"
     seeds_script["train_seed"](block, seed, out)
     return out
 
 
-def test_training_learns_to_trigger_less_than_it_started(sb3, tmp_path, readme_block_run):
+def test_training_learns_to_trigger_less_than_it_started(sb3, tmp_path, sb3_block_run):
     """Something is learned: at initialisation the policy mostly fails to converge; after the quick recipe (the README's
-    `formation-env train --timesteps 2000000 ...` line, the same training as the README's block) it converges, with
+    `formation-env train --timesteps 2000000 ...` line, the same training as docs/sb3.md's block) it converges, with
     fewer events to convergence than the paper's trigger (see _assert_learned_the_recipe for the margins)."""
     from stable_baselines3 import PPO
 
@@ -412,16 +413,16 @@ def test_training_learns_to_trigger_less_than_it_started(sb3, tmp_path, readme_b
     np.savez(u / "policy.npz", **export_actor(untrained))
     (u / "config.json").write_text(json.dumps({"features": list(INVARIANT_FEATURES)}))
     assert _learned_against_paper(u)["converged_fraction"] < 0.5  # at initialisation it mostly fails
-    _assert_learned_the_recipe(_learned_against_paper(readme_block_run))
+    _assert_learned_the_recipe(_learned_against_paper(sb3_block_run))
 
 
-def test_the_quick_recipe_trains_the_readme_blocks_policy_bit_for_bit(sb3, tmp_path):
-    """`formation-env train`'s quick recipe and the README's SB3 block are one training: on two PPO iterations
+def test_the_quick_recipe_trains_the_sb3_blocks_policy_bit_for_bit(sb3, tmp_path):
+    """`formation-env train`'s quick recipe and docs/sb3.md's SB3 block are one training: on two PPO iterations
     (20,480 agent-steps) they give the same weights bit for bit, so the 2 M-step check of the block covers both."""
     from experiments.training import TrainArgs, train
 
-    seeds_script = runpy.run_path(str(ROOT / "examples" / "readme_seeds.py"))
-    block = seeds_script["readme_block"]()
+    seeds_script = runpy.run_path(str(ROOT / "examples" / "sb3_seeds.py"))
+    block = seeds_script["sb3_block"]()
     budget = re.search(r"\.learn\(([\d_]+)\)", block)
     assert budget and int(budget.group(1)) == QUICK_RECIPE["timesteps"]
     seed = int(re.search(r"\bseed=(\d+)", block).group(1))
@@ -505,29 +506,36 @@ def test_train_cli_builds_its_flags_from_the_dataclass(sb3, tmp_path, capsys):
     assert "timesteps must be a positive integer, got 0" in capsys.readouterr().err
 
 
-def test_readme_sb3_snippet_trains_a_policy_that_converges(sb3, readme_block_run):
-    """The README's SB3 block, run verbatim (as examples/readme_seeds.py runs it), gives a policy that converges and
+def test_sb3_block_trains_a_policy_that_converges(sb3, sb3_block_run):
+    """docs/sb3.md's SB3 block, run verbatim (as examples/sb3_seeds.py runs it), gives a policy that converges and
     beats the paper on events, for whichever seed the block names."""
-    _assert_learned_the_recipe(_learned_against_paper(readme_block_run))
+    _assert_learned_the_recipe(_learned_against_paper(sb3_block_run))
 
 
-def test_readme_seeds_script_runs_the_block_with_each_seed_and_fills_the_readme(tmp_path):
-    seeds_script = runpy.run_path(str(ROOT / "examples" / "readme_seeds.py"))
-    block = seeds_script["readme_block"]()
+def test_sb3_seeds_script_runs_the_block_with_each_seed_and_fills_the_page(tmp_path):
+    """examples/sb3_seeds.py reads the one SB3 block of docs/sb3.md (the README has none: it links there) and writes
+    its table between the page's markers, leaving the rest of the page as it was."""
+    seeds_script = runpy.run_path(str(ROOT / "examples" / "sb3_seeds.py"))
+    block = seeds_script["sb3_block"]()
     assert "seed=7," in seeds_script["with_seed"](block, 7) and block.count("seed=") == 1
     assert seeds_script["block_env_kwargs"](block)["observation"] == "invariant"
     with pytest.raises(ValueError, match="exactly one seed=<int>, found 0"):
         seeds_script["with_seed"]("PPO()", 1)
-    readme = (ROOT / "README.md").read_text()
+    assert seeds_script["PAGE"] == ROOT / "docs" / "sb3.md"
+    page = seeds_script["PAGE"].read_text()
     begin, end = seeds_script["BEGIN"], seeds_script["END"]
-    assert readme.count(begin) == 1 and readme.index(begin) < readme.index(end)
-    copy = tmp_path / "README.md"
-    copy.write_text(readme)
-    seeds_script["write_readme"]("| new table |", copy)
+    assert page.count(begin) == 1 and page.index(begin) < page.index(end)
+    # the table the markers hold is the one the script's table() writes (a header row of seeds)
+    assert page[page.index(begin) : page.index(end)].count("| seed | converged |") == 1
+    with pytest.raises(ValueError, match="found 0"):  # one copy of the block: the page's, none in the README
+        seeds_script["sb3_block"](ROOT / "README.md")
+    copy = tmp_path / "sb3.md"
+    copy.write_text(page)
+    seeds_script["write_table"]("| new table |", copy)
     text = copy.read_text()
     assert f"{begin}\n| new table |\n{end}" in text and text.replace(
         text[text.index(begin) : text.index(end)], ""
-    ) == readme.replace(readme[readme.index(begin) : readme.index(end)], "")
+    ) == page.replace(page[page.index(begin) : page.index(end)], "")
 
 
 def test_training_and_evaluation_take_environment_options_beyond_the_paper(sb3, tmp_path, capsys):

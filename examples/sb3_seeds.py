@@ -1,16 +1,16 @@
-"""Run the README's Stable-Baselines3 block for several training seeds and tabulate what each learned.
+"""Run the Stable-Baselines3 block of docs/sb3.md for several training seeds and tabulate what each learned.
 
-The README claims its SB3 block trains a policy that converges on every held-out
+docs/sb3.md claims its SB3 block trains a policy that converges on every held-out
 start with fewer events than the paper's trigger, for *every* seed; this script
-is how that claim (and the README's table of it) is produced::
+is how that claim (and the page's table of it) is produced::
 
-    python examples/readme_seeds.py                    # seeds 0-4, prints the markdown table
-    python examples/readme_seeds.py --write-readme     # ... and puts it in README.md
-    python examples/readme_seeds.py --reuse            # re-evaluate runs/readme/seed_<s> without retraining
+    python examples/sb3_seeds.py                    # seeds 0-4, prints the markdown table
+    python examples/sb3_seeds.py --write-page       # ... and puts it in docs/sb3.md
+    python examples/sb3_seeds.py --reuse            # re-evaluate runs/sb3/seed_<s> without retraining
 
-For each seed it executes the README block verbatim except for ``seed=<s>``
-(taken from README.md the way ``tests/experiments/test_learning.py`` takes it), saves the
-model as a run folder ``runs/readme/seed_<s>`` (``experiments.training.save_run``),
+For each seed it executes the page's block verbatim except for ``seed=<s>``
+(taken from docs/sb3.md the way ``tests/experiments/test_learning.py`` takes it), saves the
+model as a run folder ``runs/sb3/seed_<s>`` (``experiments.training.save_run``),
 and evaluates every seed's policy and the paper's distributed trigger on the
 same held-out perturbed starts (seeds from 4,000,000, disjoint from training and from the starts that chose
 the block's settings;
@@ -33,18 +33,20 @@ from experiments.formatting import format_value
 
 ROOT = Path(__file__).resolve().parent.parent
 #: First held-out start of the table: starts used for nothing before it. (Starts from 3,000,000 chose the
-#: block's settings among the candidates of docs/learning/experiments.md, and the README-verbatim test draws its
+#: block's settings among the candidates of docs/learning/experiments.md, and the block-verbatim test draws its
 #: starts there; the README's headline results use experiments.evaluation.protocol.EVAL_SEED = 10,000,000.)
 HELD_OUT_SEED = 4_000_000
-#: Markers around the generated table in README.md.
-BEGIN, END = "<!-- readme_seeds: begin -->", "<!-- readme_seeds: end -->"
+#: The page that holds the block and its table (the one copy of both: the README links to it).
+PAGE = ROOT / "docs" / "sb3.md"
+#: Markers around the generated table in PAGE.
+BEGIN, END = "<!-- sb3_seeds: begin -->", "<!-- sb3_seeds: end -->"
 
 
-def readme_block(readme: Path = ROOT / "README.md") -> str:
-    """The README's one python block that builds an ``SB3FormationVecEnv``."""
-    blocks = [b for b in re.findall(r"```python\n(.*?)```", readme.read_text(), re.S) if "SB3FormationVecEnv(" in b]
+def sb3_block(page: Path = PAGE) -> str:
+    """The page's one python block that builds an ``SB3FormationVecEnv``."""
+    blocks = [b for b in re.findall(r"```python\n(.*?)```", page.read_text(), re.S) if "SB3FormationVecEnv(" in b]
     if len(blocks) != 1:
-        raise ValueError(f"{readme} must have exactly one python block with SB3FormationVecEnv(, found {len(blocks)}")
+        raise ValueError(f"{page} must have exactly one python block with SB3FormationVecEnv(, found {len(blocks)}")
     return blocks[0]
 
 
@@ -52,7 +54,7 @@ def with_seed(block: str, seed: int) -> str:
     """``block`` with its one ``seed=<int>`` replaced by ``seed=<seed>``."""
     text, count = re.subn(r"\bseed=\d+", f"seed={int(seed)}", block)
     if count != 1:
-        raise ValueError(f"the README block must contain exactly one seed=<int>, found {count}")
+        raise ValueError(f"the SB3 block must contain exactly one seed=<int>, found {count}")
     return text
 
 
@@ -61,7 +63,7 @@ def block_env_kwargs(block: str) -> dict:
     for node in ast.walk(ast.parse(block)):
         if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "SB3FormationVecEnv":
             return {kw.arg: ast.literal_eval(kw.value) for kw in node.keywords}
-    raise ValueError("the README block has no SB3FormationVecEnv(...) call")
+    raise ValueError("the SB3 block has no SB3FormationVecEnv(...) call")
 
 
 def train_seed(block: str, seed: int, out: Path) -> float:
@@ -70,7 +72,7 @@ def train_seed(block: str, seed: int, out: Path) -> float:
 
     scope: dict = {}
     start = time.perf_counter()
-    exec(with_seed(block, seed), scope)  # noqa: S102 - the README's own code
+    exec(with_seed(block, seed), scope)  # noqa: S102 - the page's own code
     wall = time.perf_counter() - start
     model, copies = scope["model"], scope["venv"].copies
     save_run(
@@ -107,19 +109,19 @@ def table(rows: list[dict], episodes: int) -> str:
     return "\n".join(lines) + "\n\n" + summary + "."
 
 
-def write_readme(text: str, readme: Path = ROOT / "README.md") -> None:
-    """Replace what stands between the markers in ``readme`` with ``text``."""
-    old = readme.read_text()
+def write_table(text: str, page: Path = PAGE) -> None:
+    """Replace what stands between the markers in ``page`` with ``text``."""
+    old = page.read_text()
     if old.count(BEGIN) != 1 or old.count(END) != 1:
-        raise ValueError(f"{readme} must contain {BEGIN} and {END} once each")
+        raise ValueError(f"{page} must contain {BEGIN} and {END} once each")
     head, rest = old.split(BEGIN)
-    readme.write_text(head + BEGIN + "\n" + text + "\n" + END + rest.split(END, 1)[1])
+    page.write_text(head + BEGIN + "\n" + text + "\n" + END + rest.split(END, 1)[1])
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], help="training seeds")
-    parser.add_argument("--out", default="runs/readme", help="run folders go to OUT/seed_<s>")
+    parser.add_argument("--out", default="runs/sb3", help="run folders go to OUT/seed_<s>")
     parser.add_argument("--episodes", type=int, default=100, help="held-out starts per seed")
     parser.add_argument("--first-start", type=int, default=HELD_OUT_SEED, help="seed of the first held-out start")
     parser.add_argument(
@@ -128,7 +130,7 @@ def main(argv=None) -> int:
         help="evaluate run folders that already exist instead of retraining them (the table then "
         "reports the training seconds in their config.json)",
     )
-    parser.add_argument("--write-readme", action="store_true", help="put the table in README.md between its markers")
+    parser.add_argument("--write-page", action="store_true", help="put the table in docs/sb3.md between its markers")
     cli = parser.parse_args(argv)
     if cli.episodes <= 0:
         parser.error(f"--episodes must be a positive integer, got {cli.episodes}")
@@ -141,7 +143,7 @@ def main(argv=None) -> int:
     from baselines.rollout import run_batch
     from experiments.evaluation.protocol import EvalArgs, env_kwargs_for, summarize
 
-    block = readme_block()
+    block = sb3_block()
     eval_kwargs = env_kwargs_for(EvalArgs(), "double_tetrahedron")  # the protocol's env: 12 s, no termination
     starts = range(cli.first_start, cli.first_start + cli.episodes)
     paper = run_batch(DistributedEventTrigger(), starts, **eval_kwargs)
@@ -153,7 +155,7 @@ def main(argv=None) -> int:
             wall = json.loads((folder / "config.json").read_text())["wall_time_s"]
         else:
             print(
-                f"seed {seed} ({k + 1}/{len(cli.seeds)}): training the README block -> {folder}",
+                f"seed {seed} ({k + 1}/{len(cli.seeds)}): training the SB3 block -> {folder}",
                 file=sys.stderr,
                 flush=True,
             )
@@ -177,8 +179,8 @@ def main(argv=None) -> int:
         )
     text = table(rows, cli.episodes)
     print(text)
-    if cli.write_readme:
-        write_readme(text)
+    if cli.write_page:
+        write_table(text)
     return 0
 
 
