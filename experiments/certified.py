@@ -223,12 +223,13 @@ def _f(x, d=3) -> str:
     return "-" if x is None else f"{x:.{d}f}"
 
 
-def markdown(result: dict, report: dict, seconds: float) -> str:
+def markdown(result: dict, report: dict, seconds: float | None) -> str:
     a, p = result["args"], report["protocol"]
     out = [
         f"# The bar of certified learned triggering: `{a['policy']}`",
         "",
-        f"`python -m experiments.certified` ({seconds:.0f} s): {p['episodes']} held-out starts per formation "
+        f"`python -m experiments.certified` ({'a saved evaluation' if seconds is None else f'{seconds:.0f} s'}): "
+        f"{p['episodes']} held-out starts per formation "
         f"(seeds {p['seeds'][0]}-{p['seeds'][1]}, init `{p['init']}`, noise {p['init_noise']}, dt {p['dt']} s), "
         "ratios to the paper's distributed trigger on the same starts (mean of per-start ratios over the converged "
         "ones). For a folder of seed runs: the mean over training seeds, and the worst seed's. `missed`: starts "
@@ -267,6 +268,11 @@ def main(argv=None) -> int:
     )  # fmt: skip
     parser.add_argument("--eval-option", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--out", help="write OUT.md and OUT.json (default: markdown on stdout)")
+    parser.add_argument(
+        "--from-json", metavar="FILE", help="judge the evaluation saved in FILE (an OUT.json of this command with "
+        "the same candidate, formations, episodes, seed and options) instead of running it again, e.g. with a "
+        "planner run that finished later"
+    )  # fmt: skip
     cli = parser.parse_args(argv)
     args = BarArgs(
         policy=cli.policy,
@@ -278,14 +284,29 @@ def main(argv=None) -> int:
         planner=tuple(cli.planner),
     )
     begun = time.perf_counter()
-    report = evaluate(_eval_args(args), progress=lambda text: print(f"certified: {text}", file=sys.stderr, flush=True))
+    if cli.from_json:
+        saved = json.loads(Path(cli.from_json).read_text())
+        same = ("policy", "trained", "unseen", "episodes", "seed", "sigmas", "eval_options")
+        theirs, ours = saved["args"], asdict(args)
+        differ = [k for k in same if list(np.atleast_1d(theirs[k])) != list(np.atleast_1d(ours[k]))]
+        if differ:
+            mismatch = ", ".join(f"{k}={theirs[k]!r} there, {ours[k]!r} here" for k in differ)
+            raise ValueError(f"--from-json {cli.from_json} evaluated other arguments: {mismatch}")
+        report, seconds = saved["report"], saved.get("seconds")
+    else:
+        report = evaluate(
+            _eval_args(args), progress=lambda text: print(f"certified: {text}", file=sys.stderr, flush=True)
+        )
+        seconds = time.perf_counter() - begun
     planner = planner_ratios(args.planner, args.policy) if args.planner else None
     result = check_bar(report, args, planner)
-    text = markdown(result, report, time.perf_counter() - begun)
+    text = markdown(result, report, seconds)
     if cli.out:
         Path(cli.out).parent.mkdir(parents=True, exist_ok=True)
         Path(f"{cli.out}.md").write_text(text)
-        Path(f"{cli.out}.json").write_text(json.dumps({**result, "report": report}, indent=2) + "\n")
+        Path(f"{cli.out}.json").write_text(
+            json.dumps({**result, "seconds": seconds, "report": report}, indent=2) + "\n"
+        )
         print(f"wrote {cli.out}.md and {cli.out}.json", file=sys.stderr)
     else:
         sys.stdout.write(text)

@@ -66,6 +66,15 @@ def test_the_command_writes_markdown_and_json(tmp_path, capsys):
                  "--eval-option", "max_cycles=300", "--out", str(out)]) == 0  # fmt: skip
     assert (tmp_path / "bar.md").read_text().startswith("# The bar of certified learned triggering: `margin:0.3`")
     assert '"verdicts"' in (tmp_path / "bar.json").read_text()
+    # A saved evaluation is judged again without running it (the same table), and only with its own arguments.
+    again = tmp_path / "again"
+    argv = ["--policy", "margin:0.3", "--trained", "square", "--unseen", "triangle", "--episodes", "2",
+            "--eval-option", "max_cycles=300", "--from-json", str(tmp_path / "bar.json")]  # fmt: skip
+    assert main([*argv, "--out", str(again)]) == 0
+    table = lambda path: [ln for ln in path.read_text().splitlines() if ln.startswith("|")]  # noqa: E731
+    assert table(tmp_path / "again.md") == table(tmp_path / "bar.md")
+    with pytest.raises(ValueError, match="episodes=2 there, 3 here"):
+        main([*[a if a != "2" else "3" for a in argv], "--out", str(again)])
     with pytest.raises(ValueError, match="KEY=VALUE"):
         _eval_args(BarArgs(eval_options=("dt",)))
 
