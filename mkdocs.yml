@@ -103,7 +103,9 @@ nav:
       - Results: learning/results.md
       - Development notes: learning/experiments.md
       - Rollout policy iteration: learning/iteration.md
-      - Certified learned triggering: certified.md
+      - "Certified: the shielded shipped policy": certified.md
+      - "Certified: the DAgger students (3 seeds)": certified_dagger.md
+      - "Certified: the SB3 block, shielded (5 seeds)": certified_sb3_block.md
   - Robustness and noise:
       - Robustness of the triggers: robustness.md
       - Sensing noise: noise.md
