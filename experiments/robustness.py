@@ -605,34 +605,30 @@ def sweep(args: RobustnessArgs, progress=None, plan: SimpleNamespace | None = No
                 f"{plan.divergence_bound:g}: lower tol_factor or the noise level"
             )
     cache: dict = {}
+
+    def summary(spec: str, kw: dict, tol: float, what: str) -> dict:
+        """One policy's summary at one setting (each (policy, setting) runs once, whichever table asks)."""
+        key = (spec, _key(kw))
+        if key not in cache:
+            say(f"{what} ({_setting(kw)}): {spec}")
+            eps, errors = run_recorded(plan.policies[spec], seeds, start_step, **{**base, "convergence_tol": tol, **kw})
+            cache[key] = _summary(eps, args.dt, errors)
+        return cache[key]
+
     results = []
     for effect, lv in plan.settings:
         kw = effect_kwargs(effect, lv, f, u_ref)
         tol = tolerances[lv]["convergence_tol"] if effect == "noise" and lv > 0 else tolerance(None, args)
         for spec in specs:
-            key = (spec, _key(kw))
-            if key not in cache:
-                say(f"{effect} {lv:g} ({_setting(kw)}): {spec}")
-                eps, errors = run_recorded(
-                    plan.policies[spec], seeds, start_step, **{**base, "convergence_tol": tol, **kw}
-                )
-                cache[key] = _summary(eps, args.dt, errors)
-            results.append(
-                {"effect": effect, "level": lv, "env": kw, "convergence_tol": tol, "policy": spec, **cache[key]}
-            )
-    front = []  # (the deadband's kappa sweep at every noise level > 0; a spec already run is not run again)
+            row = summary(spec, kw, tol, f"{effect} {lv:g}")
+            results.append({"effect": effect, "level": lv, "env": kw, "convergence_tol": tol, "policy": spec, **row})
+    front = []  # (the deadband's kappa sweep at every noise level > 0)
     for lv in noisy if "noise" in args.effects else ():
         kw = effect_kwargs("noise", lv, f, u_ref)
         tol = tolerances[lv]["convergence_tol"]
         for kappa, spec in plan.kappa_specs.items():
-            key = (spec, _key(kw))
-            if key not in cache:
-                say(f"noise {lv:g} ({_setting(kw)}): {spec} (kappa sweep)")
-                eps, errors = run_recorded(
-                    plan.policies[spec], seeds, start_step, **{**base, "convergence_tol": tol, **kw}
-                )
-                cache[key] = _summary(eps, args.dt, errors)
-            front.append({"level": lv, "kappa": kappa, "env": kw, "convergence_tol": tol, "policy": spec, **cache[key]})
+            row = summary(spec, kw, tol, f"noise {lv:g} (kappa sweep)")
+            front.append({"level": lv, "kappa": kappa, "env": kw, "convergence_tol": tol, "policy": spec, **row})
     protocol = {
         "formation": f.name,
         "dt": args.dt,
