@@ -46,6 +46,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .features import staleness_floor
+
 __all__ = [
     "EventRule",
     "PeriodicRule",
@@ -377,10 +379,9 @@ def noise_floor(formation, std: float) -> np.ndarray:
     The terms dropped are smaller by a factor of order ``std^2 / d^2`` (docs/noise.md).
     """
     s = check_real("std", std, low=0.0, inclusive=True)
-    d = np.asarray(formation.distances, dtype=np.float64)
     graph = formation.graph
-    d4 = np.where(graph.mask, d[graph.neighbour_edges] ** 4, 0.0)  # (n, D)
-    return 8.0 * s * s * d4.sum(axis=1)
+    d = np.asarray(formation.distances, dtype=np.float64)[graph.neighbour_edges]  # (n, D): agent i's d_ij per slot
+    return staleness_floor(d, graph.mask, float(s))
 
 
 def deadband_eps(formation, std: float, kappa: float = DEADBAND_KAPPA) -> np.ndarray:

@@ -86,6 +86,7 @@ __all__ = [
     "check_features",
     "feature_bounds",
     "features_of",
+    "staleness_floor",
 ]
 
 #: Name and clip range of each feature, in order.
@@ -173,8 +174,7 @@ def invariant_features(offsets, errors, mask, desired, held, time_since_event, l
         degree = np.maximum(mask.sum(axis=-1), 1.0)
         d2 = np.where(mask > 0, desired * desired, 1.0)  # padding: any positive value, masked below
         scale_sq = (mask * d2).sum(axis=-1) / degree
-        rel = mask * errors / d2
-        local_error = np.sqrt((rel * rel).sum(axis=-1) / degree)
+        local_error = _local_error(errors, mask, d2, degree)
 
         out = np.stack(
             [
@@ -190,6 +190,21 @@ def invariant_features(offsets, errors, mask, desired, held, time_since_event, l
         )
     out = np.nan_to_num(out, nan=0.0)  # (only cosines and time can still be NaN: no direction, no time)
     return np.clip(out, FEATURE_LOW, FEATURE_HIGH)
+
+
+def _local_error(errors, mask, d2, degree):
+    """``(...)`` the RMS of ``e_ij / d_ij^2`` over the agent's edges (feature 5 before its clip)."""
+    rel = mask * errors / d2
+    return np.sqrt((rel * rel).sum(axis=-1) / degree)
+
+
+def staleness_floor(desired, mask, std: float) -> np.ndarray:
+    """``(...)``: the mean of ``|delta_i|^2`` at the target under sensing noise of std ``std`` per coordinate,
+    ``8 std^2 sum_j d_ij^4``, from rows of desired distances ``desired`` ``(..., D)`` and slot mask ``mask``
+    ``(..., D)`` (the derivation: :func:`formation_env.core.events.noise_floor`, which calls this)."""
+    desired = np.asarray(desired, dtype=np.float64)
+    d2 = np.where(np.asarray(mask) > 0, desired * desired, 0.0)
+    return 8.0 * std * std * (d2 * d2).sum(axis=-1)
 
 
 def check_features(features) -> tuple[str, ...]:
@@ -262,6 +277,7 @@ def features_of(
     mask64 = np.asarray(mask, dtype=np.float64)
     lead = mask64.shape[:-1]
     six = None
+    g = None  # (the gradient, computed once for every optional feature that needs it)
     out = []
     for name in names:
         if name in FEATURE_RANGES:
@@ -277,51 +293,46 @@ def features_of(
             frac = np.zeros(lead) if not delay else np.asarray(in_flight, dtype=np.float64) / float(delay)
             out.append(np.broadcast_to(np.nan_to_num(frac, nan=0.0), lead))
         else:
+            if g is None:
+                with np.errstate(invalid="ignore", over="ignore"):  # non-finite input: clipped below
+                    g = (
+                        gradient_from_errors(np.asarray(offsets, dtype=np.float64), errors, mask64)
+                        if law_gradient is None
+                        else np.asarray(law_gradient, dtype=np.float64)
+                    )
             out.append(
-                _noise_and_delay_feature(
-                    name, offsets, errors, mask64, desired, held, law_gradient, noise_std, applied if delay else None
-                )
+                _noise_and_delay_feature(name, g, errors, mask64, desired, held, noise_std, applied if delay else None)
             )
     f = np.stack(out, axis=-1)
     low, high = feature_bounds(names)
     return np.clip(f, low, high)
 
 
-def _noise_and_delay_feature(name, offsets, errors, mask, desired, held, law_gradient, noise_std, applied):
-    """``(...)`` one of log_staleness_over_floor, log_error_over_floor, applied_descent_cosine (unclipped)."""
-    offsets = np.asarray(offsets, dtype=np.float64)
+def _noise_and_delay_feature(name, g, errors, mask, desired, held, noise_std, applied):
+    """``(...)`` one of log_staleness_over_floor, log_error_over_floor, applied_descent_cosine (unclipped), from
+    the agent's gradient ``g`` ``(..., d)`` (the law's ``G_i`` for the double integrator)."""
     errors = np.asarray(errors, dtype=np.float64)
     desired = np.asarray(desired, dtype=np.float64)
     held = np.asarray(held, dtype=np.float64)
     low, high = _ALL_RANGES[name]
     sigma = float(noise_std)
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):  # non-finite input: clipped by the caller
-        g = (
-            gradient_from_errors(offsets, errors, mask)
-            if law_gradient is None
-            else np.asarray(law_gradient, dtype=np.float64)
-        )
         if name == "applied_descent_cosine":
             a = held if applied is None else np.asarray(applied, dtype=np.float64)
             an = np.sqrt(np.einsum("...d,...d->...", a, a))
             gn = np.sqrt(np.einsum("...d,...d->...", g, g))
             return np.nan_to_num(_cosine(a, -g, an, gn), nan=0.0)
-        d2 = np.where(mask > 0, desired * desired, 1.0)  # padding: any positive value, masked below
-        if name == "log_staleness_over_floor":
-            if not sigma:
-                return np.full(mask.shape[:-1], high)
-            delta = -held - g
-            dn2 = np.einsum("...d,...d->...", delta, delta)
-            floor = 8.0 * sigma * sigma * (mask * d2 * d2).sum(axis=-1)  # (core.events.noise_floor, per row)
-            return _log_ratio(dn2, floor, low, high)
-        # log_error_over_floor
         if not sigma:
             return np.full(mask.shape[:-1], high)
+        if name == "log_staleness_over_floor":
+            delta = -held - g
+            dn2 = np.einsum("...d,...d->...", delta, delta)
+            return _log_ratio(dn2, staleness_floor(desired, mask, sigma), low, high)
+        # log_error_over_floor
+        d2 = np.where(mask > 0, desired * desired, 1.0)  # padding: any positive value, masked below
         degree = np.maximum(mask.sum(axis=-1), 1.0)
-        rel = mask * errors / d2
-        local_error = np.sqrt((rel * rel).sum(axis=-1) / degree)
         floor = 2.0 * sigma * np.sqrt((mask / d2).sum(axis=-1) / degree)
-        return _log_ratio(local_error, floor, low, high)
+        return _log_ratio(_local_error(errors, mask, d2, degree), floor, low, high)
 
 
 def feature_columns(features) -> list[int]:
