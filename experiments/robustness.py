@@ -61,6 +61,7 @@ from experiments.evaluation.protocol import (
     check_disjoint_seeds,
     check_memory,
     env_kwargs_for,
+    expand_seed_runs,
     memory_estimate,
     summarize,
 )
@@ -489,6 +490,31 @@ def _summary(episodes: list[dict], dt: float, errors: np.ndarray) -> dict:
     return out
 
 
+#: Summary entries that are one number per run (a fraction of its episodes): across seeds, their mean.
+_FRACTIONS = ("converged_fraction", "diverged_fraction", "stays_converged_fraction")
+
+
+def across_seed_summary(rows: list[dict], seeds: list[int]) -> dict:
+    """One row of the table from the summaries ``rows`` of one policy's training seeds ``seeds`` at one setting:
+    every mean replaced by ``{"mean", "ci95", "n"}`` across seeds (:func:`mean_ci` of the seeds' means: ``ci95``
+    a t interval over seeds, ``n`` the seeds where it is defined), each fraction by its mean over seeds (and
+    ``worst_<name>``), the steady error's median by the mean of the seeds' medians (``worst``: the largest);
+    ``seeds`` and ``episodes`` (per seed) recorded."""
+    out: dict = {"seeds": list(seeds), "episodes": rows[0]["episodes"], "across_seeds": True}
+    for key, v in rows[0].items():
+        if key in _FRACTIONS:
+            vals = [r[key] for r in rows]
+            out[key] = float(np.mean(vals))
+            out[f"worst_{key}"] = float(max(vals) if key == "diverged_fraction" else min(vals))
+        elif isinstance(v, dict) and "mean" in v:
+            out[key] = mean_ci([r[key]["mean"] for r in rows])
+    medians = [r["steady_error"]["median"] for r in rows if r.get("steady_error") is not None]
+    out["steady_error"] = (
+        {"median": float(np.mean(medians)), "worst": float(max(medians)), "n": len(medians)} if medians else None
+    )
+    return out
+
+
 def plan_sweep(args: RobustnessArgs) -> SimpleNamespace:
     """Everything :func:`sweep` needs before its first run, with every argument combination checked: the fields,
     the memory the episodes need (evaluate's estimate and check, before the seeds are listed), the policies (and
@@ -509,7 +535,8 @@ def plan_sweep(args: RobustnessArgs) -> SimpleNamespace:
         f"one run at a time of {f.n} agents, {base['max_cycles'] - start_step} recorded steps",
     )
     seeds = list(range(args.seed, args.seed + args.episodes))
-    specs = list(dict.fromkeys(args.policies))
+    shown = list(dict.fromkeys(args.policies))
+    specs, groups = expand_seed_runs(shown)  # (a folder of seed runs: every seed runs; its row is across seeds)
     policies = {spec: policy_from_spec(spec) for spec in specs}
     kappa_specs = {k: _kappa_spec(k) for k in args.kappas}
     policies.update({spec: policy_from_spec(spec) for spec in kappa_specs.values() if spec not in policies})
@@ -542,6 +569,8 @@ def plan_sweep(args: RobustnessArgs) -> SimpleNamespace:
         base=base,
         seeds=seeds,
         specs=specs,
+        shown=shown,
+        groups=groups,
         kappa_specs=kappa_specs,
         policies=policies,
         u_ref=u_ref,
@@ -616,12 +645,18 @@ def sweep(args: RobustnessArgs, progress=None, plan: SimpleNamespace | None = No
         return cache[key]
 
     results = []
+    seed_of = {run: folder for folder, runs in plan.groups.items() for run in runs}
     for effect, lv in plan.settings:
         kw = effect_kwargs(effect, lv, f, u_ref)
         tol = tolerances[lv]["convergence_tol"] if effect == "noise" and lv > 0 else tolerance(None, args)
+        setting = {"effect": effect, "level": lv, "env": kw, "convergence_tol": tol}
         for spec in specs:
             row = summary(spec, kw, tol, f"{effect} {lv:g}")
-            results.append({"effect": effect, "level": lv, "env": kw, "convergence_tol": tol, "policy": spec, **row})
+            extra = {"seed_of": seed_of[spec], "seed": plan.groups[seed_of[spec]][spec]} if spec in seed_of else {}
+            results.append({**setting, "policy": spec, **extra, **row})
+        for folder, runs in plan.groups.items():
+            per_seed = [cache[(run, _key(kw))] for run in runs]
+            results.append({**setting, "policy": folder, **across_seed_summary(per_seed, list(runs.values()))})
     front = []  # (the deadband's kappa sweep at every noise level > 0)
     for lv in noisy if "noise" in args.effects else ():
         kw = effect_kwargs("noise", lv, f, u_ref)
@@ -640,7 +675,7 @@ def sweep(args: RobustnessArgs, progress=None, plan: SimpleNamespace | None = No
         "episodes": args.episodes,
         "seeds": [seeds[0], seeds[-1]],
         "local_frames": True,
-        "policies": specs,
+        "policies": plan.shown,
         "kappas": list(args.kappas),
         "effects": list(args.effects),
         "levels": {e: list(args.levels(e)) for e in args.effects},
@@ -674,7 +709,14 @@ def _setting(kwargs: dict) -> str:
 # ------------------------------------------------------------------ writers
 def _steady(r: dict) -> str:
     st = r["steady_error"]
-    return "-" if st is None else f"{st['median']:.2g}"
+    if st is None:
+        return "-"
+    return f"{st['median']:.2g}" + (f" (worst {st['worst']:.2g})" if "worst" in st else "")
+
+
+def _policy_label(r: dict) -> str:
+    """The table's policy cell: the spec, and for a folder of seed runs how many seeds its row is across."""
+    return f"{r['policy']} ({len(r['seeds'])} seeds)" if r.get("across_seeds") else r["policy"]
 
 
 def _level_text(effect: str, level) -> str:
@@ -763,6 +805,9 @@ def markdown(report: dict, command: str | None = None, image: str | None = None,
         f"({p['seeds'][0]}–{p['seeds'][1]}) for every policy and level; dt = {p['dt']} s (sampled: no inter-event "
         f"time below dt), horizon {p['horizon_s']:g} s, local frames, no termination at convergence. Events per "
         f"agent (t = 0 included); ± is a {p['ci']}; (n=…): a mean over fewer episodes (the converged ones). "
+        'A folder of training-seed runs (`learned:FOLDER`, "(K seeds)") has one row across its seeds: every '
+        "number the mean over seeds of each seed's own, ± a 95% t interval over seeds, (n=…) fewer seeds, the "
+        "steady error the mean of the seeds' medians (worst seed in brackets). "
         f"Converged: max_k |e_k|/d_k² ≤ tol, with tol = {p['convergence_tol']:g} except under noise, where "
         f"tol = max({p['convergence_tol']:g}, {p['tol_factor']:g} × floor) and floor is the median true error "
         f"of the continuous-update law (`{p['floor_policy']}`) from step {p['floor_from_step']} on at that "
@@ -790,19 +835,21 @@ def markdown(report: dict, command: str | None = None, image: str | None = None,
     ]
     shown_off = set()
     for r in report["results"]:
+        if "seed_of" in r:  # (a training seed's own row: in the JSON; the table shows its folder's, across seeds)
+            continue
         off = r["level"] == OFF_LEVEL[r["effect"]]
         if off and r["policy"] in shown_off:
             continue
         if off:
             shown_off.add(r["policy"])
-        n = r["episodes"]
+        n = len(r["seeds"]) if r.get("across_seeds") else r["episodes"]
         effect, level = (
             ("none (the paper's setting)", "-")
             if off
             else (r["effect"], f"{_level_text(r['effect'], r['level'])} {LEVEL_UNITS[r['effect']]}")
         )
         out.append(
-            f"| {effect} | {level} | {r['convergence_tol']:.2g} | {r['policy']} | "
+            f"| {effect} | {level} | {r['convergence_tol']:.2g} | {_policy_label(r)} | "
             f"{r['converged_fraction']:.0%} | {r['diverged_fraction']:.0%} | "
             f"{format_stat(r['events_to_convergence'], 1, n)} | {format_stat(r['convergence_time'], 3, n)} | "
             f"{format_stat(r['events_per_second_after_convergence'], 1, n)} | "
@@ -972,6 +1019,12 @@ def plot_front(report: dict, path) -> Path:
             ms = max(12.0 - 1.5 * k, 4.0)
             m = markers[k % len(markers)]
             ax.plot([x], [y], m, color=f"C{k}", ms=ms, mfc="none", mew=1.6, label=spec, zorder=3)
+            seeds = [s for s in report["results"] if s.get("seed_of") == spec and s["effect"] == "noise"]
+            seeds = [s for s in seeds if s["level"] == lv]
+            if seeds:  # (each training seed a dot around its folder's mean)
+                xs = [_stat(s, "steady_error")[0] for s in seeds]
+                ys = [_stat(s, "events_per_second_steady")[0] for s in seeds]
+                ax.plot(xs, ys, ".", color=f"C{k}", ms=4, zorder=3)
         front = sorted((r for r in report.get("kappa_sweep", []) if r["level"] == lv), key=lambda r: r["kappa"])
         if front:
             xs = [_stat(r, "steady_error")[0] for r in front]

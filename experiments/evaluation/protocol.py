@@ -57,6 +57,7 @@ __all__ = [
     "DEFAULT_POLICIES",
     "HORIZON_UNITS",
     "ACROSS_SEED_METRICS",
+    "expand_seed_runs",
     "BOOTSTRAP_SEED",
 ]
 
@@ -443,6 +444,24 @@ def check_memory(episodes: int, need: int, what: str) -> None:
         )
 
 
+def expand_seed_runs(policies) -> tuple[list, dict[str, dict[str, int]]]:
+    """``(specs, groups)``: the policy specs to run, with each ``learned:PATH`` (or ``shielded:learned:PATH``) of
+    a folder of seed runs replaced by one ``learned:PATH/seed_<s>`` per seed (in seed order, repeats dropped), and
+    ``groups`` ``{folder spec: {seed spec: seed}}``."""
+    specs: list = []
+    groups: dict[str, dict[str, int]] = {}
+    for spec in dict.fromkeys(policies):
+        shield = SHIELD_PREFIX if isinstance(spec, str) and spec.startswith(SHIELD_PREFIX) else ""
+        name, _, path = spec[len(shield) :].partition(":") if isinstance(spec, str) else ("", "", "")
+        runs = seed_runs(path) if name == "learned" and path else []
+        if runs:
+            groups[spec] = {f"{shield}learned:{d}": s for s, d in runs}
+            specs += [x for x in groups[spec] if x not in specs]
+        elif spec not in specs:
+            specs.append(spec)
+    return specs, groups
+
+
 def plan_evaluation(args: EvalArgs) -> dict:
     """Everything :func:`evaluate` checks before it runs anything: every policy spec built (a folder of seed
     runs expanded into one ``learned:PATH/seed_<s>`` per seed), the seeds disjoint from training, every
@@ -458,16 +477,7 @@ def plan_evaluation(args: EvalArgs) -> dict:
     for f in formations:
         kwargs[f.name] = env_kwargs_for(args, f)
         EnvConfig.from_kwargs(**kwargs[f.name])
-    specs, groups = [], {}
-    for spec in dict.fromkeys(args.policies):
-        shield = SHIELD_PREFIX if isinstance(spec, str) and spec.startswith(SHIELD_PREFIX) else ""
-        name, _, path = spec[len(shield) :].partition(":") if isinstance(spec, str) else ("", "", "")
-        runs = seed_runs(path) if name == "learned" and path else []
-        if runs:
-            groups[spec] = {f"{shield}learned:{d}": s for s, d in runs}
-            specs += [x for x in groups[spec] if x not in specs]
-        elif spec not in specs:
-            specs.append(spec)
+    specs, groups = expand_seed_runs(args.policies)
     agents = max(f.n for f in formations)
     check_memory(
         args.episodes,

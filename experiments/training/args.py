@@ -122,6 +122,21 @@ class TrainArgs:
         },
     )
     divergence_penalty: float = field(default=5.0, metadata={"help": "reward: one-off cost of diverging"})
+    error_weight: float = field(
+        default=0.0,
+        metadata={
+            "help": "reward: cost per second of the rms normalized edge error |e_k|/d_k^2 (what makes steady "
+            "accuracy pay when episodes run on past convergence, as under sensing noise)"
+        },
+    )
+    convergence_tol: float = field(
+        default=1e-3,
+        metadata={
+            "help": "training episodes' convergence tolerance on max_k |e_k|/d_k^2; under sensing noise it must lie "
+            "above the noise floor (formation-env robustness prints the tol of each noise level), else no "
+            "episode ever converges and the time cost cannot be escaped"
+        },
+    )
     reward_mode: str = field(
         default="team",
         metadata={"help": "team: everyone pays the mean trigger cost; local: each agent pays for its own events"},
@@ -375,8 +390,9 @@ def env_kwargs_of(args: TrainArgs, formation: str) -> dict:
         **step,
         trigger_cost=args.trigger_cost,
         time_cost=args.time_cost,
-        error_weight=0.0,
+        error_weight=args.error_weight,
         divergence_penalty=args.divergence_penalty,
+        convergence_tol=args.convergence_tol,
         reward_mode=args.reward_mode,
         max_cycles=args.max_cycles,
         local_frames=args.local_frames,

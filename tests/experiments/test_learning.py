@@ -601,3 +601,34 @@ def test_training_and_evaluation_take_environment_options_beyond_the_paper(sb3, 
         TrainArgs(env_options=("dynamics",))
     with pytest.raises(ValueError, match="event_dropout must be a probability"):
         TrainArgs(env_options=("event_dropout=1",))
+
+
+@pytest.mark.parametrize("error_weight", [0.0, 3000.0])
+@pytest.mark.parametrize("tol", [1e-3, 0.0026])
+def test_the_reward_and_tolerance_options_reach_every_training_copy(error_weight, tol):
+    """--error-weight and --convergence-tol (what training under sensing noise needs) are the training
+    environments' own, for every part of the training, and a run's config records them."""
+    from experiments.training import TrainArgs, env_kwargs_of, recorded_args
+
+    args = TrainArgs(formations=("double_tetrahedron", "hexagon"), error_weight=error_weight, convergence_tol=tol)
+    for spec in args.formations:
+        kw = env_kwargs_of(args, spec)
+        assert (kw["error_weight"], kw["convergence_tol"]) == (error_weight, tol)
+    assert recorded_args(args)["error_weight"] == error_weight
+    assert recorded_args(args)["convergence_tol"] == tol
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(error_weight=-1.0), "error_weight"),
+        (dict(error_weight=float("nan")), "error_weight"),
+        (dict(convergence_tol=0.0), "convergence_tol"),
+        (dict(convergence_tol=20.0), "divergence_bound"),  # (a tolerance above the divergence bound)
+    ],
+)
+def test_bad_reward_or_tolerance_is_refused_at_construction(kwargs, match):
+    from experiments.training import TrainArgs
+
+    with pytest.raises(ValueError, match=match):
+        TrainArgs(**kwargs)

@@ -6,6 +6,7 @@ import json
 import math
 
 import pytest
+from conftest import random_run_folder
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -32,6 +33,11 @@ OFF = {f"{e}_levels": (lv,) for e, lv in OFF_LEVEL.items()}
 
 def _args(**kw) -> RobustnessArgs:
     return RobustnessArgs(**{"episodes": EPISODES, "max_cycles": STEPS, **OFF, **kw})
+
+
+def _delay_args(**kw) -> RobustnessArgs:
+    """Only the delay effect swept (the others' levels at their defaults, as the fields require)."""
+    return RobustnessArgs(**{"episodes": EPISODES, "max_cycles": STEPS, "effects": ("delay",), **kw})
 
 
 def _row(report, effect, level, policy="paper"):
@@ -284,3 +290,40 @@ def test_the_front_needs_a_noise_level(tmp_path, capsys):
     argv = ["robustness", "--effect", "delay", "--levels", "delay=0", "--front", str(tmp_path / "f.png")]
     assert main(argv) == 2
     assert "--front needs a noise level > 0" in capsys.readouterr().err
+
+
+def test_a_folder_of_seed_runs_gets_one_row_across_its_seeds(tmp_path):
+    """learned:FOLDER of seed runs: each seed runs on the same starts as every other policy (its own rows, in the
+    JSON), and the folder's row is each number's mean over the seeds, with a t interval over seeds."""
+    folder = tmp_path / "runs"
+    for s in (0, 1, 2):
+        random_run_folder(folder / f"seed_{s}", seed=s, hidden=(8,))
+    spec = f"learned:{folder}"
+    report = sweep(_delay_args(policies=("paper", spec), delay_levels=(0, 2)))
+    assert report["protocol"]["policies"] == ["paper", spec]
+    for level in (0, 2):
+        seeds = [r for r in report["results"] if r.get("seed_of") == spec and r["level"] == level]
+        assert [r["seed"] for r in seeds] == [0, 1, 2]
+        alone = [_row(report, "delay", level, f"learned:{folder / f'seed_{s}'}") for s in (0, 1, 2)]
+        assert seeds == alone
+        row = _row(report, "delay", level, spec)
+        assert row["seeds"] == [0, 1, 2] and row["episodes"] == EPISODES
+        assert row["converged_fraction"] == pytest.approx(sum(r["converged_fraction"] for r in seeds) / 3)
+        assert row["worst_diverged_fraction"] == max(r["diverged_fraction"] for r in seeds)
+        for key in ("return", "events_per_agent"):  # (a seed whose mean is undefined, none converged, is left out)
+            means = [r[key]["mean"] for r in seeds if r[key]["mean"] is not None]
+            assert row[key]["n"] == len(means)
+            assert row[key]["mean"] == pytest.approx(sum(means) / len(means))
+        medians = [r["steady_error"]["median"] for r in seeds if r["steady_error"] is not None]
+        assert row["steady_error"]["median"] == pytest.approx(sum(medians) / len(medians))
+        assert row["steady_error"]["worst"] == max(medians)
+    # A seed of the folder is a run like any other: alone, it gives its own row's numbers.
+    alone = sweep(_delay_args(policies=(f"learned:{folder / 'seed_1'}",), delay_levels=(2,)))
+    assert (
+        alone["results"][0]["events_per_agent"]
+        == _row(report, "delay", 2, f"learned:{folder / 'seed_1'}")["events_per_agent"]
+    )
+    from experiments.robustness import markdown
+
+    lines = [line for line in markdown(report).splitlines() if line.startswith("| delay | 2 ")]
+    assert len(lines) == 2 and f"| {spec} (3 seeds) |" in lines[1]  # (no per-seed rows in the table)
