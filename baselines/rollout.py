@@ -22,14 +22,15 @@ def run_episode(policy: Policy, seed: int = 0, **env_kwargs) -> dict:
     env = parallel_env(**env_kwargs)
     policy.bind(env).reset()
     obs, _ = env.reset(seed=seed)
-    total, steps, infos = 0.0, 0, {}
+    total, steps = 0.0, 0
     while env.agents:
         o = np.stack([obs[a] for a in env.possible_agents])
         actions = policy.act(o, env.state() if policy.needs_state else None)
-        obs, rewards, _, _, infos = env.step({a: int(actions[i]) for i, a in enumerate(env.possible_agents)})
+        obs, rewards, _, _, _ = env.step({a: int(actions[i]) for i, a in enumerate(env.possible_agents)})
         total += rewards[env.possible_agents[0]]
         steps += 1
-    metrics = dict(infos[env.possible_agents[0]]["episode_metrics"])
+    metrics = env.last_episode_metrics
+    assert metrics is not None  # (the loop ran to the episode's end)
     metrics.update({"return": total, "steps": steps})
     env.close()
     return metrics

@@ -59,17 +59,16 @@ def run(args) -> int:
     env.reset(seed=args.seed)
     first = env.render()
     total = 0.0
-    info = {}
     while env.agents:
         if args.actions == "always":
             actions = dict.fromkeys(env.agents, 1)
         else:
             actions = {a: int(rng.random() < args.p) for a in env.agents}
-        _, rewards, _, _, info = env.step(actions)
+        _, rewards, _, _, _ = env.step(actions)
         total += rewards[env.possible_agents[0]]
     last = env.render()
     env.close()
-    metrics = info[env.possible_agents[0]]["episode_metrics"]
+    metrics = env.last_episode_metrics
     metrics["return_agent_0"] = total
     matplotlib.image.imsave(out, np.concatenate([first, last], axis=1))
     if args.json:

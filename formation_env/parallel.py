@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
@@ -9,7 +11,121 @@ from pettingzoo import ParallelEnv
 from .render import FormationRenderer
 from .view import EngineView
 
-__all__ = ["FormationParallelEnv", "parallel_env", "validate_action_value"]
+__all__ = [
+    "FormationParallelEnv",
+    "parallel_env",
+    "validate_action_value",
+    "EPISODE_PREFIX",
+    "episode_metric_names",
+    "per_agent_metric_names",
+    "episode_entries",
+    "episode_metrics_from_infos",
+]
+
+#: The prefix of the episode-metric keys of every agent's info (``"episode/convergence_time"``, ...).
+EPISODE_PREFIX = "episode/"
+#: docs/model.md's metrics of one episode (the engine's ``metrics()``), in its order; the optional last two
+#: come with ``event_dropout > 0`` and ``shield_margin > 0``.
+_METRICS = (
+    "events_per_agent",
+    "events_to_convergence",
+    "convergence_time",
+    "min_inter_event_time",
+    "final_error_norm",
+    "centroid_drift",
+    "control_effort",
+    "time",
+    "steps",
+    "converged_at_end",
+    "diverged",
+    "dropped_events",
+    "forced_events",
+)
+#: The metrics that hold one entry per agent (lists of n); the others are one number per episode.
+_PER_AGENT = frozenset({"events_per_agent", "events_to_convergence", "dropped_events", "forced_events"})
+#: The metrics that are None when there is nothing to measure (no convergence, fewer than two events): +inf
+#: as numbers (never converged, no gap between events; no finite value of theirs is infinite).
+_OPTIONAL = frozenset({"events_to_convergence", "convergence_time", "min_inter_event_time"})
+_INTEGER = frozenset({"events_per_agent", "events_to_convergence", "steps", "dropped_events", "forced_events"})
+_BOOLEAN = frozenset({"converged_at_end", "diverged"})
+
+
+def episode_metric_names(config) -> tuple[str, ...]:
+    """The names of the metrics an episode of ``config`` (an :class:`~formation_env.config.EnvConfig`) has,
+    in the order of ``metrics()``."""
+    skip = set()
+    if not config.event_dropout:
+        skip.add("dropped_events")
+    if not config.shield_margin:
+        skip.add("forced_events")
+    return tuple(m for m in _METRICS if m not in skip)
+
+
+def per_agent_metric_names(config) -> tuple[str, ...]:
+    """The names among :func:`episode_metric_names` that hold one entry per agent (a list of n)."""
+    return tuple(m for m in episode_metric_names(config) if m in _PER_AGENT)
+
+
+def _number(value) -> float:
+    """A metric's value as a float: None (nothing to measure) is +inf, a bool is 0 / 1."""
+    return math.inf if value is None else float(value)
+
+
+def episode_entries(metrics: dict, n: int) -> list[dict[str, float]]:
+    """docs/model.md's ``metrics`` of one episode as n flat info entries, one dict per agent.
+
+    Agent i's dict holds ``"episode/<name>"`` for every metric: a float (+inf for None: never converged, no
+    gap between two events; 0 / 1 for a flag);
+    for a per-agent metric (``events_per_agent``, ``events_to_convergence``, ``dropped_events``,
+    ``forced_events``) agent i's own entry, so the agents' values stacked in order are the metric's list.
+    :func:`episode_metrics_from_infos` turns the n dicts back into ``metrics``.
+    """
+    shared = {EPISODE_PREFIX + k: _number(v) for k, v in metrics.items() if k not in _PER_AGENT}
+    out = []
+    for i in range(n):
+        entry = dict(shared)
+        for k in metrics:
+            if k in _PER_AGENT:
+                v = metrics[k]
+                entry[EPISODE_PREFIX + k] = math.inf if v is None else float(v[i])
+        out.append(entry)
+    return out
+
+
+def episode_metrics_from_infos(infos) -> dict:
+    """The metrics dict (docs/model.md's, as ``metrics()`` gives it) from the ``"episode/<name>"`` entries
+    of every agent's info, in agent order: ``infos`` is the parallel env's ``{agent: info}`` of an episode's
+    last step, or a sequence of the agents' infos. The inverse of :func:`episode_entries`: +inf is None again
+    for the metrics that may be None, integers and flags get their types back. Infos of a step that ended
+    no episode (``"episode/steps"`` 0) raise ValueError."""
+    rows = list(infos.values()) if isinstance(infos, dict) else list(infos)
+    if not rows:
+        raise ValueError("episode_metrics_from_infos needs the infos of at least one agent, got none")
+    names = [k[len(EPISODE_PREFIX) :] for k in rows[0] if isinstance(k, str) and k.startswith(EPISODE_PREFIX)]
+    if not names or not rows[0].get(EPISODE_PREFIX + "steps", 0):
+        raise ValueError("these infos hold no ended episode's metrics (they are 0 before an episode's last step)")
+
+    def typed(name: str, value: float):
+        if name in _OPTIONAL and value == math.inf:
+            return None
+        if name in _INTEGER:
+            return int(value)
+        if name in _BOOLEAN:
+            return bool(value)
+        return value
+
+    out: dict = {}
+    for name in names:
+        key = EPISODE_PREFIX + name
+        if name in _PER_AGENT:
+            values = [float(r[key]) for r in rows]
+            if name in _OPTIONAL and all(v == math.inf for v in values):
+                out[name] = None
+            else:
+                out[name] = [typed(name, v) for v in values]
+        else:
+            out[name] = typed(name, float(rows[0][key]))
+    return out
 
 
 def validate_action_value(agent, value) -> int:
@@ -73,7 +189,7 @@ class FormationParallelEnv(EngineView, ParallelEnv):
       probability; its input stays as it was. The attempt still counts as an
       event (the communication was spent); the observation gains a last entry,
       ``trigger_ok``: 1 if the agent's last trigger went through. The update at
-      t = 0 never fails. ``episode_metrics`` gain ``dropped_events``;
+      t = 0 never fails. The episode metrics gain ``dropped_events``;
       ``time_since_event`` and ``min_inter_event_time`` count from the last
       attempt, failed or not (a periodic trigger keeps its clock).
     - ``input_bound`` (length/s; length/s^2 for ``"double"``): the input that
@@ -87,7 +203,7 @@ class FormationParallelEnv(EngineView, ParallelEnv):
       sum_i |g_i|^2``; 0.14 is the paper's guarantee). ``infos[agent]["forced"]``
       says whether the shield forced its trigger at the last step (the vector
       env: ``infos["forced"]`` ``(B, n)``), the raw observation gains a last
-      entry, ``forced`` (the same flag), and ``episode_metrics`` gain
+      entry, ``forced`` (the same flag), and the episode metrics gain
       ``forced_events``. Forced triggers are events: they count and cost as any.
       The invariant observation is unchanged: whether the shield fires now is a
       function of its ``descent_cosine`` and ``log_input_ratio``
@@ -223,8 +339,17 @@ class FormationParallelEnv(EngineView, ParallelEnv):
 
     ``infos[agent]`` holds ``events`` (this agent's, t = 0 included),
     ``error_norm`` (``||e||``), ``max_normalized_error``, ``converged`` and
-    ``time``; at the episode's last step also ``episode_metrics`` with
-    docs/model.md's metric names.
+    ``time``, and ``"episode/<metric>"`` for each of docs/model.md's metrics of
+    the episode: 0 until the episode's last step, then the ended episode's
+    value as a float (+inf for a metric that is None, i.e. never converged or
+    no two events; 0 / 1 for a flag; for a per-agent metric such as
+    ``events_per_agent``, this agent's own entry), so ``"episode/steps" > 0``
+    marks the last step. Every info holds only numbers, the same keys at every
+    step, so frameworks that stack infos into arrays (TorchRL's
+    ``PettingZooWrapper``) can, and equal runs have equal infos (no NaN).
+    ``env.last_episode_metrics`` is the ended episode's metrics as a dict
+    (lists per agent, None where nothing was measured), and
+    :func:`episode_metrics_from_infos` rebuilds that dict from the last infos.
 
     ## Arguments
 
@@ -280,6 +405,10 @@ class FormationParallelEnv(EngineView, ParallelEnv):
         self.state_space = spaces.Box(-np.inf, np.inf, (self._engine.state_size,), np.float64)
         self._renderer = FormationRenderer(self.formation, self.render_mode) if self.render_mode else None
         self._last_fired = np.zeros(self.formation.n, dtype=bool)
+        self._last_metrics: dict | None = None
+        # The episode entries of every info before the episode's last step (0: no ended episode's value yet; not
+        # NaN, so that two equal runs have equal infos, as PettingZoo's seed_test checks).
+        self._no_entries = dict.fromkeys((EPISODE_PREFIX + m for m in episode_metric_names(self.config)), 0.0)
 
     # (PettingZoo's parallel_api_test assigns ``env.max_cycles``: EngineView.max_cycles keeps it live.)
 
@@ -307,7 +436,10 @@ class FormationParallelEnv(EngineView, ParallelEnv):
         return dict(zip(self.possible_agents, self._engine.observe()[0].copy()))
 
     def _infos(self) -> dict:
-        return dict(zip(self.possible_agents, self._engine.agent_info(0)))
+        infos = self._engine.agent_info(0)
+        for info in infos:
+            info.update(self._no_entries)
+        return dict(zip(self.possible_agents, infos))
 
     def reset(self, seed=None, options=None):
         if seed is not None:
@@ -340,9 +472,9 @@ class FormationParallelEnv(EngineView, ParallelEnv):
         infos = self._infos()
         done = bool(terminated[0] or truncated[0])
         if done:
-            metrics = self._engine.metrics(0)
-            for info in infos.values():
-                info["episode_metrics"] = metrics
+            metrics = self._last_metrics = self._engine.metrics(0)
+            for info, entries in zip(infos.values(), episode_entries(metrics, self.formation.n)):
+                info.update(entries)
         rew = dict(zip(self.possible_agents, rewards[0].tolist()))
         terms = dict.fromkeys(self.possible_agents, bool(terminated[0]))
         truncs = dict.fromkeys(self.possible_agents, bool(truncated[0]))
@@ -361,6 +493,15 @@ class FormationParallelEnv(EngineView, ParallelEnv):
         """docs/model.md's metrics of the current episode so far."""
         self._engine.require_reset("metrics()")
         return self._engine.metrics(0)
+
+    @property
+    def last_episode_metrics(self) -> dict | None:
+        """docs/model.md's metrics of the last episode that ended (None until one has), as a dict: what the
+        ``"episode/<metric>"`` info entries of its last step hold, with the per-agent lists and None where
+        nothing was measured. A reset keeps it (the new episode has not ended)."""
+        if self._last_metrics is None:
+            return None
+        return {k: list(v) if isinstance(v, list) else v for k, v in self._last_metrics.items()}
 
     @property
     def positions(self) -> np.ndarray:

@@ -89,7 +89,7 @@ def record_episode(policy, seed: int, **env_kwargs) -> dict:
         o = np.stack([obs[a] for a in agents])
         before = env._engine.events[0].copy()
         act = policy.act(o, env.state() if policy.needs_state else None)
-        obs, _, _, _, infos = env.step({a: int(act[i]) for i, a in enumerate(agents)})
+        obs, _, _, _, _ = env.step({a: int(act[i]) for i, a in enumerate(agents)})
         fired.append(env._engine.events[0] > before)
         positions.append(env.positions)
         errors.append(env._engine.errors[0].copy())
@@ -99,7 +99,7 @@ def record_episode(policy, seed: int, **env_kwargs) -> dict:
         "errors": np.array(errors),
         "dt": env.config.dt,
         "formation": env.formation,
-        "metrics": infos[agents[0]]["episode_metrics"],
+        "metrics": env.last_episode_metrics,
         "policy": policy.name,
     }
     env.close()

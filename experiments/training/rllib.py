@@ -33,6 +33,7 @@ import numpy as np
 
 from baselines.learned import write_run
 from formation_env.core import INVARIANT_FEATURES
+from formation_env.parallel import episode_metrics_from_infos
 
 from .args import EPISODE_METRICS, TrainArgs, env_kwargs_of, recorded_args
 from .export import tanh_mlp_weights
@@ -103,8 +104,15 @@ def episode_callback_class(torch_threads: int = 1):
             agents = 1
             if not isinstance(infos, dict) or "episode_metrics" not in infos:  # a MultiAgentEpisode: {agent: info}
                 agents = max(1, len(infos)) if isinstance(infos, dict) else 1
-                infos = next(iter(infos.values()), {}) if isinstance(infos, dict) else {}
-            m = infos.get("episode_metrics")
+                per_agent = list(infos.values()) if isinstance(infos, dict) else []
+                # (the parallel env's infos hold the metrics as flat "episode/<name>" numbers, per agent)
+                try:
+                    m = episode_metrics_from_infos(per_agent)
+                except ValueError:
+                    m = None
+                infos = per_agent[0] if per_agent else {}
+            else:
+                m = infos.get("episode_metrics")
             if m is None or metrics_logger is None:
                 return
             # (a MultiAgentEpisode's return is the sum over its agents: log the mean per agent)

@@ -21,13 +21,13 @@ def _replay(actions: np.ndarray, seed: int, **env_kwargs) -> dict:
     """The metrics and return of ``actions`` ``(steps, n)`` played in a fresh parallel env seeded ``seed``."""
     env = parallel_env(**env_kwargs)
     env.reset(seed=seed)
-    total, infos = 0.0, {}
+    total = 0.0
     for a in actions:
         assert env.agents, "the replayed episode ended before the planner's"
-        _, rewards, _, _, infos = env.step({agent: int(a[i]) for i, agent in enumerate(env.possible_agents)})
+        _, rewards, _, _, _ = env.step({agent: int(a[i]) for i, agent in enumerate(env.possible_agents)})
         total += rewards[env.possible_agents[0]]
     assert not env.agents, "the replayed episode goes on after the planner's ended"
-    return {**infos[env.possible_agents[0]]["episode_metrics"], "return": total}
+    return {**env.last_episode_metrics, "return": total}
 
 
 @pytest.mark.parametrize(

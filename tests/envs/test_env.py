@@ -1,5 +1,7 @@
 """Environment semantics: arguments, errors, determinism, invariance, rewards."""
 
+import math
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -8,6 +10,13 @@ from hypothesis import strategies as st
 import formation_env
 from formation_env import Formation, make_formation, parallel_env
 from formation_env.core import local_gradients, random_rotations
+from formation_env.parallel import (
+    EPISODE_PREFIX,
+    episode_entries,
+    episode_metric_names,
+    episode_metrics_from_infos,
+    per_agent_metric_names,
+)
 
 
 @pytest.mark.parametrize(
@@ -206,7 +215,7 @@ def test_reward_charges_events_and_time_outside_tolerance_only():
         _, rew, _, _, infos = env.step({a: int((k + i) % 3 == 0) for i, a in enumerate(env.agents)})
         ret += rew["agent_0"]
         k += 1
-    m = infos["agent_0"]["episode_metrics"]
+    m = env.last_episode_metrics
     assert m["convergence_time"] is not None and 0 < unconverged_steps < 400
     extra_events = sum(m["events_per_agent"]) - env.formation.n  # the t = 0 events are free
     time_unit = np.mean(env.formation.distances**2)  # 4 for the double tetrahedron (d = 2)
@@ -221,10 +230,10 @@ def test_return_at_termination_on_convergence_is_the_evaluation_metrics():
     env.reset(seed=11)
     ret, k = 0.0, 0
     while env.agents:
-        _, rew, _, _, infos = env.step({a: int((k + i) % 4 == 0) for i, a in enumerate(env.agents)})
+        _, rew, _, _, _ = env.step({a: int((k + i) % 4 == 0) for i, a in enumerate(env.agents)})
         ret += rew["agent_0"]
         k += 1
-    m = infos["agent_0"]["episode_metrics"]
+    m = env.last_episode_metrics
     expected = -(0.01 * (np.mean(m["events_to_convergence"]) - 1) + 0.25 * 4.0 * m["convergence_time"])
     assert ret == pytest.approx(expected, rel=1e-9)
 
@@ -237,7 +246,8 @@ def test_terminate_on_convergence_and_metrics():
         _, _, terms, truncs, infos = env.step(dict.fromkeys(env.agents, 1))
         steps += 1
     assert terms["agent_0"] and not truncs["agent_0"]
-    m = infos["agent_0"]["episode_metrics"]
+    m = episode_metrics_from_infos(infos)  # (the infos' flat entries hold the same dict)
+    assert m == env.last_episode_metrics
     assert infos["agent_0"]["converged"] and m["convergence_time"] == pytest.approx(steps * 0.01)
     assert m["events_to_convergence"] == m["events_per_agent"] == [steps] * 5
     assert m["centroid_drift"] < 1e-12  # everyone fires together: the centroid is fixed
@@ -288,3 +298,87 @@ def test_split_observation_helper():
     assert parts["offsets"].shape == (3, 2) and parts["mask"].sum() == 2  # agent 1 has two neighbours
     with pytest.raises(ValueError, match="expected 19"):
         env.layout.split(np.zeros(3))
+
+
+# ------------------------------------------------- infos: numbers only, the metrics as "episode/<name>"
+INFO_KW = dict(formation="square", init="perturbed", init_noise=0.5, max_cycles=25, dt=0.05)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (bool, int, float, np.integer, np.floating))
+
+
+@settings(max_examples=20, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    p=st.floats(0.0, 1.0),
+    extra=st.sampled_from([{}, {"event_dropout": 0.3}, {"shield_margin": 0.14}, {"terminate_on_convergence": True}]),
+)
+def test_infos_hold_numbers_with_the_same_keys_and_the_metrics_at_the_end(seed, p, extra):
+    """Every info of every step (reset included) holds only numbers under one key set (what TorchRL's
+    PettingZooWrapper stacks); the "episode/<name>" entries are 0 until the last step, then the ended
+    episode's metrics, which episode_metrics_from_infos turns back into exactly last_episode_metrics."""
+    kw = {**INFO_KW, "convergence_tol": 0.05, **extra}
+    env = parallel_env(**kw)
+    rng = np.random.default_rng(seed)
+    _, infos = env.reset(seed=seed)
+    keys = set(infos["agent_0"])
+    names = episode_metric_names(env.config)
+    assert {k for k in keys if k.startswith(EPISODE_PREFIX)} == {EPISODE_PREFIX + m for m in names}
+    while True:
+        for info in infos.values():
+            assert set(info) == keys and all(_is_number(v) for v in info.values())
+        if not env.agents:
+            break
+        assert all(infos[a][EPISODE_PREFIX + m] == 0 for a in env.possible_agents for m in names)
+        _, _, _, _, infos = env.step({a: int(rng.random() < p) for a in env.agents})
+    m = env.last_episode_metrics
+    assert list(m) == list(names)  # (the engine's metrics, in its order: episode_metric_names knows them all)
+    assert episode_metrics_from_infos(infos) == m
+    per_agent = per_agent_metric_names(env.config)
+    for i, a in enumerate(env.possible_agents):
+        for name in per_agent:
+            v = infos[a][EPISODE_PREFIX + name]
+            assert v == (math.inf if m[name] is None else m[name][i])
+
+
+def test_last_episode_metrics_outlives_the_reset_and_is_a_copy():
+    env = parallel_env(**INFO_KW)
+    env.reset(seed=0)
+    assert env.last_episode_metrics is None
+    while env.agents:
+        env.step(dict.fromkeys(env.agents, 1))
+    m = env.last_episode_metrics
+    assert m == env.metrics() and m["steps"] == 25
+    kept = env.metrics()
+    m["events_per_agent"].append(99)  # (the caller's copy: the env's stays as it was)
+    m["return"] = 1.0
+    env.reset()
+    assert env.last_episode_metrics == kept and env.metrics()["steps"] == 0
+
+
+def test_episode_metrics_from_infos_refuses_infos_of_a_running_episode():
+    env = parallel_env(**INFO_KW)
+    _, infos = env.reset(seed=0)
+    with pytest.raises(ValueError, match="no ended episode"):
+        episode_metrics_from_infos(infos)
+    with pytest.raises(ValueError, match="at least one agent"):
+        episode_metrics_from_infos({})
+
+
+def test_episode_entries_round_trip_none_and_flags():
+    m = {
+        "events_per_agent": [3, 1],
+        "events_to_convergence": None,
+        "convergence_time": None,
+        "min_inter_event_time": 0.02,
+        "final_error_norm": float("nan"),  # (a diverged episode's norm may be NaN: stays a float, not None)
+        "steps": 7,
+        "diverged": True,
+    }
+    entries = episode_entries(m, 2)
+    assert entries[1]["episode/events_per_agent"] == 1.0 and entries[0]["episode/events_to_convergence"] == math.inf
+    assert entries[0]["episode/diverged"] == 1.0 and entries[0]["episode/convergence_time"] == math.inf
+    back = episode_metrics_from_infos(entries)
+    assert math.isnan(back.pop("final_error_norm")) and back == {k: v for k, v in m.items() if k != "final_error_norm"}
+    assert type(back["steps"]) is int and type(back["diverged"]) is bool

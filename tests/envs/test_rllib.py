@@ -20,6 +20,7 @@ else:
 pytest.importorskip("ray.rllib")
 
 from formation_env import parallel_env  # noqa: E402
+from formation_env.parallel import episode_metrics_from_infos  # noqa: E402
 from formation_env.rllib import (  # noqa: E402
     MULTI_AGENT_ENV,
     SLOTS_ENV,
@@ -96,7 +97,7 @@ def test_slot_env_matches_parallel_env_step_for_step_across_resets():
             assert info["_episode_metrics"][sl].all() == (not e.agents)
             if not e.agents:
                 ended += 1
-                assert all(m == inf["agent_0"]["episode_metrics"] for m in info["episode_metrics"][sl])
+                assert all(m == e.last_episode_metrics for m in info["episode_metrics"][sl])
         pending = info["_episode_metrics"].reshape(copies, n)[:, 0]
     assert ended >= 10 and resets >= 9
 
@@ -117,7 +118,8 @@ def test_multi_agent_env_matches_parallel_env_step_for_step_across_resets():
         assert rew == prew and {k: v for k, v in term.items() if k != "__all__"} == pterm
         assert term["__all__"] == all(pterm.values()) and trunc["__all__"] == all(ptrunc.values())
         if term["__all__"] or trunc["__all__"]:
-            assert env.agents == [] and info["agent_0"]["episode_metrics"] == pinfo["agent_0"]["episode_metrics"]
+            assert env.agents == [] and env.env.last_episode_metrics == ref.last_episode_metrics
+            assert episode_metrics_from_infos(info) == ref.last_episode_metrics
             episodes += 1
             obs, _ = env.reset()
             pobs, _ = ref.reset()

@@ -258,7 +258,7 @@ def test_sb3_done_slots_describe_the_ended_episode_and_obs_the_new_one():
         last = [t.step(dict.fromkeys(t.agents, 1)) for t in twins]
     assert dones.all()
     for k, t in enumerate(twins):
-        last_obs, *_, twin_infos = last[k]
+        last_obs = last[k][0]
         new_obs, _ = t.reset()
         for i, agent in enumerate(t.possible_agents):
             slot = infos[k * 3 + i]
@@ -271,7 +271,7 @@ def test_sb3_done_slots_describe_the_ended_episode_and_obs_the_new_one():
             }
             assert (slot["formation"], slot["time_unit"]) == (t.formation.name, t.formation.time_unit)
             np.testing.assert_array_equal(slot["terminal_observation"], last_obs[agent])
-            assert slot["episode_metrics"] == twin_infos[agent]["episode_metrics"]
+            assert slot["episode_metrics"] == t.last_episode_metrics
             np.testing.assert_array_equal(obs[k * 3 + i], new_obs[agent])
 
 
