@@ -66,6 +66,14 @@ class FormationVecEnv(EngineView):
     give the same episodes (the reset steps of ``"next_step"`` removed). This
     is the mode gymnasium's vector API and RLlib expect.
 
+    ``reset_copies(copies, seed=None)`` starts new episodes in some copies
+    only (a boolean mask ``(B,)`` or indices) and returns their first
+    observations ``(k, n, obs_dim)``; the other copies go on untouched, bit for
+    bit. A batched wrapper whose framework decides when a finished copy
+    restarts (TorchRL's partial ``reset``) uses ``autoreset="next_step"`` and
+    calls it for the copies that ended: they then never take the discarded
+    reset step. ``seed(seed)`` seeds the copies' generators without a reset.
+
     The arrays returned are fresh copies. ``observation_space`` /
     ``action_space`` are one agent's (``Box``, ``Discrete(2)``).
     """
@@ -100,10 +108,17 @@ class FormationVecEnv(EngineView):
             raise ValueError(f"seed must be an int or {self.num_envs} seeds, got {len(seeds)}")
         return seeds
 
-    def reset(self, seed=None, options=None):
+    def seed(self, seed) -> None:
+        """Seed every copy's generator (copy b with ``seed + b``, or ``seed[b]`` for a sequence) without
+        starting new episodes: each copy's next start (and its sensing noise and dropout draws from now on)
+        come from its new generator, so ``seed(s)`` then ``reset()`` is ``reset(seed=s)``. ``None`` changes
+        nothing."""
         for b, s in enumerate(self._seeds(seed)):
             if s is not None:
                 self._engine.seed(b, s)
+
+    def reset(self, seed=None, options=None):
+        self.seed(seed)
         self._engine.reset(np.arange(self.num_envs))
         self._pending[:] = False
         self._last_fired[:] = True
@@ -113,6 +128,68 @@ class FormationVecEnv(EngineView):
         if self.autoreset == "next_step":
             infos["autoreset"] = np.zeros(self.num_envs, dtype=bool)
         return self._engine.observe().copy(), infos
+
+    def reset_copies(self, copies, seed=None) -> np.ndarray:
+        """Start new episodes in some copies only; the others go on untouched.
+
+        ``copies``: a boolean mask ``(B,)`` or a sequence of distinct copy indices. ``seed``: None (each copy
+        draws its start from its own generator, as an autoreset does), an int (copy b is seeded with
+        ``seed + b``, as :meth:`reset` seeds it) or one seed per copy reset, in the order given. Returns the
+        new episodes' first observations, ``(k, n, obs_dim)`` float32 in the order of ``copies`` (a mask: in
+        index order). A copy pending its ``"next_step"`` reset is reset here instead (its next step is an
+        ordinary one). Bad copies raise TypeError (not a mask or integers) or ValueError (out of range,
+        repeated, a mask of the wrong length), naming them.
+        """
+        idx = self._copy_indices(copies)
+        if seed is not None and idx.size:
+            if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
+                seeds = [int(seed) + int(b) for b in idx]
+            elif isinstance(seed, (str, bytes, bool)) or not hasattr(seed, "__len__"):
+                raise TypeError(f"seed must be None, an int or a sequence of {idx.size} ints, got {seed!r}")
+            else:
+                seeds = list(seed)
+                if len(seeds) != idx.size:
+                    raise ValueError(f"seed must be an int or {idx.size} seeds (one per copy reset), got {len(seeds)}")
+            for s in seeds:  # (all checked before any is used: a refused seed changes nothing)
+                if isinstance(s, (bool, np.bool_)) or not isinstance(s, (int, np.integer)):
+                    raise TypeError(f"seed must be None or a non-negative integer, got {s!r}")
+                if s < 0:
+                    raise ValueError(f"seed must be None or a non-negative integer, got {s!r}")
+            for b, s in zip(idx, seeds):
+                self._engine.seed(int(b), s)
+        if idx.size:
+            self._engine.reset(idx)
+            self._pending[idx] = False
+            self._last_fired[idx] = True
+            if 0 in idx:
+                self._trail_restart()
+        return self._engine.observe(idx)[idx].copy()
+
+    def _copy_indices(self, copies) -> np.ndarray:
+        """``copies`` (a boolean mask of B or distinct indices) as an int64 array of indices, checked."""
+        if isinstance(copies, (bool, np.bool_, str, bytes)) or not hasattr(copies, "__len__"):
+            raise TypeError(
+                f"copies must be a boolean mask of {self.num_envs} or a sequence of indices, got {copies!r}"
+            )
+        a = np.asarray(copies)
+        if a.ndim != 1:
+            raise ValueError(
+                f"copies must be one-dimensional (a mask of {self.num_envs} or indices), got shape {a.shape}"
+            )
+        if a.dtype.kind == "b":
+            if a.size != self.num_envs:
+                raise ValueError(f"a mask of copies must have {self.num_envs} entries, got {a.size}")
+            return np.flatnonzero(a)
+        if a.size == 0:
+            return np.zeros(0, dtype=np.int64)
+        if a.dtype.kind not in "iu":
+            raise TypeError(f"copies must be a boolean mask or integer indices, got {copies!r}")
+        bad = a[(a < 0) | (a >= self.num_envs)]
+        if bad.size:
+            raise ValueError(f"copy index {int(bad[0])} out of range: there are {self.num_envs} copies")
+        if np.unique(a).size != a.size:
+            raise ValueError(f"copies must be distinct, got {a.tolist()}")
+        return a.astype(np.int64)
 
     # ------------------------------------------------------------------ step
     def _check_actions(self, actions) -> np.ndarray:

@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from formation_env import make_formation, parallel_env
 from formation_env.vector import FormationVecEnv
@@ -134,3 +136,115 @@ def test_batched_arithmetic_does_not_depend_on_batch_size(B, formation):
         np.testing.assert_array_equal(one.positions[0], many.positions[B - 1])
         np.testing.assert_array_equal(r1[0], rB[B - 1])
         np.testing.assert_array_equal(one.observe()[0], many.observe()[B - 1])
+
+
+# ------------------------------------------------------------- reset_copies, seed
+SMALL = dict(formation="square", init="perturbed", init_noise=0.4, local_frames=True, max_cycles=40, dt=0.05)
+
+
+def _parallel_obs(kw: dict, seed: int) -> np.ndarray:
+    e = parallel_env(**kw)
+    obs, _ = e.reset(seed=seed)
+    return np.stack([obs[a] for a in e.possible_agents])
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    mask=st.lists(st.booleans(), min_size=4, max_size=4),
+    before=st.integers(0, 6),
+    seed=st.one_of(st.none(), st.integers(0, 1000)),
+    mode=st.sampled_from(["same_step", "next_step"]),
+)
+def test_reset_copies_restarts_those_copies_and_leaves_the_others_bit_for_bit(mask, before, seed, mode):
+    """For any mask, any step of the episode: the other copies go on exactly as an untouched twin's; a copy
+    reset with seed s starts what ``parallel_env(...).reset(seed=s + b)`` starts."""
+    B = 4
+    venv, twin = FormationVecEnv(B, autoreset=mode, **SMALL), FormationVecEnv(B, autoreset=mode, **SMALL)
+    venv.reset(seed=3)
+    twin.reset(seed=3)
+    rng = np.random.default_rng(before)
+    for _ in range(before):
+        a = rng.integers(0, 2, (B, venv.n_agents))
+        venv.step(a)
+        twin.step(a)
+    m = np.array(mask)
+    new = venv.reset_copies(m, seed=seed)
+    assert new.shape == (m.sum(), venv.n_agents, venv.obs_size) and new.dtype == np.float32
+    for k, b in enumerate(np.flatnonzero(m)):
+        assert venv.layout.split(new[k])["time"].max() == 0.0
+        if seed is not None:
+            np.testing.assert_array_equal(new[k], _parallel_obs(SMALL, seed + int(b)))
+    keep = ~m
+    for _ in range(8):
+        a = rng.integers(0, 2, (B, venv.n_agents))
+        o, r, te, tr, info = venv.step(a)
+        to, tr_, tte, ttr, tinfo = twin.step(a)
+        np.testing.assert_array_equal(o[keep], to[keep])
+        np.testing.assert_array_equal(r[keep], tr_[keep])
+        np.testing.assert_array_equal(venv.state()[keep], twin.state()[keep])
+        np.testing.assert_array_equal(info["events"][keep], tinfo["events"][keep])
+
+
+def test_reset_copies_takes_indices_in_their_order_and_a_seed_per_copy():
+    venv = FormationVecEnv(3, **SMALL)
+    venv.reset(seed=0)
+    new = venv.reset_copies([2, 0], seed=[50, 60])
+    np.testing.assert_array_equal(new[0], _parallel_obs(SMALL, 50))
+    np.testing.assert_array_equal(new[1], _parallel_obs(SMALL, 60))
+    assert venv.reset_copies([]).shape == (0, venv.n_agents, venv.obs_size)
+
+
+def test_reset_copies_without_a_seed_draws_what_an_autoreset_draws():
+    """Unseeded, a copy restarts from its own generator: the start an autoreset at that point would give."""
+    kw = {**SMALL, "max_cycles": 3}
+    venv, ref = FormationVecEnv(2, autoreset="next_step", **kw), FormationVecEnv(2, **kw)
+    venv.reset(seed=9)
+    ref.reset(seed=9)
+    for _ in range(3):
+        a = np.ones((2, venv.n_agents), dtype=np.int64)
+        venv.step(a)
+        ref_obs, *_ = ref.step(a)  # (same_step: the ended copies restart here)
+    new = venv.reset_copies(np.array([True, True]))
+    np.testing.assert_array_equal(new, ref_obs)
+    # The pending next_step reset was done by reset_copies: the next step is an ordinary one.
+    _, rew, *_, info = venv.step(np.ones((2, venv.n_agents), dtype=np.int64))
+    assert not info["autoreset"].any() and (rew != 0).all()
+
+
+def test_seed_then_reset_is_reset_with_the_seed():
+    a, b = FormationVecEnv(3, **SMALL), FormationVecEnv(3, **SMALL)
+    a.seed(21)
+    oa, _ = a.reset()
+    ob, _ = b.reset(seed=21)
+    np.testing.assert_array_equal(oa, ob)
+
+
+@pytest.mark.parametrize(
+    "copies,seed,error,match",
+    [
+        ([3], None, ValueError, "copy index 3 out of range"),
+        ([-1], None, ValueError, "copy index -1 out of range"),
+        ([0, 0], None, ValueError, "distinct"),
+        (np.array([True, False]), None, ValueError, "mask of copies must have 3"),
+        ([[0]], None, ValueError, "one-dimensional"),
+        (1, None, TypeError, "boolean mask of 3 or a sequence"),
+        ([0.5], None, TypeError, "integer indices"),
+        ([0, 1], [1], ValueError, "2 seeds"),
+        ([0], "s", TypeError, "seed must be"),
+        ([0], -1, ValueError, "non-negative"),
+    ],
+)
+def test_reset_copies_refuses_bad_copies_and_seeds(copies, seed, error, match):
+    venv = FormationVecEnv(3, **SMALL)
+    venv.reset(seed=0)
+    with pytest.raises(error, match=match):
+        venv.reset_copies(copies, seed=seed)
+
+
+def test_a_refused_seed_changes_nothing():
+    venv, twin = FormationVecEnv(3, **SMALL), FormationVecEnv(3, **SMALL)
+    venv.reset(seed=0)
+    twin.reset(seed=0)
+    with pytest.raises(ValueError, match="non-negative"):
+        venv.reset_copies([0, 1], seed=[5, -5])
+    np.testing.assert_array_equal(venv.reset_copies([0, 1]), twin.reset_copies([0, 1]))
