@@ -170,3 +170,29 @@ def test_the_engine_and_the_core_know_nothing_of_the_env_apis():
                 elif isinstance(node, ast.ImportFrom) and not node.level and node.module.split(".")[0] in apis:
                     offenders.append((name, node.module))
     assert offenders == []
+
+
+def test_the_library_needs_no_torch_and_the_torchrl_face_names_its_extra():
+    """torch is no core dependency: with torch and torchrl unimportable, ``import formation_env`` and the
+    vector env work, and ``formation_env.torchrl`` (imported only on demand) says which extra to install."""
+    code = """
+import sys
+for name in ("torch", "torchrl", "tensordict"):
+    sys.modules[name] = None  # (import now raises ImportError)
+import numpy as np
+import formation_env
+from formation_env.vector import FormationVecEnv
+env = FormationVecEnv(2)
+env.reset(seed=0)
+env.step(np.ones((2, env.n_agents), dtype=np.int64))
+env.reset_copies([1])
+try:
+    import formation_env.torchrl
+except ImportError as e:
+    assert "formation-env[torchrl]" in str(e) and "torch==2.13.0" in str(e), e
+else:
+    raise AssertionError("formation_env.torchrl imported without torch")
+print("ok")
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
