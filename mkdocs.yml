@@ -113,6 +113,7 @@ nav:
   - Frameworks:
       - Stable-Baselines3: sb3.md
       - Ray RLlib: rllib.md
+      - TorchRL: torchrl.md
   - Performance:
       - performance.md
       - Benchmarks: bench.md

@@ -57,8 +57,8 @@ class FormationTorchRLEnv(EnvBase):
 
     ``("agents", "action")``: ``Categorical(2)`` of shape ``(B, n)``, int64 *indices* (1 = trigger now,
     0 = hold), not one-hot: what VMAS and PettingZooWrapper give with their default
-    ``categorical_actions=True``, and what TorchRL's multi-agent examples and BenchMARL's discrete
-    policies (a ``Categorical`` distribution over 2 logits) sample.
+    ``categorical_actions=True``, what TorchRL's multi-agent examples sample (a ``Categorical``
+    distribution over 2 logits per agent) and what BenchMARL's discrete algorithms take from those envs.
 
     ## Observation Space
 

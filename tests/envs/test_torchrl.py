@@ -79,6 +79,8 @@ def test_layout_and_names():
     assert {"dropped_events", "forced_events"} <= set(env.metric_names)
     assert env.full_observation_spec[METRICS_KEY, "events_per_agent"].shape == (2, 3)
     assert env.full_observation_spec[METRICS_KEY, "convergence_time"].shape == (2,)
+    env.close()
+    assert env.is_closed
 
 
 def test_arguments_are_checked_by_the_vector_env():
