@@ -5,7 +5,7 @@ the other way round.
 """
 
 from . import policies
-from .learned import SHIPPED_MODEL, LearnedPolicy
+from .learned import SHIPPED_MODEL, SHIPPED_NOISE_MODEL, LearnedPolicy
 from .planner import RolloutTrigger, run_planner
 from .policies import (  # noqa: F401  (re-exported)
     POLICY_NAMES,
@@ -27,4 +27,12 @@ from .policies import (  # noqa: F401  (re-exported)
 )
 from .rollout import run_episode
 
-__all__ = [*policies.__all__, "LearnedPolicy", "SHIPPED_MODEL", "RolloutTrigger", "run_episode", "run_planner"]
+__all__ = [
+    *policies.__all__,
+    "LearnedPolicy",
+    "SHIPPED_MODEL",
+    "SHIPPED_NOISE_MODEL",
+    "RolloutTrigger",
+    "run_episode",
+    "run_planner",
+]

@@ -35,6 +35,7 @@ from .policies import MarginTrigger, Policy
 __all__ = [
     "LearnedPolicy",
     "SHIPPED_MODEL",
+    "SHIPPED_NOISE_MODEL",
     "read_config",
     "check_run_config",
     "write_run",
@@ -47,6 +48,9 @@ __all__ = [
 
 #: The model shipped with the project (``formation-env evaluate --policy learned``).
 SHIPPED_MODEL = Path(__file__).parent / "models" / "ppo_trigger"
+#: The model shipped for sensing noise (``--policy learned-noise``): trained at noise 1e-3 of the mean distance,
+#: with events after convergence costing (docs/learning/noise.md).
+SHIPPED_NOISE_MODEL = Path(__file__).parent / "models" / "ppo_trigger_noise"
 
 
 #: The run-folder layout this module reads and writes (:func:`write_run`): config.json's ``format``.

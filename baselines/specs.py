@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from .learned import LearnedPolicy
+from .learned import SHIPPED_NOISE_MODEL, LearnedPolicy
 from .policies import POLICY_NAMES, Policy, Shielded, make_policy
 
 __all__ = ["policy_from_spec", "SHIELD_PREFIX"]
@@ -22,7 +22,8 @@ def policy_from_spec(spec: str) -> Policy:
     environment's sensing noise, set when bound; default KAPPA 10.83, :data:`formation_env.core.events.DEADBAND_KAPPA`;
     0 or no noise: the paper's rule), ``margin-deadband`` / ``margin-deadband:KAPPA`` (the margin rule at the
     paper's sigma with that offset),
-    ``periodic:PERIOD``, ``always``, ``never``, ``learned`` (the shipped model)
+    ``periodic:PERIOD``, ``always``, ``never``, ``learned`` (the shipped model), ``learned-noise`` (the one
+    shipped for sensing noise)
     and ``learned:PATH`` (a run folder); ``shielded:SPEC`` is any of these with the margin rule at the paper's
     sigma as a shield (:class:`~baselines.policies.Shielded`: it fires also where the margin rule does).
     """
@@ -38,7 +39,7 @@ def policy_from_spec(spec: str) -> Policy:
     name, colon, arg = spec.partition(":")
     if colon and not arg:
         raise ValueError(f"policy spec {spec!r} ends with ':'; give a parameter or drop the colon")
-    known = ("paper", "learned", *POLICY_NAMES, "shielded:SPEC")
+    known = ("paper", "learned", "learned-noise", *POLICY_NAMES, "shielded:SPEC")
     if name not in known:
         raise ValueError(
             f"unknown policy {spec!r}; expected one of {', '.join(known)} (some take ':PARAM', e.g. "
@@ -46,6 +47,10 @@ def policy_from_spec(spec: str) -> Policy:
         )
     if name == "learned":
         return LearnedPolicy(arg, name=f"learned:{arg}") if arg else LearnedPolicy()
+    if name == "learned-noise":
+        if arg:
+            raise ValueError(f"'learned-noise' takes no parameter (it is the shipped run), got {spec!r}")
+        return LearnedPolicy(SHIPPED_NOISE_MODEL, name="learned-noise")
     params = {
         "distributed": "gamma",
         "threshold": "c",

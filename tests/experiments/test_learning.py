@@ -632,3 +632,26 @@ def test_bad_reward_or_tolerance_is_refused_at_construction(kwargs, match):
 
     with pytest.raises(ValueError, match=match):
         TrainArgs(**kwargs)
+
+
+def test_the_shipped_noise_model_is_small_documented_and_named_by_its_spec():
+    """baselines/models/ppo_trigger_noise: the run folder of the noise recipe (docs/learning/noise.md), read by
+    the spec ``learned-noise``, trained with the noise, the tolerance and the error cost its README names."""
+    from baselines.learned import SHIPPED_NOISE_MODEL
+    from baselines.specs import policy_from_spec
+
+    shipped = [f for f in SHIPPED_NOISE_MODEL.iterdir() if f.suffix in (".json", ".npz", ".zip", ".md")]
+    assert {f.name for f in shipped} == {"config.json", "policy.npz", "model.zip", "README.md"}
+    assert sum(f.stat().st_size for f in shipped) < 1_000_000
+    cfg = json.loads((SHIPPED_NOISE_MODEL / "config.json").read_text())
+    (kw,) = cfg["env_kwargs"]
+    assert kw["sensing_noise"] == 0.002 and kw["terminate_on_convergence"] is False
+    assert (kw["convergence_tol"], kw["error_weight"]) == (0.0026, 10000.0)
+    assert cfg["training_seeds"]["last"] < 1_000_000  # disjoint from the selection and evaluation seeds
+    readme = (SHIPPED_NOISE_MODEL / "README.md").read_text()
+    assert f"--seed {cfg['args']['seed']} " in readme and "--error-weight 10000" in readme
+    policy = policy_from_spec("learned-noise")
+    assert policy.name == "learned-noise" and policy.path == SHIPPED_NOISE_MODEL
+    assert "log_error_over_floor" in policy.feature_names
+    with pytest.raises(ValueError, match="takes no parameter"):
+        policy_from_spec("learned-noise:3")
