@@ -4,7 +4,8 @@ agents."""
 from __future__ import annotations
 
 HELP = (
-    "train a shared trigger policy with PPO (needs the train extra, or the rllib extra with --backend rllib); "
+    "train a shared trigger policy with PPO (needs the train extra, or the rllib extra with --backend rllib), or "
+    "with a BenchMARL algorithm (--backend benchmarl --algorithm mappo|ippo|qmix|vdn|iql|masac|isac); "
     "writes a run folder (with --seeds, one per seed: OUT/seed_<s>)"
 )
 
@@ -32,7 +33,15 @@ def run(args) -> int:
     if args.seed is None:
         args.seed = TrainArgs.seed  # (the dataclass default)
     targs = dataclass_from_args(TrainArgs, args)  # (every field checked; messages name the flags)
-    if targs.backend == "rllib":
+    if targs.backend == "benchmarl":
+        try:
+            import benchmarl  # noqa: F401
+        except ImportError:
+            raise ValueError(
+                "--backend benchmarl needs BenchMARL: pip install torch==2.13.0 -e '.[torchrl,benchmarl]' "
+                "(torch named in the same command, so pip keeps the CPU build)"
+            ) from None
+    elif targs.backend == "rllib":
         try:
             import ray.rllib  # noqa: F401
         except ImportError:

@@ -28,6 +28,7 @@ __all__ = [
     "available_cores",
     "EPISODE_METRICS",
     "BACKENDS",
+    "ALGORITHMS",
     "RUN_CONTROL_FIELDS",
 ]
 
@@ -42,7 +43,9 @@ TRAIN_FORMATION_SEEDS = (0, 999_999)
 MIX_SIZE_RANGE = (4, 20)
 
 #: Training libraries ``train`` can run on.
-BACKENDS = ("sb3", "rllib")
+BACKENDS = ("sb3", "rllib", "benchmarl")
+#: The algorithms ``backend="benchmarl"`` trains (BenchMARL's discrete-action ones; sb3 and rllib train PPO).
+ALGORITHMS = ("mappo", "ippo", "qmix", "vdn", "iql", "masac", "isac")
 
 #: Fields that say how to run the training, not what is trained: not recorded in ``config.json``'s ``args``
 #: (so a seed folder's config is the one ``--seed s`` writes, and a retrain from it never overwrites by itself).
@@ -196,7 +199,17 @@ class TrainArgs:
     out: str = field(default="runs/ppo", metadata={"help": "run folder (created)"})
     backend: str = field(
         default="sb3",
-        metadata={"help": "sb3 (Stable-Baselines3, the train extra) or rllib (Ray RLlib, the rllib extra)"},
+        metadata={
+            "help": "sb3 (Stable-Baselines3, the train extra), rllib (Ray RLlib, the rllib extra) or benchmarl "
+            "(BenchMARL, the benchmarl extra)"
+        },
+    )
+    algorithm: str = field(
+        default="",
+        metadata={
+            "help": f"benchmarl: the algorithm, one of {', '.join(ALGORITHMS)} (empty: mappo); sb3 and rllib train "
+            "PPO and take none"
+        },
     )
     num_env_runners: int = field(
         default=0, metadata={"help": "rllib: Ray actors sampling in parallel (0: sample in the driver)"}
@@ -271,6 +284,7 @@ class TrainArgs:
             raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {self.lr_schedule!r}")
         if not isinstance(self.backend, str) or self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
+        self._check_benchmarl()
         for name in ("num_env_runners", "envs_per_runner"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
@@ -318,6 +332,31 @@ class TrainArgs:
                 member = resolve_formation(f"{spec.split(':')[0]}:{family[1]}:{TRAIN_FORMATION_SEEDS[0]}")
                 kwargs = env_kwargs_of(self, spec)
                 EnvConfig.from_kwargs(**{**kwargs, "formation": member, "dt": step_of(self, member)})
+
+    def _check_benchmarl(self) -> None:
+        """``algorithm``, and what a BenchMARL run cannot do (one task per experiment, no lr schedule)."""
+        if not isinstance(self.algorithm, str):
+            raise TypeError(f"algorithm must be a string, got {self.algorithm!r}")
+        if self.backend != "benchmarl":
+            if self.algorithm:
+                raise ValueError(
+                    f"algorithm applies to backend='benchmarl' only (sb3 and rllib train PPO), got "
+                    f"{self.algorithm!r} with backend={self.backend!r}"
+                )
+            return
+        if not self.algorithm:
+            self.algorithm = "mappo"
+        if self.algorithm not in ALGORITHMS:
+            raise ValueError(f"algorithm must be one of {', '.join(ALGORITHMS)}, got {self.algorithm!r}")
+        if len(self.formations) != 1 or self.mix_sizes:
+            raise ValueError(
+                f"backend='benchmarl' trains on one formation (a BenchMARL experiment runs one task), got "
+                f"{', '.join(training_formations(self))}"
+            )
+        if self.lr_schedule != "constant":
+            raise ValueError(
+                f"backend='benchmarl' has a constant learning rate only, got lr_schedule={self.lr_schedule!r}"
+            )
 
     def _check_mix(self) -> None:
         """``dtau``, ``mix_sizes``, ``mix_copies`` and the families among ``formations``."""

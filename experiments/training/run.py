@@ -1,5 +1,6 @@
 """Training runs: one run, or one per training seed (in worker processes), into run folders that are all
-checked before anything trains. :func:`train` hands each run to its backend (:mod:`.sb3`, :mod:`.rllib`)."""
+checked before anything trains. :func:`train` hands each run to its backend (:mod:`.sb3`, :mod:`.rllib`,
+:mod:`.benchmarl`)."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ __all__ = ["train", "train_seeds", "check_folders", "check_out_folder"]
 
 
 def train(args: TrainArgs) -> Path:
-    """Train PPO as ``args`` says (on ``args.backend``); returns the run folder.
+    """Train as ``args`` says (PPO on sb3 or rllib, ``args.algorithm`` on benchmarl); returns the run folder.
 
     With ``args.seeds``, one run per seed in ``args.out/seed_<s>`` (:func:`train_seeds`); returns ``args.out``.
     A non-empty run folder is refused unless ``args.overwrite`` (:func:`check_folders`), before any training.
@@ -29,6 +30,10 @@ def train(args: TrainArgs) -> Path:
 
 
 def _train_one(args: TrainArgs, label: str = "") -> Path:
+    if args.backend == "benchmarl":
+        from .benchmarl import train_benchmarl  # (imports benchmarl and torch: the benchmarl extra)
+
+        return train_benchmarl(args, label=label)
     if args.backend == "rllib":
         return train_rllib(args, label=label)
     return train_sb3(args, label=label)
