@@ -5,7 +5,8 @@ The flow: arguments -> the formation's BenchMARL task (:mod:`formation_env.bench
 the invariant observation, the state normalised for the critics and mixers) -> a BenchMARL ``Experiment`` with
 BenchMARL's MLP (``net_arch`` hidden layers, tanh, parameters shared by the agents) -> a run folder::
 
-    RUN/checkpoint/    BenchMARL's experiment folder (its checkpoint at the end: Experiment.reload_from_file)
+    RUN/checkpoint/    BenchMARL's experiment folder (config.json's "benchmarl_experiment"), with its checkpoint
+                       at the end (checkpoints/checkpoint_<frames>.pt: Experiment.reload_from_file)
     RUN/policy.npz     the shared actor (formation_env.benchmarl.export_actor), for baselines.LearnedPolicy
     RUN/config.json    as the other backends' (arguments, env kwargs, features, network, seeds, versions, fps),
                        with "algorithm" and "exported" (what the two outputs of policy.npz are)
@@ -36,7 +37,15 @@ from formation_env.core import INVARIANT_FEATURES, resolve_formation
 from .args import TrainArgs, env_kwargs_of, recorded_args
 from .rllib import CSV_FIELDS
 
-__all__ = ["train_benchmarl", "task_config_of", "experiment_of", "ProgressRows", "EXPORTED", "ON_POLICY"]
+__all__ = [
+    "train_benchmarl",
+    "train_experiment",
+    "task_config_of",
+    "experiment_of",
+    "ProgressRows",
+    "EXPORTED",
+    "ON_POLICY",
+]
 
 #: What ``policy.npz``'s two outputs are, per algorithm (argmax: the action the run's policy takes greedily).
 EXPORTED = {
@@ -189,6 +198,11 @@ class ProgressRows(Callback):
 def train_benchmarl(args: TrainArgs, label: str = "") -> Path:
     """Train ``args.algorithm`` on BenchMARL as ``args`` says; returns the run folder (see the module docstring).
     The folder is not checked here (:func:`experiments.training.train` refuses a non-empty one first)."""
+    return train_experiment(args, label)[0]
+
+
+def train_experiment(args: TrainArgs, label: str = ""):
+    """:func:`train_benchmarl`, returning ``(run folder, the trained Experiment)`` (its policy stays usable)."""
     import benchmarl
     import tensordict
     import torch
@@ -227,11 +241,12 @@ def train_benchmarl(args: TrainArgs, label: str = "") -> Path:
         backend="benchmarl",
         algorithm=args.algorithm,
         exported=EXPORTED[args.algorithm],
-        checkpoint=str(Path("checkpoint") / experiment.folder_name.name),
+        checkpoint="checkpoint",
+        benchmarl_experiment=experiment.folder_name.name,
         training_seeds={"first": args.seed, "last": args.seed + args.copies - 1},
         wall_time_s=round(wall, 1),
         fps=round(steps / wall),
     )
     if args.verbose:
         print(f"{prefix}: {steps} timesteps in {wall:.0f} s ({round(steps / wall)} agent-steps/s) -> {out}")
-    return out
+    return out, experiment
