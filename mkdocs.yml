@@ -114,6 +114,7 @@ nav:
       - Stable-Baselines3: sb3.md
       - Ray RLlib: rllib.md
       - TorchRL: torchrl.md
+      - BenchMARL: benchmarl.md
   - Performance:
       - performance.md
       - Benchmarks: bench.md

@@ -77,8 +77,9 @@ def task_config_of(args: TrainArgs) -> dict:
     return config
 
 
-def experiment_of(args: TrainArgs, save_folder, callbacks=()):
-    """The BenchMARL ``Experiment`` ``args`` describe (see the module docstring), saving into ``save_folder``."""
+def experiment_of(args: TrainArgs, save_folder, callbacks=(), **task_config):
+    """The BenchMARL ``Experiment`` ``args`` describe (see the module docstring), saving into ``save_folder``;
+    ``task_config`` overrides task config fields (``normalize_state=False``: the raw state)."""
     import torch
     from benchmarl.algorithms import (
         IppoConfig,
@@ -101,7 +102,7 @@ def experiment_of(args: TrainArgs, save_folder, callbacks=()):
         "masac": MasacConfig,
         "isac": IsacConfig,
     }
-    config = task_config_of(args)
+    config = {**task_config_of(args), **task_config}
     task = task_of(config.pop("formation"), **config)
     n = resolve_formation(args.formations[0]).n
     frames = args.n_steps * args.copies  # (copy-steps per iteration: n_steps of each copy)

@@ -357,3 +357,19 @@ def test_benchmarl_run_finds_the_tasks_through_the_plugin(tmp_path):
     assert len(folders) == 1
     logged = {p.name for p in folders[0].rglob("*.csv")}
     assert "trigger_converged_fraction.csv" in logged  # (log_info reached BenchMARL's csv logger)
+
+
+def test_neither_the_library_nor_another_hydra_app_imports_torch_through_this():
+    """``import formation_env`` needs no torch; the plugin leaves a Hydra app that is not BenchMARL alone."""
+    code = (
+        "import sys, formation_env, formation_env.core\n"
+        "from hydra._internal.config_search_path_impl import ConfigSearchPathImpl\n"
+        "from hydra_plugins.formation_env_benchmarl import FormationEnvSearchPathPlugin\n"
+        "path = ConfigSearchPathImpl()\n"
+        "FormationEnvSearchPathPlugin().manipulate_search_path(path)\n"
+        "assert not path.get_path(), path\n"
+        "assert not {'torch', 'benchmarl', 'formation_env.benchmarl'} & set(sys.modules), 'imported'\n"
+    )
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]
