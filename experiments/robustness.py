@@ -792,12 +792,17 @@ def _reading(report: dict) -> str:
 """
 
 
+#: The table's title when every policy is hand-designed (with a learned one it says so).
+TITLE = "# Robustness of the hand-designed triggers"
+
+
 def markdown(report: dict, command: str | None = None, image: str | None = None, front_image: str | None = None) -> str:
     """The robustness table (one row per effect, level and policy; the off level once, first), the noise
     floors, the deadband's kappa sweep, and what the words mean; ``command`` (the command line that wrote it) on
     top, ``image`` and ``front_image`` (the plots' paths relative to the table) under the tables."""
     p = report["protocol"]
-    out = ["# Robustness of the hand-designed triggers", ""]
+    learned = any(str(spec).removeprefix("shielded:").startswith("learned") for spec in p["policies"])
+    out = ["# Robustness of the triggers, learned and hand-designed" if learned else TITLE, ""]
     if command:
         out += ["Written by", "", "```bash", command, "```", ""]
     out.append(

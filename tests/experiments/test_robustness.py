@@ -325,5 +325,9 @@ def test_a_folder_of_seed_runs_gets_one_row_across_its_seeds(tmp_path):
     )
     from experiments.robustness import markdown
 
+    assert markdown(report).startswith("# Robustness of the triggers, learned and hand-designed\n")
+    assert markdown(alone).startswith("# Robustness of the triggers, learned")
+    hand = sweep(_delay_args(policies=("paper",), delay_levels=(2,), episodes=2))
+    assert markdown(hand).startswith("# Robustness of the hand-designed triggers\n")
     lines = [line for line in markdown(report).splitlines() if line.startswith("| delay | 2 ")]
     assert len(lines) == 2 and f"| {spec} (3 seeds) |" in lines[1]  # (no per-seed rows in the table)
