@@ -515,6 +515,14 @@ def across_seed_summary(rows: list[dict], seeds: list[int]) -> dict:
     return out
 
 
+def _canonical(spec: str) -> str:
+    """``spec`` with a learned run's path written one way (``learned:runs/x/`` is ``learned:runs/x``), so that one
+    folder named twice runs once."""
+    shield = "shielded:" if spec.startswith("shielded:") else ""
+    name, colon, path = spec[len(shield) :].partition(":")
+    return f"{shield}learned:{Path(path)}" if name == "learned" and colon and path else spec
+
+
 def plan_sweep(args: RobustnessArgs) -> SimpleNamespace:
     """Everything :func:`sweep` needs before its first run, with every argument combination checked: the fields,
     the memory the episodes need (evaluate's estimate and check, before the seeds are listed), the policies (and
@@ -535,7 +543,7 @@ def plan_sweep(args: RobustnessArgs) -> SimpleNamespace:
         f"one run at a time of {f.n} agents, {base['max_cycles'] - start_step} recorded steps",
     )
     seeds = list(range(args.seed, args.seed + args.episodes))
-    shown = list(dict.fromkeys(args.policies))
+    shown = list(dict.fromkeys(_canonical(spec) for spec in args.policies))
     specs, groups = expand_seed_runs(shown)  # (a folder of seed runs: every seed runs; its row is across seeds)
     policies = {spec: policy_from_spec(spec) for spec in specs}
     kappa_specs = {k: _kappa_spec(k) for k in args.kappas}
@@ -652,7 +660,9 @@ def sweep(args: RobustnessArgs, progress=None, plan: SimpleNamespace | None = No
         setting = {"effect": effect, "level": lv, "env": kw, "convergence_tol": tol}
         for spec in specs:
             row = summary(spec, kw, tol, f"{effect} {lv:g}")
-            extra = {"seed_of": seed_of[spec], "seed": plan.groups[seed_of[spec]][spec]} if spec in seed_of else {}
+            # (a seed's own row is in the table when it was asked for by name too, else only in the JSON)
+            folder = seed_of.get(spec) if spec not in plan.shown else None
+            extra = {"seed_of": folder, "seed": plan.groups[folder][spec]} if folder else {}
             results.append({**setting, "policy": spec, **extra, **row})
         for folder, runs in plan.groups.items():
             per_seed = [cache[(run, _key(kw))] for run in runs]

@@ -331,3 +331,18 @@ def test_a_folder_of_seed_runs_gets_one_row_across_its_seeds(tmp_path):
     assert markdown(hand).startswith("# Robustness of the hand-designed triggers\n")
     lines = [line for line in markdown(report).splitlines() if line.startswith("| delay | 2 ")]
     assert len(lines) == 2 and f"| {spec} (3 seeds) |" in lines[1]  # (no per-seed rows in the table)
+
+
+def test_a_folder_named_twice_runs_once_and_a_seed_named_alone_keeps_its_row(tmp_path):
+    from experiments.robustness import markdown
+
+    folder = tmp_path / "runs"
+    for s in (0, 1):
+        random_run_folder(folder / f"seed_{s}", seed=s, hidden=(8,))
+    spec, seed_1 = f"learned:{folder}", f"learned:{folder / 'seed_1'}"
+    report = sweep(_delay_args(policies=(spec, f"{spec}/", seed_1), delay_levels=(2,), episodes=2))
+    assert report["protocol"]["policies"] == [spec, seed_1]
+    assert [r["seed"] for r in report["results"] if r.get("seed_of") == spec] == [0]  # (seed 1 has its own row)
+    table = markdown(report)
+    assert f"| {seed_1} |" in table and table.count(f"| {spec} (2 seeds) |") == 1
+    assert _row(report, "delay", 2, spec)["seeds"] == [0, 1]
