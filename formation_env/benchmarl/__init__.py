@@ -171,8 +171,11 @@ class StateNormalization(Transform):
     statistics (the same state gives the same input throughout training, and on any formation size):
 
     - positions: centred on their centroid (the task is translation invariant) and divided by ``L``;
-    - held inputs and velocities: divided by ``L^3`` (``u = -g`` is length^3, and so is a velocity in the
-      formation's time unit ``1 / L^2``);
+    - held inputs: divided by ``L^3`` (``u = -g`` is length^3: a velocity in the single integrator's time unit
+      ``1 / L^2``, an acceleration in the double integrator's ``1 / L``);
+    - velocities (``dynamics="double"``): divided by ``L^2``, a length per the double integrator's time unit
+      ``1 / L`` (:func:`formation_env.core.dynamics.double_time_scale`; the engine's initial velocities have
+      std ``init_velocity_noise * L * sqrt(mean_k d_k^2)``);
     - time: divided by the horizon ``max_cycles * dt`` (0 to 1);
 
     then soft-clipped, ``b tanh(x / b)`` with ``b`` = :data:`STATE_BOUND`, so that a diverging episode (inputs
@@ -186,7 +189,10 @@ class StateNormalization(Transform):
         if not (scale > 0 and horizon > 0 and bound > 0):
             raise ValueError(f"scale, horizon and bound must be positive, got {scale!r}, {horizon!r}, {bound!r}")
         nd = n * dim
-        weights = [np.full(nd, 1 / scale), np.full(nd * (2 if double else 1), 1 / scale**3), np.full(1, 1 / horizon)]
+        weights = [np.full(nd, 1 / scale), np.full(nd, 1 / scale**3)]
+        if double:  # (state() puts the velocities after the held inputs)
+            weights.append(np.full(nd, 1 / scale**2))
+        weights.append(np.full(1, 1 / horizon))
         self.n, self.dim, self.bound = int(n), int(dim), float(bound)
         self.register_buffer("weights", torch.as_tensor(np.concatenate(weights), dtype=torch.float32))
 

@@ -153,27 +153,33 @@ def test_the_normalised_state_is_order_one(task, config):
     assert rms.mean() > 0.05  # (not squashed to nothing either)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=60, deadline=None)
 @given(
     n=st.integers(3, 6),
     dim=st.sampled_from([2, 3]),
     scale=st.floats(0.05, 50),
     offset=st.floats(-100, 100),
+    double=st.booleans(),
     seed=st.integers(0, 2**31),
 )
-def test_state_normalisation_ignores_translation_and_scale(n, dim, scale, offset, seed):
-    """The same shape at any size and place gives the same normalised state (positions x c, inputs x c^3)."""
+def test_state_normalisation_ignores_translation_and_scale(n, dim, scale, offset, double, seed):
+    """The same shape at any size and place gives the same normalised state: positions x c, inputs x c^3 and,
+    with ``double=True``, velocities x c^2 (the double integrator's time unit is 1/L, so a speed is L^2)."""
     rng = np.random.default_rng(seed)
-    p, u, t = rng.normal(size=(n, dim)), rng.normal(size=(n, dim)), rng.uniform(0, 5)
-    unit = StateNormalization(n, dim, 1.0, 5.0)
-    scaled = StateNormalization(n, dim, scale, 5.0)
+    p, u, v, t = rng.normal(size=(n, dim)), rng.normal(size=(n, dim)), rng.normal(size=(n, dim)), rng.uniform(0, 5)
+    unit = StateNormalization(n, dim, 1.0, 5.0, double=double)
+    scaled = StateNormalization(n, dim, scale, 5.0, double=double)
 
-    def state(p, u):
-        return torch.as_tensor(np.concatenate([p.ravel(), u.ravel(), [t]]), dtype=torch.float32)
+    def state(p, u, v):
+        parts = [p.ravel(), u.ravel(), *([v.ravel()] if double else []), [t]]
+        return torch.as_tensor(np.concatenate(parts), dtype=torch.float32)
 
-    a = unit._apply_transform(state(p, u))
-    b = scaled._apply_transform(state(scale * p + offset, scale**3 * u))
-    np.testing.assert_allclose(b.numpy(), a.numpy(), atol=2e-3 * (1 + abs(offset) / scale))
+    a = unit._apply_transform(state(p, u, v))
+    b = scaled._apply_transform(state(scale * p + offset, scale**3 * u, scale**2 * v))
+    # float32 rounds a position of size |offset| + scale |p| to 6e-8 of it; centring and dividing by the scale
+    # leave about 3 such roundings of |offset| / scale + |p|; twice that here (the tanh only shrinks errors)
+    atol = 1e-6 + 4e-7 * (abs(offset) / scale + np.abs(p).max())
+    np.testing.assert_allclose(b.numpy(), a.numpy(), rtol=1e-6, atol=atol)
 
 
 def test_state_normalisation_bounds_a_diverging_state():
