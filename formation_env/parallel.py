@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import math
+import numbers
+import re
+from collections.abc import Sequence
 
 import numpy as np
 from gymnasium import spaces
@@ -20,6 +23,8 @@ __all__ = [
     "per_agent_metric_names",
     "episode_entries",
     "episode_metrics_from_infos",
+    "metric_number",
+    "metric_numbers",
 ]
 
 #: The prefix of the episode-metric keys of every agent's info (``"episode/convergence_time"``, ...).
@@ -43,6 +48,8 @@ _METRICS = (
 )
 #: The metrics that hold one entry per agent (lists of n); the others are one number per episode.
 _PER_AGENT = frozenset({"events_per_agent", "events_to_convergence", "dropped_events", "forced_events"})
+#: The metrics an episode has only with ``event_dropout > 0`` / ``shield_margin > 0``; it has all the others.
+_CONDITIONAL = {"dropped_events": "event_dropout", "forced_events": "shield_margin"}
 #: The metrics that are None when there is nothing to measure (no convergence, fewer than two events): +inf
 #: as numbers (never converged, no gap between events; no finite value of theirs is infinite).
 _OPTIONAL = frozenset({"events_to_convergence", "convergence_time", "min_inter_event_time"})
@@ -53,11 +60,7 @@ _BOOLEAN = frozenset({"converged_at_end", "diverged"})
 def episode_metric_names(config) -> tuple[str, ...]:
     """The names of the metrics an episode of ``config`` (an :class:`~formation_env.config.EnvConfig`) has,
     in the order of ``metrics()``."""
-    skip = set()
-    if not config.event_dropout:
-        skip.add("dropped_events")
-    if not config.shield_margin:
-        skip.add("forced_events")
+    skip = {m for m, option in _CONDITIONAL.items() if not getattr(config, option)}
     return tuple(m for m in _METRICS if m not in skip)
 
 
@@ -66,43 +69,118 @@ def per_agent_metric_names(config) -> tuple[str, ...]:
     return tuple(m for m in episode_metric_names(config) if m in _PER_AGENT)
 
 
-def _number(value) -> float:
-    """A metric's value as a float: None (nothing to measure) is +inf, a bool is 0 / 1."""
-    return math.inf if value is None else float(value)
+def metric_number(value) -> float:
+    """One metric value as the number infos and tensors hold: None (nothing measured: never converged, no two
+    events) is +inf, a flag 0 / 1; NaN is +inf too (only an episode whose positions overflowed could give one),
+    so that equal runs give equal numbers."""
+    if value is None:
+        return math.inf
+    x = float(value)
+    return math.inf if math.isnan(x) else x
+
+
+def metric_numbers(metrics: dict, n: int) -> dict[str, float | list[float]]:
+    """docs/model.md's ``metrics`` of one episode of n agents as numbers (:func:`metric_number`): a float per
+    metric, a list of n floats per per-agent metric (all +inf when the metric is None), in ``metrics``'
+    order."""
+    out: dict[str, float | list[float]] = {}
+    for k, v in metrics.items():
+        if k in _PER_AGENT:
+            out[k] = [math.inf] * n if v is None else [metric_number(x) for x in v]
+        else:
+            out[k] = metric_number(v)
+    return out
 
 
 def episode_entries(metrics: dict, n: int) -> list[dict[str, float]]:
     """docs/model.md's ``metrics`` of one episode as n flat info entries, one dict per agent.
 
-    Agent i's dict holds ``"episode/<name>"`` for every metric: a float (+inf for None: never converged, no
-    gap between two events; 0 / 1 for a flag);
+    Agent i's dict holds ``"episode/<name>"`` for every metric: a float (:func:`metric_number`: +inf for None,
+    i.e. never converged or no gap between two events, and for NaN; 0 / 1 for a flag);
     for a per-agent metric (``events_per_agent``, ``events_to_convergence``, ``dropped_events``,
     ``forced_events``) agent i's own entry, so the agents' values stacked in order are the metric's list.
     :func:`episode_metrics_from_infos` turns the n dicts back into ``metrics``.
     """
-    shared = {EPISODE_PREFIX + k: _number(v) for k, v in metrics.items() if k not in _PER_AGENT}
-    out = []
-    for i in range(n):
-        entry = dict(shared)
-        for k in metrics:
-            if k in _PER_AGENT:
-                v = metrics[k]
-                entry[EPISODE_PREFIX + k] = math.inf if v is None else float(v[i])
-        out.append(entry)
-    return out
+    values = metric_numbers(metrics, n)
+    return [{EPISODE_PREFIX + k: v[i] if isinstance(v, list) else v for k, v in values.items()} for i in range(n)]
+
+
+_AGENT_KEY = re.compile(r"agent_(0|[1-9][0-9]*)")
+
+
+def _info_rows(infos) -> tuple[list[str], list[dict]]:
+    """The agents' infos in agent order and how to name each: a dict ``{"agent_<i>": info}`` sorted by i (the
+    indices must be 0 .. k-1), or a sequence of dicts in its own order."""
+    if isinstance(infos, dict):
+        if infos and not any(isinstance(v, dict) for v in infos.values()):
+            raise TypeError(
+                "infos must be the dict {agent: info} of every agent (or a sequence of their infos), got a dict "
+                f"of {type(next(iter(infos.values()))).__name__} values: one agent's info?"
+            )
+        index = {}
+        for key in infos:
+            match = _AGENT_KEY.fullmatch(key) if isinstance(key, str) else None
+            if match is None:
+                raise ValueError(f"infos keys must be the agents' names agent_<i>, got {key!r}")
+            index[key] = int(match.group(1))
+        if sorted(index.values()) != list(range(len(index))):
+            raise ValueError(
+                f"infos must hold every agent, agent_0 .. agent_{len(index) - 1}, got the indices "
+                f"{sorted(index.values())}"
+            )
+        labels = sorted(infos, key=index.__getitem__)
+        rows = [infos[k] for k in labels]
+    elif isinstance(infos, Sequence) and not isinstance(infos, (str, bytes)):
+        rows = list(infos)
+        labels = [f"infos[{i}]" for i in range(len(rows))]
+    else:
+        raise TypeError(
+            f"infos must be a dict {{agent: info}} or a sequence of the agents' info dicts, got {type(infos).__name__}"
+        )
+    for label, row in zip(labels, rows):
+        if not isinstance(row, dict):
+            raise TypeError(f"{label} must be an agent's info dict, got {type(row).__name__}")
+    return labels, rows
 
 
 def episode_metrics_from_infos(infos) -> dict:
     """The metrics dict (docs/model.md's, as ``metrics()`` gives it) from the ``"episode/<name>"`` entries
     of every agent's info, in agent order: ``infos`` is the parallel env's ``{agent: info}`` of an episode's
-    last step, or a sequence of the agents' infos. The inverse of :func:`episode_entries`: +inf is None again
-    for the metrics that may be None, integers and flags get their types back. Infos of a step that ended
-    no episode (``"episode/steps"`` 0) raise ValueError."""
-    rows = list(infos.values()) if isinstance(infos, dict) else list(infos)
+    last step (ordered by the index in ``agent_<i>``, whatever the dict's order), or a sequence of the agents'
+    infos (in its order). The inverse of :func:`episode_entries`: +inf is None again for the metrics that may
+    be None, integers and flags get their types back.
+
+    Raises TypeError for infos that are not a dict or sequence of info dicts (one agent's info, say) or an
+    entry that is not a number, and ValueError for keys other than ``agent_0 .. agent_<k-1>``, agents with
+    different ``"episode/"`` keys, unknown or missing metrics, and infos of a step that ended no episode
+    (``"episode/steps"`` 0)."""
+    labels, rows = _info_rows(infos)
     if not rows:
         raise ValueError("episode_metrics_from_infos needs the infos of at least one agent, got none")
-    names = [k[len(EPISODE_PREFIX) :] for k in rows[0] if isinstance(k, str) and k.startswith(EPISODE_PREFIX)]
-    if not names or not rows[0].get(EPISODE_PREFIX + "steps", 0):
+
+    def names_of(row: dict) -> list[str]:
+        return [k[len(EPISODE_PREFIX) :] for k in row if isinstance(k, str) and k.startswith(EPISODE_PREFIX)]
+
+    names = names_of(rows[0])
+    if not names:
+        raise ValueError(f"these infos hold no {EPISODE_PREFIX!r} entries (the parallel env's infos do)")
+    for label, row in zip(labels[1:], rows[1:]):
+        other = names_of(row)
+        if set(other) != set(names):
+            diff = sorted(set(other) ^ set(names))
+            raise ValueError(f"{label} has other {EPISODE_PREFIX} entries than {labels[0]}: they differ in {diff}")
+    unknown = [m for m in names if m not in _METRICS]
+    if unknown:
+        raise ValueError(f"unknown episode metrics {unknown}; the metrics are {list(_METRICS)}")
+    missing = [m for m in _METRICS if m not in _CONDITIONAL and m not in names]
+    if missing:
+        raise ValueError(f"these infos miss the episode metrics {missing} (every ended episode has them)")
+    for label, row in zip(labels, rows):
+        for m in names:
+            v = row[EPISODE_PREFIX + m]
+            if not isinstance(v, numbers.Real):
+                raise TypeError(f"{label}[{EPISODE_PREFIX + m!r}] must be a number, got {v!r}")
+    if not rows[0][EPISODE_PREFIX + "steps"]:
         raise ValueError("these infos hold no ended episode's metrics (they are 0 before an episode's last step)")
 
     def typed(name: str, value: float):
@@ -341,12 +419,16 @@ class FormationParallelEnv(EngineView, ParallelEnv):
     ``error_norm`` (``||e||``), ``max_normalized_error``, ``converged`` and
     ``time``, and ``"episode/<metric>"`` for each of docs/model.md's metrics of
     the episode: 0 until the episode's last step, then the ended episode's
-    value as a float (+inf for a metric that is None, i.e. never converged or
-    no two events; 0 / 1 for a flag; for a per-agent metric such as
-    ``events_per_agent``, this agent's own entry), so ``"episode/steps" > 0``
-    marks the last step. Every info holds only numbers, the same keys at every
-    step, so frameworks that stack infos into arrays (TorchRL's
-    ``PettingZooWrapper``) can, and equal runs have equal infos (no NaN).
+    value as a float (:func:`metric_number`: +inf for a metric that is None,
+    i.e. never converged or no two events, and for a NaN one; 0 / 1 for a
+    flag; for a per-agent metric such as ``events_per_agent``, this agent's
+    own entry), so ``"episode/steps" > 0`` marks the last step. Every info
+    holds only numbers, the same keys at every step, so frameworks that stack
+    infos into arrays (TorchRL's ``PettingZooWrapper``) can, and equal runs
+    have equal infos: the ``"episode/"`` entries are never NaN (0 before the
+    last step, +inf for a NaN metric). ``error_norm`` and
+    ``max_normalized_error`` are NaN only once positions overflow, and that
+    step ends the episode as diverged.
     ``env.last_episode_metrics`` is the ended episode's metrics as a dict
     (lists per agent, None where nothing was measured), and
     :func:`episode_metrics_from_infos` rebuilds that dict from the last infos.

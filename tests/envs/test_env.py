@@ -366,19 +366,95 @@ def test_episode_metrics_from_infos_refuses_infos_of_a_running_episode():
         episode_metrics_from_infos({})
 
 
-def test_episode_entries_round_trip_none_and_flags():
+def _full_metrics(**changes) -> dict:
+    """A whole metrics dict of a 2-agent episode (every name ``metrics()`` always gives), with ``changes``."""
     m = {
         "events_per_agent": [3, 1],
         "events_to_convergence": None,
         "convergence_time": None,
         "min_inter_event_time": 0.02,
-        "final_error_norm": float("nan"),  # (a diverged episode's norm may be NaN: stays a float, not None)
+        "final_error_norm": 0.5,
+        "centroid_drift": 0.0,
+        "control_effort": 1.5,
+        "time": 0.35,
         "steps": 7,
+        "converged_at_end": False,
         "diverged": True,
     }
+    return {**m, **changes}
+
+
+def test_episode_entries_round_trip_none_and_flags():
+    m = _full_metrics()
     entries = episode_entries(m, 2)
     assert entries[1]["episode/events_per_agent"] == 1.0 and entries[0]["episode/events_to_convergence"] == math.inf
     assert entries[0]["episode/diverged"] == 1.0 and entries[0]["episode/convergence_time"] == math.inf
     back = episode_metrics_from_infos(entries)
-    assert math.isnan(back.pop("final_error_norm")) and back == {k: v for k, v in m.items() if k != "final_error_norm"}
-    assert type(back["steps"]) is int and type(back["diverged"]) is bool
+    assert back == m and type(back["steps"]) is int and type(back["diverged"]) is bool
+
+
+def test_a_nan_metric_is_inf_in_the_infos():
+    """No NaN reaches an info (equal runs give equal infos): a NaN metric, which only an episode whose positions
+    overflowed could give, is +inf there."""
+    entries = episode_entries(_full_metrics(final_error_norm=math.nan, centroid_drift=math.nan), 2)
+    assert all(e["episode/final_error_norm"] == e["episode/centroid_drift"] == math.inf for e in entries)
+    assert not any(math.isnan(v) for e in entries for v in e.values())
+
+
+def _ended_infos() -> tuple[dict, dict]:
+    """The last infos and last_episode_metrics of a triangle episode in which agent 0 fires at every step and
+    the others every third."""
+    env = parallel_env(formation="triangle", max_cycles=30)
+    env.reset(seed=0)
+    k = 0
+    while env.agents:
+        _, _, _, _, infos = env.step({a: int(i == 0 or k % 3 == 0) for i, a in enumerate(env.agents)})
+        k += 1
+    return infos, env.last_episode_metrics
+
+
+def test_episode_metrics_from_infos_orders_a_dict_by_the_agent_index():
+    infos, m = _ended_infos()
+    assert m["events_per_agent"][0] > m["events_per_agent"][1]  # (agent 0 is told apart)
+    assert episode_metrics_from_infos(dict(reversed(infos.items()))) == m
+    assert episode_metrics_from_infos(dict(sorted(infos.items(), key=lambda kv: kv[0][::-1]))) == m
+    # agent_10 after agent_9, not after agent_1 (string order)
+    rows = episode_entries(_full_metrics(events_per_agent=list(range(12)), time=1.0), 12)
+    shuffled = {f"agent_{i}": rows[i] for i in sorted(range(12), key=str)}
+    assert episode_metrics_from_infos(shuffled)["events_per_agent"] == list(range(12))
+
+
+@pytest.mark.parametrize(
+    "make,error,match",
+    [
+        (lambda infos: {**infos, "agent_x": infos["agent_0"]}, ValueError, r"agent_<i>, got 'agent_x'"),
+        (lambda infos: {"a0": infos["agent_0"]}, ValueError, r"agent_<i>, got 'a0'"),
+        (
+            lambda infos: {k: v for k, v in infos.items() if k != "agent_1"},
+            ValueError,
+            r"every agent, agent_0 \.\. agent_1, got the indices \[0, 2\]",
+        ),
+        (lambda infos: infos["agent_0"], TypeError, r"one agent's info\?"),
+        (lambda infos: None, TypeError, r"dict .* or a sequence .*, got NoneType"),
+        (lambda infos: 5, TypeError, r"got int"),
+        (lambda infos: "abc", TypeError, r"got str"),
+        (lambda infos: [infos["agent_0"], 3], TypeError, r"infos\[1\] .* dict, got int"),
+        (lambda infos: [{"episode/steps": 3}], ValueError, r"miss .*events_per_agent"),
+        (lambda infos: [{}], ValueError, r"no 'episode/' entries"),
+        (lambda infos: [{**infos["agent_0"], "episode/colour": 1.0}], ValueError, r"unknown .*'colour'"),
+        (
+            lambda infos: [infos["agent_0"], {k: v for k, v in infos["agent_1"].items() if k != "episode/time"}],
+            ValueError,
+            r"infos\[1\].*episode/ entries.*infos\[0\].*'time'",
+        ),
+        (
+            lambda infos: [{**infos["agent_0"], "episode/time": "soon"}],
+            TypeError,
+            r"infos\[0\]\['episode/time'\] must be a number, got 'soon'",
+        ),
+    ],
+)
+def test_episode_metrics_from_infos_refuses_bad_infos_naming_them(make, error, match):
+    infos, _ = _ended_infos()
+    with pytest.raises(error, match=match):
+        episode_metrics_from_infos(make(infos))
