@@ -16,8 +16,6 @@ works too (one copy; its infos are the parallel env's numbers).
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 try:
@@ -31,7 +29,7 @@ except ImportError as e:  # (the library runs without torch: only this module ne
         'pip install "formation-env[torchrl]"'
     ) from e
 
-from .parallel import episode_metric_names, per_agent_metric_names
+from .parallel import episode_metric_names, metric_numbers, per_agent_metric_names
 from .vector import FormationVecEnv
 
 __all__ = ["FormationTorchRLEnv", "GROUP", "METRICS_KEY"]
@@ -71,8 +69,8 @@ class FormationTorchRLEnv(EnvBase):
     ``("episode_metrics", name)`` holds each of docs/model.md's metrics (``convergence_time``,
     ``events_per_agent``, ``steps``, ``diverged``, ...: ``episode_metric_names``) in the step an episode
     ends, as float64: +inf where nothing was measured (``convergence_time`` and ``events_to_convergence``
-    of an episode that did not converge, ``min_inter_event_time`` without two events), 0 / 1 for a flag;
-    the per-agent metrics (``events_per_agent``, ``events_to_convergence``, ``dropped_events``,
+    of an episode that did not converge, ``min_inter_event_time`` without two events) and for a NaN metric,
+    0 / 1 for a flag (:func:`~formation_env.parallel.metric_numbers`, the infos' numbers); the per-agent metrics (``events_per_agent``, ``events_to_convergence``, ``dropped_events``,
     ``forced_events``) are ``(B, n)``, the others ``(B,)``. Rows of copies that did not end are 0 (so
     ``steps > 0`` marks the ended ones too; no NaN, so equal runs compare equal). The parallel env's infos
     carry the same numbers as ``"episode/<name>"``.
@@ -192,15 +190,15 @@ class FormationTorchRLEnv(EnvBase):
         return t if self.device is None else t.to(self.device)
 
     def _metrics(self, ended: list) -> TensorDict:
-        """``(METRICS_KEY, name)`` entries: the ended episodes' metrics in their rows (+inf for None), 0 elsewhere."""
+        """``(METRICS_KEY, name)`` entries: the ended episodes' metrics in their rows (the infos' numbers,
+        :func:`~formation_env.parallel.metric_numbers`: +inf for None), 0 elsewhere."""
         B, n = self.num_envs, self.n_agents
         out = {name: np.zeros((B, n) if name in self._per_agent else (B,)) for name in self.metric_names}
         for b, m in enumerate(ended):
-            if m is None:
-                continue
-            for name in self.metric_names:
-                v = m[name]
-                out[name][b] = math.inf if v is None else v
+            if m is not None:
+                values = metric_numbers(m, n)
+                for name in self.metric_names:
+                    out[name][b] = values[name]
         return TensorDict({name: self._tensor(v) for name, v in out.items()}, batch_size=(B,), device=self.device)
 
     def _output(self, obs: np.ndarray, ended: list, flags: tuple[np.ndarray, ...], reward=None) -> TensorDict:
