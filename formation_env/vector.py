@@ -7,6 +7,8 @@ the same seeds.
 
 from __future__ import annotations
 
+import numbers
+
 import numpy as np
 from gymnasium import spaces
 
@@ -96,23 +98,37 @@ class FormationVecEnv(EngineView):
         self._pending = np.zeros(self.num_envs, dtype=bool)
 
     # --------------------------------------------------------------- seeding
-    def _seeds(self, seed):
+    def _seeds(self, seed, copies: np.ndarray | None = None, what: str = "one per copy") -> list:
+        """One seed per copy of ``copies`` (indices; None: every copy), every one checked before any is used
+        (a refused seed then changes nothing): None gives Nones, an int s gives copy b ``s + b``, a sequence
+        its own entries (None for a copy whose generator stays as it is). TypeError or ValueError name the
+        bad seed."""
+        idx = np.arange(self.num_envs) if copies is None else copies
         if seed is None:
-            return [None] * self.num_envs
-        if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
-            return [int(seed) + b for b in range(self.num_envs)]
-        if isinstance(seed, (str, bytes, bool)) or not hasattr(seed, "__len__"):
-            raise TypeError(f"seed must be None, an int or a sequence of {self.num_envs} ints, got {seed!r}")
-        seeds = list(seed)
-        if len(seeds) != self.num_envs:
-            raise ValueError(f"seed must be an int or {self.num_envs} seeds, got {len(seeds)}")
+            return [None] * idx.size
+        if isinstance(seed, (int, np.integer)) and not isinstance(seed, (bool, np.bool_)):
+            seeds = [int(seed) + int(b) for b in idx]
+        elif isinstance(seed, (str, bytes, bool, np.bool_)) or not hasattr(seed, "__len__"):
+            raise TypeError(f"seed must be None, an int or a sequence of {idx.size} ints, got {seed!r}")
+        else:
+            seeds = list(seed)
+            if len(seeds) != idx.size:
+                raise ValueError(f"seed must be an int or {idx.size} seeds ({what}), got {len(seeds)}")
+        for s in seeds:
+            if s is None:
+                continue
+            if isinstance(s, (bool, np.bool_)) or not isinstance(s, numbers.Integral):
+                raise TypeError(f"seed must be None or a non-negative integer, got {s!r}")
+            if s < 0:
+                raise ValueError(f"seed must be None or a non-negative integer, got {s!r}")
         return seeds
 
     def seed(self, seed) -> None:
         """Seed every copy's generator (copy b with ``seed + b``, or ``seed[b]`` for a sequence) without
         starting new episodes: each copy's next start (and its sensing noise and dropout draws from now on)
         come from its new generator, so ``seed(s)`` then ``reset()`` is ``reset(seed=s)``. ``None`` changes
-        nothing."""
+        nothing, and so does a None entry of a sequence (for its copy) or a refused sequence: every seed is
+        checked before any is used."""
         for b, s in enumerate(self._seeds(seed)):
             if s is not None:
                 self._engine.seed(b, s)
@@ -134,30 +150,18 @@ class FormationVecEnv(EngineView):
 
         ``copies``: a boolean mask ``(B,)`` or a sequence of distinct copy indices. ``seed``: None (each copy
         draws its start from its own generator, as an autoreset does), an int (copy b is seeded with
-        ``seed + b``, as :meth:`reset` seeds it) or one seed per copy reset, in the order given. Returns the
+        ``seed + b``, as :meth:`reset` seeds it) or one seed per copy reset, in the order given (None: that
+        copy keeps its generator), all checked before any is used. Returns the
         new episodes' first observations, ``(k, n, obs_dim)`` float32 in the order of ``copies`` (a mask: in
         index order). A copy pending its ``"next_step"`` reset is reset here instead (its next step is an
         ordinary one). Bad copies raise TypeError (not a mask or integers) or ValueError (out of range,
         repeated, a mask of the wrong length), naming them.
         """
         idx = self._copy_indices(copies)
-        if seed is not None and idx.size:
-            if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
-                seeds = [int(seed) + int(b) for b in idx]
-            elif isinstance(seed, (str, bytes, bool)) or not hasattr(seed, "__len__"):
-                raise TypeError(f"seed must be None, an int or a sequence of {idx.size} ints, got {seed!r}")
-            else:
-                seeds = list(seed)
-                if len(seeds) != idx.size:
-                    raise ValueError(f"seed must be an int or {idx.size} seeds (one per copy reset), got {len(seeds)}")
-            for s in seeds:  # (all checked before any is used: a refused seed changes nothing)
-                if isinstance(s, (bool, np.bool_)) or not isinstance(s, (int, np.integer)):
-                    raise TypeError(f"seed must be None or a non-negative integer, got {s!r}")
-                if s < 0:
-                    raise ValueError(f"seed must be None or a non-negative integer, got {s!r}")
-            for b, s in zip(idx, seeds):
-                self._engine.seed(int(b), s)
         if idx.size:
+            for b, s in zip(idx, self._seeds(seed, idx, "one per copy reset")):
+                if s is not None:
+                    self._engine.seed(int(b), s)
             self._engine.reset(idx)
             self._pending[idx] = False
             self._last_fired[idx] = True

@@ -248,3 +248,18 @@ def test_a_refused_seed_changes_nothing():
     with pytest.raises(ValueError, match="non-negative"):
         venv.reset_copies([0, 1], seed=[5, -5])
     np.testing.assert_array_equal(venv.reset_copies([0, 1]), twin.reset_copies([0, 1]))
+
+
+@pytest.mark.parametrize(
+    "bad,error",
+    [([1, -1, 2], ValueError), ([1, 2, "x"], TypeError), ([1, 2.5, 3], TypeError), ([1, True, 2], TypeError)],
+)
+@pytest.mark.parametrize("how", ["seed", "reset"])
+def test_seed_and_reset_check_every_seed_before_using_any(bad, error, how):
+    """A refused seed sequence reseeds no copy: the next starts are an untouched twin's."""
+    venv, twin = FormationVecEnv(3, **SMALL), FormationVecEnv(3, **SMALL)
+    venv.reset(seed=0)
+    twin.reset(seed=0)
+    with pytest.raises(error, match=r"seed must be None or a non-negative integer, got"):
+        venv.seed(bad) if how == "seed" else venv.reset(seed=bad)
+    np.testing.assert_array_equal(venv.reset()[0], twin.reset()[0])
