@@ -203,7 +203,7 @@ class FormationTorchRLEnv(EnvBase):
 
     def _output(self, obs: np.ndarray, ended: list, flags: tuple[np.ndarray, ...], reward=None) -> TensorDict:
         B, n = self.num_envs, self.n_agents
-        self._last_obs = obs
+        self._last_obs = obs.copy()  # (the tensor returned shares obs's memory: an in-place edit must not reach here)
         group = {"observation": self._tensor(obs)}
         if reward is not None:
             group["reward"] = self._tensor(np.ascontiguousarray(reward, dtype=np.float32).reshape(B, n, 1))

@@ -17,6 +17,7 @@ else:
     pytest.importorskip("torchrl")
 
 import torch  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
 from torchrl.envs import PettingZooWrapper  # noqa: E402
 from torchrl.envs.utils import RandomPolicy, check_env_specs, step_mdp  # noqa: E402
 
@@ -191,6 +192,23 @@ def test_partial_reset_mid_episode_leaves_the_other_copies_untouched():
         )
         np.testing.assert_array_equal(td["state"].numpy()[keep], td_twin["state"].numpy()[keep])
     assert not np.array_equal(env.vec_env.positions[0], twin.vec_env.positions[0])  # (a new episode there)
+
+
+@pytest.mark.parametrize("when", ["reset", "step"])
+def test_editing_a_returned_observation_in_place_does_not_reach_a_partial_reset(when):
+    """The env keeps its own copy of the last observation: a user or transform that edits the returned tensor
+    in place does not change the rows its partial ``_reset`` leaves alone. (TorchRL's public ``reset`` then
+    takes those rows from the tensordict passed in; ``_reset`` is what the env itself gives.)"""
+    env = FormationTorchRLEnv(3, **KW)
+    td = env.reset(seed=0)
+    if when == "step":
+        td[GROUP, "action"] = torch.ones((3, env.n_agents), dtype=torch.int64)
+        td = step_mdp(env.step(td))
+    kept = td[GROUP, "observation"].clone()
+    td[GROUP, "observation"].fill_(123.0)  # (in place, on the tensor the env returned)
+    again = env._reset(TensorDict({"_reset": torch.tensor([[True], [False], [False]])}, batch_size=[3]))
+    again = again[GROUP, "observation"]
+    torch.testing.assert_close(again[1:], kept[1:], rtol=0, atol=0)
 
 
 def test_partial_reset_with_a_seed_starts_what_parallel_env_starts():
