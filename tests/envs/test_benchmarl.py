@@ -145,11 +145,13 @@ def _rollout(task_name: str, config: dict, copies: int = 6, steps: int = 60, see
 )
 def test_the_normalised_state_is_order_one(task, config):
     _, raw = _rollout(task, {**config, "normalize_state": False})
-    _, td = _rollout(task, config)
+    env, td = _rollout(task, config)
     s = td["next", "state"]
-    assert s.shape == raw["next", "state"].shape and torch.isfinite(s).all()
+    # (the same seeds and random actions: the task's transform is StateNormalization of the same raw states)
+    want = StateNormalization.of_env(env.base_env)._apply_transform(raw["next", "state"])
+    torch.testing.assert_close(s, want, rtol=1e-6, atol=1e-6)
     rms = s.pow(2).mean(dim=(0, 1)).sqrt()
-    assert s.abs().max() <= STATE_BOUND and rms.max() < 3.0, rms
+    assert torch.isfinite(s).all() and rms.max() < 3.0, rms
     assert rms.mean() > 0.05  # (not squashed to nothing either)
 
 
