@@ -29,7 +29,8 @@ What a task adds to the plain TorchRL env:
   :func:`episode_log`).
 - a normalised global ``state`` for the centralised critics and the mixers (:class:`StateNormalization`): the
   raw state holds world positions, the held inputs (length^3: tens on a unit-size formation, unbounded on a
-  diverging episode) and the time, on which QMIX's loss grew 40x in 4 iterations.
+  diverging episode) and the time; on it QMIX's loss on the hexagon started 185 times higher than on the
+  normalised state (74.9 against 0.405, docs/benchmarl.md's ``qmix_state.py``).
 - the observation is always the invariant features (``observation="invariant"``): bounded, and what
   :class:`baselines.LearnedPolicy` reads, so a trained actor exports to ``policy.npz`` (:func:`export_actor`).
 """
@@ -231,7 +232,9 @@ def episode_log(batch: TensorDictBase) -> dict[str, float]:
     ``trigger/converged_fraction``, ``trigger/diverged_fraction`` and, over the converged ones,
     ``trigger/events_to_convergence`` (mean over agents) and ``trigger/convergence_time`` (s); with a
     RewardSum's ``episode_reward`` (BenchMARL's training env) ``rollout/ep_rew_mean`` (per agent) too, and
-    ``rollout/ep_len_mean`` (steps). Empty when no episode ended."""
+    ``rollout/ep_len_mean`` (steps). Empty when no episode ended. Only the episodes that ended count, not the
+    copies still running: until a copy has run ``max_cycles`` steps nothing ends by truncation, so
+    ``trigger/converged_fraction`` then counts converged against diverged episodes only."""
     nxt = batch.get("next")
     done = nxt.get("done")[..., 0]
     episodes = int(done.sum())
