@@ -84,7 +84,9 @@ class FormationTorchRLEnv(EnvBase):
 
     As the parallel env's (``init``, ``init_noise``, ...). Copy b draws its starts from its own generator:
     ``set_seed(s)`` or ``reset(seed=s)`` seeds copy b with ``s + b`` (as ``FormationVecEnv.reset(seed=s)``
-    and ``parallel_env(...).reset(seed=s + b)`` do), so a run is reproducible step for step.
+    and ``parallel_env(...).reset(seed=s + b)`` do), so the same seeds and actions replay step for step. The
+    actions are the caller's: ``rollout``'s random ones come from torch's global generator, which ``set_seed``
+    leaves alone (``torch.manual_seed`` seeds it).
 
     ## Episode End
 
