@@ -1,8 +1,10 @@
 """TorchRL: :class:`~formation_env.vector.FormationVecEnv` as a batched multi-agent ``EnvBase`` (VMAS's layout).
 
-Needs the ``torchrl`` extra (torch, torchrl, tensordict; install the CPU build of torch first)::
+Needs the ``torchrl`` extra (torch, torchrl, tensordict; install the CPU build of torch first: on plain PyPI
+``torch==2.13.0`` can be a multi-GB CUDA build, ``--index-url https://download.pytorch.org/whl/cpu`` gives the CPU
+one)::
 
-    pip install torch==2.13.0 && pip install "formation-env[torchrl]"
+    pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu && pip install "formation-env[torchrl]"
 
     from formation_env.torchrl import FormationTorchRLEnv
 
@@ -25,8 +27,8 @@ try:
     from torchrl.envs import EnvBase
 except ImportError as e:  # (the library runs without torch: only this module needs it)
     raise ImportError(
-        "formation_env.torchrl needs the torchrl extra: pip install torch==2.13.0 && "
-        'pip install "formation-env[torchrl]"'
+        "formation_env.torchrl needs the torchrl extra: pip install torch==2.13.0 (the CPU build; on plain PyPI "
+        'add --index-url https://download.pytorch.org/whl/cpu) && pip install "formation-env[torchrl]"'
     ) from e
 
 from .parallel import episode_metric_names, metric_numbers, per_agent_metric_names

@@ -1,6 +1,8 @@
 """BenchMARL: every library formation as a BenchMARL task over :class:`~formation_env.torchrl.FormationTorchRLEnv`.
 
-Needs the ``benchmarl`` extra (benchmarl 1.5.2, torchrl, tensordict; the CPU torch named in the same command)::
+Needs the ``benchmarl`` extra (benchmarl 1.5.2, torchrl, tensordict; the CPU torch named in the same command,
+installed first: on plain PyPI ``torch==2.13.0`` can be a multi-GB CUDA build,
+``pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu`` gives the CPU one)::
 
     pip install torch==2.13.0 "formation-env[torchrl,benchmarl]"
 
@@ -52,7 +54,8 @@ try:
     from torchrl.envs import EnvBase, Transform
 except ImportError as e:  # (the library runs without torch: only this module needs it)
     raise ImportError(
-        'formation_env.benchmarl needs the benchmarl extra: pip install torch==2.13.0 "formation-env[benchmarl]"'
+        'formation_env.benchmarl needs the benchmarl extra: pip install torch==2.13.0 "formation-env[benchmarl]" '
+        "(the CPU torch first; on plain PyPI: pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu)"
     ) from e
 
 from ..core import FORMATION_NAMES, resolve_formation
