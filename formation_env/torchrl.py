@@ -1,8 +1,10 @@
 """TorchRL: :class:`~formation_env.vector.FormationVecEnv` as a batched multi-agent ``EnvBase`` (VMAS's layout).
 
-Needs the ``torchrl`` extra (torch, torchrl, tensordict; install the CPU build of torch first)::
+Needs the ``torchrl`` extra (torch, torchrl, tensordict; install the CPU build of torch first: on plain PyPI
+``torch==2.13.0`` can be a multi-GB CUDA build, ``--index-url https://download.pytorch.org/whl/cpu`` gives the CPU
+one)::
 
-    pip install torch==2.13.0 && pip install "formation-env[torchrl]"
+    pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu && pip install "formation-env[torchrl]"
 
     from formation_env.torchrl import FormationTorchRLEnv
 
@@ -16,8 +18,6 @@ works too (one copy; its infos are the parallel env's numbers).
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 try:
@@ -27,11 +27,11 @@ try:
     from torchrl.envs import EnvBase
 except ImportError as e:  # (the library runs without torch: only this module needs it)
     raise ImportError(
-        "formation_env.torchrl needs the torchrl extra: pip install torch==2.13.0 && "
-        'pip install "formation-env[torchrl]"'
+        "formation_env.torchrl needs the torchrl extra: pip install torch==2.13.0 (the CPU build; on plain PyPI "
+        'add --index-url https://download.pytorch.org/whl/cpu) && pip install "formation-env[torchrl]"'
     ) from e
 
-from .parallel import episode_metric_names, per_agent_metric_names
+from .parallel import episode_metric_names, metric_numbers, per_agent_metric_names
 from .vector import FormationVecEnv
 
 __all__ = ["FormationTorchRLEnv", "GROUP", "METRICS_KEY"]
@@ -71,8 +71,8 @@ class FormationTorchRLEnv(EnvBase):
     ``("episode_metrics", name)`` holds each of docs/model.md's metrics (``convergence_time``,
     ``events_per_agent``, ``steps``, ``diverged``, ...: ``episode_metric_names``) in the step an episode
     ends, as float64: +inf where nothing was measured (``convergence_time`` and ``events_to_convergence``
-    of an episode that did not converge, ``min_inter_event_time`` without two events), 0 / 1 for a flag;
-    the per-agent metrics (``events_per_agent``, ``events_to_convergence``, ``dropped_events``,
+    of an episode that did not converge, ``min_inter_event_time`` without two events) and for a NaN metric,
+    0 / 1 for a flag (:func:`~formation_env.parallel.metric_numbers`, the infos' numbers); the per-agent metrics (``events_per_agent``, ``events_to_convergence``, ``dropped_events``,
     ``forced_events``) are ``(B, n)``, the others ``(B,)``. Rows of copies that did not end are 0 (so
     ``steps > 0`` marks the ended ones too; no NaN, so equal runs compare equal). The parallel env's infos
     carry the same numbers as ``"episode/<name>"``.
@@ -86,7 +86,9 @@ class FormationTorchRLEnv(EnvBase):
 
     As the parallel env's (``init``, ``init_noise``, ...). Copy b draws its starts from its own generator:
     ``set_seed(s)`` or ``reset(seed=s)`` seeds copy b with ``s + b`` (as ``FormationVecEnv.reset(seed=s)``
-    and ``parallel_env(...).reset(seed=s + b)`` do), so a run is reproducible step for step.
+    and ``parallel_env(...).reset(seed=s + b)`` do), so the same seeds and actions replay step for step. The
+    actions are the caller's: ``rollout``'s random ones come from torch's global generator, which ``set_seed``
+    leaves alone (``torch.manual_seed`` seeds it).
 
     ## Episode End
 
@@ -192,20 +194,20 @@ class FormationTorchRLEnv(EnvBase):
         return t if self.device is None else t.to(self.device)
 
     def _metrics(self, ended: list) -> TensorDict:
-        """``(METRICS_KEY, name)`` entries: the ended episodes' metrics in their rows (+inf for None), 0 elsewhere."""
+        """``(METRICS_KEY, name)`` entries: the ended episodes' metrics in their rows (the infos' numbers,
+        :func:`~formation_env.parallel.metric_numbers`: +inf for None), 0 elsewhere."""
         B, n = self.num_envs, self.n_agents
         out = {name: np.zeros((B, n) if name in self._per_agent else (B,)) for name in self.metric_names}
         for b, m in enumerate(ended):
-            if m is None:
-                continue
-            for name in self.metric_names:
-                v = m[name]
-                out[name][b] = math.inf if v is None else v
+            if m is not None:
+                values = metric_numbers(m, n)
+                for name in self.metric_names:
+                    out[name][b] = values[name]
         return TensorDict({name: self._tensor(v) for name, v in out.items()}, batch_size=(B,), device=self.device)
 
     def _output(self, obs: np.ndarray, ended: list, flags: tuple[np.ndarray, ...], reward=None) -> TensorDict:
         B, n = self.num_envs, self.n_agents
-        self._last_obs = obs
+        self._last_obs = obs.copy()  # (the tensor returned shares obs's memory: an in-place edit must not reach here)
         group = {"observation": self._tensor(obs)}
         if reward is not None:
             group["reward"] = self._tensor(np.ascontiguousarray(reward, dtype=np.float32).reshape(B, n, 1))

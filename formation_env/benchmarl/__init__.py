@@ -1,6 +1,8 @@
 """BenchMARL: every library formation as a BenchMARL task over :class:`~formation_env.torchrl.FormationTorchRLEnv`.
 
-Needs the ``benchmarl`` extra (benchmarl 1.5.2, torchrl, tensordict; the CPU torch named in the same command)::
+Needs the ``benchmarl`` extra (benchmarl 1.5.2, torchrl, tensordict; the CPU torch named in the same command,
+installed first: on plain PyPI ``torch==2.13.0`` can be a multi-GB CUDA build,
+``pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu`` gives the CPU one)::
 
     pip install torch==2.13.0 "formation-env[torchrl,benchmarl]"
 
@@ -29,7 +31,8 @@ What a task adds to the plain TorchRL env:
   :func:`episode_log`).
 - a normalised global ``state`` for the centralised critics and the mixers (:class:`StateNormalization`): the
   raw state holds world positions, the held inputs (length^3: tens on a unit-size formation, unbounded on a
-  diverging episode) and the time, on which QMIX's loss grew 40x in 4 iterations.
+  diverging episode) and the time; on it QMIX's loss on the hexagon started 185 times higher than on the
+  normalised state (74.9 against 0.405, docs/benchmarl.md's ``qmix_state.py``).
 - the observation is always the invariant features (``observation="invariant"``): bounded, and what
   :class:`baselines.LearnedPolicy` reads, so a trained actor exports to ``policy.npz`` (:func:`export_actor`).
 """
@@ -51,7 +54,8 @@ try:
     from torchrl.envs import EnvBase, Transform
 except ImportError as e:  # (the library runs without torch: only this module needs it)
     raise ImportError(
-        'formation_env.benchmarl needs the benchmarl extra: pip install torch==2.13.0 "formation-env[benchmarl]"'
+        'formation_env.benchmarl needs the benchmarl extra: pip install torch==2.13.0 "formation-env[benchmarl]" '
+        "(the CPU torch first; on plain PyPI: pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu)"
     ) from e
 
 from ..core import FORMATION_NAMES, resolve_formation
@@ -171,8 +175,11 @@ class StateNormalization(Transform):
     statistics (the same state gives the same input throughout training, and on any formation size):
 
     - positions: centred on their centroid (the task is translation invariant) and divided by ``L``;
-    - held inputs and velocities: divided by ``L^3`` (``u = -g`` is length^3, and so is a velocity in the
-      formation's time unit ``1 / L^2``);
+    - held inputs: divided by ``L^3`` (``u = -g`` is length^3: a velocity in the single integrator's time unit
+      ``1 / L^2``, an acceleration in the double integrator's ``1 / L``);
+    - velocities (``dynamics="double"``): divided by ``L^2``, a length per the double integrator's time unit
+      ``1 / L`` (:func:`formation_env.core.dynamics.double_time_scale`; the engine's initial velocities have
+      std ``init_velocity_noise * L * sqrt(mean_k d_k^2)``);
     - time: divided by the horizon ``max_cycles * dt`` (0 to 1);
 
     then soft-clipped, ``b tanh(x / b)`` with ``b`` = :data:`STATE_BOUND`, so that a diverging episode (inputs
@@ -186,7 +193,10 @@ class StateNormalization(Transform):
         if not (scale > 0 and horizon > 0 and bound > 0):
             raise ValueError(f"scale, horizon and bound must be positive, got {scale!r}, {horizon!r}, {bound!r}")
         nd = n * dim
-        weights = [np.full(nd, 1 / scale), np.full(nd * (2 if double else 1), 1 / scale**3), np.full(1, 1 / horizon)]
+        weights = [np.full(nd, 1 / scale), np.full(nd, 1 / scale**3)]
+        if double:  # (state() puts the velocities after the held inputs)
+            weights.append(np.full(nd, 1 / scale**2))
+        weights.append(np.full(1, 1 / horizon))
         self.n, self.dim, self.bound = int(n), int(dim), float(bound)
         self.register_buffer("weights", torch.as_tensor(np.concatenate(weights), dtype=torch.float32))
 
@@ -225,7 +235,9 @@ def episode_log(batch: TensorDictBase) -> dict[str, float]:
     ``trigger/converged_fraction``, ``trigger/diverged_fraction`` and, over the converged ones,
     ``trigger/events_to_convergence`` (mean over agents) and ``trigger/convergence_time`` (s); with a
     RewardSum's ``episode_reward`` (BenchMARL's training env) ``rollout/ep_rew_mean`` (per agent) too, and
-    ``rollout/ep_len_mean`` (steps). Empty when no episode ended."""
+    ``rollout/ep_len_mean`` (steps). Empty when no episode ended. Only the episodes that ended count, not the
+    copies still running: until a copy has run ``max_cycles`` steps nothing ends by truncation, so
+    ``trigger/converged_fraction`` then counts converged against diverged episodes only."""
     nxt = batch.get("next")
     done = nxt.get("done")[..., 0]
     episodes = int(done.sum())
