@@ -104,11 +104,13 @@ nav:
       - Development notes: learning/experiments.md
       - Rollout policy iteration: learning/iteration.md
       - "Certified: the shielded shipped policy": certified.md
-      - "Certified: the DAgger students (3 seeds)": certified_dagger.md
+      - "Certified: the DAgger students (4 seeds)": certified_dagger.md
       - "Certified: the SB3 block, shielded (5 seeds)": certified_sb3_block.md
   - Robustness and noise:
       - Robustness of the triggers: robustness.md
       - Sensing noise: noise.md
+      - "Learned: noise and dropout": learning/noise.md
+      - "Learned: the noise table": learning/noise_table.md
       - Bad inputs and faults: hardening.md
   - Frameworks:
       - Stable-Baselines3: sb3.md

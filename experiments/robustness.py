@@ -806,7 +806,13 @@ def _reading(report: dict) -> str:
 TITLE = "# Robustness of the hand-designed triggers"
 
 
-def markdown(report: dict, command: str | None = None, image: str | None = None, front_image: str | None = None) -> str:
+def markdown(
+    report: dict,
+    command: str | None = None,
+    image: str | None = None,
+    front_image: str | None = None,
+    noise_doc: str = "noise.md",
+) -> str:
     """The robustness table (one row per effect, level and policy; the off level once, first), the noise
     floors, the deadband's kappa sweep, and what the words mean; ``command`` (the command line that wrote it) on
     top, ``image`` and ``front_image`` (the plots' paths relative to the table) under the tables."""
@@ -834,7 +840,7 @@ def markdown(report: dict, command: str | None = None, image: str | None = None,
         "`deadband` and `margin-deadband` are the paper's rule and the margin rule with the offset eps = kappa × "
         f"the noise floor of |δ_i|² at the target (kappa = {DEADBAND_KAPPA:g} unless named: `deadband:KAPPA`), "
         "set from each environment's noise (none without noise: there they are the paper's and the margin rule "
-        "exactly); the offset's derivation: [noise.md](noise.md)."
+        f"exactly); the offset's derivation: [noise.md]({noise_doc})."
     )
     if p.get("saturation_reference_input") is not None:
         out.append(

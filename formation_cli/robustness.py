@@ -8,6 +8,7 @@ import math
 import shlex
 import sys
 from dataclasses import fields
+from pathlib import Path
 
 from .common import check_output_file, need_matplotlib, seed_type
 
@@ -17,6 +18,20 @@ HELP = (
     "actuation delay, event dropout and input saturation: converged fraction, events to convergence, events "
     "per second after convergence"
 )
+
+
+def noise_doc(markdown_path) -> str:
+    """The link from a table written to ``markdown_path`` to docs/noise.md (the deadband's derivation): relative
+    to the nearest folder ``docs`` above the table, ``noise.md`` when there is none (a table outside the docs)."""
+    import os
+
+    if not markdown_path or markdown_path == "-":
+        return "noise.md"
+    here = Path(os.path.abspath(markdown_path)).parent
+    for folder in (here, *here.parents):
+        if folder.name == "docs":
+            return Path(os.path.relpath(folder / "noise.md", here)).as_posix()
+    return "noise.md"
 
 
 def add_arguments(p) -> None:
@@ -110,8 +125,6 @@ def command_line(ra, outputs: dict) -> str:
 
 
 def run(args) -> int:
-    from pathlib import Path
-
     from experiments.robustness import RobustnessArgs, markdown, plan_sweep, plot, plot_front, sweep
 
     from .common import flags_in_errors
@@ -144,7 +157,7 @@ def run(args) -> int:
             if getattr(args, flag):
                 here = os.path.dirname(os.path.abspath(args.markdown))
                 images[flag] = os.path.relpath(os.path.abspath(getattr(args, flag)), here)
-    md = markdown(report, report["protocol"]["command"], images["plot"], images["front"])
+    md = markdown(report, report["protocol"]["command"], images["plot"], images["front"], noise_doc(args.markdown))
     targets = [
         (args.markdown if (args.markdown or args.json or args.plot or args.front) else "-", md),
         (args.json, json.dumps(report, indent=2) + "\n"),

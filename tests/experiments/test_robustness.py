@@ -346,3 +346,13 @@ def test_a_folder_named_twice_runs_once_and_a_seed_named_alone_keeps_its_row(tmp
     table = markdown(report)
     assert f"| {seed_1} |" in table and table.count(f"| {spec} (2 seeds) |") == 1
     assert _row(report, "delay", 2, spec)["seeds"] == [0, 1]
+
+
+@pytest.mark.parametrize(
+    "where, link",
+    [("docs/robustness.md", "noise.md"), ("docs/learning/t.md", "../noise.md"), ("out/t.md", "noise.md"), ("-", "noise.md")],
+)
+def test_the_table_links_the_deadband_derivation_from_where_it_is_written(tmp_path, where, link):
+    from formation_cli.robustness import noise_doc
+
+    assert noise_doc(where if where == "-" else str(tmp_path / where)) == link
