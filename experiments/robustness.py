@@ -944,7 +944,8 @@ def plot(report: dict, path) -> Path:
 
     p = report["protocol"]
     effects, specs = p["effects"], p["policies"]
-    fig = figure(figsize=(3.6 * len(effects) + 1.0, 10.5), dpi=110)
+    # (at least 9 inches wide: the legend and the title need the room when one effect is swept)
+    fig = figure(figsize=(max(3.6 * len(effects) + 1.0, 9.0), 10.5), dpi=110)
     axes = fig.subplots(len(_ROWS), len(effects), squeeze=False, sharey="row")
     markers, styles = "osD^vP", ("-", "--", "-.", ":")
     for c, effect in enumerate(effects):
@@ -1002,7 +1003,11 @@ def plot(report: dict, path) -> Path:
             if n not in names:
                 handles.append(h)
                 names.append(n)
-    fig.legend(handles, names, loc="upper right", fontsize=8, ncol=len(names), bbox_to_anchor=(0.99, 0.995))
+    ncol = min(len(names), max(2, len(effects) + 2))  # (a legend row no wider than the panels)
+    # (beside the two-line title when the figure is wide, under it when it is narrow)
+    narrow = len(effects) < 3
+    top = 0.945 if narrow else 0.995
+    fig.legend(handles, names, loc="upper right", fontsize=8, ncol=ncol, bbox_to_anchor=(0.99, top))
     fig.suptitle(
         f"{p['formation']}: {p['episodes']} perturbed starts per point (the same seeds everywhere), dt = "
         f"{p['dt']} s, horizon {p['horizon_s']:g} s\nbars: 95% intervals; hollow: not every episode "
@@ -1012,7 +1017,7 @@ def plot(report: dict, path) -> Path:
         ha="left",
         y=0.995,
     )
-    fig.tight_layout(rect=(0, 0, 1, 0.975))
+    fig.tight_layout(rect=(0, 0, 1, 0.9 if narrow else 0.975))
     return save(fig, path)
 
 
