@@ -350,7 +350,12 @@ def test_a_folder_named_twice_runs_once_and_a_seed_named_alone_keeps_its_row(tmp
 
 @pytest.mark.parametrize(
     "where, link",
-    [("docs/robustness.md", "noise.md"), ("docs/learning/t.md", "../noise.md"), ("out/t.md", "noise.md"), ("-", "noise.md")],
+    [
+        ("docs/robustness.md", "noise.md"),
+        ("docs/learning/t.md", "../noise.md"),
+        ("out/t.md", "noise.md"),
+        ("-", "noise.md"),
+    ],
 )
 def test_the_table_links_the_deadband_derivation_from_where_it_is_written(tmp_path, where, link):
     from formation_cli.robustness import noise_doc
