@@ -1,4 +1,5 @@
-"""Robustness of the hand-designed triggers to sensing noise, actuation delay, event dropout and saturation.
+"""Robustness of the triggers (hand-designed, and learned ones given by spec) to sensing noise, actuation delay,
+event dropout and saturation.
 
 Each effect is applied alone, at increasing levels from its "off" level (the
 paper's setting, shared by every effect), to the paper's distributed trigger,
@@ -151,7 +152,8 @@ class RobustnessArgs:
             "repeatable": True,
             "metavar": "SPEC",
             "help": "a policy spec (any of `formation-env evaluate --policy`, baselines.specs.policy_from_spec), "
-            "run at every level of every effect",
+            "run at every level of every effect; learned:FOLDER of training-seed runs (seed_<s>/) runs every "
+            "seed and gets one row across them",
         },
     )
     kappas: tuple[float, ...] = field(
@@ -1045,8 +1047,9 @@ def plot_front(report: dict, path) -> Path:
             ms = max(12.0 - 1.5 * k, 4.0)
             m = markers[k % len(markers)]
             ax.plot([x], [y], m, color=f"C{k}", ms=ms, mfc="none", mew=1.6, label=spec, zorder=3)
-            seeds = [s for s in report["results"] if s.get("seed_of") == spec and s["effect"] == "noise"]
-            seeds = [s for s in seeds if s["level"] == lv]
+            seeds = [
+                s for s in report["results"] if s.get("seed_of") == spec and s["effect"] == "noise" and s["level"] == lv
+            ]
             if seeds:  # (each training seed a dot around its folder's mean)
                 xs = [_stat(s, "steady_error")[0] for s in seeds]
                 ys = [_stat(s, "events_per_second_steady")[0] for s in seeds]
