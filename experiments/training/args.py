@@ -174,6 +174,14 @@ class TrainArgs:
     ent_coef: float = field(default=0.0, metadata={"help": "entropy bonus"})
     net_arch: tuple[int, ...] = field(default=(128, 128), metadata={"help": "hidden layer sizes (actor and critic)"})
     seed: int = field(default=0, metadata={"help": "seed of PPO and of the training copies (seed + k)"})
+    init_from: str = field(
+        default="",
+        metadata={
+            "help": "start from the weights of a run folder's model.zip (sb3; the same features and net_arch), "
+            "e.g. baselines/models/ppo_trigger to fine-tune the shipped policy under another condition; empty: "
+            "fresh weights"
+        },
+    )
     seeds: tuple[int, ...] = field(
         default=(),
         metadata={
@@ -285,6 +293,7 @@ class TrainArgs:
         if not isinstance(self.backend, str) or self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
         self._check_benchmarl()
+        self._check_init_from()
         for name in ("num_env_runners", "envs_per_runner"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
@@ -332,6 +341,34 @@ class TrainArgs:
                 member = resolve_formation(f"{spec.split(':')[0]}:{family[1]}:{TRAIN_FORMATION_SEEDS[0]}")
                 kwargs = env_kwargs_of(self, spec)
                 EnvConfig.from_kwargs(**{**kwargs, "formation": member, "dt": step_of(self, member)})
+
+    def _check_init_from(self) -> None:
+        """``init_from``: a run folder of the sb3 backend whose policy reads the same features through the same
+        network (its weights then fit this run's policy exactly)."""
+        if not isinstance(self.init_from, str):
+            raise TypeError(f"init_from must be a run folder's path (a string), got {self.init_from!r}")
+        if not self.init_from:
+            return
+        if self.backend != "sb3":
+            raise ValueError(f"init_from applies to backend='sb3' only, got backend={self.backend!r}")
+        folder = Path(self.init_from)
+        if not (folder / "model.zip").is_file() or not (folder / "config.json").is_file():
+            raise ValueError(
+                f"init_from {self.init_from!r} is not an sb3 run folder (expected model.zip and config.json in it)"
+            )
+        config = json.loads((folder / "config.json").read_text())
+        theirs = tuple(config.get("features") or INVARIANT_FEATURES)
+        if theirs != tuple(self.features):
+            raise ValueError(
+                f"init_from {self.init_from!r} reads features {list(theirs)}, this run {list(self.features)}: "
+                "give this run the same features (--features ...)"
+            )
+        hidden = tuple((config.get("policy") or {}).get("hidden") or ())
+        if hidden != tuple(self.net_arch):
+            raise ValueError(
+                f"init_from {self.init_from!r} has hidden layers {list(hidden)}, this run net_arch "
+                f"{list(self.net_arch)}: give the same net_arch"
+            )
 
     def _check_benchmarl(self) -> None:
         """``algorithm``, and what a BenchMARL run cannot do (one task per experiment, no lr schedule)."""

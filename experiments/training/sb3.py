@@ -196,6 +196,8 @@ def train_sb3(args: TrainArgs, label: str = "") -> Path:
         device="cpu",
         verbose=0,
     )
+    if args.init_from:  # (TrainArgs checked that the features and the network match)
+        model.policy.load_state_dict(PPO.load(Path(args.init_from) / "model.zip", device="cpu").policy.state_dict())
     formats = ["csv"] + (["stdout"] if args.verbose and not label else [])
     try:
         import tensorboard  # noqa: F401

@@ -655,3 +655,40 @@ def test_the_shipped_noise_model_is_small_documented_and_named_by_its_spec():
     assert "log_error_over_floor" in policy.feature_names
     with pytest.raises(ValueError, match="takes no parameter"):
         policy_from_spec("learned-noise:3")
+
+
+def test_init_from_starts_from_the_runs_weights_and_a_fresh_run_does_not(sb3, tmp_path):
+    """--init-from copies a run's policy (actor and critic) before training: with a vanishing learning rate the
+    fine-tuned run's actor is the start's, while a fresh run of the same seed is not."""
+    from experiments.training import train
+
+    start = train(_tiny_args(tmp_path / "start", seed=1))
+    kw = dict(learning_rate=1e-12, timesteps=1000, n_epochs=1)
+    tuned = train(_tiny_args(tmp_path / "tuned", init_from=str(start), **kw))
+    fresh = train(_tiny_args(tmp_path / "fresh", **kw))
+    ws, wt, wf = (np.load(p / "policy.npz") for p in (start, tuned, fresh))
+    for k in ws.files:
+        if k.startswith("W"):
+            np.testing.assert_allclose(wt[k], ws[k], atol=1e-6, err_msg=k)
+    assert not np.allclose(wf["W0"], ws["W0"], atol=1e-3)
+    assert json.loads((tuned / "config.json").read_text())["args"]["init_from"] == str(start)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(init_from="no/such/run"), "not an sb3 run folder"),
+        (dict(init_from="baselines/models/ppo_trigger", net_arch=(64, 64)), "hidden layers"),
+        (
+            dict(init_from="baselines/models/ppo_trigger", features=("descent_cosine", "log_local_error")),
+            "reads features",
+        ),
+        (dict(init_from="baselines/models/ppo_trigger", backend="benchmarl"), "backend=.sb3. only"),
+        (dict(init_from=3), "a string"),
+    ],
+)
+def test_bad_init_from_is_refused_at_construction(kwargs, match):
+    from experiments.training import TrainArgs
+
+    with pytest.raises((TypeError, ValueError), match=match):
+        TrainArgs(**kwargs)
