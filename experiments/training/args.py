@@ -44,6 +44,9 @@ MIX_SIZE_RANGE = (4, 20)
 
 #: Training libraries ``train`` can run on.
 BACKENDS = ("sb3", "rllib", "benchmarl")
+#: The run's own fields a training condition (``conditions``) may override beside the environment options.
+CONDITION_FIELDS = ("error_weight", "convergence_tol", "divergence_penalty", "trigger_cost", "time_cost")
+
 #: The algorithms ``backend="benchmarl"`` trains (BenchMARL's discrete-action ones; sb3 and rllib train PPO).
 ALGORITHMS = ("mappo", "ippo", "qmix", "vdn", "iql", "masac", "isac")
 
@@ -159,6 +162,16 @@ class TrainArgs:
         metadata={
             "help": "KEY=VALUE environment options beyond the paper: dynamics, damping, damping_mode, "
             "init_velocity_noise, sensing_noise, actuation_delay, event_dropout, input_bound"
+        },
+    )
+    conditions: tuple[str, ...] = field(
+        default=(),
+        metadata={
+            "help": "train one policy across several conditions at once (sb3): each a quoted list of KEY=VALUE, "
+            "environment options and the reward fields "
+            f"{', '.join(CONDITION_FIELDS)}, overriding the run's own for a part of its copies (--copies per "
+            "formation and condition), e.g. --conditions 'sensing_noise=0.0002 error_weight=100000' "
+            "'sensing_noise=0.02 error_weight=1000 convergence_tol=0.026'; empty: one condition, the run's own"
         },
     )
     timesteps: int = field(default=15_000_000, metadata={"help": "agent-steps of experience (SB3 timesteps)"})
@@ -320,6 +333,7 @@ class TrainArgs:
                     )
         self.env_options = (self.env_options,) if isinstance(self.env_options, str) else tuple(self.env_options)
         parse_env_options(self.env_options)  # (names and syntax; EnvConfig below checks the values)
+        self._check_conditions()
         if self.init not in ("perturbed", "formation"):
             raise ValueError(f"init must be 'perturbed' or 'formation', got {self.init!r}")
         if self.backend != "sb3" and any(random_family(spec) for spec in training_formations(self)):
@@ -333,14 +347,30 @@ class TrainArgs:
                 f"features {delay_features} describe an actuation delay, and the training env has none: add "
                 "--env-options actuation_delay=K (K > 0 steps) or drop them (a policy reading them acts only under one)"
             )
-        for spec in training_formations(self):  # the environment's own checks, now rather than after setup
+        for spec, condition in training_parts(self):  # the environment's own checks, now rather than after setup
             family = random_family(spec)
             if family is None:
-                EnvConfig.from_kwargs(**env_kwargs_of(self, spec))
+                EnvConfig.from_kwargs(**env_kwargs_of(self, spec, condition))
             else:  # (one member stands for the family: the same n, dimension and options)
                 member = resolve_formation(f"{spec.split(':')[0]}:{family[1]}:{TRAIN_FORMATION_SEEDS[0]}")
-                kwargs = env_kwargs_of(self, spec)
+                kwargs = env_kwargs_of(self, spec, condition)
                 EnvConfig.from_kwargs(**{**kwargs, "formation": member, "dt": step_of(self, member)})
+
+    def _check_conditions(self) -> None:
+        """``conditions``: distinct, each KEY=VALUE items of environment options and :data:`CONDITION_FIELDS`
+        (values checked with the environment's own checks in ``__post_init__``); sb3 only."""
+        self.conditions = (self.conditions,) if isinstance(self.conditions, str) else tuple(self.conditions)
+        if not self.conditions:
+            return
+        if self.backend != "sb3":
+            raise ValueError(f"conditions train on backend='sb3' only, got backend={self.backend!r}")
+        seen = set()
+        for text in self.conditions:
+            parsed = parse_condition(text)
+            key = tuple(sorted(parsed.items()))
+            if key in seen:
+                raise ValueError(f"conditions must differ, got {text!r} twice")
+            seen.add(key)
 
     def _check_init_from(self) -> None:
         """``init_from``: a run folder of the sb3 backend whose policy reads the same features through the same
@@ -444,6 +474,42 @@ def training_formations(args: TrainArgs) -> list[str]:
     return [*args.formations, *(f"random_{d}d:{n}:*" for n in args.mix_sizes for d in (2, 3))]
 
 
+def parse_condition(text) -> dict:
+    """One training condition (``TrainArgs.conditions``): ``"KEY=VALUE KEY=VALUE"`` -> ``{key: value}``, the
+    environment options parsed as ``env_options`` are, the fields of :data:`CONDITION_FIELDS` as floats. A
+    malformed item, an unknown key or one given twice is a ``ValueError`` naming it."""
+    if not isinstance(text, str):
+        raise TypeError(f"a condition is a string of KEY=VALUE items, got {text!r}")
+    items = text.split()
+    if not items:
+        raise ValueError(f"a condition holds at least one KEY=VALUE item, got {text!r}")
+    own, options = {}, []
+    for item in items:
+        key, eq, value = item.partition("=")
+        if not eq or not key:
+            raise ValueError(f"condition {text!r}: {item!r} is not KEY=VALUE")
+        if key in own or any(o.partition("=")[0] == key for o in options):
+            raise ValueError(f"condition {text!r} gives {key!r} twice")
+        if key in CONDITION_FIELDS:
+            try:
+                own[key] = float(value)
+            except ValueError:
+                raise ValueError(f"condition {text!r}: {key} must be a number, got {value!r}") from None
+        else:
+            options.append(item)
+    try:
+        parsed = parse_env_options(tuple(options))
+    except ValueError as exc:
+        raise ValueError(f"condition {text!r}: {exc} (or one of {', '.join(CONDITION_FIELDS)})") from None
+    return {**own, **parsed}
+
+
+def training_parts(args: TrainArgs) -> list[tuple[str, str]]:
+    """Every (formation spec, condition) part a training runs on, each with its own copies: the formations of
+    :func:`training_formations`, each under every condition of ``args.conditions`` (``""``: the run's own)."""
+    return [(spec, c) for spec in training_formations(args) for c in (args.conditions or ("",))]
+
+
 def step_of(args, formation) -> float:
     """The ``dt`` of ``formation`` (a Formation or a spec naming one) under ``args``' ``dt`` and ``dtau``:
     ``dtau / time_unit`` when ``dtau`` > 0, else ``dt``."""
@@ -452,13 +518,14 @@ def step_of(args, formation) -> float:
     return args.dt
 
 
-def env_kwargs_of(args: TrainArgs, formation: str) -> dict:
-    """The environment arguments a training copy of ``formation`` runs with. For a family ``random_2d:N:*``
-    (``formation`` is the spec) under ``dtau`` there is no one ``dt``: each member's is ``dtau / time_unit``,
-    and the key is left out."""
+def env_kwargs_of(args: TrainArgs, formation: str, condition: str = "") -> dict:
+    """The environment arguments a training copy of ``formation`` runs with, under ``condition`` (one of
+    ``args.conditions``, overriding the run's own reward fields and environment options; ``""``: none). For a
+    family ``random_2d:N:*`` (``formation`` is the spec) under ``dtau`` there is no one ``dt``: each member's is
+    ``dtau / time_unit``, and the key is left out."""
     family = random_family(formation)
     step = {} if family is not None and args.dtau > 0 else {"dt": args.dt if family else step_of(args, formation)}
-    return dict(
+    kwargs = dict(
         formation=formation,
         observation="invariant",
         init=args.init,
@@ -475,6 +542,7 @@ def env_kwargs_of(args: TrainArgs, formation: str) -> dict:
         terminate_on_convergence=args.terminate_on_convergence,
         **parse_env_options(args.env_options),
     )
+    return {**kwargs, **(parse_condition(condition) if condition else {})}
 
 
 def recorded_args(args: TrainArgs) -> dict:

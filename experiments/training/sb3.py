@@ -29,7 +29,7 @@ import numpy as np
 from baselines.learned import write_run
 from formation_env.core import INVARIANT_FEATURES
 
-from .args import TRAIN_FORMATION_SEEDS, TrainArgs, env_kwargs_of, recorded_args, training_formations
+from .args import TRAIN_FORMATION_SEEDS, TrainArgs, env_kwargs_of, recorded_args, training_parts
 from .export import tanh_mlp_weights
 
 __all__ = ["train_sb3", "save_run", "export_actor"]
@@ -148,24 +148,25 @@ def train_sb3(args: TrainArgs, label: str = "") -> Path:
     torch.set_num_threads(args.torch_threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    specs = training_formations(args)
-    kwargs = [env_kwargs_of(args, spec) for spec in specs]
+    parts_of = training_parts(args)
+    kwargs = [env_kwargs_of(args, spec, condition) for spec, condition in parts_of]
     # The envs compute the features the policy reads (config.json records them beside the env kwargs).
     chosen = {} if args.features == INVARIANT_FEATURES else {"features": tuple(args.features)}
     parts: list[SB3FormationVecEnv | SB3ResampledVecEnv] = []
     names = []
-    for spec, kw in zip(specs, ({**k, **chosen} for k in kwargs)):
+    for (spec, condition), kw in zip(parts_of, ({**k, **chosen} for k in kwargs)):
         family = random_family(spec)
+        under = f" under {condition}" if condition else ""
         if family is None:
             f = resolve_formation(spec)
             parts.append(SB3FormationVecEnv(args.copies, **kw))
-            names.append(f"{f.name} (n={f.n}, {f.dim}-D)")
+            names.append(f"{f.name} (n={f.n}, {f.dim}-D){under}")
         else:
             rest = {k: v for k, v in kw.items() if k != "formation"}
             parts.append(
                 SB3ResampledVecEnv(spec, args.mix_copies, TRAIN_FORMATION_SEEDS, seed=args.seed, dtau=args.dtau, **rest)
             )
-            names.append(f"{spec} (a new formation each episode)")
+            names.append(f"{spec} (a new formation each episode){under}")
     venv = parts[0] if len(parts) == 1 else SB3ConcatVecEnv(parts)
     # (SB3's rollout is n_steps per slot: say so, since slots = copies x agents)
     rollout = args.n_steps * venv.num_envs

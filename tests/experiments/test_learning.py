@@ -692,3 +692,63 @@ def test_bad_init_from_is_refused_at_construction(kwargs, match):
 
     with pytest.raises((TypeError, ValueError), match=match):
         TrainArgs(**kwargs)
+
+
+def test_conditions_give_one_part_per_formation_and_condition_with_its_overrides():
+    from experiments.training import TrainArgs, env_kwargs_of
+    from experiments.training.args import training_parts
+
+    low, high = "sensing_noise=0.0002 error_weight=100000", "sensing_noise=0.02 error_weight=1000 convergence_tol=0.026"
+    args = TrainArgs(formations=("double_tetrahedron", "hexagon"), conditions=(low, high), error_weight=5.0)
+    assert training_parts(args) == [
+        ("double_tetrahedron", low), ("double_tetrahedron", high), ("hexagon", low), ("hexagon", high)
+    ]  # fmt: skip
+    kw = env_kwargs_of(args, "hexagon", high)
+    assert (kw["sensing_noise"], kw["error_weight"], kw["convergence_tol"]) == (0.02, 1000.0, 0.026)
+    assert env_kwargs_of(args, "hexagon")["error_weight"] == 5.0  # (no condition: the run's own)
+    assert training_parts(TrainArgs()) == [("double_tetrahedron", "")]
+
+
+@pytest.mark.parametrize(
+    "conditions, match",
+    [
+        (("sensing_noise",), "not KEY=VALUE"),
+        (("noise=0.1",), "unknown environment option"),
+        (("sensing_noise=0.1 sensing_noise=0.2",), "twice"),
+        (("error_weight=lots",), "must be a number"),
+        (("sensing_noise=-1",), "sensing_noise"),
+        (("error_weight=-1",), "error_weight"),
+        (("event_dropout=0.3", "event_dropout=0.3"), "must differ"),
+        (("",), "at least one"),
+    ],
+)
+def test_bad_conditions_are_refused_at_construction_naming_them(conditions, match):
+    from experiments.training import TrainArgs
+
+    with pytest.raises(ValueError, match=match):
+        TrainArgs(conditions=conditions)
+
+
+def test_conditions_train_on_sb3_only():
+    from experiments.training import TrainArgs
+
+    with pytest.raises(ValueError, match="backend=.sb3. only"):
+        TrainArgs(conditions=("event_dropout=0.3",), backend="benchmarl")
+
+
+def test_a_run_across_conditions_trains_on_each_and_records_them(sb3, tmp_path):
+    from experiments.training import train
+
+    conditions = ("event_dropout=0.3", "event_dropout=0.7 divergence_penalty=20")
+    both = train(
+        _tiny_args(tmp_path / "both", conditions=conditions, features=(*INVARIANT_FEATURES, "last_trigger_ok"))
+    )
+    config = json.loads((both / "config.json").read_text())
+    assert [(k["event_dropout"], k["divergence_penalty"]) for k in config["env_kwargs"]] == [(0.3, 5.0), (0.7, 20.0)]
+    assert config["training_seeds"]["last"] - config["training_seeds"]["first"] + 1 == 2 * 4  # (copies per part)
+    one = train(
+        _tiny_args(
+            tmp_path / "one", env_options=("event_dropout=0.3",), features=(*INVARIANT_FEATURES, "last_trigger_ok")
+        )
+    )
+    assert not np.allclose(np.load(both / "policy.npz")["W0"], np.load(one / "policy.npz")["W0"])
