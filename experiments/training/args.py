@@ -342,19 +342,29 @@ class TrainArgs:
                 f"backend={self.backend!r}"
             )
         delay_features = [f for f in self.features if f in DELAY_FEATURES]
-        if delay_features and not parse_env_options(self.env_options).get("actuation_delay"):
-            raise ValueError(
-                f"features {delay_features} describe an actuation delay, and the training env has none: add "
-                "--env-options actuation_delay=K (K > 0 steps) or drop them (a policy reading them acts only under one)"
-            )
+        for condition in self.conditions or ("",):
+            if delay_features and not env_kwargs_of(self, self.formations[0], condition).get("actuation_delay"):
+                under = f"condition {condition!r} has" if condition else "the training env has"
+                raise ValueError(
+                    f"features {delay_features} describe an actuation delay, and {under} none: add "
+                    "--env-options actuation_delay=K (K > 0 steps), or actuation_delay=K to every condition, or "
+                    "drop them (a policy reading them acts only under one)"
+                )
+        margins = {env_kwargs_of(self, self.formations[0], c).get("shield_margin", 0.0) for c in self.conditions}
+        if len(margins) > 1:  # (a run records one shield: LearnedPolicy applies it to every evaluation)
+            raise ValueError(f"conditions must share one shield_margin, got {sorted(margins)}")
         for spec, condition in training_parts(self):  # the environment's own checks, now rather than after setup
             family = random_family(spec)
-            if family is None:
-                EnvConfig.from_kwargs(**env_kwargs_of(self, spec, condition))
-            else:  # (one member stands for the family: the same n, dimension and options)
+            kwargs = env_kwargs_of(self, spec, condition)
+            if family is not None:  # (one member stands for the family: the same n, dimension and options)
                 member = resolve_formation(f"{spec.split(':')[0]}:{family[1]}:{TRAIN_FORMATION_SEEDS[0]}")
-                kwargs = env_kwargs_of(self, spec, condition)
-                EnvConfig.from_kwargs(**{**kwargs, "formation": member, "dt": step_of(self, member)})
+                kwargs = {**kwargs, "formation": member, "dt": step_of(self, member)}
+            try:
+                EnvConfig.from_kwargs(**kwargs)
+            except (TypeError, ValueError) as exc:
+                if not condition:
+                    raise
+                raise type(exc)(f"condition {condition!r}: {exc}") from None
 
     def _check_conditions(self) -> None:
         """``conditions``: distinct, each KEY=VALUE items of environment options and :data:`CONDITION_FIELDS`
@@ -374,7 +384,10 @@ class TrainArgs:
 
     def _check_init_from(self) -> None:
         """``init_from``: a run folder of the sb3 backend whose policy reads the same features through the same
-        network (its weights then fit this run's policy exactly)."""
+        network (its weights then fit this run's policy exactly), and not a folder this run writes (overwrite
+        would remove the weights before they are read)."""
+        from baselines.learned import check_run_config, read_config
+
         if not isinstance(self.init_from, str):
             raise TypeError(f"init_from must be a run folder's path (a string), got {self.init_from!r}")
         if not self.init_from:
@@ -383,20 +396,29 @@ class TrainArgs:
             raise ValueError(f"init_from applies to backend='sb3' only, got backend={self.backend!r}")
         folder = Path(self.init_from)
         if not (folder / "model.zip").is_file() or not (folder / "config.json").is_file():
+            seeds = sorted(d.name for d in folder.glob("seed_*") if (d / "model.zip").is_file())
+            hint = f": a folder of seed runs, pick one of {', '.join(seeds)}" if seeds else " (moved or removed?)"
             raise ValueError(
-                f"init_from {self.init_from!r} is not an sb3 run folder (expected model.zip and config.json in it)"
+                f"init_from {self.init_from!r} is not an sb3 run folder (expected model.zip and config.json in "
+                f"it){hint}"
             )
-        config = json.loads((folder / "config.json").read_text())
+        written = [Path(self.out)] + [seed_folder(self.out, s) for s in self.seeds]
+        if any(folder.resolve() == w.resolve() for w in written):
+            raise ValueError(
+                f"init_from {self.init_from!r} is a folder this run writes (out {self.out!r}): train into "
+                "another folder (overwrite would remove the weights to start from)"
+            )
+        config = read_config(folder / "config.json")
+        hidden = check_run_config(config, folder / "config.json")
         theirs = tuple(config.get("features") or INVARIANT_FEATURES)
         if theirs != tuple(self.features):
             raise ValueError(
                 f"init_from {self.init_from!r} reads features {list(theirs)}, this run {list(self.features)}: "
                 "give this run the same features (--features ...)"
             )
-        hidden = tuple((config.get("policy") or {}).get("hidden") or ())
-        if hidden != tuple(self.net_arch):
+        if tuple(hidden or ()) != tuple(self.net_arch):
             raise ValueError(
-                f"init_from {self.init_from!r} has hidden layers {list(hidden)}, this run net_arch "
+                f"init_from {self.init_from!r} has hidden layers {list(hidden or ())}, this run net_arch "
                 f"{list(self.net_arch)}: give the same net_arch"
             )
 
@@ -494,13 +516,14 @@ def parse_condition(text) -> dict:
             try:
                 own[key] = float(value)
             except ValueError:
-                raise ValueError(f"condition {text!r}: {key} must be a number, got {value!r}") from None
+                raise ValueError(f"condition {text!r}: `{key}` must be a number, got {value!r}") from None
         else:
             options.append(item)
     try:
         parsed = parse_env_options(tuple(options))
     except ValueError as exc:
-        raise ValueError(f"condition {text!r}: {exc} (or one of {', '.join(CONDITION_FIELDS)})") from None
+        keys = ", ".join(f"`{k}`" for k in CONDITION_FIELDS)
+        raise ValueError(f"condition {text!r}: {exc} (or one of the reward fields {keys})") from None
     return {**own, **parsed}
 
 

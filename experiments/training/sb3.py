@@ -213,13 +213,18 @@ def train_sb3(args: TrainArgs, label: str = "") -> Path:
     wall = time.perf_counter() - start
     venv.close()
 
+    seeds = {"first": args.seed, "last": args.seed + sum(p.copies for p in parts) - 1}
+    start = _start_record(args.init_from) if args.init_from else None
+    if start and start.get("training_seeds"):  # (the starts the weights saw: the start's and this run's)
+        seeds = {k: pick(seeds[k], start["training_seeds"][k]) for k, pick in (("first", min), ("last", max))}
     config = save_run(
         model,
         out,
         kwargs,
         features=args.features,
         args=recorded_args(args),
-        training_seeds={"first": args.seed, "last": args.seed + sum(p.copies for p in parts) - 1},
+        **({"init_from": start} if start else {}),
+        training_seeds=seeds,
         dtau=args.dtau,
         **(
             {"formation_seeds": {"first": TRAIN_FORMATION_SEEDS[0], "last": TRAIN_FORMATION_SEEDS[1]}}
@@ -235,6 +240,23 @@ def train_sb3(args: TrainArgs, label: str = "") -> Path:
             flush=True,
         )
     return out
+
+
+def _start_record(folder) -> dict:
+    """What a fine-tuned run records of the run it started from (``init_from``): its resolved path, the sha256
+    of its model.zip (the weights, should the folder be retrained later), its training seeds and env kwargs."""
+    import hashlib
+
+    from baselines.learned import read_config
+
+    folder = Path(folder)
+    config = read_config(folder / "config.json")
+    return {
+        "path": str(folder.resolve()),
+        "model_sha256": hashlib.sha256((folder / "model.zip").read_bytes()).hexdigest(),
+        "training_seeds": config.get("training_seeds"),
+        "env_kwargs": config.get("env_kwargs"),
+    }
 
 
 def save_run(model, out, env_kwargs: list[dict], features=INVARIANT_FEATURES, **extra) -> dict:

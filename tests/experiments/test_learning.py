@@ -657,21 +657,27 @@ def test_the_shipped_noise_model_is_small_documented_and_named_by_its_spec():
         policy_from_spec("learned-noise:3")
 
 
-def test_init_from_starts_from_the_runs_weights_and_a_fresh_run_does_not(sb3, tmp_path):
-    """--init-from copies a run's policy (actor and critic) before training: with a vanishing learning rate the
-    fine-tuned run's actor is the start's, while a fresh run of the same seed is not."""
+def test_init_from_starts_from_the_runs_weights_and_records_them(sb3, tmp_path):
+    """--init-from loads a run's policy before training: the fine-tuned run moved from the start (it trained
+    after the load) and stayed near it, where a fresh run of the same seed is far; config.json records the
+    start's weights by hash and the union of both runs' training seeds."""
+    import hashlib
+
     from experiments.training import train
 
-    start = train(_tiny_args(tmp_path / "start", seed=1))
-    kw = dict(learning_rate=1e-12, timesteps=1000, n_epochs=1)
-    tuned = train(_tiny_args(tmp_path / "tuned", init_from=str(start), **kw))
-    fresh = train(_tiny_args(tmp_path / "fresh", **kw))
+    start = train(_tiny_args(tmp_path / "start", seed=7))
+    tuned = train(_tiny_args(tmp_path / "tuned", init_from=str(start)))
+    fresh = train(_tiny_args(tmp_path / "fresh"))
     ws, wt, wf = (np.load(p / "policy.npz") for p in (start, tuned, fresh))
-    for k in ws.files:
-        if k.startswith("W"):
-            np.testing.assert_allclose(wt[k], ws[k], atol=1e-6, err_msg=k)
-    assert not np.allclose(wf["W0"], ws["W0"], atol=1e-3)
-    assert json.loads((tuned / "config.json").read_text())["args"]["init_from"] == str(start)
+    moved = sum(float(np.abs(wt[k] - ws[k]).sum()) for k in ws.files)
+    apart = sum(float(np.abs(wf[k] - ws[k]).sum()) for k in ws.files)
+    assert 0 < moved < 0.2 * apart, (moved, apart)
+    config = json.loads((tuned / "config.json").read_text())
+    assert config["args"]["init_from"] == str(start)
+    record = config["init_from"]
+    assert record["model_sha256"] == hashlib.sha256((start / "model.zip").read_bytes()).hexdigest()
+    assert record["training_seeds"] == json.loads((start / "config.json").read_text())["training_seeds"]
+    assert config["training_seeds"] == {"first": 0, "last": 7 + 4 - 1}  # (seeds 0-3 here, 7-10 for the start)
 
 
 @pytest.mark.parametrize(
@@ -685,6 +691,8 @@ def test_init_from_starts_from_the_runs_weights_and_a_fresh_run_does_not(sb3, tm
         ),
         (dict(init_from="baselines/models/ppo_trigger", backend="benchmarl"), "backend=.sb3. only"),
         (dict(init_from=3), "a string"),
+        (dict(init_from="baselines/models"), "moved or removed"),
+        (dict(init_from="baselines/models/ppo_trigger", out="baselines/models/ppo_trigger"), "this run writes"),
     ],
 )
 def test_bad_init_from_is_refused_at_construction(kwargs, match):
@@ -720,6 +728,8 @@ def test_conditions_give_one_part_per_formation_and_condition_with_its_overrides
         (("error_weight=-1",), "error_weight"),
         (("event_dropout=0.3", "event_dropout=0.3"), "must differ"),
         (("",), "at least one"),
+        (("event_dropout=0.3", "error_weight=-1"), "condition 'error_weight=-1': error_weight"),
+        (("shield_margin=0.14", "shield_margin=0"), "one shield_margin"),
     ],
 )
 def test_bad_conditions_are_refused_at_construction_naming_them(conditions, match):
@@ -736,19 +746,47 @@ def test_conditions_train_on_sb3_only():
         TrainArgs(conditions=("event_dropout=0.3",), backend="benchmarl")
 
 
-def test_a_run_across_conditions_trains_on_each_and_records_them(sb3, tmp_path):
+def test_a_run_across_conditions_trains_each_part_under_its_condition(sb3, tmp_path, monkeypatch):
+    """Every training part's environment is built under its condition (seen on the built envs, not only on the
+    recorded kwargs), and config.json lists each part's."""
+    import formation_env.sb3 as sb3_envs
     from experiments.training import train
 
+    built = []
+
+    class Recording(sb3_envs.SB3FormationVecEnv):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            built.append(self)
+
+    monkeypatch.setattr(sb3_envs, "SB3FormationVecEnv", Recording)
     conditions = ("event_dropout=0.3", "event_dropout=0.7 divergence_penalty=20")
-    both = train(
-        _tiny_args(tmp_path / "both", conditions=conditions, features=(*INVARIANT_FEATURES, "last_trigger_ok"))
-    )
-    config = json.loads((both / "config.json").read_text())
-    assert [(k["event_dropout"], k["divergence_penalty"]) for k in config["env_kwargs"]] == [(0.3, 5.0), (0.7, 20.0)]
+    features = (*INVARIANT_FEATURES, "last_trigger_ok")
+    run = train(_tiny_args(tmp_path / "both", conditions=conditions, features=features))
+    seen = [(e.venv.config.event_dropout, e.venv.config.divergence_penalty) for e in built]
+    assert seen == [(0.3, 5.0), (0.7, 20.0)]
+    config = json.loads((run / "config.json").read_text())
+    assert [(k["event_dropout"], k["divergence_penalty"]) for k in config["env_kwargs"]] == seen
     assert config["training_seeds"]["last"] - config["training_seeds"]["first"] + 1 == 2 * 4  # (copies per part)
-    one = train(
-        _tiny_args(
-            tmp_path / "one", env_options=("event_dropout=0.3",), features=(*INVARIANT_FEATURES, "last_trigger_ok")
-        )
-    )
-    assert not np.allclose(np.load(both / "policy.npz")["W0"], np.load(one / "policy.npz")["W0"])
+
+
+def test_delay_features_are_checked_against_every_condition():
+    from experiments.training import TrainArgs
+
+    features = (*INVARIANT_FEATURES, "in_flight_fraction")
+    TrainArgs(features=features, conditions=("actuation_delay=5", "actuation_delay=10"))  # (every part has one)
+    with pytest.raises(ValueError, match="condition 'actuation_delay=0' has none"):
+        TrainArgs(features=features, env_options=("actuation_delay=5",), conditions=("actuation_delay=0",))
+
+
+def test_init_from_a_seed_folder_the_run_writes_is_refused(tmp_path):
+    """--seeds 0 1 --out R --init-from R/seed_1 (with --overwrite, seed 1's weights would be removed first)."""
+    import shutil
+
+    from baselines.learned import SHIPPED_MODEL
+    from experiments.training import TrainArgs
+
+    shutil.copytree(SHIPPED_MODEL, tmp_path / "seed_1")
+    with pytest.raises(ValueError, match="this run writes"):
+        TrainArgs(init_from=str(tmp_path / "seed_1"), out=str(tmp_path), seeds=(0, 1))
+    TrainArgs(init_from=str(tmp_path / "seed_1"), out=str(tmp_path / "tuned"), seeds=(0, 1))
