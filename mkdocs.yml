@@ -103,6 +103,7 @@ nav:
       - Results: learning/results.md
       - Development notes: learning/experiments.md
       - Rollout policy iteration: learning/iteration.md
+      - "Algorithms compared: PPO, MAPPO, IPPO, QMIX, ...": learning/algorithms.md
       - "Certified: the shielded shipped policy": certified.md
       - "Certified: the DAgger students (4 seeds)": certified_dagger.md
       - "Certified: the SB3 block, shielded (5 seeds)": certified_sb3_block.md
