@@ -113,6 +113,7 @@ nav:
       - "Learned: noise and dropout": learning/noise.md
       - "Learned: the noise table": learning/noise_table.md
       - "Learned: the dropout table": learning/dropout_table.md
+      - "Learned: the delay table": learning/delay_table.md
       - Bad inputs and faults: hardening.md
   - Frameworks:
       - Stable-Baselines3: sb3.md
