@@ -112,6 +112,7 @@ nav:
       - Sensing noise: noise.md
       - "Learned: noise and dropout": learning/noise.md
       - "Learned: the noise table": learning/noise_table.md
+      - "Learned: one policy across noise levels": learning/noise_range_table.md
       - "Learned: the dropout table": learning/dropout_table.md
       - "Learned: the delay table": learning/delay_table.md
       - Bad inputs and faults: hardening.md
