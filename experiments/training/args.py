@@ -342,15 +342,17 @@ class TrainArgs:
                 f"backend={self.backend!r}"
             )
         delay_features = [f for f in self.features if f in DELAY_FEATURES]
-        for condition in self.conditions or ("",):
-            if delay_features and not env_kwargs_of(self, self.formations[0], condition).get("actuation_delay"):
+        # (the options of each condition, read off one formation: conditions override the same keys on every one)
+        options = {c: env_kwargs_of(self, self.formations[0], c) for c in self.conditions or ("",)}
+        for condition, kwargs in options.items():
+            if delay_features and not kwargs.get("actuation_delay"):
                 under = f"condition {condition!r} has" if condition else "the training env has"
                 raise ValueError(
                     f"features {delay_features} describe an actuation delay, and {under} none: add "
                     "--env-options actuation_delay=K (K > 0 steps), or actuation_delay=K to every condition, or "
                     "drop them (a policy reading them acts only under one)"
                 )
-        margins = {env_kwargs_of(self, self.formations[0], c).get("shield_margin", 0.0) for c in self.conditions}
+        margins = {kwargs.get("shield_margin", 0.0) for kwargs in options.values()}
         if len(margins) > 1:  # (a run records one shield: LearnedPolicy applies it to every evaluation)
             raise ValueError(f"conditions must share one shield_margin, got {sorted(margins)}")
         for spec, condition in training_parts(self):  # the environment's own checks, now rather than after setup
